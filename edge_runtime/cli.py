@@ -1,0 +1,7 @@
+"""`edge-observer`: not yet available (its issue has not landed)."""
+import sys
+
+
+def main() -> None:
+    print("edge-observer: not yet available in this version of edge-observer", file=sys.stderr)
+    sys.exit(2)

@@ -1,0 +1,148 @@
+"""The interface every benchmark module implements, and the shared parabolic stepping.
+
+A benchmark owns its grid, its plant and its observer.  The time loop lives in
+`sim.simulate` and is the same for all three: it calls `plant_step`, `measure` and
+`observer_step` once per internal step and keeps a frame every `steps_per_frame` steps.
+
+States inside a solver are in the benchmark's own working representation (the unknown
+nodes of a parabolic grid, the conservative variables of ARZ); `to_frame`/`from_frame`
+convert to the dataset layout [B, nx, S].
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from sim.linear import LinearPropagator
+
+
+class Benchmark:
+    """Base class: subclasses set the attributes below and implement the methods."""
+
+    name: str
+    variant: str
+    x: np.ndarray  # node positions [nx]
+    h: float  # measurement interval (frame spacing)
+    n_frames: int  # K: frames 1..K follow the initial frame 0
+    steps_per_frame: int  # internal solver steps per measurement interval
+    state_names: tuple[str, ...]
+    measurement_names: tuple[str, ...]
+    scheme: str  # human-readable name of the time discretisation
+
+    @property
+    def nx(self) -> int:
+        return len(self.x)
+
+    @property
+    def dt(self) -> float:
+        return self.h / self.steps_per_frame
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(self.n_frames + 1) * self.h
+
+    def params_dict(self) -> dict:
+        raise NotImplementedError
+
+    def instance_params(self) -> dict[str, np.ndarray]:
+        """Per-instance parameters stored as `param_<name>` keys (empty for most)."""
+        return {}
+
+    @classmethod
+    def sample_instance_params(cls, rng: np.random.Generator, n: int, **overrides) -> dict[str, np.ndarray]:
+        """Draw per-instance parameters (constructor keywords) before the initial states."""
+        return {}
+
+    # --- initial conditions -------------------------------------------------------
+    def sample_initial_state(self, rng: np.random.Generator, n: int, ic: str) -> np.ndarray:
+        raise NotImplementedError
+
+    def sample_initial_estimate(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def default_initial_estimate(self, n: int) -> np.ndarray:
+        return np.zeros((n, self.nx, len(self.state_names)))
+
+    # --- dynamics -----------------------------------------------------------------
+    def from_frame(self, frame: np.ndarray):
+        raise NotImplementedError
+
+    def to_frame(self, state) -> np.ndarray:
+        raise NotImplementedError
+
+    def plant_step(self, state, n: int):
+        """Advance the plant from internal step n to n + 1."""
+        raise NotImplementedError
+
+    def measure(self, state) -> np.ndarray:
+        """Boundary measurements of a plant state, [B, M]."""
+        raise NotImplementedError
+
+    def observer_step(self, state, n: int, y_now: np.ndarray, y_next: np.ndarray):
+        """Advance the observer from internal step n to n + 1 given y(t_n), y(t_{n+1})."""
+        raise NotImplementedError
+
+    def check_state(self, state, n: int, which: str) -> float | None:
+        """Raise a clear error when a state is no longer valid (non-finite, CFL);
+        returns the CFL number where the scheme has one."""
+        arrays = state if isinstance(state, tuple) else (state,)
+        for a in arrays:
+            if not np.all(np.isfinite(a)):
+                bad = int(np.argwhere(~np.isfinite(a))[0][0])
+                raise FloatingPointError(
+                    f"{self.name}: {which} state of instance {bad} is not finite at t = {n * self.dt:.6g}")
+        return None
+
+
+class ParabolicBenchmark(Benchmark):
+    """A linear parabolic plant and observer on the unknown nodes of a 1-D grid.
+
+    Subclasses provide the plant operator A, the measurement row c (y = c . u), the
+    observer's injection gain b(t) (u_hat' = A u_hat + b (y - c . u_hat)) and which
+    nodes are unknowns.  Stepping is the theta
+    method with LU-prefactorised propagators shared by plant, observer, the batched
+    solver and the streaming form.
+    """
+
+    state_names = ("u",)
+    measurement_names = ("y",)
+    unknown: slice  # which nodes of the frame are solver unknowns
+    time_varying: bool = False
+
+    def _build_propagators(self, theta_schedule) -> None:
+        self._theta = theta_schedule
+        a, c = self.plant_operator(), self.measurement_row()
+        self._plant = LinearPropagator(a, c, None, self.dt, False)
+        self._observer = LinearPropagator(a, c, self.observer_gain, self.dt, self.time_varying)
+
+    def theta(self, n: int) -> float:
+        return self._theta(n)
+
+    def plant_operator(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def measurement_row(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def observer_gain(self, t: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def error_operator(self, t: float = 0.0) -> np.ndarray:
+        """A - b(t) c^T: the generator of the estimation error e = u - u_hat."""
+        return self.plant_operator() - np.outer(self.observer_gain(t), self.measurement_row())
+
+    def from_frame(self, frame: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(frame[:, self.unknown, 0], dtype=np.float64)
+
+    def to_frame(self, state: np.ndarray) -> np.ndarray:
+        frame = np.zeros((state.shape[0], self.nx, 1))
+        frame[:, self.unknown, 0] = state
+        return frame
+
+    def plant_step(self, state, n):
+        return self._plant.step(state, n, self.theta(n))
+
+    def measure(self, state):
+        return (state @ self.measurement_row())[:, None]
+
+    def observer_step(self, state, n, y_now, y_next):
+        return self._observer.step(state, n, self.theta(n), y_now[:, 0], y_next[:, 0])

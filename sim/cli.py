@@ -1,0 +1,104 @@
+"""`observer-sim`: generate benchmark datasets and inspect them."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+import numpy as np
+
+from sim import BENCHMARKS, CflError
+from sim.dataset import DatasetError, load, save
+from sim.generate import IC_FAMILIES, generate
+
+PROG = "observer-sim"
+
+
+def _parse_overrides(name: str, items: list[str]) -> dict:
+    """--param KEY=VALUE pairs, typed by the benchmark's parameter dataclass."""
+    params_cls = {"rd-exp": "RdExpParams", "rd-pt": "RdPtParams", "arz": "ArzParams"}[name]
+    module = sys.modules[BENCHMARKS[name].__module__]
+    fields = {f.name: f.type for f in dataclasses.fields(getattr(module, params_cls))}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--param wants KEY=VALUE, got {item!r}")
+        if key not in fields:
+            raise ValueError(f"{name} has no parameter {key!r} (known: {', '.join(fields)})")
+        kind = {"int": int, "float": float}.get(str(fields[key]), str)
+        try:
+            out[key] = kind(value)
+        except ValueError:
+            raise ValueError(f"parameter {key} wants a {kind.__name__}, got {value!r}") from None
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    g = sub.add_parser("generate", help="simulate plant + PDE observer and write a dataset")
+    g.add_argument("benchmark", choices=list(BENCHMARKS))
+    g.add_argument("--n", type=int, required=True, help="number of instances")
+    g.add_argument("--seed", type=int, required=True)
+    g.add_argument("--out", required=True, help="output .npz file")
+    g.add_argument("--ic", choices=IC_FAMILIES, default="paper", help="initial-state family (default: paper)")
+    g.add_argument("--variant", default="design", help="observer variant: design (default) or paper")
+    g.add_argument("--random-initial-estimate", action="store_true",
+                   help="start the observer at a random state instead of the default")
+    g.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a benchmark parameter (repeatable), e.g. series_terms=12")
+    g.add_argument("--workers", type=int, default=None, help="processes (default: up to 2 for large runs)")
+    i = sub.add_parser("info", help="print a dataset's metadata and shapes")
+    i.add_argument("file")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "generate":
+            overrides = _parse_overrides(args.benchmark, args.param)
+            start = time.perf_counter()
+            ds = generate(args.benchmark, args.n, args.seed, ic=args.ic, variant=args.variant,
+                          random_initial_estimate=args.random_initial_estimate, overrides=overrides,
+                          workers=args.workers)
+            try:
+                save(ds, args.out)
+            except OSError as e:
+                raise ValueError(f"cannot write {args.out}: {e.strerror or e}") from None
+            print(f"wrote {args.out}: {ds.n} x {args.benchmark} instances, {len(ds.t)} frames, "
+                  f"{time.perf_counter() - start:.2f} s")
+        else:
+            ds = load(args.file)
+            print(info_text(ds))
+    except (DatasetError, CflError, ValueError, FloatingPointError) as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def info_text(ds) -> str:
+    m = ds.meta
+    lines = [f"format      {m['format']}", f"benchmark   {m['benchmark']} (variant {m['variant']})",
+             f"instances   {ds.n}", f"frames      {len(ds.t)} (h = {ds.h:g}, T = {ds.t[-1]:g})",
+             f"nodes       {len(ds.x)} on [{ds.x[0]:g}, {ds.x[-1]:g}]",
+             f"states      {', '.join(m['state_names'])}   measurements {', '.join(m['measurement_names'])}",
+             f"seed        {m.get('seed')}   ic {m.get('ic')}   random initial estimate {m.get('random_initial_estimate')}",
+             f"solver      {m.get('solver', {}).get('scheme')} (internal dt {m.get('solver', {}).get('internal_dt')})"]
+    for key in ("u", "u_hat", "y"):
+        arr = getattr(ds, key)
+        lines.append(f"{key:<11} {arr.dtype} {list(arr.shape)}  range [{np.min(arr):.4g}, {np.max(arr):.4g}]")
+    for key, v in ds.params.items():
+        lines.append(f"param_{key:<5} [{len(v)}]  range [{np.min(v):.4g}, {np.max(v):.4g}]")
+    lines.append(f"params      {m.get('params')}")
+    return "\n".join(lines)
+
+
+def main_entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    main_entry()

@@ -1,0 +1,143 @@
+"""Dataset files, format "edge-observer-dataset/1" (see spec/architecture.md).
+
+One module writes and reads them.  The reader validates keys, dtypes, shapes, the
+format tag and the time grid, and raises `DatasetError` with a one-line reason on
+anything else.  Files are written with fixed zip time stamps, so the same data gives
+the same bytes (and the same hash).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FORMAT = "edge-observer-dataset/1"
+_FIXED_TIME = (1980, 1, 1, 0, 0, 0)
+_KNOWN = {"rd-exp": (("u",), ("y",)), "rd-pt": (("u",), ("y",)), "arz": (("rho", "v"), ("y_q", "y_v", "y_out"))}
+
+
+class DatasetError(ValueError):
+    """A file that is not a valid dataset; the message says why, on one line."""
+
+
+@dataclass
+class Dataset:
+    x: np.ndarray  # [nx] float64
+    t: np.ndarray  # [K+1] float64
+    u: np.ndarray  # [N, K+1, nx, S] float32
+    u_hat: np.ndarray  # [N, K+1, nx, S] float32
+    y: np.ndarray  # [N, K+1, M] float32
+    meta: dict
+    params: dict[str, np.ndarray] = field(default_factory=dict)  # per-instance, [N] each
+
+    @property
+    def benchmark(self) -> str:
+        return self.meta["benchmark"]
+
+    @property
+    def n(self) -> int:
+        return self.u.shape[0]
+
+    @property
+    def h(self) -> float:
+        return float(self.meta["h"])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {"x": self.x, "t": self.t, "u": self.u, "u_hat": self.u_hat, "y": self.y,
+               "meta": np.array(json.dumps(self.meta, sort_keys=True))}
+        out.update({f"param_{k}": np.asarray(v, dtype=np.float64) for k, v in self.params.items()})
+        return out
+
+
+def save(ds: Dataset, path) -> None:
+    validate(ds, str(path))
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for key, arr in ds.arrays().items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asarray(arr), allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{key}.npy", date_time=_FIXED_TIME), buf.getvalue())
+
+
+def file_hash(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load(path) -> Dataset:
+    name = str(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise DatasetError(f"{name}: no such file") from None
+    except IsADirectoryError:
+        raise DatasetError(f"{name}: is a directory, not a dataset file") from None
+    except (zipfile.BadZipFile, ValueError, EOFError, OSError) as e:
+        raise DatasetError(f"{name}: not a readable .npz dataset ({type(e).__name__}: {e})".splitlines()[0]) from None
+    if not isinstance(data, dict):
+        raise DatasetError(f"{name}: a single .npy array, not an .npz dataset")
+    missing = [k for k in ("x", "t", "u", "u_hat", "y", "meta") if k not in data]
+    if missing:
+        raise DatasetError(f"{name}: missing key(s) {', '.join(missing)}")
+    meta_arr = data["meta"]
+    if meta_arr.shape != () or meta_arr.dtype.kind != "U":
+        raise DatasetError(f"{name}: 'meta' must be a 0-d string, got dtype {meta_arr.dtype} shape {meta_arr.shape}")
+    try:
+        meta = json.loads(str(meta_arr))
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{name}: 'meta' is not JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{name}: 'meta' must be a JSON object")
+    params = {k[len("param_"):]: v for k, v in data.items() if k.startswith("param_")}
+    ds = Dataset(data["x"], data["t"], data["u"], data["u_hat"], data["y"], meta, params)
+    validate(ds, name)
+    return ds
+
+
+def validate(ds: Dataset, name: str = "dataset") -> None:
+    meta = ds.meta
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{name}: format is {meta.get('format')!r}, expected {FORMAT!r}")
+    bench = meta.get("benchmark")
+    if bench not in _KNOWN:
+        raise DatasetError(f"{name}: unknown benchmark {bench!r}")
+    for key in ("h", "state_names", "measurement_names", "variant"):
+        if key not in meta:
+            raise DatasetError(f"{name}: meta lacks {key!r}")
+    states, measurements = _KNOWN[bench]
+    if tuple(meta["state_names"]) != states or tuple(meta["measurement_names"]) != measurements:
+        raise DatasetError(f"{name}: state/measurement names {meta['state_names']}/{meta['measurement_names']} "
+                           f"do not match benchmark {bench}")
+    expect = {"x": np.float64, "t": np.float64, "u": np.float32, "u_hat": np.float32, "y": np.float32}
+    for key, dtype in expect.items():
+        arr = getattr(ds, key)
+        if not isinstance(arr, np.ndarray) or arr.dtype != dtype:
+            raise DatasetError(f"{name}: '{key}' must be {np.dtype(dtype).name}, got {getattr(arr, 'dtype', type(arr))}")
+    if ds.x.ndim != 1 or ds.t.ndim != 1 or ds.u.ndim != 4 or ds.y.ndim != 3:
+        raise DatasetError(f"{name}: wrong ranks: x {ds.x.shape}, t {ds.t.shape}, u {ds.u.shape}, y {ds.y.shape}")
+    n, k1, nx, s = ds.u.shape
+    want_u = (n, len(ds.t), len(ds.x), len(states))
+    if ds.u.shape != want_u:
+        raise DatasetError(f"{name}: 'u' has shape {ds.u.shape}, expected {want_u} from t, x and the state names")
+    if ds.u_hat.shape != ds.u.shape:
+        raise DatasetError(f"{name}: 'u_hat' has shape {ds.u_hat.shape}, 'u' has {ds.u.shape}")
+    if ds.y.shape != (n, k1, len(measurements)):
+        raise DatasetError(f"{name}: 'y' has shape {ds.y.shape}, expected {(n, k1, len(measurements))}")
+    if n == 0 or k1 < 2:
+        raise DatasetError(f"{name}: empty dataset ({n} instances, {k1} frames)")
+    h = float(meta["h"])
+    if ds.t[0] != 0 or not np.allclose(np.diff(ds.t), h, rtol=1e-9, atol=0):
+        raise DatasetError(f"{name}: frame times must start at 0 with spacing h = {h}")
+    for key, v in ds.params.items():
+        if np.shape(v) != (n,):
+            raise DatasetError(f"{name}: 'param_{key}' has shape {np.shape(v)}, expected ({n},)")
+    for key in ("u", "u_hat", "y"):
+        if not np.all(np.isfinite(getattr(ds, key))):
+            raise DatasetError(f"{name}: '{key}' contains NaN or Inf")

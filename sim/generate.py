@@ -1,0 +1,77 @@
+"""Dataset generation: seeded initial conditions, chunked batched solves, optional workers."""
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from sim import BENCHMARKS, __version__, make_benchmark
+from sim.dataset import FORMAT, Dataset
+from sim.simulate import simulate
+
+IC_FAMILIES = ("paper", "smooth")
+
+
+def _solve_chunk(name, variant, overrides, instance_params, u0, u_hat0):
+    bench = make_benchmark(name, variant, **overrides, **instance_params)
+    traj = simulate(bench, u0, u_hat0)
+    return traj.u.astype(np.float32), traj.u_hat.astype(np.float32), traj.y.astype(np.float32), traj.cfl_max
+
+
+def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "design",
+             random_initial_estimate: bool = False, overrides: dict | None = None,
+             workers: int | None = None, chunk: int = 128, progress: bool | None = None) -> Dataset:
+    """Simulate n instances.  Everything random is drawn up front from one
+    `numpy.random.Generator(seed)`, so chunking and workers do not change the result."""
+    if n < 1:
+        raise ValueError(f"--n must be at least 1, got {n}")
+    if ic not in IC_FAMILIES:
+        raise ValueError(f"unknown initial-condition family {ic!r} (choose from {', '.join(IC_FAMILIES)})")
+    overrides = dict(overrides or {})
+    if name not in BENCHMARKS:
+        make_benchmark(name)  # raises the one-line error
+    rng = np.random.default_rng(seed)
+    inst = BENCHMARKS[name].sample_instance_params(rng, n, **overrides)
+    bench = make_benchmark(name, variant, **overrides, **inst)
+    u0 = bench.sample_initial_state(rng, n, ic)
+    u_hat0 = bench.sample_initial_estimate(rng, n) if random_initial_estimate else bench.default_initial_estimate(n)
+
+    starts = list(range(0, n, chunk))
+    jobs = [(name, variant, overrides, {k: v[s:s + chunk] for k, v in inst.items()},
+             u0[s:s + chunk], u_hat0[s:s + chunk]) for s in starts]
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1) if n >= 2 * chunk else 1
+    if "fork" not in multiprocessing.get_all_start_methods():
+        workers = 1
+    from tqdm import tqdm  # progress bar on stderr, silent when not a terminal
+
+    bar = tqdm(total=n, unit="inst", desc=f"{name}", disable=None if progress is None else not progress)
+    results = []
+    if workers > 1:
+        # fork: the children only run numpy code, and spawn would need a __main__ guard
+        # in every caller's script
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            for s, res in zip(starts, pool.map(_solve_chunk, *zip(*jobs))):
+                results.append(res)
+                bar.update(len(res[0]))
+    else:
+        for job in jobs:
+            results.append(_solve_chunk(*job))
+            bar.update(len(results[-1][0]))
+    bar.close()
+    u, u_hat, y = (np.concatenate([r[i] for r in results]) for i in range(3))
+    cfls = [r[3] for r in results if r[3] is not None]
+    meta = {
+        "format": FORMAT, "benchmark": name, "variant": variant, "params": bench.params_dict(),
+        "h": bench.h, "state_names": list(bench.state_names), "measurement_names": list(bench.measurement_names),
+        "seed": seed, "ic": ic, "random_initial_estimate": random_initial_estimate, "n": n,
+        "solver": {"scheme": bench.scheme, "internal_dt": bench.dt, "steps_per_frame": bench.steps_per_frame,
+                   "cfl_max_observed": max(cfls) if cfls else None},
+        "package_version": __version__,
+    }
+    json.dumps(meta)  # fail here, not at save time, on anything not serialisable
+    return Dataset(bench.x.astype(np.float64), bench.times.astype(np.float64), u, u_hat, y, meta,
+                   bench.instance_params() if inst else {})

@@ -1,0 +1,76 @@
+"""Theta-method propagators for linear output-injection systems
+
+    x' = A x + b(t) (y(t) - c . x)        (b = None: the plant, x' = A x)
+
+One step from t_n to t_{n+1} = t_n + dt solves
+
+    (I - theta dt (A - b_{n+1} c^T)) x_{n+1} = (I + (1 - theta) dt (A - b_n c^T)) x_n
+                                              + dt [theta b_{n+1} y_{n+1} + (1 - theta) b_n y_n]
+
+theta = 1 is implicit Euler, theta = 1/2 Crank-Nicolson.  The tridiagonal part
+I - theta dt A is LU-factorised once and the rank-one gain term is handled by
+Sherman-Morrison: forming the inverse of the full matrix directly loses ~1e-10 of
+relative accuracy when the gain is large (the prescribed-time gain reaches ~1e7),
+which is exactly the error floor the prescribed-time checks look at.  Each distinct
+step is turned once into a dense propagator x_{n+1} = S x_n + g0 y_n + g1 y_{n+1}: with
+at most ~100 unknowns, one GEMM over all B instances per step is cheaper than a solve
+per instance, and the batched solver and the streaming observer share it.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from scipy.linalg import lu_factor, lu_solve
+
+Operator = Callable[[float], np.ndarray | None]
+
+
+class LinearPropagator:
+    def __init__(self, a: np.ndarray, c: np.ndarray, gain: Operator | None, dt: float,
+                 time_varying: bool):
+        self.a, self.c, self.gain, self.dt = a, c, gain, dt
+        self.time_varying = time_varying
+        self._lu: dict = {}
+        self._cache: dict = {}
+
+    def _solve0(self, theta: float, rhs: np.ndarray) -> np.ndarray:
+        if theta not in self._lu:
+            self._lu[theta] = lu_factor(np.eye(len(self.a)) - theta * self.dt * self.a)
+        return lu_solve(self._lu[theta], rhs)
+
+    def _matrices(self, n: int, theta: float):
+        key = (theta, n) if (self.time_varying and self.gain is not None) else (theta,)
+        if key in self._cache:
+            return self._cache[key]
+        dt, c = self.dt, self.c
+        eye = np.eye(len(self.a))
+        if self.gain is None:
+            s = self._solve0(theta, eye + (1 - theta) * dt * self.a)
+            g0 = g1 = None
+        else:
+            b_now, b_next = self.gain(n * dt), self.gain((n + 1) * dt)
+            rhs = eye + (1 - theta) * dt * (self.a - np.outer(b_now, c))
+            w = self._solve0(theta, theta * dt * b_next)  # M0^-1 u,  u = theta dt b_{n+1}
+            denom = 1.0 + c @ w
+
+            def solve(r):  # (M0 + u c^T)^-1 r by Sherman-Morrison
+                z = self._solve0(theta, r)
+                return z - np.outer(w, c @ z) / denom if z.ndim == 2 else z - w * (c @ z) / denom
+
+            s = solve(rhs)
+            g1 = w / denom
+            g0 = solve((1 - theta) * dt * b_now)
+        # stored transposed and contiguous for the row-major batch product x @ S^T
+        self._cache[key] = (np.ascontiguousarray(s.T), g0, g1)
+        return self._cache[key]
+
+    def step(self, x: np.ndarray, n: int, theta: float,
+             y_now: np.ndarray | None = None, y_next: np.ndarray | None = None) -> np.ndarray:
+        s_t, g0, g1 = self._matrices(n, theta)
+        out = x @ s_t
+        if g1 is not None:
+            out += np.outer(y_next, g1)
+            if theta != 1.0:
+                out += np.outer(y_now, g0)
+        return out

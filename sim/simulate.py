@@ -1,0 +1,84 @@
+"""The time loop shared by all benchmarks: batched simulation and the streaming observer."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from sim.base import Benchmark
+
+
+class Trajectory(NamedTuple):
+    u: np.ndarray  # [B, K+1, nx, S] plant frames
+    u_hat: np.ndarray  # [B, K+1, nx, S] observer frames
+    y: np.ndarray  # [B, K+1, M] measurements at the frames
+    cfl_max: float | None  # largest CFL number seen on plant and observer (hyperbolic only)
+
+
+def simulate(bench: Benchmark, u0: np.ndarray, u_hat0: np.ndarray, check_every: int | None = None) -> Trajectory:
+    """Plant and observer together for B instances, frames in float64.
+
+    u0, u_hat0: [B, nx, S].  The observer consumes the plant's measurement at every
+    internal step.  Both states are checked (finite, CFL) every `check_every` internal
+    steps, by default at every frame: an explicit scheme past its CFL limit grows by
+    orders of magnitude within a few steps, so a frame-rate check still stops it long
+    before it turns to NaN, at a twentieth of the cost of a per-step check.
+    """
+    check_every = check_every or bench.steps_per_frame
+    cfl_max = None
+    b = u0.shape[0]
+    k_frames = bench.n_frames
+    plant = bench.from_frame(u0)
+    obs = bench.from_frame(u_hat0)
+    u = np.empty((b, k_frames + 1, bench.nx, len(bench.state_names)))
+    u_hat = np.empty_like(u)
+    y = np.empty((b, k_frames + 1, len(bench.measurement_names)))
+    u[:, 0], u_hat[:, 0] = bench.to_frame(plant), bench.to_frame(obs)
+    y_now = bench.measure(plant)
+    y[:, 0] = y_now
+    n = 0
+    for k in range(1, k_frames + 1):
+        for _ in range(bench.steps_per_frame):
+            plant = bench.plant_step(plant, n)
+            y_next = bench.measure(plant)
+            obs = bench.observer_step(obs, n, y_now, y_next)
+            y_now = y_next
+            n += 1
+            if n % check_every == 0:
+                for cfl in (bench.check_state(plant, n, "plant"), bench.check_state(obs, n, "observer")):
+                    if cfl is not None:
+                        cfl_max = cfl if cfl_max is None else max(cfl_max, cfl)
+        u[:, k], u_hat[:, k], y[:, k] = bench.to_frame(plant), bench.to_frame(obs), y_now
+    return Trajectory(u, u_hat, y, cfl_max)
+
+
+class StreamingObserver:
+    """The classical observer one frame at a time: `step(y_next)` -> estimate at the next frame.
+
+    It runs the benchmark's own `observer_step`; between frames the measurement is
+    interpolated linearly (exact when the benchmark takes one internal step per frame).
+    Without `y0` the first frame's measurement is held back to t = 0.
+    """
+
+    def __init__(self, bench: Benchmark, u_hat0: np.ndarray, y0: np.ndarray | None = None):
+        self.bench = bench
+        self.state = bench.from_frame(np.asarray(u_hat0, dtype=np.float64))
+        self.y_prev = None if y0 is None else np.asarray(y0, dtype=np.float64)
+        self.n = 0  # internal step counter: the observer's time is n * dt
+
+    @property
+    def frame_index(self) -> int:
+        return self.n // self.bench.steps_per_frame
+
+    def step(self, y_next: np.ndarray) -> np.ndarray:
+        y_next = np.asarray(y_next, dtype=np.float64)
+        y_prev = y_next if self.y_prev is None else self.y_prev
+        m = self.bench.steps_per_frame
+        for j in range(m):
+            y_a = y_prev + (y_next - y_prev) * (j / m)
+            y_b = y_prev + (y_next - y_prev) * ((j + 1) / m)
+            self.state = self.bench.observer_step(self.state, self.n, y_a, y_b)
+            self.n += 1
+        self.bench.check_state(self.state, self.n, "observer")
+        self.y_prev = y_next
+        return self.bench.to_frame(self.state)
