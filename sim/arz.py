@@ -47,6 +47,7 @@ class Arz(Benchmark):
     scheme = "two-step Lax-Wendroff (Richtmyer), characteristic boundaries"
     state_names = ("rho", "v")
     measurement_names = ("y_q", "y_v", "y_out")
+    chunks_in_processes = True  # elementwise numpy, one core per process
 
     def __init__(self, variant: str = "design", rho_star=0.12, **overrides):
         if variant != "design":

@@ -27,6 +27,7 @@ class Benchmark:
     state_names: tuple[str, ...]
     measurement_names: tuple[str, ...]
     scheme: str  # human-readable name of the time discretisation
+    chunks_in_processes = False  # generate's default: solve chunks in worker processes
 
     @property
     def nx(self) -> int:

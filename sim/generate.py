@@ -5,6 +5,7 @@ import json
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
+from functools import lru_cache
 
 import numpy as np
 
@@ -15,8 +16,18 @@ from sim.simulate import simulate
 IC_FAMILIES = ("paper", "smooth")
 
 
+@lru_cache(maxsize=8)
+def _shared_benchmark(name, variant, overrides):
+    """Benchmarks without per-instance parameters are built once per process, so their
+    precomputed propagators serve every chunk."""
+    return make_benchmark(name, variant, **dict(overrides))
+
+
 def _solve_chunk(name, variant, overrides, instance_params, u0, u_hat0):
-    bench = make_benchmark(name, variant, **overrides, **instance_params)
+    if instance_params:
+        bench = make_benchmark(name, variant, **overrides, **instance_params)
+    else:
+        bench = _shared_benchmark(name, variant, tuple(sorted(overrides.items())))
     traj = simulate(bench, u0, u_hat0)
     return traj.u.astype(np.float32), traj.u_hat.astype(np.float32), traj.y.astype(np.float32), traj.cfl_max
 
@@ -42,8 +53,9 @@ def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "de
     starts = list(range(0, n, chunk))
     jobs = [(name, variant, overrides, {k: v[s:s + chunk] for k, v in inst.items()},
              u0[s:s + chunk], u_hat0[s:s + chunk]) for s in starts]
-    if workers is None:
-        workers = min(2, os.cpu_count() or 1) if n >= 2 * chunk else 1
+    if workers is None:  # the parabolic solvers are BLAS products that use every core already
+        parallel = BENCHMARKS[name].chunks_in_processes
+        workers = min(2, os.cpu_count() or 1) if parallel and n >= 2 * chunk else 1
     if "fork" not in multiprocessing.get_all_start_methods():
         workers = 1
     from tqdm import tqdm  # progress bar on stderr, silent when not a terminal

@@ -13,6 +13,7 @@ y = u_x(1) by the second-order one-sided difference (3 u_N - 4 u_{N-1} + u_{N-2}
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from math import comb, factorial
 
 import numpy as np
@@ -37,6 +38,14 @@ class RdPtParams:
     gain_scale: float = 1.0
 
 
+@lru_cache(maxsize=None)
+def _series_table(terms: int) -> tuple[tuple[float, ...], ...]:
+    """(-1)^n / (n+1)! * 1/j! * sum_k C(j,k) C(n+2+k, n-j): the time-independent part."""
+    return tuple(tuple((-1) ** n / factorial(n + 1) / factorial(j)
+                       * sum(comb(j, k) * comb(n + 2 + k, n - j) for k in range(j + 1))
+                       for j in range(n + 1)) for n in range(terms))
+
+
 def gain(p: RdPtParams, x: np.ndarray, t: float, sign: float = -1.0) -> np.ndarray:
     """p(x, t) by the closed-form series (sign -1: corrected; +1: as printed)."""
     t = min(t, p.freeze * p.T)
@@ -44,10 +53,8 @@ def gain(p: RdPtParams, x: np.ndarray, t: float, sign: float = -1.0) -> np.ndarr
     z = (1 - x**2) / (4 * p.eps * rem)
     c = -p.mu * p.T**3 / (2 * rem**2)
     total = np.zeros_like(x)
-    for n in range(p.series_terms):
-        inner = sum(c**j / factorial(j) * sum(comb(j, k) * comb(n + 2 + k, n - j) for k in range(j + 1))
-                    for j in range(n + 1))
-        total += z**n * (-1) ** n / factorial(n + 1) * inner
+    for n, row in enumerate(_series_table(p.series_terms)):
+        total += z**n * sum(coef * c**j for j, coef in enumerate(row))
     return sign * p.mu * p.T**3 * x / (2 * rem**3) * total
 
 
