@@ -109,6 +109,17 @@ class ParabolicBenchmark(Benchmark):
     unknown: slice  # which nodes of the frame are solver unknowns
     time_varying: bool = False
 
+    def _setup(self, variant: str, variants: tuple[str, ...], params, unknown: slice) -> None:
+        """The common grid on [0, 1]: nx nodes, n_frames frames over T."""
+        if variant not in variants:
+            raise ValueError(f"{self.name}: unknown variant {variant!r} (choose from {', '.join(variants)})")
+        self.variant, self.p, self.unknown = variant, params, unknown
+        self.x = np.linspace(0.0, 1.0, params.nx)
+        self.dx = self.x[1] - self.x[0]
+        self.h = params.T / params.n_frames
+        self.n_frames = params.n_frames
+        self.steps_per_frame = params.steps_per_frame
+
     def _build_propagators(self, theta_schedule) -> None:
         self._theta = theta_schedule
         a, c = self.plant_operator(), self.measurement_row()

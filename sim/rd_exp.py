@@ -55,16 +55,8 @@ class RdExp(ParabolicBenchmark):
     scheme = "Crank-Nicolson (implicit-Euler start-up), ghost node at x=1"
 
     def __init__(self, variant: str = "design", **overrides):
-        if variant not in VARIANTS:
-            raise ValueError(f"rd-exp: unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
-        self.variant = variant
-        self.p = RdExpParams(**overrides)
-        self.x = np.linspace(0.0, 1.0, self.p.nx)
-        self.dx = self.x[1] - self.x[0]
-        self.h = self.p.T / self.p.n_frames
-        self.n_frames = self.p.n_frames
-        self.steps_per_frame = self.p.steps_per_frame
-        self.unknown = slice(1, self.p.nx)
+        params = RdExpParams(**overrides)
+        self._setup(variant, VARIANTS, params, unknown=slice(1, params.nx))
         self._build_propagators(lambda n: 1.0 if n < self.p.damping_steps else 0.5)
 
     def params_dict(self) -> dict:

@@ -84,16 +84,8 @@ class RdPt(ParabolicBenchmark):
     time_varying = True
 
     def __init__(self, variant: str = "design", **overrides):
-        if variant not in VARIANTS:
-            raise ValueError(f"rd-pt: unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
-        self.variant = variant
-        self.p = RdPtParams(**overrides)
-        self.x = np.linspace(0.0, 1.0, self.p.nx)
-        self.dx = self.x[1] - self.x[0]
-        self.h = self.p.T / self.p.n_frames
-        self.n_frames = self.p.n_frames
-        self.steps_per_frame = self.p.steps_per_frame
-        self.unknown = slice(1, self.p.nx - 1)
+        params = RdPtParams(**overrides)
+        self._setup(variant, VARIANTS, params, unknown=slice(1, params.nx - 1))
         self._build_propagators(lambda n: 1.0)
 
     def params_dict(self) -> dict:
