@@ -1,0 +1,85 @@
+"""Model configurations and training profiles.
+
+`paper` reproduces the paper's models and recipe; `cpu` is the recipe for a 2-core
+machine (found by measurement, see the README); `smoke` runs in seconds for tests.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+KINDS = ("feedforward", "recurrent", "lstm")
+PROFILES = ("paper", "cpu", "smoke")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    kind: str
+    modes: int = 16  # recurrent FNO1d modes; feedforward: modes along x and t
+    width: int = 64
+    layers: int = 4
+    head: int = 128
+    padding: int = 9  # feedforward FNO2d only
+    residual: bool = False  # predict the increment over the input estimate
+    time_channel: bool = True  # time-varying observers (rd-pt) see t as a channel
+    hidden: int = 1000  # lstm
+    window: int | None = None  # feedforward: frames per window (None: the whole horizon)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int
+    batch: int
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    lr_step: int = 100  # epochs between halvings
+    lr_gamma: float = 0.5
+    scheduler: str = "step"  # "step" (the paper) or "cosine"
+    rollout: int = 1  # recurrent/lstm: steps unrolled in training (1 = teacher forcing)
+    rollout_growth: int = 0  # epochs per +1 step of the rollout curriculum (0: fixed)
+    max_train: int | None = None  # use at most this many training instances
+    max_minutes: float | None = None  # stop (checkpointed) after this wall time
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Profile:
+    model: ModelConfig
+    train: TrainConfig
+    notes: str = ""
+
+    def to_dict(self) -> dict:
+        return {"model": asdict(self.model), "train": asdict(self.train), "notes": self.notes}
+
+
+_PAPER_MODEL = {
+    "feedforward": ModelConfig("feedforward", modes=12, width=32, padding=9, time_channel=False),
+    "recurrent": ModelConfig("recurrent", modes=16, width=64, time_channel=False),
+    "lstm": ModelConfig("lstm", hidden=1000, time_channel=False),
+}
+
+_CPU_MODEL = {
+    "feedforward": ModelConfig("feedforward", modes=12, width=24, padding=9),
+    "recurrent": ModelConfig("recurrent", modes=16, width=32, residual=True),
+    "lstm": ModelConfig("lstm", hidden=256),
+}
+
+_CPU_TRAIN = {
+    "feedforward": TrainConfig(epochs=60, batch=10, scheduler="cosine", max_minutes=55),
+    "recurrent": TrainConfig(epochs=60, batch=20, scheduler="cosine", rollout=1, rollout_growth=6,
+                             max_minutes=55),
+    "lstm": TrainConfig(epochs=40, batch=20, scheduler="cosine", max_minutes=20),
+}
+
+
+def profile(name: str, kind: str, benchmark: str) -> Profile:
+    if kind not in KINDS:
+        raise ValueError(f"unknown model kind {kind!r} (choose from {', '.join(KINDS)})")
+    if name == "paper":
+        # the paper's recurrent and LSTM models were trained with teacher forcing
+        return Profile(_PAPER_MODEL[kind], TrainConfig(epochs=500, batch=20), "the paper's recipe")
+    if name == "cpu":
+        return Profile(_CPU_MODEL[kind], _CPU_TRAIN[kind], "2-core CPU recipe")
+    if name == "smoke":
+        tiny = ModelConfig(kind, modes=4, width=8, layers=2, head=16, padding=2, hidden=16, residual=kind == "recurrent")
+        return Profile(tiny, TrainConfig(epochs=3, batch=4, lr=3e-3, max_train=16, rollout=2), "seconds, for tests")
+    raise ValueError(f"unknown profile {name!r} (choose from {', '.join(PROFILES)})")

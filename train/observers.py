@@ -1,0 +1,163 @@
+"""The neural observers, with the input/output layout of the ONNX contract.
+
+- FeedForwardObserver: (u_hat0 [B, nx, S], y [B, W, M]) -> u_hat [B, W, nx, S]
+  as an FNO2d over (x, t) with the inputs tiled into channels.
+- RecurrentObserver: (u_hat [B, nx, S], y [B, M] (, t [B])) -> u_hat_next [B, nx, S]
+  as an FNO1d; time-varying observers (rd-pt) also see t.
+- LstmObserver: one LSTM layer over the flattened channel stack, linear head.
+
+Normalisation statistics are buffers of the model: saved with it, applied inside
+forward.  For arz a sixth channel y_out / y_v (= the outlet density rho*, which sets the
+observer's gains) is derived inside the graph.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from train.config import ModelConfig
+from train.fno import FNO1d, FNO2d
+
+
+class Normalizer(nn.Module):
+    """Per-channel affine normalisation of states and measurements (buffers)."""
+
+    def __init__(self, states: int, measurements: int, derived: int):
+        super().__init__()
+        self.register_buffer("u_mean", torch.zeros(states))
+        self.register_buffer("u_std", torch.ones(states))
+        self.register_buffer("y_mean", torch.zeros(measurements))
+        self.register_buffer("y_std", torch.ones(measurements))
+        self.register_buffer("d_mean", torch.zeros(derived))
+        self.register_buffer("d_std", torch.ones(derived))
+        self.register_buffer("t_scale", torch.ones(()))
+
+    def fit(self, u_hat, y, derived, horizon: float):
+        """u_hat [..., S], y [..., M], derived [..., D] (float tensors)."""
+        def stats(a):
+            a = a.reshape(-1, a.shape[-1]).double()
+            return a.mean(0).float(), a.std(0).clamp_min(1e-6).float()
+        self.u_mean.copy_(stats(u_hat)[0]), self.u_std.copy_(stats(u_hat)[1])
+        self.y_mean.copy_(stats(y)[0]), self.y_std.copy_(stats(y)[1])
+        if derived.shape[-1]:
+            self.d_mean.copy_(stats(derived)[0]), self.d_std.copy_(stats(derived)[1])
+        self.t_scale.fill_(horizon)
+
+
+class _Observer(nn.Module):
+    def __init__(self, benchmark: str, nx: int, states: int, measurements: int, config: ModelConfig,
+                 time_varying: bool):
+        super().__init__()
+        self.benchmark, self.nx, self.states, self.measurements = benchmark, nx, states, measurements
+        self.config = config
+        self.derived = 1 if benchmark == "arz" else 0
+        self.uses_time = bool(time_varying and config.time_channel)
+        self.norm = Normalizer(states, measurements, self.derived)
+        self.channels = states + measurements + self.derived + (1 if self.uses_time else 0)
+
+    def derive(self, y):
+        """Measurement-derived channels: arz's outlet density y_out / y_v."""
+        if not self.derived:
+            return y[..., :0]
+        return y[..., 2:3] / y[..., 1:2]
+
+    def _measurement_channels(self, y):
+        n = self.norm
+        parts = [(y - n.y_mean) / n.y_std]
+        if self.derived:
+            parts.append((self.derive(y) - n.d_mean) / n.d_std)
+        return torch.cat(parts, dim=-1)
+
+
+class FeedForwardObserver(_Observer):
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying)
+        self.net = FNO2d(self.channels, states, config.modes, config.modes, config.width, config.layers,
+                         config.head, config.padding)
+
+    def forward(self, u_hat0, y, t0=None):
+        """u_hat0 [B, nx, S], y [B, W, M] (frames 1..W), t0 [B] start time -> [B, W, nx, S]."""
+        b, w, _ = y.shape
+        n = self.norm
+        u0 = (u_hat0 - n.u_mean) / n.u_std
+        parts = [u0[:, :, None, :].expand(b, self.nx, w, self.states),
+                 self._measurement_channels(y)[:, None, :, :].expand(b, self.nx, w, -1)]
+        if self.uses_time:
+            t0 = torch.zeros(b, dtype=y.dtype, device=y.device) if t0 is None else t0
+            parts.append((t0 / n.t_scale).reshape(b, 1, 1, 1).expand(b, self.nx, w, 1))
+        out = self.net(torch.cat(parts, dim=-1))  # [B, nx, W, S]
+        if self.config.residual:
+            out = out + u0[:, :, None, :]
+        return (out * n.u_std + n.u_mean).permute(0, 2, 1, 3)
+
+
+class RecurrentObserver(_Observer):
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying)
+        self.net = FNO1d(self.channels, states, config.modes, config.width, config.layers, config.head)
+
+    def forward(self, u_hat, y, t=None):
+        """u_hat [B, nx, S], y [B, M] (the next frame's measurement), t [B] -> [B, nx, S]."""
+        b = u_hat.shape[0]
+        n = self.norm
+        u = (u_hat - n.u_mean) / n.u_std
+        parts = [u, self._measurement_channels(y)[:, None, :].expand(b, self.nx, -1)]
+        if self.uses_time:
+            t = torch.zeros(b, dtype=y.dtype, device=y.device) if t is None else t
+            parts.append((t / n.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
+        out = self.net(torch.cat(parts, dim=-1))
+        if self.config.residual:
+            out = out + u
+        return out * n.u_std + n.u_mean
+
+
+class LstmObserver(_Observer):
+    """The whole state as a vector: input [u_hat_k, y_{k+1} tiled over x, derived] per step."""
+
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying)
+        self.lstm = nn.LSTM(nx * self.channels, config.hidden, batch_first=True)
+        self.head = nn.Linear(config.hidden, nx * states)
+
+    def _inputs(self, u_hat, y, t):
+        """u_hat [B, L, nx, S], y [B, L, M], t [B, L] -> [B, L, nx * C]."""
+        b, seq = y.shape[:2]
+        n = self.norm
+        parts = [(u_hat - n.u_mean) / n.u_std, self._measurement_channels(y)[:, :, None, :].expand(b, seq, self.nx, -1)]
+        if self.uses_time:
+            parts.append((t / n.t_scale)[:, :, None, None].expand(b, seq, self.nx, 1))
+        return torch.cat(parts, dim=-1).reshape(b, seq, -1)
+
+    def _out(self, h):
+        b, seq = h.shape[:2]
+        return self.head(h).reshape(b, seq, self.nx, self.states) * self.norm.u_std + self.norm.u_mean
+
+    def forward(self, u_hat0, y, t0=None, teacher=None):
+        """Rollout over a window: u_hat0 [B, nx, S], y [B, W, M] -> [B, W, nx, S].
+        With `teacher` [B, W, nx, S] (the true frames 1..W) the inputs are teacher-forced."""
+        b, w, _ = y.shape
+        t0 = torch.zeros(b, dtype=y.dtype, device=y.device) if t0 is None else t0
+        dt = self.norm.t_scale / max(w, 1) if self.uses_time else 0.0
+        times = t0[:, None] + dt * torch.arange(w, dtype=y.dtype, device=y.device)[None] if self.uses_time else None
+        if teacher is not None:
+            states = torch.cat([u_hat0[:, None], teacher[:, :-1]], dim=1)
+            h, _ = self.lstm(self._inputs(states, y, times))
+            return self._out(h)
+        outs, hc, state = [], None, u_hat0
+        for k in range(w):
+            tk = times[:, k:k + 1] if times is not None else None
+            h, hc = self.lstm(self._inputs(state[:, None], y[:, k:k + 1], tk), hc)
+            state = self._out(h)[:, 0]
+            outs.append(state)
+        return torch.stack(outs, dim=1)
+
+
+MODELS = {"feedforward": FeedForwardObserver, "recurrent": RecurrentObserver, "lstm": LstmObserver}
+
+
+def build(benchmark: str, nx: int, states: int, measurements: int, config: ModelConfig, time_varying: bool):
+    return MODELS[config.kind](benchmark, nx, states, measurements, config, time_varying)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
