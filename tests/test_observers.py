@@ -59,7 +59,7 @@ def test_time_channel_changes_the_recurrent_output():
 
 def test_normalisation_is_part_of_the_state_dict():
     model = build("arz", 101, 2, 3, profile("smoke", "recurrent", "arz").model, False)
-    model.norm.fit(torch.rand(4, 5, 101, 2) * 10, torch.rand(4, 5, 3) + 1, torch.rand(4, 5, 1), 240.0)
+    model.norm.fit(torch.rand(4, 5, 101, 2) * 10, torch.rand(4, 5, 3) + 1, torch.rand(4, 5, 1), 240.0, 2.0)
     keys = model.state_dict().keys()
     assert {"norm.u_mean", "norm.u_std", "norm.y_mean", "norm.d_std", "norm.t_scale"} <= set(keys)
     clone = build("arz", 101, 2, 3, profile("smoke", "recurrent", "arz").model, False)

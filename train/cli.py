@@ -1,7 +1,75 @@
-"""`observer-train`: not yet available (its issue has not landed)."""
+"""`observer-train`: fit the neural observers and evaluate them."""
+from __future__ import annotations
+
+import argparse
 import sys
 
+from sim import BENCHMARKS
+from sim.dataset import DatasetError
+from train.config import KINDS, PROFILES
 
-def main() -> None:
-    print("observer-train: not yet available in this version of edge-observer", file=sys.stderr)
-    sys.exit(2)
+PROG = "observer-train"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    f = sub.add_parser("fit", help="train one observer")
+    f.add_argument("benchmark", choices=list(BENCHMARKS))
+    f.add_argument("--model", choices=KINDS, required=True)
+    f.add_argument("--profile", choices=PROFILES, default="cpu")
+    f.add_argument("--train", required=True, help="training dataset (.npz)")
+    f.add_argument("--test", required=True, help="test dataset (.npz)")
+    f.add_argument("--out", required=True, help="run directory")
+    f.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    f.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    f.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
+    f.add_argument("--max-minutes", type=float, default=None, help="override the profile's training-time budget")
+    f.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
+    e = sub.add_parser("evaluate", help="evaluate a run on a test set; writes RUN_DIR/eval.json")
+    e.add_argument("run_dir")
+    e.add_argument("--test", required=True)
+    e.add_argument("--figure", default=None, help="PNG path (default RUN_DIR/figure.png)")
+    r = sub.add_parser("report", help="results/<benchmark>.json and results/README.md from evaluated runs")
+    r.add_argument("runs", nargs="+", help="evaluated run directories")
+    r.add_argument("--results", default="results")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from train.fit import RunError
+
+    try:
+        if args.command == "fit":
+            from dataclasses import replace
+
+            from train.config import profile
+            from train.fit import fit
+
+            prof = profile(args.profile, args.model, args.benchmark)
+            changes = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes)) if v is not None}
+            prof = replace(prof, train=replace(prof.train, **changes))
+            summary = fit(args.benchmark, args.model, args.profile, args.train, args.test, args.out,
+                          resume=args.resume, stop_after=args.stop_after, threads=args.threads, prof=prof)
+            print(f"{args.out}: {summary['status']} after {summary['epochs']} epochs")
+        elif args.command == "evaluate":
+            from train.evaluate import evaluate, format_table
+
+            print(format_table(evaluate(args.run_dir, args.test, figure=args.figure)))
+        else:
+            from train.report import report
+
+            print(report(args.runs, args.results))
+    except (DatasetError, RunError, ValueError, OSError) as e:
+        print(f"{PROG}: error: {e}".splitlines()[0], file=sys.stderr)
+        return 2
+    return 0
+
+
+def main_entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    main_entry()

@@ -38,6 +38,7 @@ class TrainConfig:
     rollout_growth: int = 0  # epochs per +1 step of the rollout curriculum (0: fixed)
     max_train: int | None = None  # use at most this many training instances
     max_minutes: float | None = None  # stop (checkpointed) after this wall time
+    max_batches: int | None = None  # cap on optimiser steps per epoch (smoke runs)
     seed: int = 0
 
 
@@ -63,10 +64,12 @@ _CPU_MODEL = {
     "lstm": ModelConfig("lstm", hidden=256),
 }
 
+# measured on this machine, one thread each (two runs share the two cores): feed-forward
+# ~45 s per epoch of 1000 instances, recurrent ~60 s per epoch of 1000 x 100 steps
 _CPU_TRAIN = {
-    "feedforward": TrainConfig(epochs=60, batch=10, scheduler="cosine", max_minutes=55),
-    "recurrent": TrainConfig(epochs=60, batch=20, scheduler="cosine", rollout=1, rollout_growth=6,
-                             max_minutes=55),
+    "feedforward": TrainConfig(epochs=60, batch=10, scheduler="cosine", max_minutes=58),
+    "recurrent": TrainConfig(epochs=45, batch=20, scheduler="cosine", rollout=1, rollout_growth=4,
+                             max_minutes=58),
     "lstm": TrainConfig(epochs=40, batch=20, scheduler="cosine", max_minutes=20),
 }
 
@@ -81,5 +84,5 @@ def profile(name: str, kind: str, benchmark: str) -> Profile:
         return Profile(_CPU_MODEL[kind], _CPU_TRAIN[kind], "2-core CPU recipe")
     if name == "smoke":
         tiny = ModelConfig(kind, modes=4, width=8, layers=2, head=16, padding=2, hidden=16, residual=kind == "recurrent")
-        return Profile(tiny, TrainConfig(epochs=3, batch=4, lr=3e-3, max_train=16, rollout=2), "seconds, for tests")
+        return Profile(tiny, TrainConfig(epochs=3, batch=4, lr=3e-3, max_train=16, rollout=2, max_batches=6), "seconds, for tests")
     raise ValueError(f"unknown profile {name!r} (choose from {', '.join(PROFILES)})")

@@ -30,9 +30,10 @@ class Normalizer(nn.Module):
         self.register_buffer("y_std", torch.ones(measurements))
         self.register_buffer("d_mean", torch.zeros(derived))
         self.register_buffer("d_std", torch.ones(derived))
-        self.register_buffer("t_scale", torch.ones(()))
+        self.register_buffer("t_scale", torch.ones(()))  # the horizon T: time channels are t / T
+        self.register_buffer("h", torch.ones(()))  # the frame interval
 
-    def fit(self, u_hat, y, derived, horizon: float):
+    def fit(self, u_hat, y, derived, horizon: float, h: float):
         """u_hat [..., S], y [..., M], derived [..., D] (float tensors)."""
         def stats(a):
             a = a.reshape(-1, a.shape[-1]).double()
@@ -42,6 +43,7 @@ class Normalizer(nn.Module):
         if derived.shape[-1]:
             self.d_mean.copy_(stats(derived)[0]), self.d_std.copy_(stats(derived)[1])
         self.t_scale.fill_(horizon)
+        self.h.fill_(h)
 
 
 class _Observer(nn.Module):
@@ -137,8 +139,8 @@ class LstmObserver(_Observer):
         With `teacher` [B, W, nx, S] (the true frames 1..W) the inputs are teacher-forced."""
         b, w, _ = y.shape
         t0 = torch.zeros(b, dtype=y.dtype, device=y.device) if t0 is None else t0
-        dt = self.norm.t_scale / max(w, 1) if self.uses_time else 0.0
-        times = t0[:, None] + dt * torch.arange(w, dtype=y.dtype, device=y.device)[None] if self.uses_time else None
+        steps = torch.arange(w, dtype=y.dtype, device=y.device)[None]
+        times = t0[:, None] + self.norm.h * steps if self.uses_time else None
         if teacher is not None:
             states = torch.cat([u_hat0[:, None], teacher[:, :-1]], dim=1)
             h, _ = self.lstm(self._inputs(states, y, times))

@@ -1,0 +1,92 @@
+"""Training and evaluation end to end on tiny data: the loss falls, resume is exact,
+evaluation writes every key, bad inputs give one-line reasons."""
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from sim.dataset import save
+from sim.generate import generate
+from train.evaluate import evaluate
+from train.fit import RunError, fit, load_checkpoint
+from train.report import report
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    paths = {}
+    for name in ("rd-pt", "arz"):
+        save(generate(name, 16, seed=1, progress=False), d / f"{name}-train.npz")
+        save(generate(name, 4, seed=2, progress=False), d / f"{name}-test.npz")
+        paths[name] = (d / f"{name}-train.npz", d / f"{name}-test.npz")
+    return paths
+
+
+@pytest.mark.parametrize("kind", ["feedforward", "recurrent", "lstm"])
+def test_smoke_fit_lowers_the_loss_and_evaluates(data, tmp_path, kind):
+    train, test = data["rd-pt"]
+    run = tmp_path / kind
+    fit("rd-pt", kind, "smoke", train, test, run, progress=False)
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(lines) == 3 and lines[-1]["train_loss"] < lines[0]["train_loss"]
+    assert (run / "curve.png").stat().st_size > 1000
+    result = evaluate(run, test)
+    saved = json.loads((run / "eval.json").read_text())
+    for key in ("params", "profile", "train_hours", "train_rel_l2", "test_rel_l2", "s_per_instance", "error_vs_truth"):
+        assert key in saved and saved[key] == result[key]
+    assert len(saved["error_vs_truth"]["neural_observer"]) == 100
+    assert (kind == "feedforward") != ("one_step_rel_l2" in saved)
+    assert (run / "figure.png").stat().st_size > 1000
+    table = report([run], tmp_path / "results")
+    doc = json.loads((tmp_path / "results" / "rd-pt.json").read_text())
+    assert doc["benchmark"] == "rd-pt" and kind in doc["models"] and kind in table
+
+
+def test_resume_gives_the_same_weights(data, tmp_path):
+    train, test = data["arz"]
+    fit("arz", "recurrent", "smoke", train, test, tmp_path / "full", progress=False)
+    assert fit("arz", "recurrent", "smoke", train, test, tmp_path / "cut", progress=False, stop_after=1)["status"] == "stopped"
+    fit("arz", "recurrent", "smoke", train, test, tmp_path / "cut", progress=False, resume=True)
+    a = load_checkpoint(tmp_path / "full" / "model.pt")["model"]
+    b = load_checkpoint(tmp_path / "cut" / "model.pt")["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_fixed_seed_repeats(data, tmp_path):
+    train, test = data["rd-pt"]
+    for name in ("a", "b"):
+        fit("rd-pt", "feedforward", "smoke", train, test, tmp_path / name, progress=False)
+    a, b = (load_checkpoint(tmp_path / n / "model.pt")["model"] for n in ("a", "b"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "train.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_bad_inputs_one_line_reason(data, tmp_path):
+    train, test = data["rd-pt"]
+    arz_train, _ = data["arz"]
+    run = tmp_path / "run"
+    fit("rd-pt", "recurrent", "smoke", train, test, run, progress=False)
+    (run / "model.pt").write_bytes((run / "model.pt").read_bytes()[:100])  # a truncated checkpoint
+    cases = [
+        ("fit", "rd-pt", "--model", "recurrent", "--profile", "smoke", "--train", str(arz_train), "--test", str(test),
+         "--out", str(tmp_path / "x")),  # a dataset of another benchmark
+        ("fit", "rd-pt", "--model", "recurrent", "--profile", "smoke", "--train", str(tmp_path / "missing.npz"),
+         "--test", str(test), "--out", str(tmp_path / "y")),
+        ("fit", "rd-pt", "--model", "recurrent", "--profile", "smoke", "--train", str(train), "--test", str(test),
+         "--out", str(run)),  # a run already there without --resume
+        ("evaluate", str(run), "--test", str(test)),  # the truncated checkpoint
+        ("evaluate", str(tmp_path), "--test", str(test)),  # not a run directory
+    ]
+    for args in cases:
+        r = _cli(*args)
+        assert r.returncode == 2, (args, r.stderr[-500:])
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("observer-train: error:"), (args, r.stderr[-500:])
+    with pytest.raises(RunError, match="not a readable checkpoint"):
+        load_checkpoint(run / "model.pt")

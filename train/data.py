@@ -1,0 +1,47 @@
+"""Datasets as tensors for training and evaluation, read through `sim.dataset`."""
+from __future__ import annotations
+
+import torch
+
+from sim.dataset import DatasetError, load
+
+
+class ObserverData:
+    """One dataset file: u, u_hat [N, K+1, nx, S], y [N, K+1, M] as float32 tensors."""
+
+    def __init__(self, path, benchmark: str | None = None, max_instances: int | None = None):
+        ds = load(path)
+        if benchmark is not None and ds.benchmark != benchmark:
+            raise DatasetError(f"{path}: holds {ds.benchmark} data, not {benchmark}")
+        sl = slice(None, max_instances)
+        self.path, self.meta, self.benchmark = str(path), ds.meta, ds.benchmark
+        self.u = torch.from_numpy(ds.u[sl])
+        self.u_hat = torch.from_numpy(ds.u_hat[sl])
+        self.y = torch.from_numpy(ds.y[sl])
+        self.x, self.t, self.h = ds.x, ds.t, ds.h
+        self.params = {k: v[sl] for k, v in ds.params.items()}
+        self.time_varying = ds.benchmark == "rd-pt"
+
+    @property
+    def n(self) -> int:
+        return self.u_hat.shape[0]
+
+    @property
+    def frames(self) -> int:  # K
+        return self.u_hat.shape[1] - 1
+
+    @property
+    def shape(self) -> tuple[int, int, int]:  # nx, S, M
+        return self.u_hat.shape[2], self.u_hat.shape[3], self.y.shape[2]
+
+    def check_compatible(self, other: "ObserverData") -> None:
+        if other.benchmark != self.benchmark or other.shape != self.shape or other.frames != self.frames:
+            raise DatasetError(f"{other.path}: {other.benchmark} {other.shape} x {other.frames} frames does not match "
+                               f"{self.path}: {self.benchmark} {self.shape} x {self.frames} frames")
+
+
+def rel_l2(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per instance and state channel: ||pred - target|| / ||target|| over all frames and
+    nodes; [B, S].  (arz: rho and v separately, as the spec asks.)"""
+    dims = tuple(range(1, pred.ndim - 1))
+    return (pred - target).square().sum(dims).sqrt() / target.square().sum(dims).sqrt().clamp_min(1e-12)

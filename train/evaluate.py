@@ -1,0 +1,181 @@
+"""Evaluation of a trained run: the paper's metrics, speed, convergence to the true state,
+windowed chaining, and a figure like the paper's Fig. 4."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from train.data import ObserverData, rel_l2
+from train.fit import load_run
+from train.observers import count_parameters
+from train.rollout import predict_horizon
+
+
+def _per_field(err: torch.Tensor, names) -> dict:
+    """err [N, S] -> mean (over fields) plus each field."""
+    out = {"mean": float(err.mean())}
+    if len(names) > 1:
+        out.update({name: float(err[:, i].mean()) for i, name in enumerate(names)})
+    return out
+
+
+@torch.no_grad()
+def _predict(model, kind, data: ObserverData, sl=slice(None), batch: int = 50):
+    n = data.u_hat[sl].shape[0]
+    outs = [predict_horizon(model, kind, data.u_hat[sl][b:b + batch, 0], data.y[sl][b:b + batch], data.h)
+            for b in range(0, n, batch)]
+    return torch.cat(outs)
+
+
+@torch.no_grad()
+def one_step_error(model, kind, data: ObserverData, limit: int = 100) -> dict:
+    """Recurrent: each step from the PDE observer's own previous frame (teacher forcing)."""
+    n = min(limit, data.n)
+    if kind == "recurrent":
+        k = data.frames
+        u = data.u_hat[:n, :-1].reshape(n * k, *data.u_hat.shape[2:])
+        y = data.y[:n, 1:].reshape(n * k, -1)
+        t = (torch.arange(k, dtype=torch.float32) * data.h).repeat(n)
+        pred = torch.cat([model(u[b:b + 500], y[b:b + 500], t[b:b + 500]) for b in range(0, n * k, 500)])
+        pred = pred.reshape(n, k, *pred.shape[1:])
+    else:  # lstm
+        pred = model(data.u_hat[:n, 0], data.y[:n, 1:], teacher=data.u_hat[:n, 1:])
+    return _per_field(rel_l2(pred, data.u_hat[:n, 1:]), data.meta["state_names"])
+
+
+@torch.no_grad()
+def seconds_per_instance(model, kind, data: ObserverData, repeats: int = 5) -> float:
+    """Batch 1, one thread: the whole horizon (feed-forward: one call per window; recurrent: K steps)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        u0, y = data.u_hat[:1, 0], data.y[:1]
+        predict_horizon(model, kind, u0, y, data.h)
+        best = float("inf")
+        for _ in range(repeats):
+            start = time.perf_counter()
+            predict_horizon(model, kind, u0, y, data.h)
+            best = min(best, time.perf_counter() - start)
+        return best
+    finally:
+        torch.set_num_threads(threads)
+
+
+def error_against_truth(pred: torch.Tensor, data: ObserverData) -> dict:
+    """Relative error against the TRUE plant state per frame (1..K), averaged over instances."""
+    def curve(est):
+        d = (est - data.u[:, 1:]).square().sum(dim=(2, 3)).sqrt()
+        return (d / data.u[:, 1:].square().sum(dim=(2, 3)).sqrt().clamp_min(1e-12)).mean(0)
+
+    pde, neural = curve(data.u_hat[:, 1:]), curve(pred)
+    return {"t": [float(x) for x in data.t[1:]], "pde_observer": pde.tolist(), "neural_observer": neural.tolist()}
+
+
+@torch.no_grad()
+def windowed_chaining(model, kind, data: ObserverData, windows: int = 3):
+    """Feed-forward only: 3 consecutive windows, each from the previous window's last estimate,
+    against the PDE observer over the same frames."""
+    w = model.config.window
+    if kind != "feedforward":
+        return None
+    if not w or w * windows > data.frames:
+        return {"applicable": False, "why": f"window {w or data.frames} frames x {windows} exceeds the horizon"}
+    if not data.meta.get("random_initial_estimate"):
+        return {"applicable": False, "why": "test data has no random initial estimates"}
+    start, outs = data.u_hat[:, 0], []
+    for i in range(windows):
+        out = model(start, data.y[:, i * w + 1:(i + 1) * w + 1], torch.full((data.n,), i * w * data.h))
+        outs.append(out)
+        start = out[:, -1]
+    pred = torch.cat(outs, dim=1)
+    err = rel_l2(pred, data.u_hat[:, 1:windows * w + 1])
+    per_window = [float(rel_l2(o, data.u_hat[:, i * w + 1:(i + 1) * w + 1]).mean()) for i, o in enumerate(outs)]
+    return {"applicable": True, "windows": windows, "window": w, "rel_l2": float(err.mean()), "per_window": per_window}
+
+
+def evaluate(run_dir, test_path, figure=None) -> dict:
+    run = Path(run_dir)
+    model, meta = load_run(run)
+    kind, bench = meta["kind"], meta["benchmark"]
+    test = ObserverData(test_path, bench)
+    train = ObserverData(meta["train"], bench, max_instances=100)
+    names = meta["train_meta"]["state_names"]
+    pred_test = _predict(model, kind, test)
+    pred_train = _predict(model, kind, train)
+    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    result = {
+        "benchmark": bench, "kind": kind, "profile": meta["profile_name"], "params": count_parameters(model),
+        "train_hours": summary.get("train_seconds", float("nan")) / 3600, "epochs": summary.get("epochs"),
+        "status": summary.get("status", "unfinished"),
+        "train_rel_l2": float(rel_l2(pred_train, train.u_hat[:, 1:]).mean()),
+        "test_rel_l2": float(rel_l2(pred_test, test.u_hat[:, 1:]).mean()),
+        "test_rel_l2_fields": _per_field(rel_l2(pred_test, test.u_hat[:, 1:]), names),
+        "test_metric": "rollout over the whole horizon" if kind != "feedforward" else "feed-forward over the horizon",
+        "s_per_instance": seconds_per_instance(model, kind, test),
+        "n_test": test.n, "test_file": str(test_path),
+        "error_vs_truth": error_against_truth(pred_test, test),
+        "windowed_chaining": windowed_chaining(model, kind, test),
+        "peak_rss_mb": summary.get("peak_rss_mb"),
+    }
+    if kind != "feedforward":
+        result["one_step_rel_l2"] = one_step_error(model, kind, test)
+    (run / "eval.json").write_text(json.dumps(result, indent=1))
+    plot_figure(pred_test, test, Path(figure) if figure else run / "figure.png", f"{bench} {kind}")
+    return result
+
+
+def plot_figure(pred, data: ObserverData, path: Path, title: str, instance: int = 0) -> None:
+    """True state, PDE observer, neural observer (x-t maps) and the errors over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = data.meta["state_names"]
+    s_count = len(names)
+    fig, axes = plt.subplots(s_count, 4, figsize=(13, 3 * s_count), squeeze=False)
+    t, x = data.t, data.x
+    for s, name in enumerate(names):
+        true, pde = data.u[instance, :, :, s].numpy(), data.u_hat[instance, :, :, s].numpy()
+        neural = np.concatenate([pde[:1], pred[instance, :, :, s].numpy()])
+        lo, hi = true.min(), true.max()
+        for ax, field, label in zip(axes[s][:3], (true, pde, neural), ("true state", "PDE observer", "neural observer")):
+            im = ax.pcolormesh(x, t, field, vmin=lo, vmax=hi, shading="auto")
+            ax.set_title(f"{label} ({name})")
+            ax.set_xlabel("x")
+            ax.set_ylabel("t")
+        fig.colorbar(im, ax=axes[s][2])
+        ax = axes[s][3]
+        norm = np.linalg.norm(true, axis=1).clip(1e-12)
+        ax.semilogy(t, np.linalg.norm(pde - true, axis=1) / norm, label="PDE observer - truth")
+        ax.semilogy(t, np.linalg.norm(neural - true, axis=1) / norm, label="neural - truth")
+        ax.semilogy(t[1:], (np.linalg.norm(neural - pde, axis=1) / norm)[1:], label="neural - PDE observer")
+        ax.set_title(f"relative error over time ({name})")
+        ax.set_xlabel("t")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{title}, test instance {instance}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def format_table(r: dict) -> str:
+    rows = [("benchmark / kind", f"{r['benchmark']} / {r['kind']} ({r['profile']} profile, {r['status']})"),
+            ("parameters", f"{r['params']:,}"), ("training time", f"{r['train_hours']:.3f} h ({r['epochs']} epochs)"),
+            ("train rel. L2", f"{r['train_rel_l2']:.3e}"),
+            (f"test rel. L2 ({r['test_metric']})", f"{r['test_rel_l2']:.3e}  {r['test_rel_l2_fields']}"),
+            ("s per instance (batch 1, 1 thread)", f"{r['s_per_instance']:.2e}")]
+    if "one_step_rel_l2" in r:
+        rows.append(("one-step rel. L2 (teacher forced)", f"{r['one_step_rel_l2']['mean']:.3e}"))
+    e = r["error_vs_truth"]
+    for frac in (0.25, 0.5, 1.0):
+        i = max(0, int(round(frac * len(e["t"]))) - 1)
+        rows.append((f"error vs truth at t = {e['t'][i]:g}", f"PDE {e['pde_observer'][i]:.3e}, neural {e['neural_observer'][i]:.3e}"))
+    if r.get("windowed_chaining"):
+        rows.append(("windowed chaining", json.dumps(r["windowed_chaining"])))
+    width = max(len(a) for a, _ in rows)
+    return "\n".join(f"{a:<{width}}  {b}" for a, b in rows)

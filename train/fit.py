@@ -1,0 +1,240 @@
+"""Training: `fit` runs one model on one benchmark, checkpointing every epoch.
+
+A run directory holds config.json, checkpoint.pt (everything needed to resume exactly:
+model, optimiser, scheduler, the torch generator that drives shuffling, the epoch),
+model.pt (the final weights), metrics.jsonl (one JSON line per epoch) and curve.png.
+Checkpoints are plain tensors and numbers, loaded with torch.load(weights_only=True).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import resource
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from train.config import ModelConfig, Profile, TrainConfig, profile as get_profile
+from train.data import ObserverData, rel_l2
+from train.observers import build, count_parameters
+from train.rollout import predict_horizon, recurrent_rollout
+
+
+class RunError(ValueError):
+    """A run directory or checkpoint that cannot be used; one-line message."""
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def make_model(benchmark: str, data: ObserverData, model_cfg: ModelConfig):
+    nx, s, m = data.shape
+    return build(benchmark, nx, s, m, model_cfg, data.time_varying)
+
+
+def fit_normalizer(model, data: ObserverData):
+    model.norm.fit(data.u_hat, data.y, model.derive(data.y), horizon=data.frames * data.h, h=data.h)
+
+
+def _save_atomic(obj, path: Path):
+    tmp = path.with_suffix(".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise RunError(f"{path}: no such checkpoint") from None
+    except Exception as e:  # a truncated or foreign file: zip, pickle and storage errors
+        raise RunError(f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+
+
+def rollout_length(cfg: TrainConfig, epoch: int, frames: int) -> int:
+    length = cfg.rollout if not cfg.rollout_growth else cfg.rollout + epoch // cfg.rollout_growth
+    return max(1, min(length, frames))
+
+
+def _batches(model, kind, data: ObserverData, cfg: TrainConfig, epoch: int, gen: torch.Generator):
+    """Yield (loss-producing closure inputs) for one epoch: (pred_fn args, target)."""
+    n, k = data.n, data.frames
+    perm = torch.randperm(n, generator=gen)
+    if kind == "feedforward":
+        window = model.config.window or k
+        starts = list(range(0, k - window + 1, max(1, window // 2)))
+        pairs = [(i, s) for i in perm.tolist() for s in starts]
+        order = torch.randperm(len(pairs), generator=gen).tolist()
+        pairs = [pairs[j] for j in order]
+        for b in range(0, len(pairs), cfg.batch):
+            idx = torch.tensor([p[0] for p in pairs[b:b + cfg.batch]])
+            st = torch.tensor([p[1] for p in pairs[b:b + cfg.batch]])
+            ar = st[:, None] + torch.arange(1, window + 1)[None]
+            u0 = data.u_hat[idx, st]
+            y = data.y[idx[:, None], ar]
+            target = data.u_hat[idx[:, None], ar]
+            yield (lambda u0=u0, y=y, st=st: model(u0, y, st.float() * data.h)), target
+    elif kind == "recurrent":
+        length = rollout_length(cfg, epoch, k)
+        per_instance = max(1, k // length)  # the same number of model steps per epoch for any length
+        idx_all = perm.repeat(per_instance)
+        idx_all = idx_all[torch.randperm(len(idx_all), generator=gen)]
+        starts_all = torch.randint(0, k - length + 1, (len(idx_all),), generator=gen)
+        for b in range(0, len(idx_all), cfg.batch):
+            idx, st = idx_all[b:b + cfg.batch], starts_all[b:b + cfg.batch]
+            ar = st[:, None] + torch.arange(1, length + 1)[None]
+            u0, y, target = data.u_hat[idx, st], data.y[idx[:, None], ar], data.u_hat[idx[:, None], ar]
+            yield (lambda u0=u0, y=y, st=st: recurrent_rollout(model, u0, y, st.float() * data.h, data.h)), target
+    else:  # lstm: whole sequences from frame 0, teacher-forced (the paper) unless rollout > 1
+        teacher = cfg.rollout <= 1
+        for b in range(0, n, cfg.batch):
+            idx = perm[b:b + cfg.batch]
+            u0, y, target = data.u_hat[idx, 0], data.y[idx, 1:], data.u_hat[idx, 1:]
+            yield (lambda u0=u0, y=y, target=target: model(u0, y, teacher=target if teacher else None)), target
+
+
+@torch.no_grad()
+def horizon_error(model, kind, data: ObserverData, limit: int | None = None, batch: int = 50) -> float:
+    """The paper's test metric over the whole horizon (rollouts for recurrent and LSTM)."""
+    model.eval()
+    n = data.n if limit is None else min(limit, data.n)
+    errs = []
+    for b in range(0, n, batch):
+        sl = slice(b, min(n, b + batch))
+        pred = predict_horizon(model, kind, data.u_hat[sl, 0], data.y[sl], data.h)
+        errs.append(rel_l2(pred, data.u_hat[sl, 1:]))
+    model.train()
+    return float(torch.cat(errs).mean())
+
+
+def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out_dir, resume: bool = False,
+        stop_after: int | None = None, progress: bool | None = None, prof: Profile | None = None,
+        threads: int | None = None) -> dict:
+    """Train; returns a summary.  `stop_after` ends this call after that many epochs (as a
+    kill would), leaving a checkpoint that `resume=True` continues exactly."""
+    out = Path(out_dir)
+    prof = prof or get_profile(profile_name, kind, benchmark)
+    cfg = prof.train
+    if threads:
+        torch.set_num_threads(threads)
+    train = ObserverData(train_path, benchmark, cfg.max_train)
+    test = ObserverData(test_path, benchmark)
+    train.check_compatible(test)
+    ckpt_path = out / "checkpoint.pt"
+    if resume:
+        if not ckpt_path.exists():
+            raise RunError(f"{out}: nothing to resume (no checkpoint.pt)")
+        saved = json.loads((out / "config.json").read_text())
+        prof = Profile(ModelConfig(**saved["profile"]["model"]), TrainConfig(**saved["profile"]["train"]),
+                       saved["profile"]["notes"])
+        cfg = prof.train
+    elif ckpt_path.exists():
+        raise RunError(f"{out}: already holds a run; use --resume or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+
+    torch.manual_seed(cfg.seed)
+    model = make_model(benchmark, train, prof.model)
+    fit_normalizer(model, train)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.scheduler == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
+    else:
+        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    start_epoch, elapsed = 0, 0.0
+    if resume:
+        state = load_checkpoint(ckpt_path)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        gen.set_state(state["generator"])
+        start_epoch, elapsed = state["epoch"] + 1, state["elapsed"]
+    else:
+        meta = {"benchmark": benchmark, "kind": kind, "profile_name": profile_name, "profile": prof.to_dict(),
+                "train": str(train_path), "test": str(test_path), "train_meta": train.meta,
+                "params": count_parameters(model), "n_train": train.n, "n_test": test.n,
+                "shape": list(train.shape), "frames": train.frames, "h": train.h}
+        (out / "config.json").write_text(json.dumps(meta, indent=1))
+
+    ran = 0
+    bar = tqdm(range(start_epoch, cfg.epochs), desc=f"{benchmark} {kind}", unit="epoch",
+               disable=None if progress is None else not progress)
+    status = "done"
+    for epoch in bar:
+        t0 = time.perf_counter()
+        losses = []
+        for i, (predict, target) in enumerate(_batches(model, kind, train, cfg, epoch, gen)):
+            if cfg.max_batches is not None and i >= cfg.max_batches:
+                break
+            loss = rel_l2(predict(), target).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        sched.step()
+        elapsed += time.perf_counter() - t0
+        test_err = horizon_error(model, kind, test, limit=20)
+        line = {"epoch": epoch, "train_loss": sum(losses) / len(losses), "test_rel_l2_20": test_err,
+                "lr": opt.param_groups[0]["lr"], "elapsed_s": round(elapsed, 2), "peak_rss_mb": round(peak_rss_mb(), 1),
+                "rollout": rollout_length(cfg, epoch, train.frames) if kind == "recurrent" else None}
+        with open(out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(line) + "\n")
+        _save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                      "generator": gen.get_state(), "epoch": epoch, "elapsed": elapsed}, ckpt_path)
+        bar.set_postfix(loss=f"{line['train_loss']:.3e}", test=f"{test_err:.3e}")
+        ran += 1
+        if stop_after is not None and ran >= stop_after and epoch + 1 < cfg.epochs:
+            return {"status": "stopped", "epochs": epoch + 1}
+        if cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes:
+            status = "time budget reached"
+            break
+    bar.close()
+    _save_atomic({"model": model.state_dict()}, out / "model.pt")
+    summary = {"status": status, "epochs": epoch + 1 if cfg.epochs > start_epoch else start_epoch,
+               "train_seconds": elapsed, "peak_rss_mb": peak_rss_mb()}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    plot_curve(out)
+    return summary
+
+
+def plot_curve(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    minutes = [x["elapsed_s"] / 60 for x in lines]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.semilogy(minutes, [x["train_loss"] for x in lines], label="train loss (rel. L2)")
+    ax.semilogy(minutes, [x["test_rel_l2_20"] for x in lines], label="test rel. L2 (20 inst.)")
+    ax.set_xlabel("training time (min)")
+    ax.legend()
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "curve.png", dpi=90)
+    plt.close(fig)
+
+
+def load_run(run_dir):
+    """(model, config) of a finished run, for evaluation and export."""
+    run = Path(run_dir)
+    if not (run / "config.json").exists():
+        raise RunError(f"{run}: not a run directory (no config.json)")
+    meta = json.loads((run / "config.json").read_text())
+    weights = run / "model.pt" if (run / "model.pt").exists() else run / "checkpoint.pt"
+    state = load_checkpoint(weights)
+    cfg = ModelConfig(**meta["profile"]["model"])
+    nx, s, m = meta["shape"]
+    model = build(meta["benchmark"], nx, s, m, cfg, meta["benchmark"] == "rd-pt")
+    try:
+        model.load_state_dict(state["model"])
+    except (KeyError, RuntimeError) as e:
+        raise RunError(f"{weights}: weights do not fit the run's model ({str(e).splitlines()[0][:120]})") from None
+    model.eval()
+    return model, meta

@@ -1,0 +1,28 @@
+"""Running the neural observers over a horizon: feed-forward windows, recurrent rollouts."""
+from __future__ import annotations
+
+import torch
+
+
+def recurrent_rollout(model, u_hat0, y, t0, h):
+    """u_hat0 [B, nx, S], y [B, L, M] (frames s+1..s+L), t0 [B] -> [B, L, nx, S]."""
+    state, outs = u_hat0, []
+    for k in range(y.shape[1]):
+        state = model(state, y[:, k], t0 + k * h)
+        outs.append(state)
+    return torch.stack(outs, dim=1)
+
+
+def predict_horizon(model, kind, u_hat0, y, h):
+    """The whole horizon from frame 0: y [B, K+1, M] -> estimates [B, K, nx, S] (frames 1..K)."""
+    b = u_hat0.shape[0]
+    t0 = torch.zeros(b)
+    if kind == "recurrent":
+        return recurrent_rollout(model, u_hat0, y[:, 1:], t0, h)
+    window = model.config.window or (y.shape[1] - 1)
+    outs, start = [], u_hat0
+    for s in range(0, y.shape[1] - 1, window):  # chained windows, each from the last estimate
+        out = model(start, y[:, s + 1:s + 1 + window], t0 + s * h)
+        outs.append(out)
+        start = out[:, -1]
+    return torch.cat(outs, dim=1)
