@@ -1,7 +1,43 @@
-"""`export-onnx`: not yet available (its issue has not landed)."""
+"""`export-onnx RUN_DIR --out FILE.onnx [--verify DATASET.npz] [--opset N]`: export an evaluated
+run to the ONNX contract and check torch-vs-onnxruntime parity (exit 1 when it fails)."""
+from __future__ import annotations
+
+import argparse
 import sys
 
+PROG = "export-onnx"
 
-def main() -> None:
-    print("export-onnx: not yet available in this version of edge-observer", file=sys.stderr)
-    sys.exit(2)
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__)
+    ap.add_argument("run_dir")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--verify", default=None, help="dataset whose instances drive the parity check")
+    ap.add_argument("--opset", type=int, default=18)
+    args = ap.parse_args(argv)
+    from edge_runtime.model import ModelError
+    from export.onnx_export import PARITY_TOLERANCE, export, format_rows
+    from sim.dataset import DatasetError
+    from train.fit import RunError
+
+    try:
+        path, rows = export(args.run_dir, args.out, args.verify, args.opset)
+    except (RunError, DatasetError, ModelError, ValueError, OSError) as e:
+        print(f"{PROG}: error: {e}".splitlines()[0], file=sys.stderr)
+        return 2
+    print(format_rows(rows))
+    worst = max(r["rel_l2"] for r in rows)
+    if worst > PARITY_TOLERANCE:
+        print(f"{PROG}: parity check failed: rel. L2 {worst:.2e} > {PARITY_TOLERANCE:g} ({path} written for inspection)",
+              file=sys.stderr)
+        return 1
+    print(f"wrote {path}: parity rel. L2 {worst:.2e} <= {PARITY_TOLERANCE:g}")
+    return 0
+
+
+def main_entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    main_entry()

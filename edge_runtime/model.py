@@ -1,0 +1,135 @@
+"""Loading an observer model for the runtime: onnxruntime only (no torch, no onnx package).
+
+`load_model(name_or_path)` resolves a shipped name (`<benchmark>-<kind>`, from
+`edge_runtime/models/`) or a path, reads the contract's metadata and checks the graph's
+inputs and outputs against it.  Anything that does not fit raises `ModelError` with a
+message that names what is wrong.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+MODEL_FORMAT = "edge-observer-model/1"
+MODELS_DIR = Path(__file__).parent / "models"
+REQUIRED_KEYS = ("edge_observer.format", "benchmark", "kind", "variant", "nx", "x", "h", "window", "state_names",
+                 "measurement_names", "initial_estimate", "time_varying", "test_rel_l2", "versions")
+KINDS = ("feedforward", "recurrent", "lstm")
+
+
+class ModelError(ValueError):
+    """A model file the runtime cannot use; one-line message."""
+
+
+@dataclass
+class ModelInfo:
+    path: Path
+    meta: dict  # raw metadata_props (strings)
+    benchmark: str
+    kind: str
+    nx: int
+    x: np.ndarray
+    h: float
+    window: int | None
+    state_names: list[str]
+    measurement_names: list[str]
+    time_varying: bool
+    test_rel_l2: float
+    inputs: dict  # name -> shape
+    outputs: dict
+
+    @property
+    def states(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def measurements(self) -> int:
+        return len(self.measurement_names)
+
+    def initial_estimate(self) -> np.ndarray:
+        """[nx, S] float32 from the `initial_estimate` metadata ("zeros" or a JSON state)."""
+        spec = self.meta["initial_estimate"]
+        if spec == "zeros":
+            return np.zeros((self.nx, self.states), dtype=np.float32)
+        arr = np.asarray(json.loads(spec), dtype=np.float32)
+        return arr.reshape(self.nx, self.states)
+
+
+def shipped_models() -> list[Path]:
+    return sorted(MODELS_DIR.glob("*.onnx"))
+
+
+def resolve(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".onnx" or p.exists():
+        if not p.is_file():
+            raise ModelError(f"{name_or_path}: no such model file")
+        return p
+    shipped = MODELS_DIR / f"{name_or_path}.onnx"
+    if shipped.is_file():
+        return shipped
+    names = ", ".join(m.stem for m in shipped_models()) or "none shipped"
+    raise ModelError(f"{name_or_path}: neither a file nor a shipped model ({names})")
+
+
+def _expected_io(kind: str, nx: int, s: int, m: int, window, time_varying: bool):
+    if kind == "recurrent":
+        inputs = {"u_hat": [None, nx, s], "y": [None, m]}
+        outputs = {"u_hat_next": [None, nx, s]}
+    else:
+        inputs = {"u_hat0": [None, nx, s], "y": [None, window, m]}
+        outputs = {"u_hat": [None, window, nx, s]}
+    if time_varying:
+        inputs["t"] = [None]
+    return inputs, outputs
+
+
+def _shape(node_arg) -> list:
+    return [d if isinstance(d, int) else None for d in node_arg.shape]
+
+
+def read_model(name_or_path: str, session=None) -> ModelInfo:
+    import onnxruntime as ort
+
+    path = resolve(name_or_path)
+    if session is None:
+        try:
+            session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001 - onnxruntime raises several types for a bad file
+            raise ModelError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})") from None
+    meta = dict(session.get_modelmeta().custom_metadata_map)
+    missing = [k for k in REQUIRED_KEYS if k not in meta]
+    if missing:
+        raise ModelError(f"{path}: metadata lacks {', '.join(missing)}")
+    if meta["edge_observer.format"] != MODEL_FORMAT:
+        raise ModelError(f"{path}: edge_observer.format is {meta['edge_observer.format']!r}, expected {MODEL_FORMAT!r}")
+    try:
+        kind = meta["kind"]
+        if kind not in KINDS:
+            raise ValueError(f"kind {kind!r}")
+        nx = int(meta["nx"])
+        x = np.asarray(json.loads(meta["x"]), dtype=np.float64)
+        states, measurements = json.loads(meta["state_names"]), json.loads(meta["measurement_names"])
+        window = None if meta["window"] in ("", "null", "none") else int(meta["window"])
+        time_varying = meta["time_varying"] == "true"
+        h, test_err = float(meta["h"]), float(meta["test_rel_l2"])
+    except (ValueError, TypeError, json.JSONDecodeError) as e:
+        raise ModelError(f"{path}: malformed metadata ({e})") from None
+    if x.shape != (nx,):
+        raise ModelError(f"{path}: metadata x has {x.size} nodes, nx says {nx}")
+    if kind != "recurrent" and window is None:
+        raise ModelError(f"{path}: a {kind} model needs a window in its metadata")
+    got_in = {i.name: _shape(i) for i in session.get_inputs()}
+    got_out = {o.name: _shape(o) for o in session.get_outputs()}
+    want_in, want_out = _expected_io(kind, nx, len(states), len(measurements), window, time_varying)
+    for label, got, want in (("input", got_in, want_in), ("output", got_out, want_out)):
+        if set(got) != set(want):
+            raise ModelError(f"{path}: {label}s are {sorted(got)}, the {kind} contract wants {sorted(want)}")
+        for name, shape in want.items():
+            if len(got[name]) != len(shape) or any(w is not None and g != w for g, w in zip(got[name], shape)):
+                raise ModelError(f"{path}: {label} {name} has shape {got[name]}, the contract wants {shape}")
+    return ModelInfo(path, meta, meta["benchmark"], kind, nx, x, h, window, states, measurements, time_varying,
+                     test_err, got_in, got_out)

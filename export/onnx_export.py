@@ -1,0 +1,190 @@
+"""Checkpoint -> ONNX with the contract's layout and metadata, and a torch-vs-onnxruntime
+parity check that runs on every export."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import warnings
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from edge_runtime.model import MODEL_FORMAT, read_model
+from sim import __version__, make_benchmark
+from sim.dataset import file_hash
+from train.data import ObserverData
+from train.fit import RunError, load_run
+
+PARITY_TOLERANCE = 1e-5  # relative L2 of the rollout / window, torch vs onnxruntime
+DEFAULT_OPSET = 18
+
+
+class _Recurrent(nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, u_hat, y, t=None):
+        return self.model(u_hat, y, t)
+
+
+class _Window(nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, u_hat0, y, t=None):
+        return self.model(u_hat0, y, t)
+
+
+def contract_names(kind: str, time_varying: bool):
+    inputs = ["u_hat", "y"] if kind == "recurrent" else ["u_hat0", "y"]
+    if time_varying:
+        inputs.append("t")
+    return inputs, ["u_hat_next" if kind == "recurrent" else "u_hat"]
+
+
+def _metadata(model, meta: dict, run: Path) -> dict:
+    bench = make_benchmark(meta["benchmark"], meta["train_meta"]["variant"])
+    evaluation = json.loads((run / "eval.json").read_text())
+    kind = meta["kind"]
+    if meta["benchmark"] == "arz":
+        initial = json.dumps(np.round(bench.default_initial_estimate(1)[0], 8).tolist())
+    else:
+        initial = "zeros"
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    train_path = Path(meta["train"])
+    return {
+        "edge_observer.format": MODEL_FORMAT, "benchmark": meta["benchmark"], "kind": kind,
+        "variant": meta["train_meta"]["variant"], "nx": str(bench.nx), "x": json.dumps(bench.x.tolist()),
+        "h": repr(float(meta["h"])), "window": "" if kind == "recurrent" else str(model.config.window or meta["frames"]),
+        "horizon_frames": str(meta["frames"]),
+        "state_names": json.dumps(meta["train_meta"]["state_names"]),
+        "measurement_names": json.dumps(meta["train_meta"]["measurement_names"]),
+        "initial_estimate": initial, "time_varying": "true" if model.uses_time else "false",
+        "test_rel_l2": repr(evaluation["test_rel_l2"]), "profile": meta["profile_name"],
+        "versions": json.dumps({"torch": torch.__version__, "onnx": version("onnx"), "edge-observer": __version__}),
+        "train_data_sha256": file_hash(train_path) if train_path.exists() else "",
+        "train_data_seed": str(meta["train_meta"].get("seed")), "source_commit": commit,
+    }
+
+
+def _example_inputs(model, kind, meta, batch: int, data: ObserverData | None, gen: torch.Generator):
+    nx, s, m = meta["shape"]
+    w = model.config.window or meta["frames"]
+    if data is not None:
+        idx = torch.arange(min(batch, data.n))
+        u0 = data.u_hat[idx, 0]
+        y = data.y[idx, 1:] if kind == "recurrent" else data.y[idx, 1:w + 1]
+    else:  # drawn from the training statistics
+        n = model.norm
+        u0 = n.u_mean + n.u_std * torch.randn(batch, nx, s, generator=gen)
+        steps = meta["frames"] if kind == "recurrent" else w
+        y = n.y_mean + n.y_std * torch.randn(batch, steps, m, generator=gen)
+    return u0, y
+
+
+def _run_onnx(session, kind, u0, y, h, time_varying):
+    """Same protocol as the torch side: a window in one call, or the whole rollout."""
+    b = u0.shape[0]
+    feed = {}
+    if kind == "recurrent":
+        state, outs = u0.numpy(), []
+        for k in range(y.shape[1]):
+            feed = {"u_hat": state, "y": y[:, k].numpy()}
+            if time_varying:
+                feed["t"] = np.full(b, k * h, dtype=np.float32)
+            state = session.run(None, feed)[0]
+            outs.append(state)
+        return np.stack(outs, axis=1)
+    feed = {"u_hat0": u0.numpy(), "y": y.numpy()}
+    if time_varying:
+        feed["t"] = np.zeros(b, dtype=np.float32)
+    return session.run(None, feed)[0]
+
+
+@torch.no_grad()
+def _run_torch(model, kind, u0, y, h):
+    b = u0.shape[0]
+    if kind == "recurrent":
+        state, outs = u0, []
+        for k in range(y.shape[1]):
+            state = model(state, y[:, k], torch.full((b,), k * h))
+            outs.append(state)
+        return torch.stack(outs, dim=1).numpy()
+    return model(u0, y, torch.zeros(b)).numpy()
+
+
+def parity(model, kind, meta, path: Path, data: ObserverData | None, batch: int = 8) -> list[dict]:
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    gen = torch.Generator().manual_seed(0)
+    rows = []
+    for b in (batch, 1):
+        u0, y = _example_inputs(model, kind, meta, b, data, gen)
+        ref = _run_torch(model, kind, u0, y, meta["h"])
+        got = _run_onnx(session, kind, u0, y, meta["h"], model.uses_time)
+        diff = np.abs(got - ref)
+        per = np.sqrt((diff**2).reshape(len(ref), -1).sum(1)) / np.sqrt((ref**2).reshape(len(ref), -1).sum(1)).clip(1e-12)
+        rows.append({"batch": int(u0.shape[0]), "what": "rollout over the horizon" if kind == "recurrent" else "window",
+                     "max_abs": float(diff.max()), "max_rel": float((diff / np.abs(ref).clip(1e-6)).max()),
+                     "rel_l2": float(per.mean())})
+    return rows
+
+
+def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path, list[dict]]:
+    import onnx
+
+    run = Path(run_dir)
+    if not (run / "eval.json").exists():
+        raise RunError(f"{run}: not evaluated (no eval.json); run `observer-train evaluate` first")
+    if not 18 <= opset <= onnx.defs.onnx_opset_version():
+        raise RunError(f"opset {opset} is not supported (choose 18..{onnx.defs.onnx_opset_version()})")
+    out = Path(out)
+    if not out.parent.is_dir() or not os.access(out.parent, os.W_OK):
+        raise RunError(f"{out}: cannot write there (no such directory or not writable)")
+    model, meta = load_run(run)
+    kind = meta["kind"]
+    if kind == "lstm":
+        raise RunError(f"{run}: LSTM export is not supported yet (its hidden state has no place in the contract)")
+    data = ObserverData(verify, meta["benchmark"]) if verify else None
+    wrapper = (_Recurrent if kind == "recurrent" else _Window)(model).eval()
+    gen = torch.Generator().manual_seed(0)
+    u0, y = _example_inputs(model, kind, meta, 2, None, gen)
+    y = y[:, 0] if kind == "recurrent" else y
+    args = (u0, y) + ((torch.zeros(2),) if model.uses_time else ())
+    inputs, outputs = contract_names(kind, model.uses_time)
+    batch = torch.export.Dim("batch", min=1)
+    dynamic = {name: {0: batch} for name in inputs}  # the wrappers' argument names are the contract's
+    tmp = out.with_suffix(".tmp.onnx")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(wrapper, args, input_names=inputs, output_names=outputs, dynamic_shapes=dynamic,
+                                    opset_version=opset, dynamo=True, verbose=False)
+    proto = program.model_proto
+    for key, value in _metadata(model, meta, run).items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(proto, tmp)
+    onnx.checker.check_model(str(tmp), full_check=True)
+    read_model(str(tmp))  # the runtime's own loader accepts it
+    rows = parity(model, kind, meta, tmp, data)
+    os.replace(tmp, out)
+    return out, rows
+
+
+def format_rows(rows) -> str:
+    lines = ["| batch | compared | max abs diff | max rel diff | rel. L2 |", "|---|---|---|---|---|"]
+    lines += [f"| {r['batch']} | {r['what']} | {r['max_abs']:.2e} | {r['max_rel']:.2e} | {r['rel_l2']:.2e} |" for r in rows]
+    return "\n".join(lines)

@@ -1,0 +1,107 @@
+"""export-onnx: parity torch vs onnxruntime for every exported kind on every benchmark,
+the contract's metadata, and one-line refusals of bad inputs."""
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+import pytest
+
+from edge_runtime.model import REQUIRED_KEYS, ModelError, read_model
+from export.onnx_export import PARITY_TOLERANCE, export
+from sim.dataset import save
+from sim.generate import generate
+from train.evaluate import evaluate
+from train.fit import fit
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for bench in ("rd-exp", "rd-pt", "arz"):
+        train, test = root / f"{bench}-train.npz", root / f"{bench}-test.npz"
+        save(generate(bench, 8, seed=1, progress=False), train)
+        save(generate(bench, 3, seed=2, progress=False), test)
+        for kind in ("feedforward", "recurrent"):
+            run = root / f"{bench}-{kind}"
+            fit(bench, kind, "smoke", train, test, run, progress=False)
+            evaluate(run, test)
+            out[bench, kind] = (run, test)
+    return out
+
+
+@pytest.mark.parametrize("bench", ["rd-exp", "rd-pt", "arz"])
+@pytest.mark.parametrize("kind", ["feedforward", "recurrent"])
+def test_parity_and_metadata(runs, tmp_path, bench, kind):
+    run, test = runs[bench, kind]
+    path, rows = export(run, tmp_path / "m.onnx", verify=test)
+    assert {r["batch"] for r in rows} == {3, 1}  # batch > 1 (all 3 test instances) and batch 1
+    assert all(r["rel_l2"] < PARITY_TOLERANCE for r in rows)
+    proto = onnx.load(path)
+    ops = {n.op_type for n in proto.graph.node}
+    assert "DFT" not in ops and "MatMul" in ops
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert set(REQUIRED_KEYS) <= set(meta)
+    info = read_model(str(path))
+    assert info.benchmark == bench and info.kind == kind and info.time_varying == (bench == "rd-pt")
+    assert info.nx == {"rd-exp": 101, "rd-pt": 51, "arz": 101}[bench]  # odd grids
+    assert info.initial_estimate().shape == (info.nx, info.states)
+    # without a dataset the check draws inputs from the training statistics
+    _, rows = export(run, tmp_path / "n.onnx")
+    assert all(r["rel_l2"] < PARITY_TOLERANCE for r in rows)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "export.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_bad_inputs_exit_2(runs, tmp_path):
+    run, test = runs["rd-pt", "recurrent"]
+    unevaluated = tmp_path / "uneval"
+    unevaluated.mkdir()
+    (unevaluated / "config.json").write_text((run / "config.json").read_text())
+    truncated = tmp_path / "trunc"
+    truncated.mkdir()
+    for name in ("config.json", "eval.json"):
+        (truncated / name).write_text((run / name).read_text())
+    (truncated / "model.pt").write_bytes((run / "model.pt").read_bytes()[:200])
+    cases = [(str(unevaluated), "--out", str(tmp_path / "a.onnx")),
+             (str(truncated), "--out", str(tmp_path / "b.onnx")),
+             (str(run), "--out", str(tmp_path / "c.onnx"), "--opset", "7"),
+             (str(run), "--out", str(tmp_path / "no" / "dir" / "d.onnx"))]
+    for args in cases:
+        r = _cli(*args)
+        assert r.returncode == 2, (args, r.stderr[-400:])
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("export-onnx: error:"), (args, r.stderr[-400:])
+
+
+def test_runtime_loader_refuses_bad_models(runs, tmp_path):
+    run, _ = runs["rd-exp", "recurrent"]
+    good, _ = export(run, tmp_path / "good.onnx")
+    not_onnx = tmp_path / "text.onnx"
+    not_onnx.write_text("not a model")
+    with pytest.raises(ModelError, match="not a loadable ONNX model"):
+        read_model(str(not_onnx))
+    proto = onnx.load(good)
+    kept = [p for p in proto.metadata_props if p.key != "measurement_names"]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(kept)
+    missing = tmp_path / "missing.onnx"
+    onnx.save(proto, missing)
+    with pytest.raises(ModelError, match="measurement_names"):
+        read_model(str(missing))
+    with pytest.raises(ModelError, match="neither a file nor a shipped model"):
+        read_model("rd-exp-nonexistent")
+
+
+def test_runtime_cli_without_torch(runs, tmp_path):
+    run, _ = runs["arz", "feedforward"]
+    path, _ = export(run, tmp_path / "arz.onnx")
+    code = ("import sys; sys.modules['torch'] = None; sys.modules['train'] = None; sys.modules['export'] = None\n"
+            "from edge_runtime.cli import main; sys.exit(main(['info', sys.argv[1]]))")
+    r = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "arz" in r.stdout and "u_hat0" in r.stdout
+    assert np.isfinite(read_model(str(path)).test_rel_l2)
