@@ -156,8 +156,6 @@ def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path,
         raise RunError(f"{out}: cannot write there (no such directory or not writable)")
     model, meta = load_run(run)
     kind = meta["kind"]
-    if kind == "lstm":
-        raise RunError(f"{run}: LSTM export is not supported yet (its hidden state has no place in the contract)")
     data = ObserverData(verify, meta["benchmark"]) if verify else None
     wrapper = (_Recurrent if kind == "recurrent" else _Window)(model).eval()
     gen = torch.Generator().manual_seed(0)
