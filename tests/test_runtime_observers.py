@@ -1,0 +1,77 @@
+"""Each runtime observer alone against offline onnxruntime / the classical solver."""
+import numpy as np
+import pytest
+
+from edge_runtime.model import read_model
+from edge_runtime.observers import Classical, make_observer, make_session
+from export.onnx_export import export
+from sim.dataset import save
+from sim.generate import generate
+from train.evaluate import evaluate
+from train.fit import fit
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rt")
+    out = {}
+    train, test = root / "tr.npz", root / "te.npz"
+    save(generate("rd-pt", 8, seed=1, progress=False), train)
+    save(generate("rd-pt", 2, seed=2, progress=False), test)
+    for kind in ("recurrent", "feedforward"):
+        run = root / kind
+        fit("rd-pt", kind, "smoke", train, test, run, progress=False)
+        evaluate(run, test)
+        path, _ = export(run, root / f"{kind}.onnx")
+        out[kind] = read_model(str(path))
+    return out, test
+
+
+def test_recurrent_matches_offline_rollout(models):
+    infos, test = models
+    info = infos["recurrent"]
+    data = np.load(test)
+    y = data["y"][0]
+    obs = make_observer(info)
+    got = np.stack([obs.push(y[k])[0] for k in range(1, 11)])
+    sess = make_session(info.path)
+    state, ref = info.initial_estimate()[None], []
+    for k in range(1, 11):
+        state = sess.run(None, {"u_hat": state, "y": y[k][None], "t": np.array([(k - 1) * info.h], np.float32)})[0]
+        ref.append(state[0])
+    np.testing.assert_array_equal(got, np.stack(ref))
+    assert obs.frame == 10
+
+
+@pytest.mark.parametrize("hop", [None, 25])
+def test_window_releases_hop_frames(models, hop):
+    infos, test = models
+    info = infos["feedforward"]
+    y = np.load(test)["y"][0]
+    obs = make_observer(info, hop=hop)
+    released = []
+    for k in range(1, 101):
+        released += obs.push(y[k])
+    w, h = info.window, hop or info.window
+    assert len(released) == (100 - w) // h * h + h
+    sess = make_session(info.path)
+    ref = sess.run(None, {"u_hat0": info.initial_estimate()[None], "y": y[1:w + 1][None], "t": np.zeros(1, np.float32)})[0][0]
+    np.testing.assert_array_equal(np.stack(released[:h]), ref[:h])
+
+
+def test_classical_matches_sim(models):
+    infos, test = models
+    data = np.load(test)
+    obs = Classical(infos["recurrent"])
+    got = np.stack([obs.push(data["y"][0, k])[0] for k in range(1, 101)])
+    np.testing.assert_allclose(got, data["u_hat"][0, 1:], rtol=1e-4, atol=1e-4 * np.abs(data["u_hat"][0]).max())
+
+
+def test_reset_checks_the_shape(models):
+    infos, _ = models
+    obs = make_observer(infos["recurrent"])
+    with pytest.raises(ValueError, match="shape"):
+        obs.reset(np.zeros((3, 1)))
+    obs.push(np.array([0.1], np.float32))
+    obs.reset()
+    assert obs.frame == 0 and np.all(obs.state == 0)
