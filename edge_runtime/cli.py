@@ -6,6 +6,8 @@ import json
 import sys
 
 from edge_runtime.model import ModelError, read_model, shipped_models
+from edge_runtime.zenoh_session import ConfigError, build_config, open_session
+from sim.dataset import DatasetError
 
 PROG = "edge-observer"
 
@@ -31,10 +33,37 @@ def main(argv: list[str] | None = None) -> int:
     i.add_argument("model", help="shipped name (<benchmark>-<kind>) or path to an .onnx file")
     i.add_argument("--json", action="store_true", help="the raw metadata as JSON")
     sub.add_parser("models", help="list the shipped models with their test errors")
-    for name in ("run", "replay", "demo"):
-        sub.add_parser(name, help="not yet available", add_help=False)
+    r = sub.add_parser("run", help="the daemon: measurements in over zenoh, estimates out")
+    r.add_argument("--model", required=True, help="shipped name (<benchmark>-<kind>) or .onnx path")
+    r.add_argument("--plant", action="append", default=[], help="serve only these plants (repeatable)")
+    r.add_argument("--backend", choices=("onnx", "classical"), default="onnx")
+    r.add_argument("--hop", type=int, default=None, help="feed-forward: frames a window advances (default W)")
+    r.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    r.add_argument("--rerun-save", default=None, metavar="FILE.rrd")
+    r.add_argument("--rerun-connect", default=None, metavar="URL", help="e.g. rerun+http://127.0.0.1:9876/proxy")
+    r.add_argument("--max-plants", type=int, default=64)
+    r.add_argument("--queue", type=int, default=64, help="frames that may wait per plant")
+    r.add_argument("--id", default=None, help="daemon id (default host-pid-random)")
+    r.add_argument("--log-every", type=float, default=5.0, help="seconds between counter log lines")
+    _zenoh_flags(r)
+    p = sub.add_parser("replay", help="publish one dataset instance as a sensor would")
+    p.add_argument("file")
+    p.add_argument("--instance", type=int, required=True)
+    p.add_argument("--plant", required=True)
+    p.add_argument("--rate", type=float, default=None, help="frames per second (default 1/h, real time)")
+    p.add_argument("--truth", action="store_true", help="also publish the true state")
+    p.add_argument("--noise", type=float, default=0.0, help="Gaussian noise sigma on the measurements")
+    p.add_argument("--drop", type=float, default=0.0, help="probability of dropping a measurement frame")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for a daemon")
+    _zenoh_flags(p, default_mode="client")
+    sub.add_parser("demo", help="not yet available", add_help=False)
     args, _ = ap.parse_known_args(argv)
     try:
+        if args.command == "run":
+            return _run(args)
+        if args.command == "replay":
+            return _replay(args)
         if args.command == "info":
             m = read_model(args.model)
             print(json.dumps(m.meta, indent=1) if args.json else info_text(m))
@@ -47,9 +76,59 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"{PROG} {args.command}: not yet available in this version of edge-observer", file=sys.stderr)
             return 2
-    except ModelError as e:
+    except (ModelError, ConfigError, DatasetError, ValueError, ConnectionError, OSError) as e:
         print(f"{PROG}: error: {e}".splitlines()[0], file=sys.stderr)
         return 2
+    return 0
+
+
+def _zenoh_flags(p, default_mode=None):
+    p.add_argument("--prefix", default="edge-observer", help="key prefix (default edge-observer)")
+    p.add_argument("-c", "--config", default=None, help="zenoh JSON5 config file, applied as given")
+    p.add_argument("-l", "--listen", action="append", default=[], help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("-e", "--connect", action="append", default=[], help="endpoint to connect to")
+    p.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=default_mode)
+
+
+def _session(args):
+    return open_session(build_config(args.config, args.listen, args.connect, args.mode))
+
+
+def _run(args) -> int:
+    import logging
+
+    from edge_runtime.daemon import Daemon, run_until_signal
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    info = read_model(args.model)
+    if args.hop is not None and info.kind == "recurrent":
+        raise ValueError("--hop applies to feed-forward models only")
+    if args.hop is not None and not 1 <= args.hop <= info.window:
+        raise ValueError(f"--hop must be in 1..{info.window} for this model")
+    rerun = None
+    if args.rerun_save or args.rerun_connect:
+        from edge_runtime.rerun_sink import RerunSink
+
+        rerun = RerunSink(info, args.rerun_save, args.rerun_connect)
+    session = _session(args)
+    daemon = Daemon(session, info, args.prefix, args.plant, args.backend, args.hop, args.threads, rerun,
+                    args.max_plants, args.queue, args.id, args.log_every)
+    return run_until_signal(daemon)
+
+
+def _replay(args) -> int:
+    from edge_runtime.replay import replay
+    from sim.dataset import load
+
+    ds = load(args.file)
+    session = _session(args)
+    try:
+        out = replay(session, ds, args.instance, args.plant, args.prefix, args.rate, args.truth, args.noise,
+                     args.drop, args.seed, args.wait)
+    finally:
+        session.close()
+    print(f"replayed instance {args.instance} of {args.file} as plant {args.plant}: {out['sent']} frames sent, "
+          f"{out['dropped']} dropped, {out['seconds']:.2f} s")
     return 0
 
 

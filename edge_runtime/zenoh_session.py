@@ -1,0 +1,44 @@
+"""Zenoh configuration from the command line, safe by default.
+
+Defaults: multicast scouting off and listening nowhere unless -l says where (this runtime
+never binds all interfaces on its own).  A user's JSON5 file (-c) is applied as given, so
+routers, TLS and access control work as zenoh documents them; -l/-e/-m then override.
+"""
+from __future__ import annotations
+
+import json
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def build_config(config_file: str | None = None, listen=(), connect=(), mode: str | None = None):
+    import zenoh
+
+    try:
+        conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    except Exception as e:  # noqa: BLE001 - zenoh raises ZError for parse problems
+        raise ConfigError(f"{config_file}: not a usable zenoh config ({str(e).splitlines()[0][:160]})") from None
+    try:
+        if not config_file:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        elif listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if mode:
+            conf.insert_json5("mode", json.dumps(mode))
+    except Exception as e:  # noqa: BLE001
+        raise ConfigError(f"bad zenoh endpoint or mode ({str(e).splitlines()[0][:160]})") from None
+    return conf
+
+
+def open_session(conf):
+    import zenoh
+
+    try:
+        return zenoh.open(conf)
+    except Exception as e:  # noqa: BLE001
+        raise ConfigError(f"cannot open the zenoh session ({str(e).splitlines()[0][:160]})") from None
