@@ -1,0 +1,204 @@
+"""The daemon end to end, in subprocesses on loopback: replay in, our own subscriber out."""
+import collections
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from edge_runtime.model import read_model
+from edge_runtime.observers import make_observer
+from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.zenoh_session import build_config
+from export.onnx_export import export
+from sim.dataset import load, save
+from sim.generate import generate
+from train.evaluate import evaluate
+from train.fit import fit
+
+zenoh = pytest.importorskip("zenoh")
+NO_TORCH = ("import sys; sys.modules['torch'] = None; sys.modules['train'] = None; sys.modules['export'] = None; "
+            "from edge_runtime.cli import main; sys.exit(main(sys.argv[1:]))")
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    root = tmp_path_factory.mktemp("daemon")
+    train, test = root / "tr.npz", root / "te.npz"
+    save(generate("rd-exp", 8, seed=1, progress=False), train)
+    save(generate("rd-exp", 2, seed=2, progress=False), test)
+    fit("rd-exp", "recurrent", "smoke", train, test, root / "run", progress=False)
+    evaluate(root / "run", test)
+    path, _ = export(root / "run", root / "rec.onnx")
+    return path, test
+
+
+def free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Daemon:
+    """The daemon as a subprocess (torch made unimportable), stopped by its PID."""
+
+    def __init__(self, model_path, tmp_path, *extra):
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.rrd = tmp_path / "rec.rrd"
+        self.proc = subprocess.Popen([sys.executable, "-c", NO_TORCH, "run", "--model", str(model_path), "-l", self.endpoint,
+                                      "--id", "test", "--rerun-save", str(self.rrd), *extra],
+                                     stderr=subprocess.PIPE, text=True)
+        self.session = None
+        deadline = time.time() + 30
+        while self.session is None:  # the daemon takes a moment to listen
+            try:
+                self.session = zenoh.open(build_config(None, [], [self.endpoint], "client"))
+            except zenoh.ZError:
+                if time.time() > deadline or self.proc.poll() is not None:
+                    self.proc.kill()
+                    raise
+                time.sleep(0.2)
+        self.estimates = collections.defaultdict(list)
+        self.sub = self.session.declare_subscriber("edge-observer/*/estimate", self._collect)
+        deadline = time.time() + 20
+        while time.time() < deadline and not self.status():
+            time.sleep(0.2)
+
+    def _collect(self, sample):
+        plant = str(sample.key_expr).split("/")[1]
+        self.estimates[plant].append(decode_frame(sample.payload.to_bytes()))
+
+    def status(self):
+        for reply in self.session.get("edge-observer/@status/test", timeout=2.0):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return None
+
+    def put(self, plant, payload):
+        self.session.put(f"edge-observer/{plant}/y", payload)
+
+    def stop(self):
+        self.sub.undeclare()
+        self.session.close()
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+
+
+def wait_for(cond, timeout=10.0):
+    end = time.time() + timeout
+    while time.time() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def replay(daemon, test, plant, *extra):
+    code = NO_TORCH
+    return subprocess.run([sys.executable, "-c", code, "replay", str(test), "--instance", "0", "--plant", plant,
+                           "-e", daemon.endpoint, "--rate", "400", *extra], capture_output=True, text=True, timeout=60)
+
+
+def offline(model_path, ys):
+    obs = make_observer(read_model(str(model_path)))
+    return np.stack([obs.push(y)[0] for y in ys])
+
+
+def test_end_to_end_equals_offline_and_recording_is_complete(model, tmp_path):
+    path, test = model
+    d = Daemon(path, tmp_path)
+    try:
+        r = replay(d, test, "a", "--truth")
+        assert r.returncode == 0, r.stderr
+        assert wait_for(lambda: len(d.estimates["a"]) == 100)
+        ys = load(test).y[0, 1:]
+        got = np.stack([f.values.reshape(-1, 1) for f in sorted(d.estimates["a"], key=lambda f: f.seq)])
+        np.testing.assert_array_equal(got, offline(path, ys))
+        assert [f.seq for f in d.estimates["a"]] == list(range(1, 101))
+        s = d.status()["plants"]["a"]
+        assert s["accepted"] == 100 and s["published"] == 100 and s["rejected_total"] == 0
+        assert s["latency_us"]["n"] == 100
+    finally:
+        assert d.stop() == 0
+    from rerun.chunk import RrdReader
+
+    rows = collections.Counter()
+    for chunk in RrdReader(str(d.rrd)).stream().collect().stream():
+        rows[str(chunk.entity_path)] += chunk.num_rows
+    assert rows["/plants/a/estimate/u"] == 100 and rows["/plants/a/y/y"] == 100 and rows["/plants/a/truth/u"] == 100
+
+
+def test_bad_input_is_counted_and_leaves_the_stream_unchanged(model, tmp_path):
+    path, test = model
+    ys = load(test).y[0, 1:]
+    d = Daemon(path, tmp_path)
+    try:
+        good = [encode_frame(k, k * 1e-3, ys[k - 1]) for k in range(1, 21)]
+        bad = [b"short", encode_frame(3, 0.0, [1.0, 2.0]), b"XXXX" + good[0][4:], encode_frame(99, 0.0, [np.nan]),
+               good[0][:-1] + bytes([good[0][-1] ^ 1])]
+        for k, frame in enumerate(good, start=1):
+            d.put("b", frame)
+            if k == 5:
+                for b in bad:
+                    d.put("b", b)
+                d.put("b", good[3])  # duplicate of seq 4... and out of order
+                d.put("b", good[4])  # duplicate of seq 5
+            time.sleep(0.003)
+        d.put("b", encode_frame(21, 0.0, ys[20]))  # time going backwards
+        d.session.put("edge-observer/b/reset", encode_frame(0, 0.0, [1.0, 2.0]))  # a reset of the wrong shape
+        assert wait_for(lambda: (d.status() or {}).get("plants", {}).get("b", {}).get("rejected_total", 0) >= 9)
+        s = d.status()["plants"]["b"]
+        assert s["rejected"] == {"short": 1, "count": 1, "magic": 1, "non_finite": 1, "checksum": 1, "out_of_order": 1,
+                                 "duplicate": 1, "time_backwards": 1, "reset_shape": 1}, s
+        assert s["accepted"] == 20 and s["gaps"] == 0 and s["resets"] == 0
+        got = np.stack([f.values.reshape(-1, 1) for f in d.estimates["b"]])
+        np.testing.assert_array_equal(got, offline(path, ys[:20]))
+    finally:
+        assert d.stop() == 0
+
+
+def test_gap_restarts_and_publisher_restart_is_served(model, tmp_path):
+    path, test = model
+    ys = load(test).y[0, 1:]
+    d = Daemon(path, tmp_path)
+    try:
+        for k in (1, 2, 3, 7, 8):  # frames 4..6 missing: a gap
+            d.put("c", encode_frame(k, k * 1e-3, ys[k - 1]))
+            time.sleep(0.01)
+        assert wait_for(lambda: len(d.estimates["c"]) == 5)
+        s = d.status()["plants"]["c"]
+        assert s["gaps"] == 1 and s["resets"] == 1
+        after_gap = offline(path, ys[6:8])  # restarted from the initial estimate at frame 7
+        np.testing.assert_array_equal(np.stack([f.values.reshape(-1, 1) for f in d.estimates["c"][3:]]), after_gap)
+        # a sensor that disappears and comes back (a new replay process) is served again; two plants stay apart
+        assert replay(d, test, "d").returncode == 0
+        assert replay(d, test, "e").returncode == 0
+        assert wait_for(lambda: len(d.estimates["d"]) == 100 and len(d.estimates["e"]) == 100)
+        np.testing.assert_array_equal(np.stack([f.values for f in d.estimates["d"]]),
+                                      np.stack([f.values for f in d.estimates["e"]]))
+        assert set(d.status()["plants"]) == {"c", "d", "e"}
+    finally:
+        assert d.stop() == 0
+
+
+def test_bad_flags_and_models_exit_2(model, tmp_path):
+    path, _ = model
+    bad = tmp_path / "bad.onnx"
+    bad.write_text("nope")
+    cases = [["run", "--model", str(bad), "-l", "tcp/127.0.0.1:1"], ["run", "--model", "rd-exp-missing"],
+             ["run", "--model", str(path), "--hop", "3"], ["run", "--model", str(path), "-c", str(tmp_path / "none.json5")],
+             ["replay", str(tmp_path / "none.npz"), "--instance", "0", "--plant", "x"]]
+    for args in cases:
+        r = subprocess.run([sys.executable, "-c", NO_TORCH, *args], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, (args, r.stderr[-300:])
+        assert r.stderr.strip().splitlines()[-1].startswith("edge-observer: error:"), (args, r.stderr[-300:])
