@@ -40,3 +40,12 @@ reproduce: $(STAMP)
 	for b in $(BENCHES); do for k in $(KINDS); do \
 	  $(VENV)/bin/observer-train evaluate runs/$$b-$$k --test data/$$b-test.npz || exit 1; done; done
 	$(VENV)/bin/observer-train report runs/*-*/
+
+# The runtime alone (no torch) in its own venv, then the one-command demo on loopback.
+RT_VENV ?= .venv-runtime
+.PHONY: demo
+demo:
+	test -x $(RT_VENV)/bin/python || python3 -m venv $(RT_VENV)
+	$(RT_VENV)/bin/python -m pip install --quiet --disable-pip-version-check -c constraints.txt .
+	cd /tmp && $(CURDIR)/$(RT_VENV)/bin/python -c "import importlib.util as u; assert u.find_spec('torch') is None, 'torch leaked into the runtime venv'"
+	$(RT_VENV)/bin/edge-observer demo $(DEMO_ARGS)

@@ -57,13 +57,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for a daemon")
     _zenoh_flags(p, default_mode="client")
-    sub.add_parser("demo", help="not yet available", add_help=False)
+    dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
+    dm.add_argument("--benchmark", choices=("rd-exp", "rd-pt", "arz"), default="rd-exp")
+    dm.add_argument("--kind", choices=("recurrent", "feedforward"), default="recurrent")
+    dm.add_argument("--model", default=None, help="a model path or name instead of <benchmark>-<kind>")
+    dm.add_argument("--backend", choices=("onnx", "classical"), default="onnx")
+    dm.add_argument("--hop", type=int, default=None)
+    dm.add_argument("--rate", type=float, default=None, help="replay rate in Hz (default real time)")
+    dm.add_argument("--seed", type=int, default=7, help="seed of the simulated instance")
+    dm.add_argument("--out", default=".", help="folder for demo.rrd and demo.png")
     args, _ = ap.parse_known_args(argv)
     try:
         if args.command == "run":
             return _run(args)
         if args.command == "replay":
             return _replay(args)
+        if args.command == "demo":
+            from edge_runtime.demo import demo, summary_text
+
+            print(summary_text(demo(args.model or f"{args.benchmark}-{args.kind}", args.seed, args.out, args.backend,
+                                    args.hop, args.rate)))
+            return 0
         if args.command == "info":
             m = read_model(args.model)
             print(json.dumps(m.meta, indent=1) if args.json else info_text(m))

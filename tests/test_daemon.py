@@ -202,3 +202,13 @@ def test_bad_flags_and_models_exit_2(model, tmp_path):
         r = subprocess.run([sys.executable, "-c", NO_TORCH, *args], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, (args, r.stderr[-300:])
         assert r.stderr.strip().splitlines()[-1].startswith("edge-observer: error:"), (args, r.stderr[-300:])
+
+
+def test_demo_in_one_process(model, tmp_path):
+    from edge_runtime.demo import demo, summary_text
+
+    path, _ = model
+    r = demo(str(path), seed=3, out_dir=str(tmp_path))
+    assert r["estimates"] == 100 and r["counters"]["published"] == 100 and r["counters"]["rejected_total"] == 0
+    assert (tmp_path / "demo.png").stat().st_size > 1000 and (tmp_path / "demo.rrd").stat().st_size > 1000
+    assert r["rel_l2_vs_truth_pde"]["u"] < 1 and "latency" in summary_text(r)

@@ -129,38 +129,12 @@ def evaluate(run_dir, test_path, figure=None) -> dict:
 
 
 def plot_figure(pred, data: ObserverData, path: Path, title: str, instance: int = 0) -> None:
-    """True state, PDE observer, neural observer (x-t maps) and the errors over time."""
-    import matplotlib
+    from sim.figure import observer_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = data.meta["state_names"]
-    s_count = len(names)
-    fig, axes = plt.subplots(s_count, 4, figsize=(13, 3 * s_count), squeeze=False)
-    t, x = data.t, data.x
-    for s, name in enumerate(names):
-        true, pde = data.u[instance, :, :, s].numpy(), data.u_hat[instance, :, :, s].numpy()
-        neural = np.concatenate([pde[:1], pred[instance, :, :, s].numpy()])
-        lo, hi = true.min(), true.max()
-        for ax, field, label in zip(axes[s][:3], (true, pde, neural), ("true state", "PDE observer", "neural observer")):
-            im = ax.pcolormesh(x, t, field, vmin=lo, vmax=hi, shading="auto")
-            ax.set_title(f"{label} ({name})")
-            ax.set_xlabel("x")
-            ax.set_ylabel("t")
-        fig.colorbar(im, ax=axes[s][2])
-        ax = axes[s][3]
-        norm = np.linalg.norm(true, axis=1).clip(1e-12)
-        ax.semilogy(t, np.linalg.norm(pde - true, axis=1) / norm, label="PDE observer - truth")
-        ax.semilogy(t, np.linalg.norm(neural - true, axis=1) / norm, label="neural - truth")
-        ax.semilogy(t[1:], (np.linalg.norm(neural - pde, axis=1) / norm)[1:], label="neural - PDE observer")
-        ax.set_title(f"relative error over time ({name})")
-        ax.set_xlabel("t")
-        ax.legend(fontsize=7)
-    fig.suptitle(f"{title}, test instance {instance}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    pde = data.u_hat[instance].numpy()
+    neural = np.concatenate([pde[:1], pred[instance].numpy()])
+    observer_figure(path, data.x, data.t, data.u[instance].numpy(), pde, neural, data.meta["state_names"],
+                    f"{title}, test instance {instance}")
 
 
 def format_table(r: dict) -> str:
