@@ -1,0 +1,163 @@
+"""Daemon benchmark: end-to-end latency on one host, the inference part of it, plants served
+in real time, peak memory and start-up time.
+
+    python benchmarks/daemon.py [--model rd-exp-recurrent] [--seconds 2]
+
+End to end = a client publishes a measurement frame and receives the estimate frame
+(same process, same clock).  Real time: P plants publishing at the model's native rate
+(1/h) for --seconds; a plant count passes while p99 end-to-end stays below h.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import zenoh  # noqa: E402
+
+from edge_runtime.model import read_model  # noqa: E402
+from edge_runtime.observers import make_observer  # noqa: E402
+from edge_runtime.protocol import decode_frame, encode_frame  # noqa: E402
+from edge_runtime.zenoh_session import build_config  # noqa: E402
+
+
+def free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def vm_hwm_mb(pid):
+    with open(f"/proc/{pid}/status") as f:
+        return next(int(x.split()[1]) for x in f if x.startswith("VmHWM:")) / 1024
+
+
+class Bench:
+    def __init__(self, model):
+        self.info = read_model(model)
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.t_start = time.perf_counter()
+        self.proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--model", model, "-l",
+                                      self.endpoint, "--id", "bench", "--max-plants", "256", "--log-every", "3600"],
+                                     stderr=subprocess.DEVNULL)
+        while True:
+            try:
+                self.session = zenoh.open(build_config(None, [], [self.endpoint], "client"))
+                break
+            except zenoh.ZError:
+                time.sleep(0.05)
+        self.arrivals = {}
+        self.lat = []
+        self.lock = threading.Lock()
+        self.sub = self.session.declare_subscriber("edge-observer/*/estimate", self._on)
+        self.y = np.ones(self.info.measurements, np.float32)
+
+    def _on(self, sample):
+        now = time.perf_counter()
+        plant = str(sample.key_expr).split("/")[1]
+        seq = decode_frame(sample.payload.to_bytes()).seq
+        with self.lock:
+            sent = self.arrivals.pop((plant, seq), None)
+            if sent is not None:
+                self.lat.append(now - sent)
+
+    def first_estimate_s(self):
+        pub = self.session.declare_publisher("edge-observer/warm/y")
+        seq = 0
+        while True:
+            seq += 1
+            with self.lock:
+                self.arrivals[("warm", seq)] = time.perf_counter()
+                n = len(self.lat)
+            pub.put(encode_frame(seq, seq * self.info.h, self.y))
+            time.sleep(0.005)
+            if n:
+                return self.t_start, time.perf_counter() - self.t_start
+
+    def run_plants(self, plants, seconds, frames_per_window):
+        pubs = [self.session.declare_publisher(f"edge-observer/p{i}-{plants}/y") for i in range(plants)]
+        time.sleep(0.3)
+        with self.lock:
+            self.lat = []
+        h = self.info.h
+        steps = int(seconds / h)
+        start = time.perf_counter()
+        for k in range(1, steps + 1):
+            due = start + (k - 1) * h
+            if (delay := due - time.perf_counter()) > 0:  # sleep, not spin: the daemon needs the cores
+                time.sleep(delay)
+            for i, pub in enumerate(pubs):
+                with self.lock:
+                    # feed-forward estimates of a window all answer its last measurement
+                    if k % frames_per_window == 0 or frames_per_window == 1:
+                        for j in range(k - frames_per_window + 1, k + 1):
+                            self.arrivals[(f"p{i}-{plants}", j)] = time.perf_counter()
+                pub.put(encode_frame(k, k * h, self.y))
+        time.sleep(0.5)
+        with self.lock:
+            lat = np.array(self.lat)
+        expected = steps * plants
+        return lat, expected
+
+    def stop(self):
+        self.sub.undeclare()
+        self.session.close()
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(10)
+
+
+def inference_us(model):
+    info = read_model(model)
+    obs = make_observer(info)
+    y = np.ones(info.measurements, np.float32)
+    for _ in range(20):
+        obs.push(y)
+    n = 300 if info.kind == "recurrent" else 3 * info.window
+    t = time.perf_counter()
+    for _ in range(n):
+        obs.push(y)
+    per_frame = (time.perf_counter() - t) / n
+    return per_frame * 1e6
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--model", action="append", default=None)
+    ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--plants", default="1,2,4,8,12,16")
+    args = ap.parse_args()
+    models = args.model or ["rd-exp-recurrent", "rd-exp-feedforward"]
+    print("| model | h (ms) | plants | e2e p50 (us) | e2e p99 (us) | inference per frame (us) | p99 < h | estimates received | daemon peak RSS (MB) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    extra = []
+    for model in models:
+        bench = Bench(model)
+        t0, first = bench.first_estimate_s()
+        info = bench.info
+        w = 1 if info.kind == "recurrent" else info.window
+        infer = inference_us(model)
+        for plants in [int(p) for p in args.plants.split(",")]:
+            lat, expected = bench.run_plants(plants, args.seconds, w)
+            p50, p99 = (np.percentile(lat, 50) * 1e6, np.percentile(lat, 99) * 1e6) if lat.size else (float("nan"),) * 2
+            ok = p99 < info.h * 1e6
+            print(f"| {info.path.stem} | {info.h * 1e3:g} | {plants} | {p50:.0f} | {p99:.0f} | {infer:.0f} | "
+                  f"{'yes' if ok else 'no'} | {lat.size}/{expected} | {vm_hwm_mb(bench.proc.pid):.0f} |")
+        extra.append(f"{info.path.stem}: first estimate {first:.2f} s after the daemon was started")
+        bench.stop()
+    print()
+    print("\n".join(extra))
+
+
+if __name__ == "__main__":
+    main()
