@@ -17,7 +17,7 @@ import uuid
 import numpy as np
 
 from edge_runtime.model import ModelInfo
-from edge_runtime.observers import make_observer, make_session
+from edge_runtime.observers import make_observer, make_session, push_many
 from edge_runtime.plant import PlantChannel
 from edge_runtime.protocol import FrameError, decode_frame, encode_frame
 
@@ -142,33 +142,39 @@ class Daemon:
             self.rerun.estimate(ch.plant, seq, t, est, time.perf_counter() - arrival)
 
     def work_once(self) -> bool:
-        did = False
+        """One frame from every plant that has one: validated per plant, stepped together."""
         with self.lock:
             channels = list(self.channels.values())
+        ready = []
         for ch in channels:
             item = ch.take()
             if item is None:
                 continue
-            did = True
             if item[0] == "reset":
                 ch.reset(item[1])
-                continue
-            frame, arrival = item
-            try:
-                for seq, t, est, arr in ch.process(frame, arrival):
-                    self._publish(ch, seq, t, est, arr)
-                if self.rerun is not None:
-                    self.rerun.measurement(ch.plant, frame.seq, frame.t, frame.values)
-            except Exception:  # noqa: BLE001 - a failing step must not stop the other plants
+            elif ch.admit(*item):
+                ready.append((ch, item[0]))
+            if item[0] != "reset" and self.rerun is not None:
+                self.rerun.measurement(ch.plant, item[0].seq, item[0].t, item[0].values)
+        if not ready:
+            return any(ch.pending() for ch in channels)
+        try:
+            results = push_many([ch.observer for ch, _ in ready], [f.values for _, f in ready])
+        except Exception:  # noqa: BLE001 - a failing step must not stop the daemon
+            log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready])
+            for ch, _ in ready:
                 ch.rejected["internal"] += 1
-                log.exception("plant %r: step failed; observer restarted", ch.plant)
                 ch.reset(None)
-        return did
+            return True
+        for (ch, _), estimates in zip(ready, results):
+            for seq, t, est, arr in ch.release(estimates):
+                self._publish(ch, seq, t, est, arr)
+        return True
 
     def _worker(self):
         next_log = time.time() + self.log_every
         while True:
-            if not self.work_once():
+            if not self.work_once() and not any(ch.pending() for ch in list(self.channels.values())):
                 if self.stopping.is_set():
                     return
                 self.wake.wait(0.05)

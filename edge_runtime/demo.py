@@ -66,7 +66,12 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
     started = time.perf_counter()
     try:
         sent = replay(client, ds, 0, "demo", rate=rate, truth=True)
-        done.wait(30)
+        idle_since, deadline = None, time.time() + 30
+        while not done.wait(0.05) and time.time() < deadline:  # all estimates, or nothing left in flight
+            queued = daemon.status()["plants"].get("demo", {}).get("queued", 1)
+            idle_since = (idle_since or time.time()) if queued == 0 else None
+            if idle_since and time.time() - idle_since > 0.5:
+                break
     finally:
         sub.undeclare()
         client.close()

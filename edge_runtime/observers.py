@@ -109,3 +109,20 @@ def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None
     if info.kind == "recurrent":
         return RecurrentOnnx(info, session)
     return WindowOnnx(info, session, hop)
+
+
+def push_many(observers: list, ys: list) -> list[list[np.ndarray]]:
+    """One measurement for each of several plants.  Recurrent ONNX observers that share a
+    session run as one batch (the model's batch axis), which is what lets one daemon keep
+    up with many plants; everything else steps one by one."""
+    if len(observers) > 1 and all(type(o) is RecurrentOnnx for o in observers) and \
+            len({id(o.session) for o in observers}) == 1:
+        info = observers[0].info
+        feed = {"u_hat": np.stack([o.state for o in observers]), "y": np.stack(ys).astype(np.float32)}
+        if info.time_varying:
+            feed["t"] = np.array([o.frame * info.h for o in observers], dtype=np.float32)
+        out = observers[0].session.run(None, feed)[0]
+        for o, state in zip(observers, out):
+            o.state, o.frame = state, o.frame + 1
+        return [[state] for state in out]
+    return [o.push(y) for o, y in zip(observers, ys)]

@@ -75,24 +75,31 @@ class PlantChannel:
                 return "time_backwards"
         return None
 
-    def process(self, frame: Frame, arrival: float):
-        """Returns [(seq, t, estimate, arrival)] to publish (empty when nothing is due)."""
+    def admit(self, frame: Frame, arrival: float) -> bool:
+        """Validate and book-keep one frame; True when its measurement goes to the observer."""
         reason = self.validate(frame)
         if reason:
             self.rejected[reason] += 1
-            return []
+            return False
         if self.last_seq is not None and frame.seq > self.last_seq + 1:
             self.counters["gaps"] += 1
             self.reset(None)
         self.last_seq, self.last_t = frame.seq, frame.t
         self.counters["accepted"] += 1
         self.window_frames.append((frame.seq, frame.t, arrival))
-        estimates = self.observer.push(frame.values)
+        return True
+
+    def release(self, estimates) -> list:
+        """[(seq, t, estimate, arrival)] for the estimates the observer released."""
         out = []
         for est in estimates:
             seq, t, arr = self.window_frames.pop(0)
             out.append((seq, t, est, arr))
         return out
+
+    def process(self, frame: Frame, arrival: float) -> list:
+        """One frame through validation and the observer: [(seq, t, estimate, arrival)]."""
+        return self.release(self.observer.push(frame.values)) if self.admit(frame, arrival) else []
 
     def reset(self, state) -> bool:
         try:

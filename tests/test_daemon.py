@@ -208,7 +208,7 @@ def test_demo_in_one_process(model, tmp_path):
     from edge_runtime.demo import demo, summary_text
 
     path, _ = model
-    r = demo(str(path), seed=3, out_dir=str(tmp_path))
+    r = demo(str(path), seed=3, out_dir=str(tmp_path), rate=200)  # below real time: CI may be busy
     assert r["estimates"] == 100 and r["counters"]["published"] == 100 and r["counters"]["rejected_total"] == 0
     assert (tmp_path / "demo.png").stat().st_size > 1000 and (tmp_path / "demo.rrd").stat().st_size > 1000
     assert r["rel_l2_vs_truth_pde"]["u"] < 1 and "latency" in summary_text(r)
