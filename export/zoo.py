@@ -1,0 +1,57 @@
+"""Build the shipped model zoo: export the cpu-profile feed-forward and recurrent run of each
+benchmark to edge_runtime/models/<benchmark>-<kind>.onnx and write its README.
+
+    python -m export.zoo [--runs runs] [--data data]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from edge_runtime.model import MODELS_DIR, read_model
+from export.onnx_export import PARITY_TOLERANCE, export
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--runs", default="runs")
+    ap.add_argument("--data", default="data")
+    ap.add_argument("--benchmarks", default="rd-exp,rd-pt,arz")
+    args = ap.parse_args(argv)
+    rows = []
+    for bench in args.benchmarks.split(","):
+        for kind in ("feedforward", "recurrent"):
+            run = Path(args.runs) / f"{bench}-{kind}"
+            if not (run / "eval.json").exists():
+                print(f"skip {run}: not evaluated", file=sys.stderr)
+                continue
+            verify = Path(args.data) / f"{bench}-test.npz"
+            path, parity = export(run, MODELS_DIR / f"{bench}-{kind}.onnx", verify=verify if verify.exists() else None)
+            worst = max(r["rel_l2"] for r in parity)
+            if worst > PARITY_TOLERANCE:
+                raise SystemExit(f"{path}: parity {worst:.2e} exceeds {PARITY_TOLERANCE}")
+            info = read_model(str(path))
+            cfg = json.loads((run / "config.json").read_text())
+            rows.append((path.name, info, cfg, worst, path.stat().st_size))
+            print(f"exported {path} ({path.stat().st_size / 1e6:.1f} MB, parity {worst:.1e})")
+    lines = ["# Shipped models", "",
+             "The cpu-profile observers, exported by `python -m export.zoo` (which runs `export-onnx RUN_DIR --out",
+             "edge_runtime/models/<benchmark>-<kind>.onnx --verify data/<benchmark>-test.npz` for each run).",
+             "Training data: `observer-sim generate BENCH --n 1000 --seed 1`, test data `--n 100 --seed 2`;",
+             "training: `observer-train fit BENCH --model KIND --profile cpu` (the epochs and time budget of each",
+             "run are in its metadata and in results/); test error: relative L2 against the PDE observer on the",
+             "100 test instances (recurrent: rollout over the whole horizon).", "",
+             "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, info, cfg, worst, size in rows:
+        ev = json.loads((Path(args.runs) / name.replace(".onnx", "") / "eval.json").read_text())
+        lines.append(f"| {name} | {cfg['params']:,} | {ev.get('epochs')} | {info.test_rel_l2:.3e} | {worst:.1e} | "
+                     f"{size / 1e6:.1f} MB | {info.meta['train_data_sha256'][:12]} | {info.meta['source_commit'][:10]} |")
+    (MODELS_DIR / "README.md").write_text("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
