@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 # test relative L2 against the PDE observer and s/instance, from the paper (spec/benchmarks.md)
@@ -27,7 +28,11 @@ def report(run_dirs, results_dir="results") -> str:
         path = out / f"{r['benchmark']}.json"
         doc = json.loads(path.read_text()) if path.exists() else {"benchmark": r["benchmark"], "models": {}}
         doc["models"][r["kind"]] = {k: r[k] for k in KEYS if k in r} | {"run": str(run)}
+        doc["models"][r["kind"]]["error_vs_truth"] = r.get("error_vs_truth")
         path.write_text(json.dumps(doc, indent=1) + "\n")
+        for name in ("curve.png", "figure.png"):  # the error-versus-training-time curve and the Fig. 4 look-alike
+            if (Path(run) / name).exists():
+                shutil.copyfile(Path(run) / name, out / f"{r['benchmark']}-{r['kind']}-{name}")
     table = render(out)
     (out / "README.md").write_text(table)
     return table
@@ -60,4 +65,7 @@ def render(results_dir) -> str:
                 f"| {bench} | {kind} | {m['params']:,} | {m['profile']} | {m['train_hours']:.2f} | {m['test_rel_l2']:.3e} | "
                 f"{PAPER[bench][kind]:.3g} | {'' if target is None else f'{target:.3g}'} | {met} | "
                 f"{'' if one is None else f'{one:.2e}'} | {m['s_per_instance']:.2e} | {PAPER[bench]['fno_s']} |")
+    lines += ["", "Per model: `<benchmark>-<kind>-curve.png` (training loss and test error against training time) and",
+              "`<benchmark>-<kind>-figure.png` (true state, PDE observer, neural observer, errors over time, as the",
+              "paper's Fig. 4)."]
     return "\n".join(lines) + "\n"
