@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Regenerate the data, train every observer with the cpu profile (two fits at a time, one
+# thread each), evaluate, write results/ and the model zoo.  Hours on a 2-core machine.
+# Resumable: finished runs are skipped, interrupted ones continue from their checkpoint.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${VENV:-.venv}/bin
+BENCHES=${BENCHES:-"rd-exp rd-pt arz"}
+KINDS=${KINDS:-"feedforward recurrent lstm"}
+mkdir -p data runs
+for b in $BENCHES; do
+  [ -f data/$b-train.npz ] || $BIN/observer-sim generate $b --n 1000 --seed 1 --out data/$b-train.npz
+  [ -f data/$b-test.npz ] || $BIN/observer-sim generate $b --n 100 --seed 2 --out data/$b-test.npz
+done
+fit_one() {
+  local b=$1 k=$2 run=runs/$1-$2 resume=""
+  [ -f $run/model.pt ] && return 0
+  [ -f $run/checkpoint.pt ] && resume=--resume
+  $BIN/observer-train fit $b --model $k --profile cpu --train data/$b-train.npz --test data/$b-test.npz \
+    --out $run $resume > $run.log 2>&1
+}
+export -f fit_one
+export BIN
+for b in $BENCHES; do for k in $KINDS; do echo "$b $k"; done; done | xargs -P 2 -L 1 bash -c 'fit_one $0 $1'
+for b in $BENCHES; do for k in $KINDS; do
+  $BIN/observer-train evaluate runs/$b-$k --test data/$b-test.npz
+done; done
+$BIN/observer-train report runs/*-*/
+$BIN/python -m export.zoo
