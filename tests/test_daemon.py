@@ -191,6 +191,22 @@ def test_gap_restarts_and_publisher_restart_is_served(model, tmp_path):
         assert d.stop() == 0
 
 
+def test_burst_beyond_the_queue_is_dropped_and_counted(model, tmp_path):
+    path, test = model
+    ys = load(test).y[0, 1:]
+    d = Daemon(path, tmp_path, "--queue", "4")
+    try:
+        for k in range(1, 101):  # all at once, far faster than 1/h
+            d.put("f", encode_frame(k, k * 1e-3, ys[k - 1]))
+        assert wait_for(lambda: (s := (d.status() or {}).get("plants", {}).get("f")) and s["queued"] == 0
+                        and s["received"] == 100)
+        s = d.status()["plants"]["f"]
+        assert s["dropped_overload"] > 0 and s["accepted"] + s["dropped_overload"] == 100
+        assert s["published"] == s["accepted"] and s["gaps"] <= s["dropped_overload"]
+    finally:
+        assert d.stop() == 0
+
+
 def test_bad_flags_and_models_exit_2(model, tmp_path):
     path, _ = model
     bad = tmp_path / "bad.onnx"

@@ -19,11 +19,14 @@ from train.fit import fit
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     out = {}
+    # the LSTM exports with its rollout unrolled over the horizon: short horizons keep it quick
+    short = {"rd-exp": {"n_frames": 10, "T": 0.0125}, "rd-pt": {"n_frames": 10, "T": 0.06}, "arz": {"T": 20.0}}
     for bench in ("rd-exp", "rd-pt", "arz"):
-        train, test = root / f"{bench}-train.npz", root / f"{bench}-test.npz"
-        save(generate(bench, 8, seed=1, progress=False), train)
-        save(generate(bench, 3, seed=2, progress=False), test)
-        for kind in ("feedforward", "recurrent"):
+        for kind in ("feedforward", "recurrent", "lstm"):
+            overrides = short[bench] if kind == "lstm" else {}
+            train, test = root / f"{bench}-{kind}-train.npz", root / f"{bench}-{kind}-test.npz"
+            save(generate(bench, 8, seed=1, overrides=overrides, progress=False), train)
+            save(generate(bench, 3, seed=2, overrides=overrides, progress=False), test)
             run = root / f"{bench}-{kind}"
             fit(bench, kind, "smoke", train, test, run, progress=False)
             evaluate(run, test)
@@ -32,7 +35,7 @@ def runs(tmp_path_factory):
 
 
 @pytest.mark.parametrize("bench", ["rd-exp", "rd-pt", "arz"])
-@pytest.mark.parametrize("kind", ["feedforward", "recurrent"])
+@pytest.mark.parametrize("kind", ["feedforward", "recurrent", "lstm"])
 def test_parity_and_metadata(runs, tmp_path, bench, kind):
     run, test = runs[bench, kind]
     path, rows = export(run, tmp_path / "m.onnx", verify=test)
@@ -44,12 +47,13 @@ def test_parity_and_metadata(runs, tmp_path, bench, kind):
     meta = {p.key: p.value for p in proto.metadata_props}
     assert set(REQUIRED_KEYS) <= set(meta)
     info = read_model(str(path))
-    assert info.benchmark == bench and info.kind == kind and info.time_varying == (bench == "rd-pt")
+    assert info.benchmark == bench and info.kind == kind
+    assert info.time_varying == (bench == "rd-pt")
     assert info.nx == {"rd-exp": 101, "rd-pt": 51, "arz": 101}[bench]  # odd grids
     assert info.initial_estimate().shape == (info.nx, info.states)
-    # without a dataset the check draws inputs from the training statistics
-    _, rows = export(run, tmp_path / "n.onnx")
-    assert all(r["rel_l2"] < PARITY_TOLERANCE for r in rows)
+    if kind != "lstm":  # without a dataset the check draws inputs from the training statistics
+        _, rows = export(run, tmp_path / "n.onnx")
+        assert all(r["rel_l2"] < PARITY_TOLERANCE for r in rows)
 
 
 def _cli(*args):
