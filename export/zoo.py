@@ -32,10 +32,14 @@ def main(argv=None) -> int:
             worst = max(r["rel_l2"] for r in parity)
             if worst > PARITY_TOLERANCE:
                 raise SystemExit(f"{path}: parity {worst:.2e} exceeds {PARITY_TOLERANCE}")
-            info = read_model(str(path))
-            cfg = json.loads((run / "config.json").read_text())
-            rows.append((path.name, info, cfg, worst, path.stat().st_size))
+            (run / "parity.json").write_text(json.dumps(parity, indent=1))
             print(f"exported {path} ({path.stat().st_size / 1e6:.1f} MB, parity {worst:.1e})")
+    for path in sorted(MODELS_DIR.glob("*.onnx")):  # every shipped model, exported now or before
+        run = Path(args.runs) / path.stem
+        info = read_model(str(path))
+        cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {"params": 0}
+        parity = json.loads((run / "parity.json").read_text()) if (run / "parity.json").exists() else [{"rel_l2": float("nan")}]
+        rows.append((path.name, info, cfg, max(r["rel_l2"] for r in parity), path.stat().st_size))
     lines = ["# Shipped models", "",
              "The cpu-profile observers, exported by `python -m export.zoo` (which runs `export-onnx RUN_DIR --out",
              "edge_runtime/models/<benchmark>-<kind>.onnx --verify data/<benchmark>-test.npz` for each run).",
@@ -46,7 +50,8 @@ def main(argv=None) -> int:
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
     for name, info, cfg, worst, size in rows:
-        ev = json.loads((Path(args.runs) / name.replace(".onnx", "") / "eval.json").read_text())
+        ev_path = Path(args.runs) / name.replace(".onnx", "") / "eval.json"
+        ev = json.loads(ev_path.read_text()) if ev_path.exists() else {}
         lines.append(f"| {name} | {cfg['params']:,} | {ev.get('epochs')} | {info.test_rel_l2:.3e} | {worst:.1e} | "
                      f"{size / 1e6:.1f} MB | {info.meta['train_data_sha256'][:12]} | {info.meta['source_commit'][:10]} |")
     (MODELS_DIR / "README.md").write_text("\n".join(lines) + "\n")
