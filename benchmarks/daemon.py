@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,18 +23,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import zenoh  # noqa: E402
 
+from edge_runtime.demo import free_port  # noqa: E402
 from edge_runtime.model import read_model  # noqa: E402
 from edge_runtime.observers import make_observer  # noqa: E402
 from edge_runtime.protocol import decode_frame, encode_frame  # noqa: E402
 from edge_runtime.zenoh_session import build_config  # noqa: E402
 
-
-def free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def vm_hwm_mb(pid):

@@ -2,7 +2,6 @@
 import collections
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -10,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from edge_runtime.demo import free_port
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
@@ -36,13 +36,6 @@ def model(tmp_path_factory):
     path, _ = export(root / "run", root / "rec.onnx")
     return path, test
 
-
-def free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 class Daemon:
