@@ -41,7 +41,6 @@ class RecurrentOnnx(_Base):
     def __init__(self, info: ModelInfo, session):
         super().__init__(info)
         self.session = session
-        self._opts = None
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
         feed = {"u_hat": self.state[None], "y": np.asarray(y, dtype=np.float32)[None]}

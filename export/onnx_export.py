@@ -23,6 +23,8 @@ PARITY_TOLERANCE = 1e-5  # relative L2 of the rollout / window, torch vs onnxrun
 DEFAULT_OPSET = 18
 
 
+# Two wrappers that differ only in their argument names: torch.export takes the ONNX input
+# names and the dynamic axes from them, so each contract gets its own signature.
 class _Recurrent(nn.Module):
     def __init__(self, model):
         super().__init__()
