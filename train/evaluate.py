@@ -67,12 +67,15 @@ def seconds_per_instance(model, kind, data: ObserverData, repeats: int = 5) -> f
 
 def error_against_truth(pred: torch.Tensor, data: ObserverData) -> dict:
     """Relative error against the TRUE plant state per frame (1..K), averaged over instances."""
-    def curve(est):
-        d = (est - data.u[:, 1:]).square().sum(dim=(2, 3)).sqrt()
-        return (d / data.u[:, 1:].square().sum(dim=(2, 3)).sqrt().clamp_min(1e-12)).mean(0)
+    n = pred.shape[1]
+    truth = data.u[:, 1:1 + n]
 
-    pde, neural = curve(data.u_hat[:, 1:]), curve(pred)
-    return {"t": [float(x) for x in data.t[1:]], "pde_observer": pde.tolist(), "neural_observer": neural.tolist()}
+    def curve(est):
+        d = (est - truth).square().sum(dim=(2, 3)).sqrt()
+        return (d / truth.square().sum(dim=(2, 3)).sqrt().clamp_min(1e-12)).mean(0)
+
+    pde, neural = curve(data.u_hat[:, 1:1 + n]), curve(pred)
+    return {"t": [float(x) for x in data.t[1:1 + n]], "pde_observer": pde.tolist(), "neural_observer": neural.tolist()}
 
 
 @torch.no_grad()
@@ -111,9 +114,9 @@ def evaluate(run_dir, test_path, figure=None) -> dict:
         "benchmark": bench, "kind": kind, "profile": meta["profile_name"], "params": count_parameters(model),
         "train_hours": summary.get("train_seconds", float("nan")) / 3600, "epochs": summary.get("epochs"),
         "status": summary.get("status", "unfinished"),
-        "train_rel_l2": float(rel_l2(pred_train, train.u_hat[:, 1:]).mean()),
-        "test_rel_l2": float(rel_l2(pred_test, test.u_hat[:, 1:]).mean()),
-        "test_rel_l2_fields": _per_field(rel_l2(pred_test, test.u_hat[:, 1:]), names),
+        "train_rel_l2": float(rel_l2(pred_train, train.u_hat[:, 1:1 + pred_train.shape[1]]).mean()),
+        "test_rel_l2": float(rel_l2(pred_test, test.u_hat[:, 1:1 + pred_test.shape[1]]).mean()),
+        "test_rel_l2_fields": _per_field(rel_l2(pred_test, test.u_hat[:, 1:1 + pred_test.shape[1]]), names),
         "test_metric": "rollout over the whole horizon" if kind != "feedforward" else "feed-forward over the horizon",
         "s_per_instance": seconds_per_instance(model, kind, test),
         "n_test": test.n, "test_file": str(test_path),
@@ -131,9 +134,10 @@ def evaluate(run_dir, test_path, figure=None) -> dict:
 def plot_figure(pred, data: ObserverData, path: Path, title: str, instance: int = 0) -> None:
     from sim.figure import observer_figure
 
-    pde = data.u_hat[instance].numpy()
+    n = pred.shape[1] + 1
+    pde = data.u_hat[instance, :n].numpy()
     neural = np.concatenate([pde[:1], pred[instance].numpy()])
-    observer_figure(path, data.x, data.t, data.u[instance].numpy(), pde, neural, data.meta["state_names"],
+    observer_figure(path, data.x, data.t[:n], data.u[instance, :n].numpy(), pde, neural, data.meta["state_names"],
                     f"{title}, test instance {instance}")
 
 

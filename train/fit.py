@@ -107,7 +107,7 @@ def horizon_error(model, kind, data: ObserverData, limit: int | None = None, bat
     for b in range(0, n, batch):
         sl = slice(b, min(n, b + batch))
         pred = predict_horizon(model, kind, data.u_hat[sl, 0], data.y[sl], data.h)
-        errs.append(rel_l2(pred, data.u_hat[sl, 1:]))
+        errs.append(rel_l2(pred, data.u_hat[sl, 1:1 + pred.shape[1]]))
     model.train()
     return float(torch.cat(errs).mean())
 

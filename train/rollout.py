@@ -14,14 +14,15 @@ def recurrent_rollout(model, u_hat0, y, t0, h):
 
 
 def predict_horizon(model, kind, u_hat0, y, h):
-    """The whole horizon from frame 0: y [B, K+1, M] -> estimates [B, K, nx, S] (frames 1..K)."""
+    """From frame 0: y [B, K+1, M] -> estimates [B, L, nx, S] of frames 1..L, L = K (recurrent) or
+    the frames the whole windows cover (feed-forward)."""
     b = u_hat0.shape[0]
     t0 = torch.zeros(b)
     if kind == "recurrent":
         return recurrent_rollout(model, u_hat0, y[:, 1:], t0, h)
     window = model.config.window or (y.shape[1] - 1)
     outs, start = [], u_hat0
-    for s in range(0, y.shape[1] - 1, window):  # chained windows, each from the last estimate
+    for s in range(0, y.shape[1] - window, window):  # whole windows, each from the last estimate
         out = model(start, y[:, s + 1:s + 1 + window], t0 + s * h)
         outs.append(out)
         start = out[:, -1]
