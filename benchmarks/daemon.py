@@ -103,6 +103,16 @@ class Bench:
         expected = steps * plants
         return lat, expected
 
+    def daemon_latency_us(self, plant):
+        """The daemon's own arrival-to-publication latency for one plant (its status reply)."""
+        import json
+
+        for reply in self.session.get("edge-observer/@status/bench", timeout=5.0):
+            lat = json.loads(reply.ok.payload.to_bytes())["plants"].get(plant, {}).get("latency_us")
+            if lat:
+                return lat["p50"], lat["p99"]
+        return float("nan"), float("nan")
+
     def stop(self):
         self.sub.undeclare()
         self.session.close()
@@ -131,8 +141,9 @@ def main():
     ap.add_argument("--plants", default="1,2,4,8,12,16")
     args = ap.parse_args()
     models = args.model or ["rd-exp-recurrent", "rd-exp-feedforward"]
-    print("| model | h (ms) | plants | e2e p50 (us) | e2e p99 (us) | inference per frame (us) | p99 < h | estimates received | daemon peak RSS (MB) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| model | h (ms) | plants | e2e p50 (us) | e2e p99 (us) | in daemon p50 / p99 (us) | inference per frame (us) | "
+          "p99 < h | estimates received | daemon peak RSS (MB) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     extra = []
     for model in models:
         bench = Bench(model)
@@ -144,7 +155,8 @@ def main():
             lat, expected = bench.run_plants(plants, args.seconds, w)
             p50, p99 = (np.percentile(lat, 50) * 1e6, np.percentile(lat, 99) * 1e6) if lat.size else (float("nan"),) * 2
             ok = p99 < info.h * 1e6
-            print(f"| {info.path.stem} | {info.h * 1e3:g} | {plants} | {p50:.0f} | {p99:.0f} | {infer:.0f} | "
+            d50, d99 = bench.daemon_latency_us(f"p0-{plants}")
+            print(f"| {info.path.stem} | {info.h * 1e3:g} | {plants} | {p50:.0f} | {p99:.0f} | {d50:.0f} / {d99:.0f} | {infer:.0f} | "
                   f"{'yes' if ok else 'no'} | {lat.size}/{expected} | {vm_hwm_mb(bench.proc.pid):.0f} |")
         extra.append(f"{info.path.stem}: first estimate {first:.2f} s after the daemon was started")
         bench.stop()

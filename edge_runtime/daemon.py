@@ -100,8 +100,7 @@ class Daemon:
                     ch.rejected["reset_shape"] += 1
                     return
                 state = state.reshape(self.info.nx, self.info.states)
-            with ch.lock:
-                ch.queue.append(("reset", state))
+            ch.offer_reset(state)
             self.wake.set()
         except Exception:  # noqa: BLE001
             log.exception("reset handler failed")

@@ -7,8 +7,8 @@ Policies (documented in the README):
 - A gap in sequence numbers restarts the observer from the model's initial estimate at
   the new frame (the recurrent observer never integrates past missing data; a
   time-varying observer's clock restarts too).  Counted as `gaps` and `resets`.
-- Overload: at most `queue_limit` frames wait per plant; when full, the OLDEST waiting
-  frame is dropped (counted `dropped_overload`), so estimates stay fresh; the drop then
+- Overload: at most `queue_limit` frames (measurements and resets) wait per plant; when
+  full, the OLDEST waiting one is dropped (counted `dropped_overload`), so estimates stay fresh; the drop then
   shows up as a gap for the observer.
 """
 from __future__ import annotations
@@ -47,11 +47,18 @@ class PlantChannel:
         except FrameError as e:
             self.rejected[e.reason] += 1
             return
+        self._enqueue((frame, arrival))
+
+    def offer_reset(self, state) -> None:
+        """A reset waits in the same bounded queue, in order with the measurements."""
+        self._enqueue(("reset", state))
+
+    def _enqueue(self, item) -> None:
         with self.lock:
             if len(self.queue) >= self.queue_limit:
                 self.queue.popleft()
                 self.counters["dropped_overload"] += 1
-            self.queue.append((frame, arrival))
+            self.queue.append(item)
 
     def pending(self) -> bool:
         return bool(self.queue)

@@ -13,15 +13,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run_dir")
     ap.add_argument("--out", required=True)
     ap.add_argument("--verify", default=None, help="dataset whose instances drive the parity check")
-    ap.add_argument("--opset", type=int, default=18)
+    ap.add_argument("--opset", type=int, default=None, help="ONNX opset, 18 and up (default 20)")
     args = ap.parse_args(argv)
     from edge_runtime.model import ModelError
-    from export.onnx_export import PARITY_TOLERANCE, export, format_rows
+    from export.onnx_export import DEFAULT_OPSET, PARITY_TOLERANCE, export, format_rows
     from sim.dataset import DatasetError
     from train.fit import RunError
 
     try:
-        path, rows = export(args.run_dir, args.out, args.verify, args.opset)
+        path, rows = export(args.run_dir, args.out, args.verify, args.opset or DEFAULT_OPSET)
     except (RunError, DatasetError, ModelError, ValueError, OSError) as e:
         print(f"{PROG}: error: {e}".splitlines()[0], file=sys.stderr)
         return 2

@@ -18,9 +18,10 @@ from sim import __version__, make_benchmark
 from sim.dataset import file_hash
 from train.data import ObserverData
 from train.fit import RunError, load_run
+from train.fno import FNO1d
 
 PARITY_TOLERANCE = 1e-5  # relative L2 of the rollout / window, torch vs onnxruntime
-DEFAULT_OPSET = 18
+DEFAULT_OPSET = 20  # 20 has Gelu as one op (18 spells it with Erf in five)
 
 
 # Two wrappers that differ only in their argument names: torch.export takes the ONNX input
@@ -159,6 +160,9 @@ def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path,
     model, meta = load_run(run)
     kind = meta["kind"]
     data = ObserverData(verify, meta["benchmark"]) if verify else None
+    for layer in model.modules():
+        if isinstance(layer, FNO1d):
+            layer.freeze_for_export()
     wrapper = (_Recurrent if kind == "recurrent" else _Window)(model).eval()
     gen = torch.Generator().manual_seed(0)
     u0, y = _example_inputs(model, kind, meta, 2, None, gen)

@@ -1,7 +1,9 @@
 """Build the shipped model zoo: export the cpu-profile feed-forward and recurrent run of each
 benchmark to edge_runtime/models/<benchmark>-<kind>.onnx and write its README.
 
-    python -m export.zoo [--runs runs] [--data data]
+    python -m export.zoo [--runs runs] [--data data] [--benchmarks rd-exp,...] [--kinds recurrent,...]
+
+Models not exported in this call keep their files and their README rows.
 """
 from __future__ import annotations
 
@@ -19,10 +21,11 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", default="runs")
     ap.add_argument("--data", default="data")
     ap.add_argument("--benchmarks", default="rd-exp,rd-pt,arz")
+    ap.add_argument("--kinds", default="feedforward,recurrent")
     args = ap.parse_args(argv)
-    rows = []
+    rows, exported = [], set()
     for bench in args.benchmarks.split(","):
-        for kind in ("feedforward", "recurrent"):
+        for kind in args.kinds.split(","):
             run = Path(args.runs) / f"{bench}-{kind}"
             if not (run / "eval.json").exists():
                 print(f"skip {run}: not evaluated", file=sys.stderr)
@@ -33,9 +36,16 @@ def main(argv=None) -> int:
             if worst > PARITY_TOLERANCE:
                 raise SystemExit(f"{path}: parity {worst:.2e} exceeds {PARITY_TOLERANCE}")
             (run / "parity.json").write_text(json.dumps(parity, indent=1))
+            exported.add(path)
             print(f"exported {path} ({path.stat().st_size / 1e6:.1f} MB, parity {worst:.1e})")
+    readme = MODELS_DIR / "README.md"
+    earlier = {line.split("|")[1].strip(): line for line in readme.read_text().splitlines()
+               if line.startswith("| ") and ".onnx" in line} if readme.exists() else {}
     for path in sorted(MODELS_DIR.glob("*.onnx")):  # every shipped model, exported now or before
         run = Path(args.runs) / path.stem
+        if path not in exported and path.name in earlier:
+            rows.append(earlier[path.name])  # not exported now: keep the row written at its export
+            continue
         info = read_model(str(path))
         cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {"params": 0}
         parity = json.loads((run / "parity.json").read_text()) if (run / "parity.json").exists() else [{"rel_l2": float("nan")}]
@@ -49,7 +59,11 @@ def main(argv=None) -> int:
              "100 test instances (recurrent: rollout over the whole horizon).", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
-    for name, info, cfg, worst, size in rows:
+    for row in rows:
+        if isinstance(row, str):
+            lines.append(row)
+            continue
+        name, info, cfg, worst, size = row
         ev_path = Path(args.runs) / name.replace(".onnx", "") / "eval.json"
         ev = json.loads(ev_path.read_text()) if ev_path.exists() else {}
         lines.append(f"| {name} | {cfg['params']:,} | {ev.get('epochs')} | {info.test_rel_l2:.3e} | {worst:.1e} | "

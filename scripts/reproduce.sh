@@ -25,5 +25,19 @@ for b in $BENCHES; do for k in $KINDS; do echo "$b $k"; done; done | xargs -P 2 
 for b in $BENCHES; do for k in $KINDS; do
   $BIN/observer-train evaluate runs/$b-$k --test data/$b-test.npz
 done; done
-$BIN/observer-train report runs/*-*/
+$BIN/observer-train report runs/{rd-exp,rd-pt,arz}-{feedforward,recurrent,lstm}/
+# Windowed chaining: feed-forward models with a third of the horizon as their window, trained
+# on data that starts from random initial estimates, chained over 3 windows of held-out data.
+# (epochs chosen so that the cosine schedule ends within the 15-minute budget)
+declare -A WINDOW=([rd-exp]=33 [rd-pt]=33 [arz]=40) EPOCHS=([rd-exp]=10 [rd-pt]=10 [arz]=6)
+for b in $BENCHES; do
+  w=${WINDOW[$b]} run=runs/$b-feedforward-w${WINDOW[$b]}
+  [ -f data/$b-rie-train.npz ] || $BIN/observer-sim generate $b --n 1000 --seed 3 --random-initial-estimate --out data/$b-rie-train.npz
+  [ -f data/$b-rie-test.npz ] || $BIN/observer-sim generate $b --n 100 --seed 4 --random-initial-estimate --out data/$b-rie-test.npz
+  [ -f $run/model.pt ] || $BIN/observer-train fit $b --model feedforward --profile cpu --window $w --epochs ${EPOCHS[$b]} --max-minutes 15 \
+    --train data/$b-rie-train.npz --test data/$b-rie-test.npz --out $run $([ -f $run/checkpoint.pt ] && echo --resume) > $run.log 2>&1
+  $BIN/observer-train evaluate $run --test data/$b-rie-test.npz
+  cp $run/eval.json results/$b-feedforward-window$w-chaining.json
+  cp $run/curve.png results/$b-feedforward-window$w-curve.png
+done
 $BIN/python -m export.zoo

@@ -109,3 +109,28 @@ def test_runtime_cli_without_torch(runs, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "arz" in r.stdout and "u_hat0" in r.stdout
     assert np.isfinite(read_model(str(path)).test_rel_l2)
+
+
+@pytest.mark.parametrize("bench", ["rd-pt", "arz"])
+def test_recover_rebuilds_the_run_from_the_onnx_file(runs, tmp_path, bench):
+    import torch
+
+    from export.recover import main as recover_main, recover
+    from train.fit import load_run
+
+    run, test = runs[bench, "recurrent"]
+    path, _ = export(run, tmp_path / "m.onnx", verify=test)
+    train = run.parent / f"{bench}-recurrent-train.npz"
+    r = recover(path, tmp_path / "rebuilt", train, test, results_dir=tmp_path)
+    assert r["parity"] < PARITY_TOLERANCE and "net.lift.weight" in r["matched_by_shape"]
+    original, _ = load_run(run)
+    rebuilt, meta = load_run(tmp_path / "rebuilt")
+    assert meta["recovered_from"] == str(path)
+    for (name, a), (_, b) in zip(original.state_dict().items(), rebuilt.state_dict().items()):
+        assert torch.equal(a, b), name
+    # another training file than the model's: refused in one line
+    assert recover_main([str(path), "--out", str(tmp_path / "x"), "--train", str(test), "--test", str(test)]) == 2
+    # a feed-forward model: refused, not half-rebuilt
+    ff_run, ff_test = runs[bench, "feedforward"]
+    ff, _ = export(ff_run, tmp_path / "ff.onnx", verify=ff_test)
+    assert recover_main([str(ff), "--out", str(tmp_path / "y")]) == 2 and not (tmp_path / "y").exists()

@@ -26,15 +26,28 @@ def fft_conv2d(layer, x):
 
 
 @pytest.mark.parametrize("n, modes", [(51, 16), (64, 16), (101, 16), (32, 17), (9, 5), (10, 6)])
-def test_spectral_conv1d_equals_fft(n, modes):
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_spectral_conv1d_equals_fft(n, modes, channels_last):
     torch.manual_seed(n)
     layer = SpectralConv1d(5, 7, modes)
     layer.weight.data.normal_()
     x = torch.randn(3, 5, n)
-    ours = layer(x)
+    ours = layer.forward_channels_last(x.transpose(1, 2)).transpose(1, 2) if channels_last else layer(x)
     ref = fft_conv1d(layer, x)
     assert ours.shape == (3, 7, n)
     assert (ours.double() - ref).abs().max() / ref.abs().max() < 1e-5
+
+
+def test_block_weight_round_trip_and_frozen_layer_agree():
+    layer = SpectralConv1d(3, 4, 5)
+    layer.weight.data.normal_()
+    assert torch.equal(SpectralConv1d.weight_from_block(layer.block_weight()), layer.weight.data)
+    x = torch.randn(2, 11, 3)
+    live = layer.forward_channels_last(x)
+    layer.freeze_block_weight()
+    assert torch.equal(layer.forward_channels_last(x), live)
+    with pytest.raises(ValueError, match="block"):
+        SpectralConv1d.weight_from_block(torch.randn(5, 6, 8))
 
 
 @pytest.mark.parametrize("n1, n2, m1, m2", [(51, 51, 12, 12), (110, 110, 12, 12), (61, 40, 8, 10), (24, 33, 12, 17), (9, 8, 3, 5)])

@@ -25,12 +25,22 @@ class FNO1d(nn.Module):
     def forward(self, x):
         b, n, _ = x.shape
         grid = torch.linspace(0, 1, n, dtype=x.dtype, device=x.device).reshape(1, n, 1).expand(b, n, 1)
-        h = self.lift(torch.cat([x, grid], dim=-1)).permute(0, 2, 1)
+        # channels last throughout: the pointwise Conv1d(k=1) as a linear map, no permutes
+        h = self.lift(torch.cat([x, grid], dim=-1))
         for i, (spec, point) in enumerate(zip(self.spectral, self.pointwise)):
-            h = spec(h) + point(h)
+            weight_t = point.weight_t if hasattr(point, "weight_t") else point.weight[:, :, 0].T
+            h = spec.forward_channels_last(h) + h @ weight_t + point.bias
             if i < len(self.spectral) - 1:
                 h = F.gelu(h)
-        return self.head(h.permute(0, 2, 1))
+        return self.head(h)
+
+    def freeze_for_export(self) -> None:
+        """Hold the weights in the layout the forward pass multiplies by, as named buffers
+        (`spectral.i.block`, `pointwise.i.weight_t`): the ONNX graph then has one named
+        constant per product and rebuilds nothing at run time."""
+        for spec, point in zip(self.spectral, self.pointwise):
+            spec.freeze_block_weight()
+            point.register_buffer("weight_t", point.weight[:, :, 0].T.detach().clone())
 
 
 class FNO2d(nn.Module):

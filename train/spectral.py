@@ -73,6 +73,45 @@ class SpectralConv1d(nn.Module):
             self._bases[key] = tuple(b.to(device) for b in real_dft_bases(n, self.modes, dtype))
         return self._bases[key]
 
+    def stacked_bases(self, n, dtype, device):
+        """Forward [2K, n] (rows: Re, then Im) and inverse [n, 2K] bases for channels-last data."""
+        key = ("stacked", n, dtype, device)
+        if key not in self._bases:
+            fc, fs, ic, is_ = self.bases(n, dtype, device)
+            self._bases[key] = (torch.cat([fc, fs], 1).T.contiguous(), torch.cat([ic, is_], 0).T.contiguous())
+        return self._bases[key]
+
+    def block_weight(self):
+        """The complex weights as one real matrix per mode, [K, 2 C_in, 2 C_out]:
+        [xr, xi] @ [[wr, wi], [-wi, wr]] = [Re, Im] of (xr + i xi)(wr + i wi)."""
+        wr, wi = self.weight[0], self.weight[1]
+        return torch.cat([torch.cat([wr, wi], -1), torch.cat([-wi, wr], -1)], 1)
+
+    def freeze_block_weight(self) -> None:
+        """For export: hold `block_weight()` as a buffer (`block`), so the ONNX graph has one
+        named constant per layer instead of rebuilding it from `weight` with Concat/Neg."""
+        self.register_buffer("block", self.block_weight().detach().clone())
+
+    @staticmethod
+    def weight_from_block(block):
+        """Inverse of `block_weight` ([K, 2I, 2O] -> [2, K, I, O]); checks the block's structure."""
+        i, o = block.shape[1] // 2, block.shape[2] // 2
+        wr, wi = block[:, :i, :o], block[:, :i, o:]
+        if not (torch.equal(block[:, i:, o:], wr) and torch.equal(block[:, i:, :o], -wi)):
+            raise ValueError("not a complex block weight [[wr, wi], [-wi, wr]]")
+        return torch.stack([wr, wi])
+
+    def forward_channels_last(self, h):
+        """h [B, n, C_in] -> [B, n, C_out]: the same operator as `forward` in three MatMuls and
+        two small transposes (the layout the FNO1d keeps, so its ONNX graph stays short)."""
+        b, n, c = h.shape
+        k, o = self.modes, self.out_channels
+        fwd, inv = self.stacked_bases(n, h.dtype, h.device)
+        x = (fwd @ h).reshape(b, 2, k, c).permute(2, 0, 1, 3).reshape(k, b, 2 * c)  # [K, B, (Re, Im) C]
+        block = self.block if hasattr(self, "block") else self.block_weight()
+        z = (x @ block).reshape(k, b, 2, o).permute(1, 2, 0, 3).reshape(b, 2 * k, o)
+        return inv @ z
+
     def forward(self, x):
         b, _, n = x.shape
         fc, fs, ic, is_ = self.bases(n, x.dtype, x.device)
