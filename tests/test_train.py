@@ -11,7 +11,7 @@ from sim.dataset import save
 from sim.generate import generate
 from train.evaluate import evaluate
 from train.fit import RunError, fit, load_checkpoint
-from train.report import report
+from train.report import render, report
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +43,13 @@ def test_smoke_fit_lowers_the_loss_and_evaluates(data, tmp_path, kind):
     table = report([run], tmp_path / "results")
     doc = json.loads((tmp_path / "results" / "rd-pt.json").read_text())
     assert doc["benchmark"] == "rd-pt" and kind in doc["models"] and kind in table
+    assert "Windowed chaining" not in table
+    if kind == "feedforward":  # a chaining result beside the table: it gets its own section
+        chained = dict(saved, windowed_chaining={"applicable": True, "windows": 3, "window": 33, "rel_l2": 0.25,
+                                                 "per_window": [0.5, 0.125, 0.0625]})
+        (tmp_path / "results" / "rd-pt-feedforward-window33-chaining.json").write_text(json.dumps(chained))
+        table = render(tmp_path / "results")
+        assert "| rd-pt | 33 | 3 |" in table and "| 2.50e-01 | 5.00e-01 | 1.25e-01 | 6.25e-02 |" in table
 
 
 def test_resume_gives_the_same_weights(data, tmp_path):

@@ -5,7 +5,7 @@ machine (found by measurement, see the README); `smoke` runs in seconds for test
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 KINDS = ("feedforward", "recurrent", "lstm")
 PROFILES = ("paper", "cpu", "smoke")
@@ -81,7 +81,12 @@ def profile(name: str, kind: str, benchmark: str) -> Profile:
         # the paper's recurrent and LSTM models were trained with teacher forcing
         return Profile(_PAPER_MODEL[kind], TrainConfig(epochs=500, batch=20), "the paper's recipe")
     if name == "cpu":
-        return Profile(_CPU_MODEL[kind], _CPU_TRAIN[kind], "2-core CPU recipe")
+        train = _CPU_TRAIN[kind]
+        if kind == "feedforward" and benchmark == "arz":
+            # ~120 s an epoch (121 frames x 101 nodes): 28 epochs let the cosine schedule end
+            # inside the budget (at 60 the run stopped with the learning rate still at half)
+            train = replace(train, epochs=28)
+        return Profile(_CPU_MODEL[kind], train, "2-core CPU recipe")
     if name == "smoke":
         tiny = ModelConfig(kind, modes=4, width=8, layers=2, head=16, padding=2, hidden=16, residual=kind == "recurrent")
         return Profile(tiny, TrainConfig(epochs=3, batch=4, lr=3e-3, max_train=16, rollout=2, max_batches=6), "seconds, for tests")

@@ -65,6 +65,20 @@ def render(results_dir) -> str:
                 f"| {bench} | {kind} | {m['params']:,} | {m['profile']} | {m['train_hours']:.2f} | {m['test_rel_l2']:.3e} | "
                 f"{PAPER[bench][kind]:.3g} | {'' if target is None else f'{target:.3g}'} | {met} | "
                 f"{'' if one is None else f'{one:.2e}'} | {m['s_per_instance']:.2e} | {PAPER[bench]['fno_s']} |")
+    chained = sorted(Path(results_dir).glob("*-feedforward-window*-chaining.json"))
+    if chained:
+        lines += ["", "## Windowed chaining", "",
+                  "A feed-forward model with a window of a third of the horizon (`--window W`), trained on",
+                  "`--random-initial-estimate` data (seed 3), applied to 3 consecutive windows of held-out data",
+                  "(seed 4, 100 instances), each window starting from the previous window's last estimate;",
+                  "relative L2 against the PDE observer run over the same 3 windows.",
+                  "", "| benchmark | window | epochs | train min | chained, 3 windows | window 1 | window 2 | window 3 |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for path in chained:
+            r = json.loads(path.read_text())
+            c = r["windowed_chaining"]
+            lines.append(f"| {r['benchmark']} | {c['window']} | {r['epochs']} | {60 * r['train_hours']:.0f} | "
+                         f"{c['rel_l2']:.2e} | " + " | ".join(f"{e:.2e}" for e in c["per_window"]) + " |")
     lines += ["", "Per model: `<benchmark>-<kind>-curve.png` (training loss and test error against training time) and",
               "`<benchmark>-<kind>-figure.png` (true state, PDE observer, neural observer, errors over time, as the",
               "paper's Fig. 4)."]
