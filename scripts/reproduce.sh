@@ -28,13 +28,13 @@ done; done
 $BIN/observer-train report runs/{rd-exp,rd-pt,arz}-{feedforward,recurrent,lstm}/
 # Windowed chaining: feed-forward models with a third of the horizon as their window, trained
 # on data that starts from random initial estimates, chained over 3 windows of held-out data.
-# (epochs chosen so that the cosine schedule ends within the 15-minute budget)
-declare -A WINDOW=([rd-exp]=33 [rd-pt]=33 [arz]=40) EPOCHS=([rd-exp]=10 [rd-pt]=10 [arz]=6)
+# (epochs chosen so that the cosine schedule ends within a 16-minute budget (rd-exp ~160 s, arz ~230 s an epoch))
+declare -A WINDOW=([rd-exp]=33 [rd-pt]=33 [arz]=40) EPOCHS=([rd-exp]=5 [rd-pt]=8 [arz]=4)
 for b in $BENCHES; do
   w=${WINDOW[$b]} run=runs/$b-feedforward-w${WINDOW[$b]}
   [ -f data/$b-rie-train.npz ] || $BIN/observer-sim generate $b --n 1000 --seed 3 --random-initial-estimate --out data/$b-rie-train.npz
   [ -f data/$b-rie-test.npz ] || $BIN/observer-sim generate $b --n 100 --seed 4 --random-initial-estimate --out data/$b-rie-test.npz
-  [ -f $run/model.pt ] || $BIN/observer-train fit $b --model feedforward --profile cpu --window $w --epochs ${EPOCHS[$b]} --max-minutes 15 \
+  [ -f $run/model.pt ] || $BIN/observer-train fit $b --model feedforward --profile cpu --window $w --epochs ${EPOCHS[$b]} --max-minutes 16 \
     --train data/$b-rie-train.npz --test data/$b-rie-test.npz --out $run $([ -f $run/checkpoint.pt ] && echo --resume) > $run.log 2>&1
   $BIN/observer-train evaluate $run --test data/$b-rie-test.npz
   cp $run/eval.json results/$b-feedforward-window$w-chaining.json
