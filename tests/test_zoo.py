@@ -28,3 +28,30 @@ def test_shipped_model(path):
     pred = predict_horizon(info, make_session(path), ds.u_hat[:, 0], ds.y)
     err = rel_l2(pred, ds.u_hat[:, 1:pred.shape[1] + 1])
     assert np.isfinite(err) and err <= 1.5 * info.test_rel_l2, (err, info.test_rel_l2)
+
+
+def test_zoo_exports_what_it_is_asked_and_keeps_the_other_rows(tmp_path, monkeypatch):
+    import shutil
+
+    import export.zoo as zoo
+    from sim.dataset import save
+    from train.evaluate import evaluate
+    from train.fit import fit
+
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(MODELS[0], models / MODELS[0].name)  # a model exported earlier, its run gone
+    kept = f"| {MODELS[0].name} | 1 | 2 | 3 | 4 | 5 | 6 | 7 |"
+    (models / "README.md").write_text(f"# Shipped models\n\n| file |\n|---|\n{kept}\n")
+    train, test = tmp_path / "tr.npz", tmp_path / "te.npz"
+    save(generate("rd-pt", 6, seed=1, progress=False), train)
+    save(generate("rd-pt", 2, seed=2, progress=False), test)
+    for kind in ("recurrent", "feedforward"):
+        fit("rd-pt", kind, "smoke", train, test, tmp_path / "runs" / f"rd-pt-{kind}", progress=False)
+        evaluate(tmp_path / "runs" / f"rd-pt-{kind}", test)
+    monkeypatch.setattr(zoo, "MODELS_DIR", models)
+    assert zoo.main(["--runs", str(tmp_path / "runs"), "--data", str(tmp_path), "--benchmarks", "rd-pt",
+                     "--kinds", "recurrent"]) == 0
+    assert sorted(p.name for p in models.glob("*.onnx")) == sorted({MODELS[0].name, "rd-pt-recurrent.onnx"})
+    readme = (models / "README.md").read_text()
+    assert kept in readme and "| rd-pt-recurrent.onnx |" in readme and "feedforward" not in readme.replace(MODELS[0].name, "")
