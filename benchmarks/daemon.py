@@ -10,6 +10,7 @@ End to end = a client publishes a measurement frame and receives the estimate fr
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import subprocess
@@ -105,8 +106,6 @@ class Bench:
 
     def daemon_latency_us(self, plant):
         """The daemon's own arrival-to-publication latency for one plant (its status reply)."""
-        import json
-
         for reply in self.session.get("edge-observer/@status/bench", timeout=5.0):
             lat = json.loads(reply.ok.payload.to_bytes())["plants"].get(plant, {}).get("latency_us")
             if lat:

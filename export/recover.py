@@ -27,8 +27,7 @@ from export.onnx_export import PARITY_TOLERANCE, parity
 from sim.dataset import DatasetError, file_hash
 from train.config import profile as get_profile
 from train.data import ObserverData
-from train.fit import RunError, _save_atomic, fit_normalizer, make_model
-from train.observers import count_parameters
+from train.fit import RunError, _save_atomic, fit_normalizer, make_model, run_config
 from train.spectral import SpectralConv1d
 
 
@@ -95,10 +94,7 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
     fit_normalizer(model, train)
     by_shape = load_weights(model, model_path)
     model.eval()
-    run_meta = {"benchmark": bench, "kind": kind, "profile_name": meta["profile"], "profile": prof.to_dict(),
-                "train": str(train_path), "test": str(test_path), "train_meta": train.meta,
-                "params": count_parameters(model), "n_train": train.n, "n_test": test.n,
-                "shape": list(train.shape), "frames": train.frames, "h": train.h, "recovered_from": str(model_path)}
+    run_meta = run_config(bench, kind, meta["profile"], prof, model, train, test) | {"recovered_from": str(model_path)}
     rows = parity(model, kind, run_meta, Path(model_path), test)
     worst = max(r["rel_l2"] for r in rows)
     if worst > PARITY_TOLERANCE:

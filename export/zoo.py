@@ -23,7 +23,7 @@ def main(argv=None) -> int:
     ap.add_argument("--benchmarks", default="rd-exp,rd-pt,arz")
     ap.add_argument("--kinds", default="feedforward,recurrent")
     args = ap.parse_args(argv)
-    rows, exported = [], set()
+    exported = set()
     for bench in args.benchmarks.split(","):
         for kind in args.kinds.split(","):
             run = Path(args.runs) / f"{bench}-{kind}"
@@ -41,15 +41,6 @@ def main(argv=None) -> int:
     readme = MODELS_DIR / "README.md"
     earlier = {line.split("|")[1].strip(): line for line in readme.read_text().splitlines()
                if line.startswith("| ") and ".onnx" in line} if readme.exists() else {}
-    for path in sorted(MODELS_DIR.glob("*.onnx")):  # every shipped model, exported now or before
-        run = Path(args.runs) / path.stem
-        if path not in exported and path.name in earlier:
-            rows.append(earlier[path.name])  # not exported now: keep the row written at its export
-            continue
-        info = read_model(str(path))
-        cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {"params": 0}
-        parity = json.loads((run / "parity.json").read_text()) if (run / "parity.json").exists() else [{"rel_l2": float("nan")}]
-        rows.append((path.name, info, cfg, max(r["rel_l2"] for r in parity), path.stat().st_size))
     lines = ["# Shipped models", "",
              "The cpu-profile observers, exported by `python -m export.zoo` (which runs `export-onnx RUN_DIR --out",
              "edge_runtime/models/<benchmark>-<kind>.onnx --verify data/<benchmark>-test.npz` for each run).",
@@ -59,15 +50,18 @@ def main(argv=None) -> int:
              "100 test instances (recurrent: rollout over the whole horizon).", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
-    for row in rows:
-        if isinstance(row, str):
-            lines.append(row)
+    for path in sorted(MODELS_DIR.glob("*.onnx")):  # every shipped model, exported now or before
+        if path not in exported and path.name in earlier:
+            lines.append(earlier[path.name])  # not exported now: keep the row written at its export
             continue
-        name, info, cfg, worst, size = row
-        ev_path = Path(args.runs) / name.replace(".onnx", "") / "eval.json"
-        ev = json.loads(ev_path.read_text()) if ev_path.exists() else {}
-        lines.append(f"| {name} | {cfg['params']:,} | {ev.get('epochs')} | {info.test_rel_l2:.3e} | {worst:.1e} | "
-                     f"{size / 1e6:.1f} MB | {info.meta['train_data_sha256'][:12]} | {info.meta['source_commit'][:10]} |")
+        run = Path(args.runs) / path.stem
+        info = read_model(str(path))
+        cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {"params": 0}
+        parity = json.loads((run / "parity.json").read_text()) if (run / "parity.json").exists() else [{"rel_l2": float("nan")}]
+        ev = json.loads((run / "eval.json").read_text()) if (run / "eval.json").exists() else {}
+        lines.append(f"| {path.name} | {cfg['params']:,} | {ev.get('epochs')} | {info.test_rel_l2:.3e} | "
+                     f"{max(r['rel_l2'] for r in parity):.1e} | {path.stat().st_size / 1e6:.1f} MB | "
+                     f"{info.meta['train_data_sha256'][:12]} | {info.meta['source_commit'][:10]} |")
     (MODELS_DIR / "README.md").write_text("\n".join(lines) + "\n")
     return 0
 

@@ -83,7 +83,7 @@ def profile(name: str, kind: str, benchmark: str) -> Profile:
     if name == "cpu":
         train = _CPU_TRAIN[kind]
         if kind == "feedforward" and benchmark == "arz":
-            # ~120 s an epoch (121 frames x 101 nodes): 28 epochs let the cosine schedule end
+            # ~120 s an epoch (121 frames x 101 nodes, three fits sharing the cores): 28 epochs let the cosine schedule end
             # inside the budget (at 60 the run stopped with the learning rate still at half)
             train = replace(train, epochs=28)
         return Profile(_CPU_MODEL[kind], train, "2-core CPU recipe")

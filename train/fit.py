@@ -41,6 +41,15 @@ def fit_normalizer(model, data: ObserverData):
     model.norm.fit(data.u_hat, data.y, model.derive(data.y), horizon=data.frames * data.h, h=data.h)
 
 
+def run_config(benchmark: str, kind: str, profile_name: str, prof: Profile, model, train: ObserverData,
+               test: ObserverData) -> dict:
+    """The run directory's config.json: what `load_run` needs to rebuild the model."""
+    return {"benchmark": benchmark, "kind": kind, "profile_name": profile_name, "profile": prof.to_dict(),
+            "train": train.path, "test": test.path, "train_meta": train.meta,
+            "params": count_parameters(model), "n_train": train.n, "n_test": test.n,
+            "shape": list(train.shape), "frames": train.frames, "h": train.h}
+
+
 def _save_atomic(obj, path: Path):
     tmp = path.with_suffix(".tmp")
     torch.save(obj, tmp)
@@ -155,10 +164,7 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
         gen.set_state(state["generator"])
         start_epoch, elapsed = state["epoch"] + 1, state["elapsed"]
     else:
-        meta = {"benchmark": benchmark, "kind": kind, "profile_name": profile_name, "profile": prof.to_dict(),
-                "train": str(train_path), "test": str(test_path), "train_meta": train.meta,
-                "params": count_parameters(model), "n_train": train.n, "n_test": test.n,
-                "shape": list(train.shape), "frames": train.frames, "h": train.h}
+        meta = run_config(benchmark, kind, profile_name, prof, model, train, test)
         (out / "config.json").write_text(json.dumps(meta, indent=1))
 
     ran = 0
