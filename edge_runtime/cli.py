@@ -3,8 +3,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+from pathlib import Path
 
+from edge_runtime.keys import check_id, check_prefix
 from edge_runtime.model import ModelError, read_model, shipped_models
 from edge_runtime.zenoh_session import ConfigError, build_config, open_session
 from sim.dataset import DatasetError
@@ -26,8 +29,60 @@ def info_text(m) -> str:
     return "\n".join(lines)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit 2) and no guessing of abbreviated flags: a
+    mistyped flag is refused, never taken for another one or ignored."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
+        print(f"{self.prog}: error: {message}".splitlines()[0], file=sys.stderr)
+        sys.exit(2)
+
+
+def _number(kind, low=None, high=None, low_open=False, high_open=False):
+    """An argparse type: a finite int/float within [low, high] (open where asked)."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a {'whole ' if kind is int else ''}number") from None
+        bad = not math.isfinite(v) or (low is not None and (v <= low if low_open else v < low)) or \
+            (high is not None and (v >= high if high_open else v > high))
+        if bad:
+            lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
+            hi = "" if high is None else f"{'<' if high_open else '<='} {high:g}"
+            raise argparse.ArgumentTypeError(f"{text!r} must be a finite number {' and '.join(x for x in (lo, hi) if x)}")
+        return v
+    parse.__name__ = kind.__name__
+    return parse
+
+
+POSITIVE_INT = _number(int, 1)
+NONNEG_INT = _number(int, 0)
+POSITIVE = _number(float, 0, low_open=True)
+
+
+def _id(what):
+    def parse(text: str):
+        try:
+            return check_id(text, what)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+    return parse
+
+
+def _prefix(text: str):
+    try:
+        return check_prefix(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__)
+    ap = _Parser(prog=PROG, description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
     i = sub.add_parser("info", help="a model's metadata and I/O")
     i.add_argument("model", help="shipped name (<benchmark>-<kind>) or path to an .onnx file")
@@ -35,38 +90,40 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("models", help="list the shipped models with their test errors")
     r = sub.add_parser("run", help="the daemon: measurements in over zenoh, estimates out")
     r.add_argument("--model", required=True, help="shipped name (<benchmark>-<kind>) or .onnx path")
-    r.add_argument("--plant", action="append", default=[], help="serve only these plants (repeatable)")
+    r.add_argument("--plant", action="append", default=[], type=_id("--plant"),
+                   help="serve only these plants (repeatable)")
     r.add_argument("--backend", choices=("onnx", "classical"), default="onnx")
-    r.add_argument("--hop", type=int, default=None, help="feed-forward: frames a window advances (default W)")
-    r.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    r.add_argument("--hop", type=POSITIVE_INT, default=None, help="feed-forward: frames a window advances (default W)")
+    r.add_argument("--threads", type=_number(int, 1, 256), default=1, help="onnxruntime intra-op threads")
     r.add_argument("--rerun-save", default=None, metavar="FILE.rrd")
     r.add_argument("--rerun-connect", default=None, metavar="URL", help="e.g. rerun+http://127.0.0.1:9876/proxy")
-    r.add_argument("--max-plants", type=int, default=64)
-    r.add_argument("--queue", type=int, default=64, help="frames that may wait per plant")
-    r.add_argument("--id", default=None, help="daemon id (default host-pid-random)")
-    r.add_argument("--log-every", type=float, default=5.0, help="seconds between counter log lines")
+    r.add_argument("--max-plants", type=POSITIVE_INT, default=64)
+    r.add_argument("--queue", type=POSITIVE_INT, default=64, help="frames that may wait per plant")
+    r.add_argument("--id", default=None, type=_id("--id"), help="daemon id (default host-pid-random)")
+    r.add_argument("--log-every", type=POSITIVE, default=5.0, help="seconds between counter log lines")
     _zenoh_flags(r)
     p = sub.add_parser("replay", help="publish one dataset instance as a sensor would")
     p.add_argument("file")
-    p.add_argument("--instance", type=int, required=True)
-    p.add_argument("--plant", required=True)
-    p.add_argument("--rate", type=float, default=None, help="frames per second (default 1/h, real time)")
+    p.add_argument("--instance", type=NONNEG_INT, required=True)
+    p.add_argument("--plant", required=True, type=_id("--plant"))
+    p.add_argument("--rate", type=POSITIVE, default=None, help="frames per second (default 1/h, real time)")
     p.add_argument("--truth", action="store_true", help="also publish the true state")
-    p.add_argument("--noise", type=float, default=0.0, help="Gaussian noise sigma on the measurements")
-    p.add_argument("--drop", type=float, default=0.0, help="probability of dropping a measurement frame")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for a daemon")
+    p.add_argument("--noise", type=_number(float, 0), default=0.0, help="Gaussian noise sigma on the measurements")
+    p.add_argument("--drop", type=_number(float, 0, 1, high_open=True), default=0.0,
+                   help="probability of dropping a measurement frame, in [0, 1)")
+    p.add_argument("--seed", type=_number(int, 0, 2**63), default=0)
+    p.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
     _zenoh_flags(p, default_mode="client")
     dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
     dm.add_argument("--benchmark", choices=("rd-exp", "rd-pt", "arz"), default="rd-exp")
     dm.add_argument("--kind", choices=("recurrent", "feedforward"), default="recurrent")
     dm.add_argument("--model", default=None, help="a model path or name instead of <benchmark>-<kind>")
     dm.add_argument("--backend", choices=("onnx", "classical"), default="onnx")
-    dm.add_argument("--hop", type=int, default=None)
-    dm.add_argument("--rate", type=float, default=None, help="replay rate in Hz (default real time)")
-    dm.add_argument("--seed", type=int, default=7, help="seed of the simulated instance")
+    dm.add_argument("--hop", type=POSITIVE_INT, default=None)
+    dm.add_argument("--rate", type=POSITIVE, default=None, help="replay rate in Hz (default real time)")
+    dm.add_argument("--seed", type=_number(int, 0, 2**63), default=7, help="seed of the simulated instance")
     dm.add_argument("--out", default=".", help="folder for demo.rrd and demo.png")
-    args, _ = ap.parse_known_args(argv)
+    args = ap.parse_args(argv)
     try:
         if args.command == "run":
             return _run(args)
@@ -97,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _zenoh_flags(p, default_mode=None):
-    p.add_argument("--prefix", default="edge-observer", help="key prefix (default edge-observer)")
+    p.add_argument("--prefix", default="edge-observer", type=_prefix, help="key prefix (default edge-observer)")
     p.add_argument("-c", "--config", default=None, help="zenoh JSON5 config file, applied as given")
     p.add_argument("-l", "--listen", action="append", default=[], help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("-e", "--connect", action="append", default=[], help="endpoint to connect to")
@@ -111,10 +168,12 @@ def _session(args):
 def _run(args) -> int:
     import logging
 
-    from edge_runtime.daemon import Daemon, run_until_signal
+    from edge_runtime.daemon import Daemon, DaemonConfig, run_until_signal
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    info = read_model(args.model)
+    if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
+        raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
+    info = read_model(args.model, threads=args.threads)
     if args.hop is not None and info.kind == "recurrent":
         raise ValueError("--hop applies to feed-forward models only")
     if args.hop is not None and not 1 <= args.hop <= info.window:
@@ -123,11 +182,15 @@ def _run(args) -> int:
     if args.rerun_save or args.rerun_connect:
         from edge_runtime.rerun_sink import RerunSink
 
-        rerun = RerunSink(info, args.rerun_save, args.rerun_connect)
+        try:
+            rerun = RerunSink(info, args.rerun_save, args.rerun_connect)
+        except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
+            raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
+    config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, hop=args.hop,
+                          threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
+                          daemon_id=args.id, log_every=args.log_every)
     session = _session(args)
-    daemon = Daemon(session, info, args.prefix, args.plant, args.backend, args.hop, args.threads, rerun,
-                    args.max_plants, args.queue, args.id, args.log_every)
-    return run_until_signal(daemon)
+    return run_until_signal(Daemon(session, info, config, rerun))
 
 
 def _replay(args) -> int:

@@ -1,11 +1,13 @@
 """The `edge-observer run` daemon: Zenoh measurement source -> per-plant observer -> sinks.
 
-Wiring only; the pieces are `PlantChannel` (validation, counters, queue, observer),
-the observers of `edge_runtime.observers`, `RerunSink`, and zenoh's own publishers,
-queryable and liveliness token.
+Wiring only.  The pieces: `KeySpace` (which keys exist, what a plant id may be),
+`PlantChannel` (intake: decoding, validation, counters, queue, the plant's observer),
+the observers of `edge_runtime.observers`, a list of sinks (the zenoh estimate publisher
+first, then Rerun), zenoh's own queryable for the status and a liveliness token.
 """
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import os
@@ -13,32 +15,72 @@ import signal
 import threading
 import time
 import uuid
+from dataclasses import dataclass, field
 
-import numpy as np
-
+from edge_runtime.keys import KeySpace, check_id
 from edge_runtime.model import ModelInfo
 from edge_runtime.observers import make_observer, make_session, push_many
 from edge_runtime.plant import PlantChannel
-from edge_runtime.protocol import FrameError, decode_frame, encode_frame
+from edge_runtime.protocol import decode_frame, encode_frame
 
 log = logging.getLogger("edge-observer")
 
 
+@dataclass
+class DaemonConfig:
+    """What `edge-observer run` decides; the CLI checks the ranges."""
+
+    prefix: str = "edge-observer"
+    plants: list[str] = field(default_factory=list)  # serve only these (default: any valid id)
+    backend: str = "onnx"  # or "classical"
+    hop: int | None = None  # feed-forward release step (default: the window)
+    threads: int = 1  # onnxruntime intra-op threads
+    max_plants: int = 64
+    queue_limit: int = 64  # items that may wait per plant
+    daemon_id: str | None = None
+    log_every: float = 5.0  # seconds between counter log lines
+
+
+class EstimatePublisher:
+    """The zenoh sink: one declared publisher per plant, on `<prefix>/<plant>/estimate`."""
+
+    def __init__(self, session, keys: KeySpace):
+        self.session, self.keys, self.publishers = session, keys, {}
+
+    def estimate(self, plant, seq, t, est, _latency_s):
+        pub = self.publishers.get(plant)
+        if pub is None:
+            pub = self.publishers[plant] = self.session.declare_publisher(self.keys.key(plant, "estimate"))
+        pub.put(encode_frame(seq, t, est))
+
+    def measurement(self, *_):
+        pass
+
+    def truth_frame(self, *_):
+        pass
+
+    def close(self):
+        for pub in self.publishers.values():
+            pub.undeclare()
+
+
 class Daemon:
-    def __init__(self, session, info: ModelInfo, prefix: str = "edge-observer", plants=(), backend: str = "onnx",
-                 hop: int | None = None, threads: int = 1, rerun=None, max_plants: int = 64, queue_limit: int = 64,
-                 daemon_id: str | None = None, log_every: float = 5.0):
-        self.session, self.info, self.prefix = session, info, prefix.rstrip("/")
-        self.backend, self.hop, self.rerun = backend, hop, rerun
-        self.fixed_plants = list(plants)
-        self.max_plants, self.queue_limit = max_plants, queue_limit
-        self.id = daemon_id or f"{os.uname().nodename}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-        self.log_every = log_every
-        self.onnx_session = None if backend == "classical" else make_session(info.path, threads)
+    def __init__(self, session, info: ModelInfo, config: DaemonConfig | None = None, rerun=None,
+                 onnx_session=None):
+        self.session, self.info = session, info
+        self.config = config = config or DaemonConfig()
+        self.keys = KeySpace(config.prefix)
+        self.fixed_plants = [check_id(p) for p in config.plants]
+        self.id = check_id(config.daemon_id or f"{os.uname().nodename}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
+                           "daemon id")
+        if config.backend == "classical":
+            self.onnx_session = None
+        else:
+            self.onnx_session = onnx_session or info.session or make_session(info.path, config.threads)
+        # the estimate goes out on zenoh first: visualisation never delays it
+        self.sinks = [EstimatePublisher(session, self.keys)] + ([rerun] if rerun is not None else [])
         self.channels: dict[str, PlantChannel] = {}
-        self.publishers: dict = {}
-        self.refused_plants = 0
-        self.unknown_keys = 0
+        self.counters = collections.Counter()  # daemon-wide: refused plants, bad keys
         self.lock = threading.Lock()
         self.wake = threading.Event()
         self.stopping = threading.Event()
@@ -46,34 +88,36 @@ class Daemon:
         self._subs = []
 
     # --- zenoh side ------------------------------------------------------------------
-    def _plant_of(self, key: str, suffix: str) -> str | None:
-        head, tail = self.prefix + "/", "/" + suffix
-        if not (key.startswith(head) and key.endswith(tail)):
-            return None
-        plant = key[len(head):-len(tail)]
-        return plant if plant and "/" not in plant else None
+    def _plant(self, sample, suffix: str) -> str | None:
+        plant, problem = self.keys.plant_of(str(sample.key_expr), suffix)
+        if problem:
+            self.counters[problem] += 1
+            if self.counters[problem] == 1 or self.counters[problem] % 1000 == 0:
+                log.warning("%s: refused a frame on %r (%d so far)", problem, str(sample.key_expr)[:200],
+                            self.counters[problem])
+        return plant
 
     def channel(self, plant: str) -> PlantChannel | None:
         with self.lock:
             ch = self.channels.get(plant)
             if ch is None:
-                if len(self.channels) >= self.max_plants:
-                    self.refused_plants += 1
-                    if self.refused_plants == 1 or self.refused_plants % 1000 == 0:
+                if len(self.channels) >= self.config.max_plants:
+                    self.counters["plants_refused_frames"] += 1
+                    n = self.counters["plants_refused_frames"]
+                    if n == 1 or n % 1000 == 0:
                         log.warning("plant limit %d reached: refusing plant %r (%d frames refused so far)",
-                                    self.max_plants, plant, self.refused_plants)
+                                    self.config.max_plants, plant, n)
                     return None
-                obs = make_observer(self.info, self.backend, self.hop, session=self.onnx_session)
-                ch = self.channels[plant] = PlantChannel(plant, obs, self.info.measurements, self.queue_limit)
+                obs = make_observer(self.info, self.config.backend, self.config.hop, session=self.onnx_session)
+                ch = self.channels[plant] = PlantChannel(plant, obs, self.info.measurements, self.config.queue_limit)
                 log.info("new plant %r", plant)
             return ch
 
     def _on_y(self, sample):
         try:  # zenoh only logs what a callback raises: never let it escape
             arrival = time.perf_counter()
-            plant = self._plant_of(str(sample.key_expr), "y")
+            plant = self._plant(sample, "y")
             if plant is None or self.stopping.is_set():
-                self.unknown_keys += plant is None
                 return
             ch = self.channel(plant)
             if ch is not None:
@@ -84,34 +128,23 @@ class Daemon:
 
     def _on_reset(self, sample):
         try:
-            plant = self._plant_of(str(sample.key_expr), "reset")
+            plant = self._plant(sample, "reset")
             ch = self.channel(plant) if plant else None
-            if ch is None:
-                return
-            data = sample.payload.to_bytes()
-            state = None
-            if data:
-                try:
-                    state = decode_frame(data).values.reshape(-1)
-                except FrameError as e:
-                    ch.rejected[e.reason] += 1
-                    return
-                if state.size != self.info.nx * self.info.states:
-                    ch.rejected["reset_shape"] += 1
-                    return
-                state = state.reshape(self.info.nx, self.info.states)
-            ch.offer_reset(state)
-            self.wake.set()
+            if ch is not None:
+                ch.offer_reset(sample.payload.to_bytes())
+                self.wake.set()
         except Exception:  # noqa: BLE001
             log.exception("reset handler failed")
 
     def _on_truth(self, sample):
         try:
-            plant = self._plant_of(str(sample.key_expr), "truth")
-            if plant and self.rerun is not None:
-                f = decode_frame(sample.payload.to_bytes())
-                if f.values.size == self.info.nx * self.info.states:
-                    self.rerun.truth_frame(plant, f.seq, f.t, f.values.reshape(self.info.nx, self.info.states))
+            plant = self._plant(sample, "truth")
+            if plant is None or len(self.sinks) == 1:  # only the zenoh sink: nobody shows the truth
+                return
+            f = decode_frame(sample.payload.to_bytes())
+            if f.values.size == self.info.nx * self.info.states:
+                for sink in self.sinks:
+                    sink.truth_frame(plant, f.seq, f.t, f.values.reshape(self.info.nx, self.info.states))
         except Exception:  # noqa: BLE001
             log.debug("truth frame ignored", exc_info=True)
 
@@ -124,54 +157,47 @@ class Daemon:
     def status(self) -> dict:
         with self.lock:
             plants = {p: ch.status() for p, ch in self.channels.items()}
-        return {"daemon": self.id, "uptime_s": round(time.time() - self.started, 3), "backend": self.backend,
-                "model": {"path": str(self.info.path), "benchmark": self.info.benchmark, "kind": self.info.kind,
-                          "window": self.info.window, "hop": self.hop, "test_rel_l2": self.info.test_rel_l2},
-                "plants": plants, "plants_refused_frames": self.refused_plants, "unknown_keys": self.unknown_keys}
+        cfg = self.config
+        return {"daemon": self.id, "uptime_s": round(time.time() - self.started, 3), "backend": cfg.backend,
+                "model": {**self.info.identity(), "path": str(self.info.path), "window": self.info.window,
+                          "hop": cfg.hop, "test_rel_l2": self.info.test_rel_l2},
+                "plants": plants, "plants_refused_frames": self.counters["plants_refused_frames"],
+                "unknown_keys": self.counters["unknown_key"], "bad_plant_id": self.counters["bad_plant_id"]}
 
     # --- worker ----------------------------------------------------------------------
-    def _publish(self, ch: PlantChannel, seq, t, est, arrival):
-        pub = self.publishers.get(ch.plant)
-        if pub is None:
-            pub = self.publishers[ch.plant] = self.session.declare_publisher(f"{self.prefix}/{ch.plant}/estimate")
-        pub.put(encode_frame(seq, t, est))
-        ch.counters["published"] += 1
-        ch.record_latency(arrival)
-        if self.rerun is not None:
-            self.rerun.estimate(ch.plant, seq, t, est, time.perf_counter() - arrival)
-
     def work_once(self) -> bool:
         """One frame from every plant that has one: validated per plant, stepped together."""
         with self.lock:
             channels = list(self.channels.values())
         ready = []
         for ch in channels:
-            item = ch.take()
-            if item is None:
-                continue
-            if item[0] == "reset":
-                ch.reset(item[1])
-            elif ch.admit(*item):
-                ready.append((ch, item[0]))
-            if item[0] != "reset" and self.rerun is not None:
-                self.rerun.measurement(ch.plant, item[0].seq, item[0].t, item[0].values)
+            m = ch.next_measurement()
+            if m is not None:
+                ready.append((ch, m))
+                for sink in self.sinks[1:]:
+                    sink.measurement(ch.plant, m.frame.seq, m.frame.t, m.frame.values)
         if not ready:
-            return any(ch.pending() for ch in channels)
+            return False
         try:
-            results = push_many([ch.observer for ch, _ in ready], [f.values for _, f in ready])
+            results = push_many([ch.observer for ch, _ in ready], [m.frame.values for _, m in ready])
         except Exception:  # noqa: BLE001 - a failing step must not stop the daemon
             log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready])
             for ch, _ in ready:
-                ch.rejected["internal"] += 1
-                ch.reset(None)
+                ch.step_failed()
             return True
         for (ch, _), estimates in zip(ready, results):
-            for seq, t, est, arr in ch.release(estimates):
-                self._publish(ch, seq, t, est, arr)
+            released = ch.release(estimates)
+            if not released and estimates:
+                log.warning("plant %r: non-finite estimate withheld, observer restarted", ch.plant)
+            for seq, t, est, arrival in released:
+                latency = time.perf_counter() - arrival
+                for sink in self.sinks:
+                    sink.estimate(ch.plant, seq, t, est, latency)
+                ch.published(arrival)
         return True
 
     def _worker(self):
-        next_log = time.time() + self.log_every
+        next_log = time.time() + self.config.log_every
         while True:
             if not self.work_once() and not any(ch.pending() for ch in list(self.channels.values())):
                 if self.stopping.is_set():
@@ -179,33 +205,31 @@ class Daemon:
                 self.wake.wait(0.05)
                 self.wake.clear()
             if time.time() >= next_log:
-                next_log = time.time() + self.log_every
+                next_log = time.time() + self.config.log_every
                 self.log_counters()
 
     def log_counters(self):
         for plant, s in self.status()["plants"].items():
             lat = s["latency_us"] or {}
             log.info("plant %s: received %d accepted %d published %d rejected %d %s gaps %d dropped %d resets %d "
-                     "latency p50 %.0f us p99 %.0f us", plant, s["received"], s["accepted"], s["published"],
-                     s["rejected_total"], s["rejected"], s["gaps"], s["dropped_overload"], s["resets"],
-                     lat.get("p50", float("nan")), lat.get("p99", float("nan")))
+                     "non-finite estimates %d latency p50 %.0f us p99 %.0f us", plant, s["received"], s["accepted"],
+                     s["published"], s["rejected_total"], s["rejected"], s["gaps"], s["dropped_overload"],
+                     s["resets"], s["non_finite_estimate"], lat.get("p50", float("nan")), lat.get("p99", float("nan")))
 
     # --- life cycle ------------------------------------------------------------------
     def start(self):
-        keys = [f"{self.prefix}/{p}" for p in self.fixed_plants] or [f"{self.prefix}/*"]
-        for key in keys:
-            self._subs.append(self.session.declare_subscriber(f"{key}/y", self._on_y))
-            self._subs.append(self.session.declare_subscriber(f"{key}/reset", self._on_reset))
-            self._subs.append(self.session.declare_subscriber(f"{key}/truth", self._on_truth))
-        self.queryable = self.session.declare_queryable(f"{self.prefix}/@status/{self.id}", self._on_status)
-        self.token = self.session.liveliness().declare_token(f"{self.prefix}/@alive/{self.id}")
+        for plant in self.fixed_plants or [None]:
+            for suffix, handler in (("y", self._on_y), ("reset", self._on_reset), ("truth", self._on_truth)):
+                self._subs.append(self.session.declare_subscriber(self.keys.subscription(plant, suffix), handler))
+        self.queryable = self.session.declare_queryable(self.keys.status(self.id), self._on_status)
+        self.token = self.session.liveliness().declare_token(self.keys.alive(self.id))
         self.thread = threading.Thread(target=self._worker, name="observer-worker", daemon=True)
         self.thread.start()
-        log.info("serving %s (%s, %s backend) as %s on %s", self.info.path.name, self.info.kind, self.backend,
-                 self.id, ", ".join(keys))
+        log.info("serving %s (%s, %s backend) as %s under %s/%s", self.info.path.name, self.info.kind,
+                 self.config.backend, self.id, self.keys.prefix, ",".join(self.fixed_plants) or "*")
 
     def stop(self, timeout: float = 5.0):
-        """Stop taking input, finish what is queued, flush Rerun, close zenoh."""
+        """Stop taking input, finish what is queued, flush the sinks, close zenoh."""
         for sub in self._subs:
             sub.undeclare()
         self._subs = []
@@ -213,8 +237,8 @@ class Daemon:
         self.wake.set()
         self.thread.join(timeout)
         self.log_counters()
-        if self.rerun is not None:
-            self.rerun.close()
+        for sink in self.sinks:
+            sink.close()
         self.token.undeclare()
         self.queryable.undeclare()
         self.session.close()

@@ -32,7 +32,7 @@ def rel_l2(a, b) -> float:
 
 def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", hop: int | None = None,
          rate: float | None = None) -> dict:
-    from edge_runtime.daemon import Daemon
+    from edge_runtime.daemon import Daemon, DaemonConfig
     from edge_runtime.replay import replay
     from edge_runtime.rerun_sink import RerunSink
     from edge_runtime.zenoh_session import build_config, open_session
@@ -49,8 +49,8 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
         ds = load(Path(tmp) / "instance.npz")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     rerun = RerunSink(info, save=str(out / "demo.rrd"), app_id="edge-observer-demo")
-    daemon = Daemon(open_session(build_config(None, [endpoint], [], "peer")), info, backend=backend, hop=hop,
-                    rerun=rerun, daemon_id="demo", log_every=3600)
+    config = DaemonConfig(backend=backend, hop=hop, daemon_id="demo", log_every=3600)
+    daemon = Daemon(open_session(build_config(None, [endpoint], [], "peer")), info, config, rerun)
     daemon.start()
     client = open_session(build_config(None, [], [endpoint], "client"))
     got, done = [], threading.Event()

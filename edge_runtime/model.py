@@ -7,8 +7,10 @@ message that names what is wrong.
 """
 from __future__ import annotations
 
+import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +42,7 @@ class ModelInfo:
     test_rel_l2: float
     inputs: dict  # name -> shape
     outputs: dict
+    session: object = field(default=None, repr=False, compare=False)  # the onnxruntime session read_model opened
 
     @property
     def states(self) -> int:
@@ -48,6 +51,18 @@ class ModelInfo:
     @property
     def measurements(self) -> int:
         return len(self.measurement_names)
+
+    @cached_property
+    def sha256(self) -> str:
+        return hashlib.sha256(self.path.read_bytes()).hexdigest()
+
+    def identity(self) -> dict:
+        """What a consumer checks before it trusts the estimates: which model, which plant
+        family, which layout.  `sha256` is the model file's digest."""
+        return {"name": self.path.stem, "sha256": self.sha256,
+                "benchmark": self.benchmark, "kind": self.kind, "variant": self.meta["variant"], "nx": self.nx,
+                "h": self.h, "state_names": self.state_names, "measurement_names": self.measurement_names,
+                "train_data_sha256": self.meta.get("train_data_sha256", "")}
 
     def initial_estimate(self) -> np.ndarray:
         """[nx, S] float32 from the `initial_estimate` metadata ("zeros" or a JSON state)."""
@@ -91,13 +106,15 @@ def _shape(node_arg) -> list:
     return [d if isinstance(d, int) else None for d in node_arg.shape]
 
 
-def read_model(name_or_path: str, session=None) -> ModelInfo:
-    import onnxruntime as ort
-
+def read_model(name_or_path: str, session=None, threads: int = 1) -> ModelInfo:
+    """The model's contract, checked; `.session` is the onnxruntime session it opened (one
+    intra-op thread unless `threads` says otherwise), ready for the observers."""
     path = resolve(name_or_path)
     if session is None:
+        from edge_runtime.observers import make_session
+
         try:
-            session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+            session = make_session(path, threads)
         except Exception as e:  # noqa: BLE001 - onnxruntime raises several types for a bad file
             raise ModelError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})") from None
     meta = dict(session.get_modelmeta().custom_metadata_map)
@@ -132,4 +149,4 @@ def read_model(name_or_path: str, session=None) -> ModelInfo:
             if len(got[name]) != len(shape) or any(w is not None and g != w for g, w in zip(got[name], shape)):
                 raise ModelError(f"{path}: {label} {name} has shape {got[name]}, the contract wants {shape}")
     return ModelInfo(path, meta, meta["benchmark"], kind, nx, x, h, window, states, measurements, time_varying,
-                     test_err, got_in, got_out)
+                     test_err, got_in, got_out, session)

@@ -104,7 +104,7 @@ class Classical(_Base):
 def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, session=None, threads: int = 1):
     if backend == "classical":
         return Classical(info)
-    session = session or make_session(info.path, threads)
+    session = session or info.session or make_session(info.path, threads)
     if info.kind == "recurrent":
         return RecurrentOnnx(info, session)
     return WindowOnnx(info, session, hop)

@@ -1,15 +1,23 @@
-"""One plant's channel in the daemon: validation, counters, a bounded queue, its observer.
+"""One plant's channel in the daemon: intake (decoding, validation, counters, a bounded
+queue) and the plant's observer.  The daemon only wires channels to zenoh and to sinks.
 
 Policies (documented in the README):
 - Every rejected frame is counted by reason and changes nothing: malformed (protocol
   reasons), wrong value count, non-finite values, duplicate seq, out-of-order seq, time
-  going backwards.
+  going backwards; a reset with the wrong shape or non-finite values.
 - A gap in sequence numbers restarts the observer from the model's initial estimate at
   the new frame (the recurrent observer never integrates past missing data; a
   time-varying observer's clock restarts too).  Counted as `gaps` and `resets`.
-- Overload: at most `queue_limit` frames (measurements and resets) wait per plant; when
-  full, the OLDEST waiting one is dropped (counted `dropped_overload`), so estimates stay fresh; the drop then
-  shows up as a gap for the observer.
+- A requested reset restarts the observer AND forgets the last seq and time, so a
+  restarted sensor may begin again at seq 1.
+- An estimate that is not finite is never published: the observer restarts from its
+  initial estimate (counted `non_finite_estimate`).
+- Overload: at most `queue_limit` items (measurements and resets) wait per plant; when
+  full, the OLDEST waiting one is dropped (counted `dropped_overload`), so estimates stay
+  fresh; a dropped measurement then shows up as a gap for the observer.
+
+Counters add up: received = accepted + rejected_total + dropped_overload + queued, where
+received and accepted count measurement and reset frames alike.
 """
 from __future__ import annotations
 
@@ -17,18 +25,31 @@ import collections
 import math
 import threading
 import time
+from typing import NamedTuple
 
 import numpy as np
 
 from edge_runtime.protocol import Frame, FrameError, decode_frame
 
 REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non_finite", "duplicate",
-                  "out_of_order", "time_backwards", "reset_shape")
+                  "out_of_order", "time_backwards", "reset_shape", "reset_non_finite")
+# an accepted frame whose estimate is not published (the observer restarts)
+ESTIMATE_FAILURES = ("non_finite_estimate", "internal")
+
+
+class Measurement(NamedTuple):
+    frame: Frame
+    arrival: float  # time.perf_counter() when zenoh handed it over
+
+
+class Reset(NamedTuple):
+    state: np.ndarray | None  # [nx, S], or None for the model's initial estimate
 
 
 class PlantChannel:
     def __init__(self, plant: str, observer, measurements: int, queue_limit: int = 64):
         self.plant, self.observer, self.measurements = plant, observer, measurements
+        self.state_shape = observer.state.shape
         self.queue: collections.deque = collections.deque()
         self.queue_limit = queue_limit
         self.lock = threading.Lock()
@@ -36,22 +57,42 @@ class PlantChannel:
         self.last_t: float | None = None
         self.window_frames: list[tuple[int, float, float]] = []  # (seq, t, arrival) awaiting release
         self.counters = collections.Counter()
+        # two writers, two counters: zenoh's receive thread rejects what does not decode,
+        # the worker what does not validate (a shared Counter could lose increments)
+        self.rejected_intake = collections.Counter()
         self.rejected = collections.Counter()
         self.latencies: collections.deque = collections.deque(maxlen=2000)
 
     # --- called from zenoh's receive thread: cheap, never raises ----------------------
     def offer(self, payload: bytes, arrival: float) -> None:
+        frame = self._decode(payload)
+        if frame is not None:
+            self._enqueue(Measurement(frame, arrival))
+
+    def offer_reset(self, payload: bytes) -> None:
+        """An empty payload restores the model's initial estimate; else a state frame.  A
+        reset waits in the same bounded queue, in order with the measurements."""
+        if not payload:
+            self.counters["received"] += 1
+            self._enqueue(Reset(None))
+            return
+        frame = self._decode(payload)
+        if frame is None:
+            return
+        if frame.values.size != math.prod(self.state_shape):
+            self.rejected_intake["reset_shape"] += 1
+        elif not np.all(np.isfinite(frame.values)):
+            self.rejected_intake["reset_non_finite"] += 1
+        else:
+            self._enqueue(Reset(frame.values.reshape(self.state_shape)))
+
+    def _decode(self, payload: bytes) -> Frame | None:
         self.counters["received"] += 1
         try:
-            frame = decode_frame(payload)
+            return decode_frame(payload)
         except FrameError as e:
-            self.rejected[e.reason] += 1
-            return
-        self._enqueue((frame, arrival))
-
-    def offer_reset(self, state) -> None:
-        """A reset waits in the same bounded queue, in order with the measurements."""
-        self._enqueue(("reset", state))
+            self.rejected_intake[e.reason] += 1
+            return None
 
     def _enqueue(self, item) -> None:
         with self.lock:
@@ -64,9 +105,32 @@ class PlantChannel:
         return bool(self.queue)
 
     # --- called from the worker thread -------------------------------------------------
-    def take(self):
-        with self.lock:
-            return self.queue.popleft() if self.queue else None
+    def next_measurement(self) -> Measurement | None:
+        """Apply queued resets and reject bad frames until one measurement is ready for the
+        observer (booked as accepted), or the queue is empty."""
+        while True:
+            with self.lock:
+                item = self.queue.popleft() if self.queue else None
+            if item is None:
+                return None
+            if isinstance(item, Reset):
+                self.counters["accepted"] += 1
+                self.counters["resets_requested"] += 1
+                self._restart(item.state)
+                self.last_seq = self.last_t = None
+                continue
+            reason = self.validate(item.frame)
+            if reason:
+                self.rejected[reason] += 1
+                continue
+            frame = item.frame
+            if self.last_seq is not None and frame.seq > self.last_seq + 1:
+                self.counters["gaps"] += 1
+                self._restart(None)
+            self.last_seq, self.last_t = frame.seq, frame.t
+            self.counters["accepted"] += 1
+            self.window_frames.append((frame.seq, frame.t, item.arrival))
+            return item
 
     def validate(self, frame: Frame) -> str | None:
         if frame.values.size != self.measurements:
@@ -82,55 +146,46 @@ class PlantChannel:
                 return "time_backwards"
         return None
 
-    def admit(self, frame: Frame, arrival: float) -> bool:
-        """Validate and book-keep one frame; True when its measurement goes to the observer."""
-        reason = self.validate(frame)
-        if reason:
-            self.rejected[reason] += 1
-            return False
-        if self.last_seq is not None and frame.seq > self.last_seq + 1:
-            self.counters["gaps"] += 1
-            self.reset(None)
-        self.last_seq, self.last_t = frame.seq, frame.t
-        self.counters["accepted"] += 1
-        self.window_frames.append((frame.seq, frame.t, arrival))
-        return True
-
     def release(self, estimates) -> list:
-        """[(seq, t, estimate, arrival)] for the estimates the observer released."""
+        """[(seq, t, estimate, arrival)] for the estimates the observer released; none when one
+        of them is not finite (the observer restarts then, counted)."""
+        if not all(np.all(np.isfinite(e)) for e in estimates):
+            self.counters["non_finite_estimate"] += 1
+            self._restart(None)
+            return []
         out = []
         for est in estimates:
             seq, t, arr = self.window_frames.pop(0)
             out.append((seq, t, est, arr))
         return out
 
-    def process(self, frame: Frame, arrival: float) -> list:
-        """One frame through validation and the observer: [(seq, t, estimate, arrival)]."""
-        return self.release(self.observer.push(frame.values)) if self.admit(frame, arrival) else []
+    def step_failed(self) -> None:
+        """The observer's step raised: restart it, count it (`internal`)."""
+        self.counters["internal"] += 1
+        self._restart(None)
 
-    def reset(self, state) -> bool:
-        try:
-            self.observer.reset(state)
-        except ValueError:
-            self.rejected["reset_shape"] += 1
-            return False
+    def published(self, arrival: float) -> None:
+        self.counters["published"] += 1
+        self.latencies.append(time.perf_counter() - arrival)
+
+    def _restart(self, state) -> None:
+        self.observer.reset(state)
         self.window_frames = []
         self.counters["resets"] += 1
-        return True
-
-    def record_latency(self, arrival: float) -> None:
-        self.latencies.append(time.perf_counter() - arrival)
 
     def status(self) -> dict:
         lat = np.array(self.latencies) if self.latencies else None
+        rejected = self.rejected + self.rejected_intake
         return {
             "received": self.counters["received"], "accepted": self.counters["accepted"],
             "published": self.counters["published"],
-            "rejected": {r: self.rejected[r] for r in REJECT_REASONS if self.rejected[r]},
-            "rejected_total": sum(self.rejected.values()),
-            "gaps": self.counters["gaps"], "duplicates": self.rejected["duplicate"],
-            "out_of_order": self.rejected["out_of_order"], "dropped_overload": self.counters["dropped_overload"],
-            "resets": self.counters["resets"], "queued": len(self.queue),
+            "rejected": {r: rejected[r] for r in REJECT_REASONS if rejected[r]},
+            "rejected_total": sum(rejected.values()),
+            "gaps": self.counters["gaps"], "duplicates": rejected["duplicate"],
+            "out_of_order": rejected["out_of_order"], "dropped_overload": self.counters["dropped_overload"],
+            "resets": self.counters["resets"], "resets_requested": self.counters["resets_requested"],
+            "non_finite_estimate": self.counters["non_finite_estimate"], "internal": self.counters["internal"],
+            "queued": len(self.queue),
             "latency_us": None if lat is None else {"p50": float(np.percentile(lat, 50) * 1e6),
                                                     "p99": float(np.percentile(lat, 99) * 1e6), "n": int(lat.size)},
         }

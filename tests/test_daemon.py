@@ -221,3 +221,84 @@ def test_demo_in_one_process(model, tmp_path):
     assert r["estimates"] == 100 and r["counters"]["published"] == 100 and r["counters"]["rejected_total"] == 0
     assert (tmp_path / "demo.png").stat().st_size > 1000 and (tmp_path / "demo.rrd").stat().st_size > 1000
     assert r["rel_l2_vs_truth_pde"]["u"] < 1 and "latency" in summary_text(r)
+
+
+def test_wildcard_plant_keys_cannot_spoof_estimates(model, tmp_path):
+    path, test = model
+    ys = load(test).y[0, 1:]
+    d = Daemon(path, tmp_path)
+    only_a = []
+    sub = d.session.declare_subscriber("edge-observer/a/estimate", lambda s: only_a.append(s))
+    try:
+        for key in ("edge-observer/*/y", "edge-observer/**/y", "edge-observer/a$*/y"):
+            d.session.put(key, encode_frame(1, 1e-3, ys[0]))
+        d.session.put("edge-observer/*/reset", b"")
+        d.session.put("edge-observer/*/truth", encode_frame(1, 1e-3, np.zeros(101)))
+        assert wait_for(lambda: (d.status() or {}).get("bad_plant_id") == 5), d.status()
+        time.sleep(0.3)
+        s = d.status()
+        assert only_a == [] and s["plants"] == {}
+        d.put("a", encode_frame(1, 1e-3, ys[0]))  # the consumer does hear its own plant
+        assert wait_for(lambda: len(only_a) == 1)
+    finally:
+        sub.undeclare()
+        assert d.stop() == 0
+
+
+def test_resets_and_huge_measurements_over_zenoh(model, tmp_path):
+    """A non-finite reset is refused; a reset clears the sequence; y = 3e38 never yields a
+    published NaN (the observer restarts, counted).  The shipped model: it overflows at 3e38."""
+    _, test = model
+    path = read_model("rd-exp-recurrent").path
+    ys = load(test).y[0, 1:]
+    d = Daemon(path, tmp_path)
+    try:
+        for k in range(1, 4):
+            d.put("g", encode_frame(k, k * 1e-3, ys[k - 1]))
+        nan_state = np.zeros(101, np.float32)
+        nan_state[3] = np.nan
+        time.sleep(0.1)  # zenoh does not order samples across keys in a burst (README): let each arrive
+        d.session.put("edge-observer/g/reset", encode_frame(0, 0.0, nan_state))
+        time.sleep(0.1)
+        d.session.put("edge-observer/g/reset", b"")
+        time.sleep(0.1)
+        for k in range(1, 4):  # a restarted sensor, seq from 1 again
+            d.put("g", encode_frame(k, k * 1e-3, ys[k - 1]))
+        d.put("g", encode_frame(4, 4e-3, [3e38]))
+        d.put("g", encode_frame(5, 5e-3, ys[4]))
+        assert wait_for(lambda: (d.status() or {}).get("plants", {}).get("g", {}).get("accepted") == 9), d.status()["plants"]
+        s = d.status()["plants"]["g"]
+        assert s["rejected"] == {"reset_non_finite": 1}, s
+        assert s["non_finite_estimate"] == 1 and s["published"] == 7 and s["resets_requested"] == 1
+        got = d.estimates["g"]
+        assert [f.seq for f in got] == [1, 2, 3, 1, 2, 3, 5] and all(np.all(np.isfinite(f.values)) for f in got)
+        np.testing.assert_array_equal(np.stack([f.values.reshape(-1, 1) for f in got[3:6]]), offline(path, ys[:3]))
+        np.testing.assert_array_equal(got[6].values.reshape(-1, 1), offline(path, ys[4:5])[0])
+    finally:
+        assert d.stop() == 0
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-c", NO_TORCH, *args], capture_output=True, text=True, timeout=60)
+
+
+def test_mistyped_and_out_of_range_flags_exit_2_naming_the_flag(model, tmp_path):
+    path, test = model
+    run = ["run", "--model", str(path), "-l", "tcp/127.0.0.1:1"]
+    rep = ["replay", str(test), "--instance", "0", "--plant", "x", "-e", "tcp/127.0.0.1:1"]
+    cases = [(run + ["--lisen", "tcp/127.0.0.1:2"], "--lisen"), (run + ["--backendd", "classical"], "--backendd"),
+             (run + ["--plantt", "a"], "--plantt"), (rep + ["--rat", "5"], "--rat"), (run + ["--rat", "5"], "--rat"),
+             (run + ["--back", "classical"], "--back")]  # an abbreviation is not guessed either
+    for flag, values in {"--queue": ["0", "-1", "nan", "1.5"], "--max-plants": ["0", "-3", "inf"],
+                         "--threads": ["0", "-1", "nan"], "--hop": ["0", "-2"], "--log-every": ["0", "-1", "nan", "inf"],
+                         "--plant": ["a#b", "*", ""], "--id": ["x/y", "**"], "--prefix": ["a/*", "$*"]}.items():
+        cases += [(run + [flag, v], flag) for v in values]
+    for flag, values in {"--rate": ["0", "-5", "nan", "inf"], "--noise": ["-0.1", "nan", "inf"],
+                         "--drop": ["-0.1", "1", "nan"], "--instance": ["-1", "nan"], "--wait": ["0", "-1", "nan", "inf"],
+                         "--plant": ["a#b", "**"], "--seed": ["-1"]}.items():
+        cases += [(rep + [flag, v], flag) for v in values]
+    cases += [(run + ["--rerun-save", str(tmp_path / "missing" / "x.rrd")], "--rerun-save")]
+    for args, flag in cases:
+        r = _cli(*args)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and flag in lines[0] and "error" in lines[0], (args, r.stderr[-400:])

@@ -78,14 +78,14 @@ def test_reset_checks_the_shape(models):
 
 
 def test_resets_count_against_the_queue_bound(models):
-    from edge_runtime.plant import PlantChannel
+    from edge_runtime.plant import PlantChannel, Reset
     from edge_runtime.protocol import encode_frame
 
     infos, _ = models
     ch = PlantChannel("p", make_observer(infos["recurrent"]), 1, queue_limit=3)
     for k in range(1, 3):
         ch.offer(encode_frame(k, k * 0.006, [0.1]), 0.0)
-    ch.offer_reset(None)
-    ch.offer_reset(None)  # the fourth item: the oldest measurement goes, counted
+    ch.offer_reset(b"")
+    ch.offer_reset(b"")  # the fourth item: the oldest measurement goes, counted
     assert len(ch.queue) == 3 and ch.counters["dropped_overload"] == 1
-    assert [item[0] == "reset" for item in ch.queue] == [False, True, True]
+    assert [isinstance(item, Reset) for item in ch.queue] == [False, True, True]

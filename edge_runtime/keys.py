@@ -1,0 +1,81 @@
+"""The daemon's key space, its one owner: which keys exist and what a plant id may be.
+
+    <prefix>/<plant>/y          sensor -> daemon       measurement frames
+    <prefix>/<plant>/reset      anyone -> daemon       a state frame, or empty
+    <prefix>/<plant>/truth      simulator -> anyone    true state frames (shown in Rerun)
+    <prefix>/<plant>/estimate   daemon -> consumers    estimate frames
+    <prefix>/@status/<daemon>   queryable              JSON status
+    <prefix>/@alive/<daemon>    liveliness token
+
+A plant id (and a daemon id) is ONE literal key chunk: non-empty, at most `MAX_ID_BYTES`
+bytes of UTF-8, none of `/ * $ # ?` and no leading `@` (zenoh's verbatim chunks).  Why:
+the id becomes part of the keys the daemon publishes on, and a wildcard there
+(`edge-observer/*/estimate`) would reach the consumers of every plant.  A prefix is one or
+more such chunks joined by `/`.
+"""
+from __future__ import annotations
+
+MAX_ID_BYTES = 128
+_FORBIDDEN = set("/*$#?")
+SUFFIXES = ("y", "reset", "truth", "estimate")
+
+
+def id_problem(chunk: str) -> str | None:
+    """Why `chunk` is not a usable plant or daemon id, or None when it is one."""
+    if not chunk:
+        return "is empty"
+    if len(chunk.encode("utf-8", "surrogatepass")) > MAX_ID_BYTES:
+        return f"is longer than {MAX_ID_BYTES} bytes"
+    bad = sorted(set(chunk) & _FORBIDDEN)
+    if bad:
+        return f"contains {' '.join(repr(c) for c in bad)} (wildcards and separators are not allowed)"
+    if chunk.startswith("@"):
+        return "starts with '@' (reserved for verbatim chunks such as @status)"
+    if any(ord(c) < 0x20 or ord(c) == 0x7F for c in chunk):
+        return "contains a control character"
+    return None
+
+
+def check_id(chunk: str, what: str = "plant id") -> str:
+    problem = id_problem(chunk)
+    if problem:
+        raise ValueError(f"{what} {chunk[:40]!r} {problem}")
+    return chunk
+
+
+def check_prefix(prefix: str) -> str:
+    prefix = prefix.rstrip("/")
+    for chunk in prefix.split("/"):
+        problem = id_problem(chunk)
+        if problem:
+            raise ValueError(f"--prefix {prefix[:60]!r}: chunk {chunk[:40]!r} {problem}")
+    return prefix
+
+
+class KeySpace:
+    """The keys under one prefix."""
+
+    def __init__(self, prefix: str = "edge-observer"):
+        self.prefix = check_prefix(prefix)
+
+    def key(self, plant: str, suffix: str) -> str:
+        return f"{self.prefix}/{plant}/{suffix}"
+
+    def subscription(self, plant: str | None, suffix: str) -> str:
+        """The key expression a daemon subscribes to: one plant, or every plant (`*`)."""
+        return f"{self.prefix}/{plant or '*'}/{suffix}"
+
+    def status(self, daemon_id: str) -> str:
+        return f"{self.prefix}/@status/{daemon_id}"
+
+    def alive(self, daemon_id: str) -> str:
+        return f"{self.prefix}/@alive/{daemon_id}"
+
+    def plant_of(self, key: str, suffix: str) -> tuple[str | None, str | None]:
+        """(plant, None) for `<prefix>/<plant>/<suffix>` with a valid id; (None, reason) otherwise:
+        `unknown_key` for a key outside this layout, `bad_plant_id` for a chunk that is no id."""
+        head, tail = self.prefix + "/", "/" + suffix
+        if not (key.startswith(head) and key.endswith(tail)) or len(key) < len(head) + len(tail):
+            return None, "unknown_key"
+        plant = key[len(head):-len(tail)]
+        return (None, "bad_plant_id") if id_problem(plant) else (plant, None)

@@ -1,0 +1,204 @@
+"""Hostile input against the daemon's whole intake path, in process: the zenoh session is
+replaced by a recorder, so every test sees exactly what the daemon would publish where.
+(The same paths over real zenoh on loopback are in test_daemon.py.)"""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from edge_runtime.daemon import Daemon, DaemonConfig
+from edge_runtime.keys import MAX_ID_BYTES, KeySpace, id_problem
+from edge_runtime.model import read_model
+from edge_runtime.observers import make_observer
+from edge_runtime.protocol import decode_frame, encode_frame
+
+
+class _Payload:
+    def __init__(self, data):
+        self.data = data
+
+    def to_bytes(self):
+        return self.data
+
+
+class Sample:
+    def __init__(self, key, payload):
+        self.key_expr, self.payload = key, _Payload(payload)
+
+
+class RecordingSession:
+    """Stands in for a zenoh session: records every put by key."""
+
+    def __init__(self):
+        self.puts: list[tuple[str, bytes]] = []
+        self.declared: list[str] = []
+
+    def declare_publisher(self, key):
+        self.declared.append(key)
+        session = self
+
+        class Pub:
+            def put(self, payload):
+                session.puts.append((key, payload))
+
+            def undeclare(self):
+                pass
+
+        return Pub()
+
+
+@pytest.fixture(scope="module")
+def info():
+    return read_model("rd-exp-recurrent")
+
+
+def make_daemon(info, **config):
+    return Daemon(RecordingSession(), info, DaemonConfig(**{"daemon_id": "t", **config}))
+
+
+def drain(d):
+    while d.work_once() or any(ch.pending() for ch in d.channels.values()):
+        pass
+
+
+def y_frames(n, start=1, value=0.3):
+    return [encode_frame(k, k * 1.25e-3, [value + 0.01 * k]) for k in range(start, start + n)]
+
+
+def offline(info, ys):
+    obs = make_observer(info)
+    return np.stack([obs.push(np.asarray(y, np.float32))[0] for y in ys])
+
+
+def published(d, plant):
+    return [decode_frame(p) for k, p in d.session.puts if k == f"edge-observer/{plant}/estimate"]
+
+
+BAD_IDS = ["*", "**", "$*", "a*", "a$b", "a#b", "a?b", "", "x" * (MAX_ID_BYTES + 1), "@status", "a\nb"]
+
+
+@pytest.mark.parametrize("plant", BAD_IDS)
+@pytest.mark.parametrize("suffix", ["y", "reset", "truth"])
+def test_a_plant_id_that_is_not_one_literal_chunk_is_refused(info, plant, suffix):
+    d = make_daemon(info)
+    handler = {"y": d._on_y, "reset": d._on_reset, "truth": d._on_truth}[suffix]
+    handler(Sample(f"edge-observer/{plant}/{suffix}", y_frames(1)[0] if suffix == "y" else b""))
+    handler(Sample(f"edge-observer/a/b/{suffix}", b""))  # two chunks: no plant either
+    drain(d)
+    assert d.channels == {} and d.session.declared == [] and d.session.puts == []
+    assert d.status()["bad_plant_id"] == 2
+
+
+def test_plant_ids_at_the_limits_are_served(info):
+    d = make_daemon(info)
+    for plant in ("a", "x" * MAX_ID_BYTES, "seg-17_b.c", "ü"):
+        d._on_y(Sample(f"edge-observer/{plant}/y", y_frames(1)[0]))
+    drain(d)
+    assert sorted(d.channels) == sorted(["a", "x" * MAX_ID_BYTES, "seg-17_b.c", "ü"])
+    assert d.status()["bad_plant_id"] == 0 and len(d.session.puts) == 4
+    assert id_problem("x" * MAX_ID_BYTES) is None and id_problem("x" * (MAX_ID_BYTES + 1))
+
+
+def test_prefix_and_daemon_id_must_be_literal(info):
+    for bad in ("edge/*", "**", "a//b", "a/$*"):
+        with pytest.raises(ValueError, match="prefix"):
+            KeySpace(bad)
+    with pytest.raises(ValueError, match="daemon id"):
+        make_daemon(info, daemon_id="x/*")
+    with pytest.raises(ValueError, match="plant id"):
+        make_daemon(info, plants=["a", "*"])
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_reset_is_refused_and_changes_nothing(info, bad):
+    d = make_daemon(info)
+    frames = y_frames(6)
+    for f in frames[:3]:
+        d._on_y(Sample("edge-observer/a/y", f))
+    state = np.full((info.nx, info.states), 0.5, np.float32)
+    state[7, 0] = bad
+    d._on_reset(Sample("edge-observer/a/reset", encode_frame(0, 0.0, state)))
+    for f in frames[3:]:
+        d._on_y(Sample("edge-observer/a/y", f))
+    drain(d)
+    s = d.status()["plants"]["a"]
+    assert s["rejected"] == {"reset_non_finite": 1} and s["resets"] == 0
+    got = np.stack([f.values.reshape(info.nx, info.states) for f in published(d, "a")])
+    np.testing.assert_array_equal(got, offline(info, [decode_frame(f).values for f in frames]))
+
+
+@pytest.mark.parametrize("with_state", [False, True])
+def test_a_reset_clears_the_sequence(info, with_state):
+    d = make_daemon(info)
+    for f in y_frames(5):
+        d._on_y(Sample("edge-observer/a/y", f))
+    state = np.full((info.nx, info.states), 0.25, np.float32)
+    d._on_reset(Sample("edge-observer/a/reset", encode_frame(0, 0.0, state) if with_state else b""))
+    again = y_frames(4)  # a restarted sensor: seq 1 again, the same times
+    for f in again:
+        d._on_y(Sample("edge-observer/a/y", f))
+    drain(d)
+    s = d.status()["plants"]["a"]
+    assert s["rejected_total"] == 0 and s["published"] == 9 and s["resets_requested"] == 1 and s["gaps"] == 0
+    obs = make_observer(info)
+    obs.reset(state if with_state else None)
+    want = np.stack([obs.push(decode_frame(f).values)[0] for f in again])
+    got = np.stack([f.values.reshape(info.nx, info.states) for f in published(d, "a")[5:]])
+    np.testing.assert_array_equal(got, want)
+
+
+def test_a_non_finite_estimate_is_withheld_and_the_observer_restarts(info):
+    d = make_daemon(info)
+    frames = y_frames(3) + [encode_frame(4, 5e-3, [3e38])] + y_frames(3, start=5)
+    for f in frames:
+        d._on_y(Sample("edge-observer/a/y", f))
+    drain(d)
+    s = d.status()["plants"]["a"]
+    assert s["non_finite_estimate"] == 1 and s["accepted"] == 7 and s["published"] == 6 and s["resets"] == 1
+    pub = published(d, "a")
+    assert [f.seq for f in pub] == [1, 2, 3, 5, 6, 7]
+    assert all(np.all(np.isfinite(f.values)) for f in pub)
+    # after the withheld estimate the observer starts again from the model's initial estimate
+    want = offline(info, [decode_frame(f).values for f in frames[4:]])
+    np.testing.assert_array_equal(np.stack([f.values.reshape(info.nx, info.states) for f in pub[3:]]), want)
+
+
+def test_the_status_names_the_model(info):
+    m = make_daemon(info).status()["model"]
+    assert m["name"] == "rd-exp-recurrent" and len(m["sha256"]) == 64
+    assert m["benchmark"] == "rd-exp" and m["measurement_names"] == info.measurement_names and m["nx"] == info.nx
+
+
+# --- property: arbitrary bytes and valid-but-hostile frames through the whole intake ------
+_values = st.one_of(st.floats(width=32), st.sampled_from([0.0, 3e38, -3e38, 1e-45, math.nan, math.inf]))
+_frame = st.builds(lambda seq, t, vals: encode_frame(seq, t, vals), st.integers(0, 2**64 - 1),
+                   st.floats(allow_nan=True, allow_infinity=True), st.lists(_values, min_size=0, max_size=3))
+_state = st.builds(lambda v, n: encode_frame(0, 0.0, [v] * n), _values, st.sampled_from([0, 1, 101, 102]))
+_payload = st.one_of(st.binary(max_size=64), _frame, _state, st.just(b""))
+_key = st.sampled_from(["edge-observer/a/y", "edge-observer/b/y", "edge-observer/*/y", "edge-observer/**/y",
+                        "edge-observer/a/reset", "edge-observer/$*/reset", "edge-observer/a/truth",
+                        "elsewhere/a/y", "edge-observer/a/b/y"])
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(_key, _payload), max_size=40))
+def test_intake_never_raises_counts_add_up_and_publishes_only_finite(info, messages):
+    d = make_daemon(info, queue_limit=8)
+    expected_bad = 0
+    for key, payload in messages:
+        suffix = key.rsplit("/", 1)[-1]
+        handler = {"y": d._on_y, "reset": d._on_reset, "truth": d._on_truth}[suffix]
+        handler(Sample(key, payload))  # the handlers catch and log; the recorder sees what they published
+        expected_bad += key.startswith("edge-observer/") and KeySpace().plant_of(key, suffix)[1] == "bad_plant_id"
+    drain(d)
+    s = d.status()
+    assert s["bad_plant_id"] == expected_bad
+    assert set(d.channels) <= {"a", "b"}
+    for plant, c in s["plants"].items():
+        assert c["received"] == c["accepted"] + c["rejected_total"] + c["dropped_overload"] + c["queued"], c
+        assert c["queued"] == 0 and c["internal"] == 0
+    for key, payload in d.session.puts:
+        assert key in ("edge-observer/a/estimate", "edge-observer/b/estimate")
+        assert np.all(np.isfinite(decode_frame(payload).values))
