@@ -101,6 +101,19 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--queue", type=POSITIVE_INT, default=64, help="frames that may wait per plant")
     r.add_argument("--id", default=None, type=_id("--id"), help="daemon id (default host-pid-random)")
     r.add_argument("--log-every", type=POSITIVE, default=5.0, help="seconds between counter log lines")
+    ra = r.add_argument_group("run-time assurance")
+    ra.add_argument("--shadow", action="store_true", help="run the PDE observer beside the neural one, publish "
+                    "<prefix>/<plant>/monitor frames [divergence, source]")
+    ra.add_argument("--fallback-threshold", type=POSITIVE, default=None, metavar="D",
+                    help="publish the PDE estimate when the divergence exceeds D (default: monitor only)")
+    ra.add_argument("--fallback-frames", type=POSITIVE_INT, default=3, metavar="K",
+                    help="consecutive frames over D before the switch (default 3)")
+    ra.add_argument("--fallback-dwell", type=POSITIVE_INT, default=20, metavar="N",
+                    help="consecutive frames under D/2 before the switch back (default 20)")
+    ra.add_argument("--monitor-warmup", type=NONNEG_INT, default=20, metavar="N",
+                    help="frames after a (re)start without alarms (default 20)")
+    ra.add_argument("--stale-after", type=POSITIVE, default=None, metavar="S",
+                    help="seconds without an accepted frame before a plant is stale (default 10 h)")
     _zenoh_flags(r)
     p = sub.add_parser("replay", help="publish one dataset instance as a sensor would")
     p.add_argument("file")
@@ -112,6 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drop", type=_number(float, 0, 1, high_open=True), default=0.0,
                    help="probability of dropping a measurement frame, in [0, 1)")
     p.add_argument("--seed", type=_number(int, 0, 2**63), default=0)
+    p.add_argument("--scale", type=_number(float), default=1.0, help="fault: measurements and truth times S")
+    p.add_argument("--bias", type=_number(float), default=0.0, help="fault: added to the measurements")
+    p.add_argument("--stuck-after", type=POSITIVE_INT, default=None, metavar="K",
+                   help="fault: the sensor repeats frame K's measurement from then on")
     p.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
     _zenoh_flags(p, default_mode="client")
     dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
@@ -168,6 +185,7 @@ def _session(args):
 def _run(args) -> int:
     import logging
 
+    from edge_runtime.assurance import AssuranceConfig
     from edge_runtime.daemon import Daemon, DaemonConfig, run_until_signal
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -186,22 +204,28 @@ def _run(args) -> int:
             rerun = RerunSink(info, args.rerun_save, args.rerun_connect)
         except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
             raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
+    if args.fallback_threshold is not None and not args.shadow:
+        raise ValueError("--fallback-threshold needs --shadow")
+    if args.shadow and args.backend == "classical":
+        raise ValueError("--shadow runs the classical observer beside a neural one: not with --backend classical")
+    assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
     config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, hop=args.hop,
                           threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
-                          daemon_id=args.id, log_every=args.log_every)
+                          daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
+                          stale_after=args.stale_after)
     session = _session(args)
     return run_until_signal(Daemon(session, info, config, rerun))
 
 
 def _replay(args) -> int:
-    from edge_runtime.replay import replay
+    from edge_runtime.replay import Faults, replay
     from sim.dataset import load
 
     ds = load(args.file)
     session = _session(args)
     try:
         out = replay(session, ds, args.instance, args.plant, args.prefix, args.rate, args.truth, args.noise,
-                     args.drop, args.seed, args.wait)
+                     args.drop, args.seed, args.wait, faults=Faults(args.scale, args.bias, args.stuck_after))
     finally:
         session.close()
     print(f"replayed instance {args.instance} of {args.file} as plant {args.plant}: {out['sent']} frames sent, "

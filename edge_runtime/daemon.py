@@ -17,9 +17,10 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
+from edge_runtime.assurance import FLAG_CLASSICAL, SOURCE_CLASSICAL, SOURCE_NEURAL, AssuranceConfig, Shadow
 from edge_runtime.keys import KeySpace, check_id
 from edge_runtime.model import ModelInfo
-from edge_runtime.observers import make_observer, make_session, push_many
+from edge_runtime.observers import Classical, make_observer, make_session, push_many
 from edge_runtime.plant import PlantChannel
 from edge_runtime.protocol import decode_frame, encode_frame
 
@@ -39,6 +40,9 @@ class DaemonConfig:
     queue_limit: int = 64  # items that may wait per plant
     daemon_id: str | None = None
     log_every: float = 5.0  # seconds between counter log lines
+    shadow: bool = False  # run the PDE observer beside the neural one (run-time assurance)
+    assurance: AssuranceConfig = field(default_factory=AssuranceConfig)
+    stale_after: float | None = None  # seconds without an accepted frame: `stale` (default 10 h)
 
 
 class EstimatePublisher:
@@ -47,11 +51,17 @@ class EstimatePublisher:
     def __init__(self, session, keys: KeySpace):
         self.session, self.keys, self.publishers = session, keys, {}
 
-    def estimate(self, plant, seq, t, est, _latency_s):
-        pub = self.publishers.get(plant)
+    def _put(self, plant, suffix, payload):
+        pub = self.publishers.get((plant, suffix))
         if pub is None:
-            pub = self.publishers[plant] = self.session.declare_publisher(self.keys.key(plant, "estimate"))
-        pub.put(encode_frame(seq, t, est))
+            pub = self.publishers[plant, suffix] = self.session.declare_publisher(self.keys.key(plant, suffix))
+        pub.put(payload)
+
+    def estimate(self, plant, seq, t, est, _latency_s, flags=0):
+        self._put(plant, "estimate", encode_frame(seq, t, est, flags))
+
+    def monitor(self, plant, seq, t, d, source, _u_nn, _u_pde):
+        self._put(plant, "monitor", encode_frame(seq, t, [d, source]))
 
     def measurement(self, *_):
         pass
@@ -108,8 +118,12 @@ class Daemon:
                         log.warning("plant limit %d reached: refusing plant %r (%d frames refused so far)",
                                     self.config.max_plants, plant, n)
                     return None
-                obs = make_observer(self.info, self.config.backend, self.config.hop, session=self.onnx_session)
-                ch = self.channels[plant] = PlantChannel(plant, obs, self.info.measurements, self.config.queue_limit)
+                cfg = self.config
+                obs = make_observer(self.info, cfg.backend, cfg.hop, session=self.onnx_session)
+                shadow = Shadow(Classical(self.info), cfg.assurance) if cfg.shadow else None
+                stale = cfg.stale_after if cfg.stale_after is not None else 10 * self.info.h
+                ch = self.channels[plant] = PlantChannel(plant, obs, self.info.measurements, cfg.queue_limit, shadow,
+                                                         stale)
                 log.info("new plant %r", plant)
             return ch
 
@@ -162,7 +176,9 @@ class Daemon:
                 "model": {**self.info.identity(), "path": str(self.info.path), "window": self.info.window,
                           "hop": cfg.hop, "test_rel_l2": self.info.test_rel_l2},
                 "plants": plants, "plants_refused_frames": self.counters["plants_refused_frames"],
-                "unknown_keys": self.counters["unknown_key"], "bad_plant_id": self.counters["bad_plant_id"]}
+                "unknown_keys": self.counters["unknown_key"], "bad_plant_id": self.counters["bad_plant_id"],
+                "shadow": cfg.shadow, "assurance": {"threshold": cfg.assurance.threshold, "frames": cfg.assurance.frames,
+                                                    "dwell": cfg.assurance.dwell, "warmup": cfg.assurance.warmup}}
 
     # --- worker ----------------------------------------------------------------------
     def work_once(self) -> bool:
@@ -185,16 +201,49 @@ class Daemon:
             for ch, _ in ready:
                 ch.step_failed()
             return True
-        for (ch, _), estimates in zip(ready, results):
+        for (ch, m), estimates in zip(ready, results):
             released = ch.release(estimates)
-            if not released and estimates:
+            if not released and estimates:  # withheld: both observers restarted, the shadow skips this frame too
                 log.warning("plant %r: non-finite estimate withheld, observer restarted", ch.plant)
-            for seq, t, est, arrival in released:
-                latency = time.perf_counter() - arrival
-                for sink in self.sinks:
-                    sink.estimate(ch.plant, seq, t, est, latency)
-                ch.published(arrival)
+                continue
+            if ch.shadow is None:
+                for seq, t, est, arrival in released:
+                    self._emit(ch, seq, t, est, arrival)
+            else:
+                self._assured(ch, m.frame.values, released)
         return True
+
+    def _emit(self, ch, seq, t, est, arrival, flags=0):
+        latency = time.perf_counter() - arrival
+        for sink in self.sinks:
+            sink.estimate(ch.plant, seq, t, est, latency, flags)
+        ch.published(arrival)
+
+    def _assured(self, ch, y, released):
+        """Run-time assurance for one plant's frame: outside fallback the neural estimates go
+        out before the shadow steps (it never delays them); in fallback the PDE estimates do."""
+        shadow, in_fallback = ch.shadow, ch.shadow.in_fallback
+        if not in_fallback:
+            for seq, t, est, arrival in released:
+                self._emit(ch, seq, t, est, arrival)
+        shadow.step(y)
+        resync_to, was_fallback = None, in_fallback
+        for seq, t, est, arrival in released:
+            d, u_pde, resync = shadow.judge(est)
+            if in_fallback:
+                use_pde = u_pde is not None
+                self._emit(ch, seq, t, u_pde if use_pde else est, arrival, FLAG_CLASSICAL if use_pde else 0)
+            source = SOURCE_CLASSICAL if shadow.in_fallback else SOURCE_NEURAL
+            for sink in self.sinks:
+                sink.monitor(ch.plant, seq, t, d, source, est, u_pde)
+            if resync:
+                resync_to = u_pde
+            if shadow.in_fallback != was_fallback:
+                was_fallback = shadow.in_fallback
+                log.warning("plant %r: %s at seq %d (divergence %.3g)", ch.plant,
+                            "fallback to the PDE observer" if was_fallback else "back to the neural observer", seq, d)
+        if resync_to is not None:
+            ch.observer.resync(resync_to)
 
     def _worker(self):
         next_log = time.time() + self.config.log_every

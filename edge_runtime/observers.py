@@ -36,6 +36,11 @@ class _Base:
             raise ValueError(f"reset state has shape {state.shape}, the model wants {(self.info.nx, self.info.states)}")
         self.state, self.frame = state.copy(), 0
 
+    def resync(self, state: np.ndarray) -> None:
+        """Continue from `state` (run-time assurance: the classical estimate), keeping the
+        clock: the next estimate follows the frame `state` belongs to."""
+        self.state = np.asarray(state, dtype=np.float32).reshape(self.info.nx, self.info.states).copy()
+
 
 class RecurrentOnnx(_Base):
     def __init__(self, info: ModelInfo, session):

@@ -47,8 +47,13 @@ class Reset(NamedTuple):
 
 
 class PlantChannel:
-    def __init__(self, plant: str, observer, measurements: int, queue_limit: int = 64):
+    def __init__(self, plant: str, observer, measurements: int, queue_limit: int = 64, shadow=None,
+                 stale_after: float | None = None):
         self.plant, self.observer, self.measurements = plant, observer, measurements
+        self.shadow = shadow  # edge_runtime.assurance.Shadow, or None
+        self.stale_after = stale_after  # seconds without an accepted frame before the plant is `stale`
+        self.last_accepted: float | None = None  # time.monotonic()
+        self.was_stale = False
         self.state_shape = observer.state.shape
         self.queue: collections.deque = collections.deque()
         self.queue_limit = queue_limit
@@ -128,6 +133,7 @@ class PlantChannel:
                 self.counters["gaps"] += 1
                 self._restart(None)
             self.last_seq, self.last_t = frame.seq, frame.t
+            self.last_accepted = time.monotonic()
             self.counters["accepted"] += 1
             self.window_frames.append((frame.seq, frame.t, item.arrival))
             return item
@@ -170,8 +176,22 @@ class PlantChannel:
 
     def _restart(self, state) -> None:
         self.observer.reset(state)
+        if self.shadow is not None:
+            self.shadow.restart(state)
         self.window_frames = []
         self.counters["resets"] += 1
+
+    def health(self) -> str:
+        """`stale` when no frame was accepted for `stale_after` s (counted once per episode; the
+        monitor's state survives it), else `fallback` while run-time assurance holds, else `ok`."""
+        stale = self.stale_after is not None and self.last_accepted is not None and \
+            time.monotonic() - self.last_accepted > self.stale_after
+        if stale and not self.was_stale:
+            self.counters["stale"] += 1
+        self.was_stale = stale
+        if stale:
+            return "stale"
+        return "fallback" if self.shadow is not None and self.shadow.in_fallback else "ok"
 
     def status(self) -> dict:
         lat = np.array(self.latencies) if self.latencies else None
@@ -185,7 +205,8 @@ class PlantChannel:
             "out_of_order": rejected["out_of_order"], "dropped_overload": self.counters["dropped_overload"],
             "resets": self.counters["resets"], "resets_requested": self.counters["resets_requested"],
             "non_finite_estimate": self.counters["non_finite_estimate"], "internal": self.counters["internal"],
-            "queued": len(self.queue),
+            "queued": len(self.queue), "health": self.health(), "stale": self.counters["stale"],
+            **({"monitor": self.shadow.status()} if self.shadow is not None else {}),
             "latency_us": None if lat is None else {"p50": float(np.percentile(lat, 50) * 1e6),
                                                     "p99": float(np.percentile(lat, 99) * 1e6), "n": int(lat.size)},
         }

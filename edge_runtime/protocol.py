@@ -5,7 +5,8 @@ Byte layout (little-endian), 28 + 4 n bytes:
     offset  size  field
     0       4     magic  b"EOBF"
     4       1     version (1)
-    5       1     flags (0; reserved)
+    5       1     flags: bit 0 = the estimate comes from the classical (PDE) observer;
+                  other bits reserved (0)
     6       2     n: number of float32 values (uint16)
     8       8     seq: sequence number (uint64)
     16      8     t: frame time in seconds (float64)
@@ -41,15 +42,18 @@ class Frame(NamedTuple):
     seq: int
     t: float
     values: np.ndarray  # float32 [n]
+    flags: int = 0
 
 
-def encode_frame(seq: int, t: float, values) -> bytes:
+def encode_frame(seq: int, t: float, values, flags: int = 0) -> bytes:
     arr = np.ascontiguousarray(np.asarray(values, dtype="<f4").reshape(-1))
     if arr.size > MAX_VALUES:
         raise ValueError(f"a frame holds at most {MAX_VALUES} values, got {arr.size}")
     if not 0 <= int(seq) < 2**64:
         raise ValueError(f"seq must fit in uint64, got {seq}")
-    body = _HEADER.pack(MAGIC, VERSION, 0, arr.size, int(seq), float(t)) + arr.tobytes()
+    if not 0 <= int(flags) <= 0xFF:
+        raise ValueError(f"flags must fit in one byte, got {flags}")
+    body = _HEADER.pack(MAGIC, VERSION, int(flags), arr.size, int(seq), float(t)) + arr.tobytes()
     return body + struct.pack("<I", zlib.crc32(body))
 
 
@@ -57,7 +61,7 @@ def decode_frame(data: bytes) -> Frame:
     data = bytes(data)
     if len(data) < HEADER_SIZE + 4:
         raise FrameError("short", f"frame of {len(data)} bytes is shorter than the {HEADER_SIZE + 4}-byte minimum")
-    magic, version, _flags, n, seq, t = _HEADER.unpack_from(data)
+    magic, version, flags, n, seq, t = _HEADER.unpack_from(data)
     if magic != MAGIC:
         raise FrameError("magic", f"bad magic {magic!r} (expected {MAGIC!r})")
     if version != VERSION:
@@ -71,4 +75,4 @@ def decode_frame(data: bytes) -> Frame:
     if crc != zlib.crc32(data[: expected - 4]):
         raise FrameError("checksum", "frame checksum mismatch")
     values = np.frombuffer(data, dtype="<f4", count=n, offset=HEADER_SIZE).astype(np.float32)
-    return Frame(int(seq), float(t), values)
+    return Frame(int(seq), float(t), values, int(flags))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -18,11 +19,25 @@ def wait_for_match(publisher, timeout: float) -> bool:
     return False
 
 
+class Faults(NamedTuple):
+    """Fault injection for run-time assurance studies."""
+
+    scale: float = 1.0  # measurements and truth times this (an operating point outside the training range)
+    bias: float = 0.0  # added to the measurements
+    stuck_after: int | None = None  # from frame K on, the sensor repeats frame K's measurement
+
+    def measurement(self, y_of, k: int) -> np.ndarray:
+        """The measurement the faulty sensor reports at frame k; `y_of(k)` is the true one."""
+        k_src = min(k, self.stuck_after) if self.stuck_after else k
+        return self.scale * np.asarray(y_of(k_src), dtype=np.float64) + self.bias
+
+
 def replay(session, dataset, instance: int, plant: str, prefix: str = "edge-observer", rate: float | None = None,
            truth: bool = False, noise: float = 0.0, drop: float = 0.0, seed: int = 0, wait: float = 10.0,
-           start_seq: int = 1) -> dict:
+           start_seq: int = 1, faults: Faults = Faults()) -> dict:
     """Frames 1..K of one instance: y on <prefix>/<plant>/y (seq = start_seq + k - 1, t = k h),
-    optionally the true state on <prefix>/<plant>/truth, at `rate` Hz (default 1/h)."""
+    optionally the true state on <prefix>/<plant>/truth, at `rate` Hz (default 1/h), with
+    `faults` applied (the truth is scaled too: it is the plant at that operating point)."""
     if not 0 <= instance < dataset.n:
         raise ValueError(f"--instance {instance} is out of range: the file holds {dataset.n} instances")
     if not 0 <= drop < 1 or noise < 0:
@@ -43,11 +58,11 @@ def replay(session, dataset, instance: int, plant: str, prefix: str = "edge-obse
             time.sleep(min(delay, 0.002) if delay > 0.002 else 0)
         seq, t = start_seq + k - 1, float(dataset.t[k])
         if pub_truth is not None:
-            pub_truth.put(encode_frame(seq, t, dataset.u[instance, k]))
+            pub_truth.put(encode_frame(seq, t, faults.scale * dataset.u[instance, k]))
         if drop and rng.random() < drop:
             dropped += 1
             continue
-        y = dataset.y[instance, k].astype(np.float64)
+        y = faults.measurement(lambda j: dataset.y[instance, j], k)
         if noise:
             y = y + noise * rng.standard_normal(y.shape)
         pub_y.put(encode_frame(seq, t, y))

@@ -48,6 +48,9 @@ class RerunSink:
     def truth_frame(self, *args):
         self._submit(self._truth_frame, *args)
 
+    def monitor(self, *args):
+        self._submit(self._monitor, *args)
+
     def _init(self, info, save, connect, app_id):
         import rerun as rr
 
@@ -60,6 +63,25 @@ class RerunSink:
         self.rec.log("model", rr.TextDocument(json.dumps(info.meta, indent=1)), static=True)
         self.rec.log("grid", rr.AnyValues(x=info.x.tolist()), static=True)
         self.truth: dict = {}
+        self.plants: list[str] = []
+        self.rec.send_blueprint(self._blueprint())
+
+    def _blueprint(self):
+        """The layout first: per plant (the first 8; then one view over all), the profiles of
+        truth, published estimate, neural and PDE observer, and over time the divergence,
+        the health (0 neural, 1 classical) and the errors."""
+        import rerun.blueprint as rrb
+
+        def plant_views(origin, name):
+            return rrb.Vertical(rrb.Spatial2DView(origin=origin, name=f"{name}: profiles",
+                                                  contents=["$origin/truth/**", "$origin/estimate/**",
+                                                            "$origin/neural/**", "$origin/pde/**"]),
+                                rrb.TimeSeriesView(origin=origin, name=f"{name}: divergence, health, errors",
+                                                   contents=["$origin/divergence", "$origin/health",
+                                                             "$origin/error_vs_truth"]), name=name)
+
+        tabs = [plant_views(f"/plants/{p}", p) for p in self.plants[:8]] or [plant_views("/plants", "plants")]
+        return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=True)
 
     def _time(self, seq: int, t: float):
         self.rec.set_time("seq", sequence=int(seq))
@@ -74,7 +96,11 @@ class RerunSink:
         for name, v in zip(self.info.measurement_names, values):
             self.rec.log(f"plants/{plant}/y/{name}", self.rr.Scalars(float(v)))
 
-    def _estimate(self, plant: str, seq: int, t: float, state: np.ndarray, latency_s: float):
+    def _estimate(self, plant: str, seq: int, t: float, state: np.ndarray, latency_s: float, flags: int = 0):
+        if plant not in self.plants:
+            self.plants.append(plant)
+            if len(self.plants) <= 8:
+                self.rec.send_blueprint(self._blueprint())
         self._time(seq, t)
         self._profiles(f"plants/{plant}/estimate", state)
         self.rec.log(f"plants/{plant}/latency_us", self.rr.Scalars(latency_s * 1e6))
@@ -82,6 +108,14 @@ class RerunSink:
         if truth is not None:
             err = np.linalg.norm(state - truth) / max(np.linalg.norm(truth), 1e-12)
             self.rec.log(f"plants/{plant}/error_vs_truth", self.rr.Scalars(float(err)))
+
+    def _monitor(self, plant: str, seq: int, t: float, d: float, source: int, u_nn, u_pde):
+        self._time(seq, t)
+        self.rec.log(f"plants/{plant}/divergence", self.rr.Scalars(float(d)))
+        self.rec.log(f"plants/{plant}/health", self.rr.Scalars(float(source)))
+        self._profiles(f"plants/{plant}/neural", u_nn)
+        if u_pde is not None:
+            self._profiles(f"plants/{plant}/pde", u_pde)
 
     def _truth_frame(self, plant: str, seq: int, t: float, state: np.ndarray):
         self._time(seq, t)

@@ -302,3 +302,34 @@ def test_mistyped_and_out_of_range_flags_exit_2_naming_the_flag(model, tmp_path)
         r = _cli(*args)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and flag in lines[0] and "error" in lines[0], (args, r.stderr[-400:])
+
+
+def test_shadow_fallback_over_zenoh(tmp_path):
+    """A stream replayed at 10x falls back: estimates carry the classical flag and equal the
+    PDE observer's; monitor frames come with the estimate's seq; the status says fallback."""
+    from edge_runtime.observers import Classical
+
+    info = read_model("rd-exp-recurrent")
+    data = tmp_path / "one.npz"
+    save(generate("rd-exp", 1, seed=21, progress=False), data)
+    d = Daemon(info.path, tmp_path, "--shadow", "--fallback-threshold", "0.015", "--stale-after", "60")
+    monitor = []
+    sub = d.session.declare_subscriber("edge-observer/a/monitor", lambda s: monitor.append(decode_frame(s.payload.to_bytes())))
+    try:
+        r = replay(d, data, "a", "--scale", "10")
+        assert r.returncode == 0, r.stderr
+        assert wait_for(lambda: len(d.estimates["a"]) == 100 and len(monitor) == 100)
+        s = d.status()["plants"]["a"]
+        assert s["health"] == "fallback" and s["monitor"]["alarms"] == 1 and s["monitor"]["fallback_frames"] > 50
+        est = sorted(d.estimates["a"], key=lambda f: f.seq)
+        flagged = [f for f in est if f.flags & 1]
+        assert flagged and [f.seq for f in flagged] == list(range(flagged[0].seq, 101))
+        obs = Classical(info)
+        want = np.stack([obs.push(10 * y)[0] for y in load(data).y[0, 1:].astype(np.float64).astype(np.float32)])
+        np.testing.assert_allclose(np.stack([f.values for f in flagged]), want[flagged[0].seq - 1:].reshape(len(flagged), -1),
+                                   rtol=1e-6, atol=1e-6)
+        mon = {f.seq: f.values for f in monitor}
+        assert all(mon[f.seq][1] == 1 for f in flagged[1:]) and mon[1][1] == 0
+    finally:
+        sub.undeclare()
+        assert d.stop() == 0

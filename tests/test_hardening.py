@@ -9,44 +9,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from edge_runtime.daemon import Daemon, DaemonConfig
+from edge_runtime.inprocess import RecordingSession, Sample
 from edge_runtime.keys import MAX_ID_BYTES, KeySpace, id_problem
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
-
-
-class _Payload:
-    def __init__(self, data):
-        self.data = data
-
-    def to_bytes(self):
-        return self.data
-
-
-class Sample:
-    def __init__(self, key, payload):
-        self.key_expr, self.payload = key, _Payload(payload)
-
-
-class RecordingSession:
-    """Stands in for a zenoh session: records every put by key."""
-
-    def __init__(self):
-        self.puts: list[tuple[str, bytes]] = []
-        self.declared: list[str] = []
-
-    def declare_publisher(self, key):
-        self.declared.append(key)
-        session = self
-
-        class Pub:
-            def put(self, payload):
-                session.puts.append((key, payload))
-
-            def undeclare(self):
-                pass
-
-        return Pub()
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,127 @@
+"""Run-time assurance in the Simplex sense, for one plant: the certified PDE observer runs
+beside the neural one as the recovery function, a monitor compares the two, and a state
+machine with hysteresis decides which estimate goes out.
+
+    d_k = ||u_nn - u_pde|| / max(||u_pde||, floor)      (RMS norms; for several fields,
+                                                        the mean over the fields)
+
+- Monitor only (threshold None): d_k is measured and published, the neural estimate always
+  goes out.
+- Alarm: d_k > threshold for `frames` consecutive judged frames -> fallback: the PDE
+  observer's estimate goes out (flag bit 0), and the neural observer is re-synchronised
+  to the PDE estimate and runs on in the shadow.
+- Return, by probation windows: in fallback the neural observer is re-synchronised to the
+  PDE estimate every `dwell` frames; a window of `dwell` frames in which d_k stayed below
+  threshold / 2 throughout ends the fallback (hysteresis: half the threshold, for a whole
+  window).  Why windows and not "d_k small again": a neural observer pushed outside its
+  training range does not converge back by itself (measured: after a 10x fault ends, the
+  free-running rd-exp model stays 0.3 away), so each window asks afresh whether, from the
+  certified estimate, it tracks the PDE observer now.  A persistent fault fails every
+  window (10x: d reaches 0.026 within 20 frames of a re-sync), so it stays in fallback.
+- Warm-up: for the first `warmup` frames after a (re)start both observers are in their own
+  transient from the initial estimate, where the clean divergence is largest (measured:
+  0.2 at frame 1, 0.01 from frame 20 on rd-exp); no alarm is raised there.
+"""
+from __future__ import annotations
+
+import collections
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+SOURCE_NEURAL, SOURCE_CLASSICAL = 0, 1
+FLAG_CLASSICAL = 0x01  # frame flags bit 0: the estimate comes from the classical observer
+
+
+@dataclass(frozen=True)
+class AssuranceConfig:
+    threshold: float | None = None  # None: monitor only
+    frames: int = 3  # K: consecutive frames over the threshold before the switch
+    dwell: int = 20  # probation window: frames under threshold / 2 (from a re-sync) before the switch back
+    warmup: int = 20  # frames after a (re)start in which no alarm is raised
+    floor: float = 1e-3  # RMS floor of the reference norm
+
+
+def divergence(u_nn: np.ndarray, u_pde: np.ndarray, floor: float = 1e-3) -> float:
+    """[nx, S] states: the relative RMS difference per field, averaged over the fields."""
+    diff = np.sqrt(np.mean((np.asarray(u_nn, np.float64) - u_pde) ** 2, axis=0))
+    ref = np.maximum(np.sqrt(np.mean(np.asarray(u_pde, np.float64) ** 2, axis=0)), floor)
+    return float(np.mean(diff / ref))
+
+
+class Shadow:
+    """The PDE observer of one plant, fed the same accepted frames as the neural one, and
+    the monitor's state machine.  `step(y)` after every accepted frame; `judge(u_nn)` for
+    every estimate the neural observer releases, in order."""
+
+    def __init__(self, classical, config: AssuranceConfig):
+        self.pde, self.config = classical, config
+        self.pending: collections.deque = collections.deque()  # PDE estimates awaiting the neural release
+        self.in_fallback = False
+        self.since_start = 0  # judged frames since the last (re)start
+        self.over = 0
+        self.window = 0  # frames into the current probation window
+        self.window_max = 0.0
+        self.counters = collections.Counter()
+        self.divergences: collections.deque = collections.deque(maxlen=2000)
+        self.step_s: collections.deque = collections.deque(maxlen=2000)
+        self.last = float("nan")
+
+    def restart(self, state=None) -> None:
+        """The plant's observers start again (reset, gap): the shadow with them."""
+        self.pde.reset(state)
+        self.pending.clear()
+        self.since_start = self.over = self.window = 0
+        self.window_max = 0.0
+
+    def step(self, y) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.pending.extend(self.pde.push(y))
+        except Exception:  # noqa: BLE001 - e.g. arz's CFL check on a hostile stream
+            self.counters["shadow_failed"] += 1
+            self.pde.reset(None)
+            self.pending.clear()
+            self.pending.append(None)
+        self.step_s.append(time.perf_counter() - t0)
+
+    def judge(self, u_nn) -> tuple[float, np.ndarray | None, bool]:
+        """(d_k, the PDE estimate for this frame, whether the neural observer must be
+        re-synchronised to it now).  `in_fallback` then says which estimate goes out."""
+        u_pde = self.pending.popleft() if self.pending else None
+        if u_pde is None:
+            return float("nan"), None, False
+        d = divergence(u_nn, u_pde, self.config.floor)
+        self.last = d
+        self.divergences.append(d)
+        self.since_start += 1
+        cfg, resync = self.config, False
+        if cfg.threshold is None or not np.isfinite(d):
+            return d, u_pde, False
+        if self.in_fallback:
+            self.counters["fallback_frames"] += 1
+            self.window += 1
+            self.window_max = max(self.window_max, d)
+            if self.window >= cfg.dwell:
+                if self.window_max < cfg.threshold / 2:
+                    self.in_fallback = False
+                    self.counters["returns"] += 1
+                self.window, self.window_max, resync = 0, 0.0, True
+        elif self.since_start > cfg.warmup:
+            self.over = self.over + 1 if d > cfg.threshold else 0
+            if self.over >= cfg.frames:
+                self.in_fallback, self.over, resync = True, 0, True
+                self.window, self.window_max = 0, 0.0
+                self.counters["alarms"] += 1
+        return d, u_pde, resync
+
+    def status(self) -> dict:
+        d = np.array([x for x in self.divergences if np.isfinite(x)])
+        return {"divergence_last": self.last if np.isfinite(self.last) else None,
+                "divergence_p50": float(np.percentile(d, 50)) if d.size else None,
+                "divergence_max": float(d.max()) if d.size else None,
+                "alarms": self.counters["alarms"], "returns": self.counters["returns"],
+                "fallback_frames": self.counters["fallback_frames"], "shadow_failed": self.counters["shadow_failed"],
+                "shadow_step_us_p50": float(np.percentile(self.step_s, 50) * 1e6) if self.step_s else None,
+                "threshold": self.config.threshold}
