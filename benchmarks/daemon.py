@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -20,15 +19,13 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import zenoh
 
-import zenoh  # noqa: E402
-
-from edge_runtime.demo import free_port  # noqa: E402
-from edge_runtime.model import read_model  # noqa: E402
-from edge_runtime.observers import make_observer  # noqa: E402
-from edge_runtime.protocol import decode_frame, encode_frame  # noqa: E402
-from edge_runtime.zenoh_session import build_config  # noqa: E402
+from edge_runtime.demo import free_port
+from edge_runtime.model import read_model
+from edge_runtime.observers import make_observer
+from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.zenoh_session import build_config
 
 
 
@@ -37,13 +34,19 @@ def vm_hwm_mb(pid):
         return next(int(x.split()[1]) for x in f if x.startswith("VmHWM:")) / 1024
 
 
+# run-time assurance variants, each measured beside the plain daemon in the same run:
+# the shadow in monitor-only mode, and in fallback (a threshold every frame exceeds)
+VARIANTS = {"": [], "+shadow": ["--shadow"], "+fallback": ["--shadow", "--fallback-threshold", "1e-9",
+                                                          "--monitor-warmup", "0"]}
+
+
 class Bench:
-    def __init__(self, model):
+    def __init__(self, model, extra=()):
         self.info = read_model(model)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.t_start = time.perf_counter()
         self.proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--model", model, "-l",
-                                      self.endpoint, "--id", "bench", "--max-plants", "256", "--log-every", "3600"],
+                                      self.endpoint, "--id", "bench", "--max-plants", "256", "--log-every", "3600", *extra],
                                      stderr=subprocess.DEVNULL)
         while True:
             try:
@@ -138,14 +141,16 @@ def main():
     ap.add_argument("--model", action="append", default=None)
     ap.add_argument("--seconds", type=float, default=2.0)
     ap.add_argument("--plants", default="1,2,4,8,12,16")
+    ap.add_argument("--shadow", action="store_true", help="also run each model with --shadow, monitor only and in fallback")
     args = ap.parse_args()
     models = args.model or ["rd-exp-recurrent", "rd-exp-feedforward"]
     print("| model | h (ms) | plants | e2e p50 (us) | e2e p99 (us) | in daemon p50 / p99 (us) | inference per frame (us) | "
           "p99 < h | estimates received | daemon peak RSS (MB) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     extra = []
-    for model in models:
-        bench = Bench(model)
+    runs = [(m, v) for m in models for v in (VARIANTS if args.shadow else [""])]
+    for model, variant in runs:
+        bench = Bench(model, VARIANTS[variant])
         t0, first = bench.first_estimate_s()
         info = bench.info
         w = 1 if info.kind == "recurrent" else info.window
@@ -155,9 +160,9 @@ def main():
             p50, p99 = (np.percentile(lat, 50) * 1e6, np.percentile(lat, 99) * 1e6) if lat.size else (float("nan"),) * 2
             ok = p99 < info.h * 1e6
             d50, d99 = bench.daemon_latency_us(f"p0-{plants}")
-            print(f"| {info.path.stem} | {info.h * 1e3:g} | {plants} | {p50:.0f} | {p99:.0f} | {d50:.0f} / {d99:.0f} | {infer:.0f} | "
+            print(f"| {info.path.stem}{variant} | {info.h * 1e3:g} | {plants} | {p50:.0f} | {p99:.0f} | {d50:.0f} / {d99:.0f} | {infer:.0f} | "
                   f"{'yes' if ok else 'no'} | {lat.size}/{expected} | {vm_hwm_mb(bench.proc.pid):.0f} |")
-        extra.append(f"{info.path.stem}: first estimate {first:.2f} s after the daemon was started")
+        extra.append(f"{info.path.stem}{variant}: first estimate {first:.2f} s after the daemon was started")
         bench.stop()
     print()
     print("\n".join(extra))

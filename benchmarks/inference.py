@@ -16,9 +16,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from edge_runtime.model import read_model, shipped_models  # noqa: E402
+from edge_runtime.model import read_model, shipped_models
 
 
 def _timeit(fn, repeats=200, warm=10):

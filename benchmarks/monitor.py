@@ -96,7 +96,7 @@ def study(name, n_clean, n):
         shape = (len(ys), k, info.nx, info.states)
         est_mon = np.stack([r["estimates"][:k] for r in mon]).reshape(shape)
         est_fb = np.stack([r["estimates"][:k] for r in fb]).reshape(shape)
-        delays, switches = [], []
+        delays = []
         for r in fb:
             d = r["monitor"][:, 0]
             over = np.nonzero(d[WARMUP:] > threshold)[0]

@@ -17,11 +17,9 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import node_loops  # noqa: E402
-
-from sim import BENCHMARKS, make_benchmark  # noqa: E402
-from sim.simulate import simulate  # noqa: E402
+import node_loops  # the sibling module: python puts this script's folder first on sys.path
+from sim import BENCHMARKS, make_benchmark
+from sim.simulate import simulate
 
 
 def _tree_rss_kb(pid: int) -> int:

@@ -140,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     dm.add_argument("--rate", type=POSITIVE, default=None, help="replay rate in Hz (default real time)")
     dm.add_argument("--seed", type=_number(int, 0, 2**63), default=7, help="seed of the simulated instance")
     dm.add_argument("--out", default=".", help="folder for demo.rrd and demo.png")
+    dm.add_argument("--shadow", action="store_true", help="run the PDE observer as the shadow (run-time assurance)")
+    dm.add_argument("--fallback-threshold", type=POSITIVE, default=None, metavar="D", help="with --shadow")
+    dm.add_argument("--scale", type=_number(float), default=1.0, help="fault: measurements times S")
     args = ap.parse_args(argv)
     try:
         if args.command == "run":
@@ -149,8 +152,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             from edge_runtime.demo import demo, summary_text
 
+            if args.fallback_threshold is not None and not args.shadow:
+                raise ValueError("--fallback-threshold needs --shadow")
             print(summary_text(demo(args.model or f"{args.benchmark}-{args.kind}", args.seed, args.out, args.backend,
-                                    args.hop, args.rate)))
+                                    args.hop, args.rate, args.shadow, args.fallback_threshold, args.scale)))
             return 0
         if args.command == "info":
             m = read_model(args.model)

@@ -1,8 +1,10 @@
 """`edge-observer demo`: the whole loop on loopback in one process.
 
-A daemon (peer, listening on a free loopback port) serves a shipped model; a replay
-session publishes one freshly simulated instance with its true state; a client collects
-the estimates.  Writes demo.rrd and demo.png and prints a summary.
+A daemon in its own process (peer, listening on a free loopback port) serves a shipped
+model, optionally with the PDE observer as its shadow; a replay session publishes one
+freshly simulated instance with its true state (optionally scaled: a fault); a client
+collects the estimates and the monitor frames.  Writes demo.rrd and demo.png and prints a
+summary.
 """
 from __future__ import annotations
 
@@ -30,11 +32,25 @@ def rel_l2(a, b) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
 
 
+def _status(client, daemon_id="demo"):
+    import json
+
+    for reply in client.get(f"edge-observer/@status/{daemon_id}", timeout=2.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    return None
+
+
 def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", hop: int | None = None,
-         rate: float | None = None) -> dict:
-    from edge_runtime.daemon import Daemon, DaemonConfig
-    from edge_runtime.replay import replay
-    from edge_runtime.rerun_sink import RerunSink
+         rate: float | None = None, shadow: bool = False, threshold: float | None = None, scale: float = 1.0) -> dict:
+    """The daemon runs in its own process (`edge-observer run`, stopped by its PID), as it is
+    deployed: sharing a process and its GIL with the simulator and the replay made the
+    latency look 4x worse than it is."""
+    import signal
+    import subprocess
+    import sys
+
+    from edge_runtime.replay import Faults, replay
     from edge_runtime.zenoh_session import build_config, open_session
     from sim.dataset import load, save
     from sim.figure import observer_figure
@@ -48,49 +64,91 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
         save(ds, Path(tmp) / "instance.npz")
         ds = load(Path(tmp) / "instance.npz")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    rerun = RerunSink(info, save=str(out / "demo.rrd"), app_id="edge-observer-demo")
-    config = DaemonConfig(backend=backend, hop=hop, daemon_id="demo", log_every=3600)
-    daemon = Daemon(open_session(build_config(None, [endpoint], [], "peer")), info, config, rerun)
-    daemon.start()
-    client = open_session(build_config(None, [], [endpoint], "client"))
-    got, done = [], threading.Event()
-    frames = len(ds.t) - 1
-    expected = frames if info.kind == "recurrent" else (frames // (hop or info.window)) * (hop or info.window)
-
-    def collect(sample):
-        got.append(decode_frame(sample.payload.to_bytes()))
-        if len(got) >= expected:
-            done.set()
-
-    sub = client.declare_subscriber("edge-observer/demo/estimate", collect)
-    started = time.perf_counter()
+    args = [sys.executable, "-m", "edge_runtime.cli", "run", "--model", str(info.path), "-l", endpoint, "--id", "demo",
+            "--backend", backend, "--rerun-save", str(out / "demo.rrd"), "--log-every", "3600", "--stale-after", "60"]
+    args += (["--hop", str(hop)] if hop else []) + (["--shadow"] if shadow else [])
+    args += ["--fallback-threshold", str(threshold)] if threshold is not None else []
+    proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
+    client = None
     try:
-        sent = replay(client, ds, 0, "demo", rate=rate, truth=True)
+        deadline = time.time() + 30
+        while client is None or _status(client) is None:  # the daemon takes a moment to listen
+            if proc.poll() is not None or time.time() > deadline:
+                raise ConnectionError("the demo daemon did not start: " + (proc.stderr.read() if proc.poll() is not None
+                                                                           else "timeout")[-300:].replace("\n", " "))
+            try:
+                client = client or open_session(build_config(None, [], [endpoint], "client"))
+            except Exception:  # noqa: BLE001 - not listening yet
+                time.sleep(0.2)
+        got, monitor, done = [], {}, threading.Event()
+        frames = len(ds.t) - 1
+        expected = frames if info.kind == "recurrent" else (frames // (hop or info.window)) * (hop or info.window)
+
+        def collect(sample):
+            got.append(decode_frame(sample.payload.to_bytes()))
+            if len(got) >= expected:
+                done.set()
+
+        def collect_monitor(sample):
+            f = decode_frame(sample.payload.to_bytes())
+            monitor[f.seq] = f.values
+
+        subs = [client.declare_subscriber("edge-observer/demo/estimate", collect),
+                client.declare_subscriber("edge-observer/demo/monitor", collect_monitor)]
+        started = time.perf_counter()
+        sent = replay(client, ds, 0, "demo", rate=rate, truth=True, faults=Faults(scale=scale))
         idle_since, deadline = None, time.time() + 30
         while not done.wait(0.05) and time.time() < deadline:  # all estimates, or nothing left in flight
-            queued = daemon.status()["plants"].get("demo", {}).get("queued", 1)
+            queued = ((_status(client) or {}).get("plants", {}).get("demo") or {}).get("queued", 1)
             idle_since = (idle_since or time.time()) if queued == 0 else None
             if idle_since and time.time() - idle_since > 0.5:
                 break
+        time.sleep(0.1)  # the last monitor frames
+        status = _status(client)["plants"]["demo"]
+        wall = time.perf_counter() - started
+        for sub in subs:
+            sub.undeclare()
     finally:
-        sub.undeclare()
-        client.close()
-        daemon.stop()
-    status = daemon.status()["plants"]["demo"]
-    wall = time.perf_counter() - started
+        if client is not None:
+            client.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
     got.sort(key=lambda f: f.seq)
-    est = np.stack([f.values.reshape(info.nx, info.states) for f in got])  # frames 1..n
+    seqs = np.array([f.seq for f in got])  # frames that got an estimate (a dropped frame has none)
+    est = np.stack([f.values.reshape(info.nx, info.states) for f in got])
     n = len(est)
-    pde, true = ds.u_hat[0, 1:n + 1], ds.u[0, 1:n + 1]
-    neural_full = np.concatenate([ds.u_hat[0, :1], est])
-    observer_figure(out / "demo.png", ds.x, ds.t[:n + 1], ds.u[0, :n + 1], ds.u_hat[0, :n + 1], neural_full,
-                    info.state_names, f"{info.path.stem} served by the daemon ({backend}), fresh instance seed {seed}")
+    true_full, pde_full = scale * ds.u[0], scale * ds.u_hat[0]
+    if scale != 1.0:  # the PDE observer on the scaled stream (exactly linear only for rd-exp and rd-pt)
+        from edge_runtime.observers import Classical
+
+        obs = Classical(info)
+        pde_full = np.concatenate([pde_full[:1], [obs.push(scale * ds.y[0, k])[0] for k in range(1, len(ds.t))]])
+    published_full = np.full_like(true_full, np.nan)
+    published_full[0], published_full[seqs] = pde_full[0], est
+    pde, true = pde_full[seqs], true_full[seqs]
+    mon = None
+    if shadow:
+        mon = np.full((len(ds.t) - 1, 2), np.nan)
+        for k, v in monitor.items():
+            if 1 <= k < len(ds.t):
+                mon[k - 1] = v
+    title = f"{info.path.stem} served by the daemon ({backend}{', shadow' if shadow else ''}" + \
+        (f", fallback at {threshold:g}" if threshold is not None else "") + \
+        (f", measurements x{scale:g}" if scale != 1.0 else "") + f"), fresh instance seed {seed}"
+    observer_figure(out / "demo.png", ds.x, ds.t, true_full, pde_full, published_full, info.state_names, title,
+                    monitor=None if mon is None else (ds.t[1:], mon, threshold),
+                    neural_label="published estimate" if shadow else "neural observer")
     per_field = lambda a, b: {name: rel_l2(a[..., s], b[..., s]) for s, name in enumerate(info.state_names)}  # noqa: E731
     return {"model": info.path.stem, "backend": backend, "frames_sent": sent["sent"], "estimates": n,
             "rel_l2_vs_pde_observer": per_field(est, pde), "rel_l2_vs_truth_neural": per_field(est, true),
             "rel_l2_vs_truth_pde": per_field(pde, true), "latency_us": status["latency_us"],
             "counters": {k: status[k] for k in ("received", "accepted", "published", "rejected_total", "gaps",
                                                   "dropped_overload", "resets")},
+            "monitor": status.get("monitor"), "classical_frames": int(sum(f.flags & 1 for f in got)),
             "wall_s": wall, "recording": str(out / "demo.rrd"), "figure": str(out / "demo.png")}
 
 
@@ -102,6 +160,11 @@ def summary_text(r: dict) -> str:
              "  relative L2 vs the true state:   neural " + ", ".join(f"{k} {v:.3e}" for k, v in r["rel_l2_vs_truth_neural"].items())
              + "; PDE observer " + ", ".join(f"{k} {v:.3e}" for k, v in r["rel_l2_vs_truth_pde"].items()),
              f"  latency arrival -> publication: p50 {lat.get('p50', float('nan')):.0f} us, p99 {lat.get('p99', float('nan')):.0f} us",
-             "  counters: " + ", ".join(f"{k} {v}" for k, v in r["counters"].items()),
-             f"  wrote {r['recording']} (open with: rerun {r['recording']}) and {r['figure']}"]
+             "  counters: " + ", ".join(f"{k} {v}" for k, v in r["counters"].items())]
+    if r["monitor"]:
+        m = r["monitor"]
+        lines.append(f"  run-time assurance: divergence p50 {m['divergence_p50']:.3g}, max {m['divergence_max']:.3g}; "
+                     f"alarms {m['alarms']}, returns {m['returns']}, estimates from the PDE observer {r['classical_frames']}")
+    lines += [
+              f"  wrote {r['recording']} (open with: rerun {r['recording']}) and {r['figure']}"]
     return "\n".join(lines)

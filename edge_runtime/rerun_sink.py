@@ -113,7 +113,8 @@ class RerunSink:
         self._time(seq, t)
         self.rec.log(f"plants/{plant}/divergence", self.rr.Scalars(float(d)))
         self.rec.log(f"plants/{plant}/health", self.rr.Scalars(float(source)))
-        self._profiles(f"plants/{plant}/neural", u_nn)
+        if source:  # outside fallback the neural profile is the published estimate: logged once
+            self._profiles(f"plants/{plant}/neural", u_nn)
         if u_pde is not None:
             self._profiles(f"plants/{plant}/pde", u_pde)
 

@@ -1,7 +1,8 @@
 """Simulation layer: the three benchmark plants with their backstepping PDE observers,
 batched and streaming solvers, initial-condition samplers and dataset files.
 
-numpy and scipy only; see `../spec/benchmarks.md` for the equations and checks.
+numpy and scipy only; the equations, the corrections to the paper and the checks with known
+answers are summarised in the README ("The benchmarks") and tested in tests/test_<benchmark>.py.
 """
 from __future__ import annotations
 
@@ -10,7 +11,12 @@ from sim.base import Benchmark
 from sim.rd_exp import RdExp
 from sim.rd_pt import RdPt
 
-__version__ = "0.1.0"
+from importlib.metadata import PackageNotFoundError, version as _version
+
+try:  # one home for the version: pyproject.toml
+    __version__ = _version("edge-observer")
+except PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
 
 BENCHMARKS: dict[str, type[Benchmark]] = {"rd-exp": RdExp, "rd-pt": RdPt, "arz": Arz}
 

@@ -1,12 +1,6 @@
-import numpy as np
+import pytest
 
-
-def rel_l2(a: np.ndarray, b: np.ndarray) -> float:
-    """The paper's metric: per-instance relative L2 difference over frames 1..K, averaged."""
-    n = a.shape[0]
-    num = np.linalg.norm((a - b)[:, 1:].reshape(n, -1), axis=1)
-    return float(np.mean(num / np.linalg.norm(b[:, 1:].reshape(n, -1), axis=1)))
-
+from helpers import SmokePipelines
 
 try:  # small models: one thread avoids oversubscription on the 2-core CI machine
     import torch
@@ -14,3 +8,10 @@ try:  # small models: one thread avoids oversubscription on the 2-core CI machin
     torch.set_num_threads(1)
 except ImportError:
     pass
+
+
+@pytest.fixture(scope="session")
+def smoke(tmp_path_factory):
+    """The one smoke pipeline (generate, fit, evaluate, export) per benchmark and kind,
+    shared by every test module that needs a trained or exported model."""
+    return SmokePipelines(tmp_path_factory.mktemp("smoke"))

@@ -1,4 +1,4 @@
-"""arz: the checks with known answers of spec/benchmarks.md section 3."""
+"""arz: the checks with known answers of the benchmark spec (section 3; README, "The benchmarks")."""
 import numpy as np
 import pytest
 

@@ -14,11 +14,8 @@ from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
 from edge_runtime.zenoh_session import build_config
-from export.onnx_export import export
 from sim.dataset import load, save
 from sim.generate import generate
-from train.evaluate import evaluate
-from train.fit import fit
 
 zenoh = pytest.importorskip("zenoh")
 NO_TORCH = ("import sys; sys.modules['torch'] = None; sys.modules['train'] = None; sys.modules['export'] = None; "
@@ -26,16 +23,8 @@ NO_TORCH = ("import sys; sys.modules['torch'] = None; sys.modules['train'] = Non
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory):
-    root = tmp_path_factory.mktemp("daemon")
-    train, test = root / "tr.npz", root / "te.npz"
-    save(generate("rd-exp", 8, seed=1, progress=False), train)
-    save(generate("rd-exp", 2, seed=2, progress=False), test)
-    fit("rd-exp", "recurrent", "smoke", train, test, root / "run", progress=False)
-    evaluate(root / "run", test)
-    path, _ = export(root / "run", root / "rec.onnx")
-    return path, test
-
+def model(smoke):
+    return smoke.onnx("rd-exp", "recurrent")
 
 
 class Daemon:
@@ -213,7 +202,7 @@ def test_bad_flags_and_models_exit_2(model, tmp_path):
         assert r.stderr.strip().splitlines()[-1].startswith("edge-observer: error:"), (args, r.stderr[-300:])
 
 
-def test_demo_in_one_process(model, tmp_path):
+def test_demo_with_the_daemon_in_its_own_process(model, tmp_path):
     from edge_runtime.demo import demo, summary_text
 
     path, _ = model
@@ -332,4 +321,23 @@ def test_shadow_fallback_over_zenoh(tmp_path):
         assert all(mon[f.seq][1] == 1 for f in flagged[1:]) and mon[1][1] == 0
     finally:
         sub.undeclare()
+        assert d.stop() == 0
+
+
+def test_feed_forward_with_a_hop_shorter_than_the_window(smoke, tmp_path):
+    path, test = smoke.onnx("rd-exp", "feedforward")
+    info = read_model(str(path))
+    ys = np.concatenate([load(test).y[0, 1:], load(test).y[1, 1:41]])  # 140 frames: windows end at 100, 120, 140
+    d = Daemon(path, tmp_path, "--hop", "20")
+    try:
+        for k, y in enumerate(ys, start=1):
+            d.put("ff", encode_frame(k, k * info.h, y))
+            time.sleep(0.002)
+        assert wait_for(lambda: len(d.estimates["ff"]) == 60), len(d.estimates["ff"])
+        obs = make_observer(info, hop=20)
+        want = [e for y in ys for e in obs.push(y)]
+        got = sorted(d.estimates["ff"], key=lambda f: f.seq)
+        assert [f.seq for f in got] == list(range(1, 61))
+        np.testing.assert_array_equal(np.stack([f.values for f in got]), np.stack(want).reshape(60, -1))
+    finally:
         assert d.stop() == 0

@@ -9,35 +9,12 @@ import pytest
 
 from edge_runtime.model import REQUIRED_KEYS, ModelError, read_model
 from export.onnx_export import PARITY_TOLERANCE, export
-from sim.dataset import save
-from sim.generate import generate
-from train.evaluate import evaluate
-from train.fit import fit
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("runs")
-    out = {}
-    # the LSTM exports with its rollout unrolled over the horizon: short horizons keep it quick
-    short = {"rd-exp": {"n_frames": 10, "T": 0.0125}, "rd-pt": {"n_frames": 10, "T": 0.06}, "arz": {"T": 20.0}}
-    for bench in ("rd-exp", "rd-pt", "arz"):
-        for kind in ("feedforward", "recurrent", "lstm"):
-            overrides = short[bench] if kind == "lstm" else {}
-            train, test = root / f"{bench}-{kind}-train.npz", root / f"{bench}-{kind}-test.npz"
-            save(generate(bench, 8, seed=1, overrides=overrides, progress=False), train)
-            save(generate(bench, 3, seed=2, overrides=overrides, progress=False), test)
-            run = root / f"{bench}-{kind}"
-            fit(bench, kind, "smoke", train, test, run, progress=False)
-            evaluate(run, test)
-            out[bench, kind] = (run, test)
-    return out
 
 
 @pytest.mark.parametrize("bench", ["rd-exp", "rd-pt", "arz"])
 @pytest.mark.parametrize("kind", ["feedforward", "recurrent", "lstm"])
-def test_parity_and_metadata(runs, tmp_path, bench, kind):
-    run, test = runs[bench, kind]
+def test_parity_and_metadata(smoke, tmp_path, bench, kind):
+    run, test = smoke.run(bench, kind)
     path, rows = export(run, tmp_path / "m.onnx", verify=test)
     assert {r["batch"] for r in rows} == {3, 1}  # batch > 1 (all 3 test instances) and batch 1
     assert all(r["rel_l2"] < PARITY_TOLERANCE for r in rows)
@@ -60,8 +37,8 @@ def _cli(*args):
     return subprocess.run([sys.executable, "-m", "export.cli", *args], capture_output=True, text=True, timeout=300)
 
 
-def test_bad_inputs_exit_2(runs, tmp_path):
-    run, test = runs["rd-pt", "recurrent"]
+def test_bad_inputs_exit_2(smoke, tmp_path):
+    run, test = smoke.run("rd-pt", "recurrent")
     unevaluated = tmp_path / "uneval"
     unevaluated.mkdir()
     (unevaluated / "config.json").write_text((run / "config.json").read_text())
@@ -81,8 +58,8 @@ def test_bad_inputs_exit_2(runs, tmp_path):
         assert len(lines) == 1 and lines[0].startswith("export-onnx: error:"), (args, r.stderr[-400:])
 
 
-def test_runtime_loader_refuses_bad_models(runs, tmp_path):
-    run, _ = runs["rd-exp", "recurrent"]
+def test_runtime_loader_refuses_bad_models(smoke, tmp_path):
+    run, _ = smoke.run("rd-exp", "recurrent")
     good, _ = export(run, tmp_path / "good.onnx")
     not_onnx = tmp_path / "text.onnx"
     not_onnx.write_text("not a model")
@@ -100,8 +77,8 @@ def test_runtime_loader_refuses_bad_models(runs, tmp_path):
         read_model("rd-exp-nonexistent")
 
 
-def test_runtime_cli_without_torch(runs, tmp_path):
-    run, _ = runs["arz", "feedforward"]
+def test_runtime_cli_without_torch(smoke, tmp_path):
+    run, _ = smoke.run("arz", "feedforward")
     path, _ = export(run, tmp_path / "arz.onnx")
     code = ("import sys; sys.modules['torch'] = None; sys.modules['train'] = None; sys.modules['export'] = None\n"
             "from edge_runtime.cli import main; sys.exit(main(['info', sys.argv[1]]))")
@@ -112,13 +89,13 @@ def test_runtime_cli_without_torch(runs, tmp_path):
 
 
 @pytest.mark.parametrize("bench", ["rd-pt", "arz"])
-def test_recover_rebuilds_the_run_from_the_onnx_file(runs, tmp_path, bench):
+def test_recover_rebuilds_the_run_from_the_onnx_file(smoke, tmp_path, bench):
     import torch
 
     from export.recover import main as recover_main, recover
     from train.fit import load_run
 
-    run, test = runs[bench, "recurrent"]
+    run, test = smoke.run(bench, "recurrent")
     path, _ = export(run, tmp_path / "m.onnx", verify=test)
     train = run.parent / f"{bench}-recurrent-train.npz"
     r = recover(path, tmp_path / "rebuilt", train, test, results_dir=tmp_path)
@@ -131,6 +108,6 @@ def test_recover_rebuilds_the_run_from_the_onnx_file(runs, tmp_path, bench):
     # another training file than the model's: refused in one line
     assert recover_main([str(path), "--out", str(tmp_path / "x"), "--train", str(test), "--test", str(test)]) == 2
     # a feed-forward model: refused, not half-rebuilt
-    ff_run, ff_test = runs[bench, "feedforward"]
+    ff_run, ff_test = smoke.run(bench, "feedforward")
     ff, _ = export(ff_run, tmp_path / "ff.onnx", verify=ff_test)
     assert recover_main([str(ff), "--out", str(tmp_path / "y")]) == 2 and not (tmp_path / "y").exists()

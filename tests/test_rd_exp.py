@@ -1,8 +1,8 @@
-"""rd-exp: the checks with known answers of spec/benchmarks.md section 1."""
+"""rd-exp: the checks with known answers of the benchmark spec (section 1; README, "The benchmarks")."""
 import numpy as np
 import pytest
 
-from conftest import rel_l2
+from helpers import rel_l2
 from sim.rd_exp import RdExp, p1, p10
 from sim.simulate import simulate
 

@@ -1,8 +1,8 @@
-"""rd-pt: the checks with known answers of spec/benchmarks.md section 2."""
+"""rd-pt: the checks with known answers of the benchmark spec (section 2; README, "The benchmarks")."""
 import numpy as np
 import pytest
 
-from conftest import rel_l2
+from helpers import rel_l2
 from sim.rd_pt import RdPt, RdPtParams, gain, gain_by_recursion
 from sim.simulate import simulate
 

@@ -4,27 +4,12 @@ import pytest
 
 from edge_runtime.model import read_model
 from edge_runtime.observers import Classical, make_observer, make_session
-from export.onnx_export import export
-from sim.dataset import save
-from sim.generate import generate
-from train.evaluate import evaluate
-from train.fit import fit
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    root = tmp_path_factory.mktemp("rt")
-    out = {}
-    train, test = root / "tr.npz", root / "te.npz"
-    save(generate("rd-pt", 8, seed=1, progress=False), train)
-    save(generate("rd-pt", 2, seed=2, progress=False), test)
-    for kind in ("recurrent", "feedforward"):
-        run = root / kind
-        fit("rd-pt", kind, "smoke", train, test, run, progress=False)
-        evaluate(run, test)
-        path, _ = export(run, root / f"{kind}.onnx")
-        out[kind] = read_model(str(path))
-    return out, test
+def models(smoke):
+    out = {kind: read_model(str(smoke.onnx("rd-pt", kind)[0])) for kind in ("recurrent", "feedforward")}
+    return out, smoke.onnx("rd-pt", "recurrent")[1]
 
 
 def test_recurrent_matches_offline_rollout(models):

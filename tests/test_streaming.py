@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from conftest import rel_l2
+from helpers import rel_l2
 from sim import make_benchmark
 from sim.simulate import StreamingObserver, simulate
 

@@ -1,4 +1,5 @@
 """Training side (torch): FNO feed-forward and recurrent observers and the LSTM baseline.
 
-Not yet available: see the `train/` issue.  Nothing here is implemented yet.
+`observer-train fit / evaluate / report`: models (fno.py, spectral.py, observers.py), profiles
+(config.py), training (fit.py), evaluation (evaluate.py) and the results tables (report.py).
 """

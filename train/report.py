@@ -5,14 +5,14 @@ import json
 import shutil
 from pathlib import Path
 
-# test relative L2 against the PDE observer and s/instance, from the paper (spec/benchmarks.md)
+# test relative L2 against the PDE observer and s/instance, from the paper's tables (its one home here)
 PAPER = {
     "rd-exp": {"feedforward": 5.68e-4, "recurrent": 0.1903, "lstm": 0.595, "conventional_s": 7.76, "fno_s": 0.0065},
     "rd-pt": {"feedforward": 4.58e-4, "recurrent": 9.05e-2, "lstm": 0.609, "conventional_s": 11.308, "fno_s": 0.0058},
     "arz": {"feedforward": 5.51e-3, "recurrent": 9.42e-2, "lstm": 1.78e-2, "conventional_s": 0.839, "fno_s": 0.0051},
 }
-TARGETS = {"rd-exp": {"feedforward": 5.68e-4, "recurrent": 0.19}, "rd-pt": {"feedforward": 4.58e-4, "recurrent": 9.05e-2},
-           "arz": {"feedforward": 5.51e-3, "recurrent": 9.42e-2}}
+# the targets are the paper's own feed-forward and recurrent errors
+TARGETS = {b: {k: PAPER[b][k] for k in ("feedforward", "recurrent")} for b in PAPER}
 KEYS = ("params", "profile", "train_hours", "epochs", "status", "train_rel_l2", "test_rel_l2", "test_rel_l2_fields",
         "test_metric", "s_per_instance", "one_step_rel_l2", "windowed_chaining")
 

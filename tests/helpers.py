@@ -1,0 +1,48 @@
+"""Shared test helpers (imported by the tests; fixtures live in conftest.py)."""
+from __future__ import annotations
+
+import numpy as np
+
+# the LSTM exports with its rollout unrolled over the horizon: short horizons keep it quick
+SHORT_HORIZONS = {"rd-exp": {"n_frames": 10, "T": 0.0125}, "rd-pt": {"n_frames": 10, "T": 0.06}, "arz": {"T": 20.0}}
+
+
+def rel_l2(a: np.ndarray, b: np.ndarray) -> float:
+    """The paper's metric: per-instance relative L2 difference over frames 1..K, averaged."""
+    n = a.shape[0]
+    num = np.linalg.norm((a - b)[:, 1:].reshape(n, -1), axis=1)
+    return float(np.mean(num / np.linalg.norm(b[:, 1:].reshape(n, -1), axis=1)))
+
+
+class SmokePipelines:
+    """generate -> smoke fit -> evaluate (-> export) once per (benchmark, kind), on first use."""
+
+    def __init__(self, root):
+        self.root, self._runs, self._onnx = root, {}, {}
+
+    def run(self, bench: str, kind: str):
+        """(run directory, test dataset path)."""
+        from sim.dataset import save
+        from sim.generate import generate
+        from train.evaluate import evaluate
+        from train.fit import fit
+
+        if (bench, kind) not in self._runs:
+            overrides = SHORT_HORIZONS[bench] if kind == "lstm" else {}
+            train, test = self.root / f"{bench}-{kind}-train.npz", self.root / f"{bench}-{kind}-test.npz"
+            save(generate(bench, 8, seed=1, overrides=overrides, progress=False), train)
+            save(generate(bench, 3, seed=2, overrides=overrides, progress=False), test)
+            run = self.root / f"{bench}-{kind}"
+            fit(bench, kind, "smoke", train, test, run, progress=False)
+            evaluate(run, test)
+            self._runs[bench, kind] = (run, test)
+        return self._runs[bench, kind]
+
+    def onnx(self, bench: str, kind: str):
+        """(exported model path, test dataset path)."""
+        from export.onnx_export import export
+
+        run, test = self.run(bench, kind)
+        if (bench, kind) not in self._onnx:
+            self._onnx[bench, kind] = export(run, self.root / f"{bench}-{kind}.onnx")[0]
+        return self._onnx[bench, kind], test
