@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from edge_runtime.model import read_model, shipped_models
+from edge_runtime.runner import OnnxRunner
 
 
 def _timeit(fn, repeats=200, warm=10):
@@ -30,25 +31,18 @@ def _timeit(fn, repeats=200, warm=10):
     return float(np.median(times)), float(np.percentile(times, 99))
 
 
-def _inputs(info, batch, rng):
+def _inputs(runner, batch, rng):
+    info = runner.info
     u0 = rng.standard_normal((batch, info.nx, info.states)).astype(np.float32) + info.initial_estimate()
     steps = None if info.kind == "recurrent" else info.window
     y_shape = (batch, info.measurements) if steps is None else (batch, steps, info.measurements)
-    y = (rng.standard_normal(y_shape) * 0.01 + 1).astype(np.float32)
-    feed = {("u_hat" if info.kind == "recurrent" else "u_hat0"): u0, "y": y}
-    if info.time_varying:
-        feed["t"] = np.zeros(batch, dtype=np.float32)
-    return feed
+    return runner.feed(u0, (rng.standard_normal(y_shape) * 0.01 + 1).astype(np.float32))
 
 
 def onnx_latency(info, batch, rng, repeats):
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    sess = ort.InferenceSession(str(info.path), opts, providers=["CPUExecutionProvider"])
-    feed = _inputs(info, batch, rng)
+    runner = OnnxRunner(info)
+    sess = runner.session
+    feed = _inputs(runner, batch, rng)
     out_name = sess.get_outputs()[0].name
     shape = [batch] + [d for d in info.outputs[out_name][1:]]
     out = np.empty(shape, dtype=np.float32)
@@ -66,7 +60,7 @@ def torch_latency(info, run_dir, batch, rng, repeats):
 
     torch.set_num_threads(1)
     model, _ = load_run(run_dir)
-    feed = {k: torch.from_numpy(v) for k, v in _inputs(info, batch, rng).items()}
+    feed = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in _inputs(OnnxRunner(info), batch, rng).items()}
     args = list(feed.values())
     with torch.no_grad():
         return _timeit(lambda: model(*args), repeats)

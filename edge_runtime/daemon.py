@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 from edge_runtime.assurance import FLAG_CLASSICAL, SOURCE_CLASSICAL, SOURCE_NEURAL, AssuranceConfig, Shadow
 from edge_runtime.keys import KeySpace, check_id
 from edge_runtime.model import ModelInfo
-from edge_runtime.observers import Classical, make_observer, make_session, push_many
+from edge_runtime.observers import Classical, make_observer, push_many
+from edge_runtime.runner import OnnxRunner
 from edge_runtime.plant import PlantChannel
 from edge_runtime.protocol import decode_frame, encode_frame
 
@@ -83,10 +84,8 @@ class Daemon:
         self.fixed_plants = [check_id(p) for p in config.plants]
         self.id = check_id(config.daemon_id or f"{os.uname().nodename}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
                            "daemon id")
-        if config.backend == "classical":
-            self.onnx_session = None
-        else:
-            self.onnx_session = onnx_session or info.session or make_session(info.path, config.threads)
+        # one runner (one onnxruntime session) for every plant: their frames are stepped together
+        self.runner = None if config.backend == "classical" else OnnxRunner(info, onnx_session, config.threads)
         # the estimate goes out on zenoh first: visualisation never delays it
         self.sinks = [EstimatePublisher(session, self.keys)] + ([rerun] if rerun is not None else [])
         self.channels: dict[str, PlantChannel] = {}
@@ -119,7 +118,7 @@ class Daemon:
                                     self.config.max_plants, plant, n)
                     return None
                 cfg = self.config
-                obs = make_observer(self.info, cfg.backend, cfg.hop, session=self.onnx_session)
+                obs = make_observer(self.info, cfg.backend, cfg.hop, runner=self.runner)
                 shadow = Shadow(Classical(self.info), cfg.assurance) if cfg.shadow else None
                 stale = cfg.stale_after if cfg.stale_after is not None else 10 * self.info.h
                 ch = self.channels[plant] = PlantChannel(plant, obs, self.info.measurements, cfg.queue_limit, shadow,

@@ -90,7 +90,10 @@ def resolve(name_or_path: str) -> Path:
     raise ModelError(f"{name_or_path}: neither a file nor a shipped model ({names})")
 
 
-def _expected_io(kind: str, nx: int, s: int, m: int, window, time_varying: bool):
+def contract_io(kind: str, nx: int | None = None, s: int | None = None, m: int | None = None, window=None,
+                time_varying: bool = False) -> tuple[dict, dict]:
+    """The ONNX contract, its one definition: input and output names with their shapes
+    (None: any size; the batch axis always)."""
     if kind == "recurrent":
         inputs = {"u_hat": [None, nx, s], "y": [None, m]}
         outputs = {"u_hat_next": [None, nx, s]}
@@ -111,7 +114,7 @@ def read_model(name_or_path: str, session=None, threads: int = 1) -> ModelInfo:
     intra-op thread unless `threads` says otherwise), ready for the observers."""
     path = resolve(name_or_path)
     if session is None:
-        from edge_runtime.observers import make_session
+        from edge_runtime.runner import make_session
 
         try:
             session = make_session(path, threads)
@@ -141,7 +144,7 @@ def read_model(name_or_path: str, session=None, threads: int = 1) -> ModelInfo:
         raise ModelError(f"{path}: a {kind} model needs a window in its metadata")
     got_in = {i.name: _shape(i) for i in session.get_inputs()}
     got_out = {o.name: _shape(o) for o in session.get_outputs()}
-    want_in, want_out = _expected_io(kind, nx, len(states), len(measurements), window, time_varying)
+    want_in, want_out = contract_io(kind, nx, len(states), len(measurements), window, time_varying)
     for label, got, want in (("input", got_in, want_in), ("output", got_out, want_out)):
         if set(got) != set(want):
             raise ModelError(f"{path}: {label}s are {sorted(got)}, the {kind} contract wants {sorted(want)}")

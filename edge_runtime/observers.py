@@ -13,15 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from edge_runtime.model import ModelInfo
-
-
-def make_session(path, threads: int = 1):
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+from edge_runtime.runner import OnnxRunner
 
 
 class _Base:
@@ -36,6 +28,11 @@ class _Base:
             raise ValueError(f"reset state has shape {state.shape}, the model wants {(self.info.nx, self.info.states)}")
         self.state, self.frame = state.copy(), 0
 
+    @classmethod
+    def push_batch(cls, observers: list, ys: list) -> list[list[np.ndarray]]:
+        """`push` for several instances of this class (the default: one by one)."""
+        return [o.push(y) for o, y in zip(observers, ys)]
+
     def resync(self, state: np.ndarray) -> None:
         """Continue from `state` (run-time assurance: the classical estimate), keeping the
         clock: the next estimate follows the frame `state` belongs to."""
@@ -43,23 +40,37 @@ class _Base:
 
 
 class RecurrentOnnx(_Base):
-    def __init__(self, info: ModelInfo, session):
+    def __init__(self, info: ModelInfo, runner: OnnxRunner):
         super().__init__(info)
-        self.session = session
+        self.runner = runner
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
-        feed = {"u_hat": self.state[None], "y": np.asarray(y, dtype=np.float32)[None]}
-        if self.info.time_varying:
-            feed["t"] = np.array([self.frame * self.info.h], dtype=np.float32)
-        self.state = self.session.run(None, feed)[0][0]
+        self.state = self.runner.step(self.state[None], np.asarray(y)[None], self.frame * self.info.h)[0]
         self.frame += 1
         return [self.state]
 
+    @classmethod
+    def push_batch(cls, observers: list, ys: list) -> list[list[np.ndarray]]:
+        """Plants that share a runner step in one call of the model's batch axis."""
+        by_runner: dict = {}
+        for i, o in enumerate(observers):
+            by_runner.setdefault(id(o.runner), []).append(i)
+        out: list = [None] * len(observers)
+        for idx in by_runner.values():
+            group = [observers[i] for i in idx]
+            runner, h = group[0].runner, group[0].info.h
+            states = runner.step(np.stack([o.state for o in group]), np.stack([ys[i] for i in idx]),
+                                 np.array([o.frame * h for o in group]))
+            for i, o, state in zip(idx, group, states):
+                o.state, o.frame = state, o.frame + 1
+                out[i] = [state]
+        return out
+
 
 class WindowOnnx(_Base):
-    def __init__(self, info: ModelInfo, session, hop: int | None = None):
+    def __init__(self, info: ModelInfo, runner: OnnxRunner, hop: int | None = None):
         super().__init__(info)
-        self.session = session
+        self.runner = runner
         self.hop = hop or info.window
         if not 1 <= self.hop <= info.window:
             raise ValueError(f"--hop must be in 1..{info.window} for this model, got {self.hop}")
@@ -73,10 +84,7 @@ class WindowOnnx(_Base):
         self.pending.append(np.asarray(y, dtype=np.float32))
         if len(self.pending) < self.info.window:
             return []
-        feed = {"u_hat0": self.state[None], "y": np.stack(self.pending)[None]}
-        if self.info.time_varying:
-            feed["t"] = np.array([self.frame * self.info.h], dtype=np.float32)
-        out = self.session.run(None, feed)[0][0]  # [W, nx, S]
+        out = self.runner.window(self.state[None], np.stack(self.pending)[None], self.frame * self.info.h)[0]  # [W, nx, S]
         released = [out[i] for i in range(self.hop)]
         self.state = out[self.hop - 1]
         self.pending = self.pending[self.hop:]
@@ -106,27 +114,26 @@ class Classical(_Base):
         return [self.state]
 
 
-def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, session=None, threads: int = 1):
+def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, runner: OnnxRunner | None = None,
+                  threads: int = 1):
+    """One plant's observer; plants that share `runner` are stepped together."""
     if backend == "classical":
         return Classical(info)
-    session = session or info.session or make_session(info.path, threads)
+    runner = runner or OnnxRunner(info, threads=threads)
     if info.kind == "recurrent":
-        return RecurrentOnnx(info, session)
-    return WindowOnnx(info, session, hop)
+        return RecurrentOnnx(info, runner)
+    return WindowOnnx(info, runner, hop)
 
 
 def push_many(observers: list, ys: list) -> list[list[np.ndarray]]:
-    """One measurement for each of several plants.  Recurrent ONNX observers that share a
-    session run as one batch (the model's batch axis), which is what lets one daemon keep
-    up with many plants; everything else steps one by one."""
-    if len(observers) > 1 and all(type(o) is RecurrentOnnx for o in observers) and \
-            len({id(o.session) for o in observers}) == 1:
-        info = observers[0].info
-        feed = {"u_hat": np.stack([o.state for o in observers]), "y": np.stack(ys).astype(np.float32)}
-        if info.time_varying:
-            feed["t"] = np.array([o.frame * info.h for o in observers], dtype=np.float32)
-        out = observers[0].session.run(None, feed)[0]
-        for o, state in zip(observers, out):
-            o.state, o.frame = state, o.frame + 1
-        return [[state] for state in out]
-    return [o.push(y) for o, y in zip(observers, ys)]
+    """One measurement for each of several plants, in order.  Each observer class steps its
+    own instances together (`push_batch`): recurrent ONNX plants share one batched call,
+    which is what lets one daemon keep up with many plants."""
+    groups: dict = {}
+    for i, o in enumerate(observers):
+        groups.setdefault(type(o), []).append(i)
+    out: list = [None] * len(observers)
+    for cls, idx in groups.items():
+        for i, released in zip(idx, cls.push_batch([observers[i] for i in idx], [ys[i] for i in idx])):
+            out[i] = released
+    return out

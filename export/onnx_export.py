@@ -13,7 +13,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from edge_runtime.model import MODEL_FORMAT, read_model
+from edge_runtime.model import MODEL_FORMAT, contract_io, read_model
+from edge_runtime.runner import OnnxRunner
 from sim import __version__, make_benchmark
 from sim.dataset import file_hash
 from train.data import ObserverData
@@ -43,12 +44,6 @@ class _Window(nn.Module):
     def forward(self, u_hat0, y, t=None):
         return self.model(u_hat0, y, t)
 
-
-def contract_names(kind: str, time_varying: bool):
-    inputs = ["u_hat", "y"] if kind == "recurrent" else ["u_hat0", "y"]
-    if time_varying:
-        inputs.append("t")
-    return inputs, ["u_hat_next" if kind == "recurrent" else "u_hat"]
 
 
 def _metadata(model, meta: dict, run: Path) -> dict:
@@ -95,25 +90,6 @@ def _example_inputs(model, kind, meta, batch: int, data: ObserverData | None, ge
     return u0, y
 
 
-def _run_onnx(session, kind, u0, y, h, time_varying):
-    """Same protocol as the torch side: a window in one call, or the whole rollout."""
-    b = u0.shape[0]
-    feed = {}
-    if kind == "recurrent":
-        state, outs = u0.numpy(), []
-        for k in range(y.shape[1]):
-            feed = {"u_hat": state, "y": y[:, k].numpy()}
-            if time_varying:
-                feed["t"] = np.full(b, k * h, dtype=np.float32)
-            state = session.run(None, feed)[0]
-            outs.append(state)
-        return np.stack(outs, axis=1)
-    feed = {"u_hat0": u0.numpy(), "y": y.numpy()}
-    if time_varying:
-        feed["t"] = np.zeros(b, dtype=np.float32)
-    return session.run(None, feed)[0]
-
-
 @torch.no_grad()
 def _run_torch(model, kind, u0, y, h):
     b = u0.shape[0]
@@ -127,17 +103,14 @@ def _run_torch(model, kind, u0, y, h):
 
 
 def parity(model, kind, meta, path: Path, data: ObserverData | None, batch: int = 8) -> list[dict]:
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    """torch against the runtime's own runner (the path the daemon takes), one thread."""
+    runner = OnnxRunner(read_model(str(path)))
     gen = torch.Generator().manual_seed(0)
     rows = []
     for b in (batch, 1):
         u0, y = _example_inputs(model, kind, meta, b, data, gen)
         ref = _run_torch(model, kind, u0, y, meta["h"])
-        got = _run_onnx(session, kind, u0, y, meta["h"], model.uses_time)
+        got = runner.rollout(u0.numpy(), y.numpy()) if kind == "recurrent" else runner.window(u0.numpy(), y.numpy(), 0.0)
         diff = np.abs(got - ref)
         per = np.sqrt((diff**2).reshape(len(ref), -1).sum(1)) / np.sqrt((ref**2).reshape(len(ref), -1).sum(1)).clip(1e-12)
         rows.append({"batch": int(u0.shape[0]), "what": "rollout over the horizon" if kind == "recurrent" else "window",
@@ -168,7 +141,7 @@ def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path,
     u0, y = _example_inputs(model, kind, meta, 2, None, gen)
     y = y[:, 0] if kind == "recurrent" else y
     args = (u0, y) + ((torch.zeros(2),) if model.uses_time else ())
-    inputs, outputs = contract_names(kind, model.uses_time)
+    inputs, outputs = (list(names) for names in contract_io(kind, time_varying=model.uses_time))
     batch = torch.export.Dim("batch", min=1)
     dynamic = {name: {0: batch} for name in inputs}  # the wrappers' argument names are the contract's
     tmp = out.with_suffix(".tmp.onnx")

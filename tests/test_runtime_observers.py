@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from edge_runtime.model import read_model
-from edge_runtime.observers import Classical, make_observer, make_session
+from edge_runtime.observers import Classical, make_observer
+from edge_runtime.runner import make_session
 
 
 @pytest.fixture(scope="module")

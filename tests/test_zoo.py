@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from edge_runtime.model import REQUIRED_KEYS, read_model, shipped_models
-from edge_runtime.observers import make_session
-from edge_runtime.offline import predict_horizon, rel_l2
+from edge_runtime.offline import rel_l2
+from edge_runtime.runner import OnnxRunner
 from sim.generate import generate
 
 MODELS = shipped_models()
@@ -25,7 +25,7 @@ def test_shipped_model(path):
     assert set(REQUIRED_KEYS) <= set(info.meta)
     assert path.stem == f"{info.benchmark}-{info.kind}"
     ds = generate(info.benchmark, 20, seed=9001, variant=info.meta["variant"], progress=False)
-    pred = predict_horizon(info, make_session(path), ds.u_hat[:, 0], ds.y)
+    pred = OnnxRunner(info).rollout(ds.u_hat[:, 0], ds.y[:, 1:])
     err = rel_l2(pred, ds.u_hat[:, 1:pred.shape[1] + 1])
     assert np.isfinite(err) and err <= 1.5 * info.test_rel_l2, (err, info.test_rel_l2)
 

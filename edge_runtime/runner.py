@@ -1,0 +1,67 @@
+"""The ONNX observer contract's one runner, batched over plants (the models' batch axis).
+
+It feeds the contract that `edge_runtime.model.contract_io` defines (`u_hat`, `u_hat0`, `y`,
+`t`; nothing else spells those names at run time): the runtime observers, the offline evaluation, the benchmarks and the export's parity check
+all go through it, so the parity check exercises the runtime's real path.
+
+    step(u_hat [B, nx, S], y [B, M], t [B] | None)         -> u_hat_next [B, nx, S]   (recurrent)
+    window(u_hat0 [B, nx, S], y [B, W, M], t0 [B] | None)  -> u_hat [B, W, nx, S]     (feed-forward)
+    rollout(u_hat0 [B, nx, S], y [B, K, M])                -> [B, K', nx, S]          (frames 1..K)
+
+Time: a time-varying model (rd-pt) sees the time of its INPUT estimate since the plant's
+start: t = k h for the step from frame k to k + 1, t0 = the window's start frame x h.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from edge_runtime.model import ModelInfo, contract_io
+
+
+def make_session(path, threads: int = 1):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+class OnnxRunner:
+    def __init__(self, info: ModelInfo, session=None, threads: int = 1):
+        self.info = info
+        self.session = session or info.session or make_session(info.path, threads)
+        self.names = list(contract_io(info.kind, time_varying=info.time_varying)[0])  # state, y[, t]
+
+    def feed(self, state: np.ndarray, y: np.ndarray, t=None) -> dict:
+        """The input dict of one call; `t` (None: 0) only for time-varying models."""
+        state = np.asarray(state, dtype=np.float32)
+        feed = dict(zip(self.names, (state, np.asarray(y, dtype=np.float32))))
+        if self.info.time_varying:
+            b = state.shape[0]
+            feed[self.names[2]] = np.zeros(b, np.float32) if t is None else \
+                np.ascontiguousarray(np.broadcast_to(np.asarray(t, np.float32), (b,)))
+        return feed
+
+    def step(self, u_hat, y, t=None) -> np.ndarray:
+        return self.session.run(None, self.feed(u_hat, y, t))[0]
+
+    def window(self, u_hat0, y, t0=None) -> np.ndarray:
+        return self.session.run(None, self.feed(u_hat0, y, t0))[0]
+
+    def rollout(self, u_hat0, y) -> np.ndarray:
+        """Estimates of frames 1..K from u_hat0 and the measurements of frames 1..K;
+        feed-forward: consecutive whole windows, each from the previous window's last estimate."""
+        h, k_total = self.info.h, y.shape[1]
+        if self.info.kind == "recurrent":
+            state, outs = np.asarray(u_hat0, np.float32), []
+            for k in range(k_total):
+                state = self.step(state, y[:, k], k * h)
+                outs.append(state)
+            return np.stack(outs, axis=1)
+        w, start, outs = self.info.window, np.asarray(u_hat0, np.float32), []
+        for s in range(0, k_total - w + 1, w):
+            out = self.window(start, y[:, s:s + w], s * h)
+            outs.append(out)
+            start = out[:, -1]
+        return np.concatenate(outs, axis=1)
