@@ -24,7 +24,7 @@ from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
 from edge_runtime.model import read_model
-from edge_runtime.offline import rel_l2
+from edge_runtime.metrics import rel_l2_paper
 from edge_runtime.observers import Classical
 from edge_runtime.replay import Faults
 from sim.generate import generate
@@ -104,8 +104,8 @@ def study(name, n_clean, n):
             if over.size and pde.size:
                 delays.append(int(pde[0] - (over[0] + WARMUP)))
         alarms = [s["monitor"]["alarms"] for s in st["plants"].values()]
-        rows.append({"scenario": label, "err_pde_nn": rel_l2(est_mon, ref[:, :k]), "err_pde_fb": rel_l2(est_fb, ref[:, :k]),
-                     "err_truth_fb": rel_l2(est_fb, truth[:, :k]), "err_truth_pde": rel_l2(ref[:, :k], truth[:, :k]),
+        rows.append({"scenario": label, "err_pde_nn": rel_l2_paper(est_mon, ref[:, :k]), "err_pde_fb": rel_l2_paper(est_fb, ref[:, :k]),
+                     "err_truth_fb": rel_l2_paper(est_fb, truth[:, :k]), "err_truth_pde": rel_l2_paper(ref[:, :k], truth[:, :k]),
                      "delay": float(np.median(delays)) if delays else None, "alarmed": int(sum(a > 0 for a in alarms)),
                      "of": len(ys), "switches_max": int(max(alarms))})
     return {"model": name, "threshold": threshold, "warmup": WARMUP, "rows": rows}

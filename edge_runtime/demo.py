@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.metrics import rel_l2_global
 from edge_runtime.model import read_model
 from edge_runtime.protocol import decode_frame
 
@@ -26,10 +27,6 @@ def free_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
-
-
-def rel_l2(a, b) -> float:
-    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
 
 
 def _status(client, daemon_id="demo"):
@@ -142,7 +139,7 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
     observer_figure(out / "demo.png", ds.x, ds.t, true_full, pde_full, published_full, info.state_names, title,
                     monitor=None if mon is None else (ds.t[1:], mon, threshold),
                     neural_label="published estimate" if shadow else "neural observer")
-    per_field = lambda a, b: {name: rel_l2(a[..., s], b[..., s]) for s, name in enumerate(info.state_names)}  # noqa: E731
+    per_field = lambda a, b: {name: rel_l2_global(a[..., s], b[..., s]) for s, name in enumerate(info.state_names)}  # noqa: E731
     return {"model": info.path.stem, "backend": backend, "frames_sent": sent["sent"], "estimates": n,
             "rel_l2_vs_pde_observer": per_field(est, pde), "rel_l2_vs_truth_neural": per_field(est, true),
             "rel_l2_vs_truth_pde": per_field(pde, true), "latency_us": status["latency_us"],

@@ -1,7 +1,8 @@
 """The ONNX observer contract's one runner, batched over plants (the models' batch axis).
 
 It feeds the contract that `edge_runtime.model.contract_io` defines (`u_hat`, `u_hat0`, `y`,
-`t`; nothing else spells those names at run time): the runtime observers, the offline evaluation, the benchmarks and the export's parity check
+`t`; nothing else spells those names at run time): the runtime observers, the offline
+evaluation, the benchmarks and the export's parity check
 all go through it, so the parity check exercises the runtime's real path.
 
     step(u_hat [B, nx, S], y [B, M], t [B] | None)         -> u_hat_next [B, nx, S]   (recurrent)

@@ -1,17 +1,8 @@
 """Shared test helpers (imported by the tests; fixtures live in conftest.py)."""
 from __future__ import annotations
 
-import numpy as np
-
 # the LSTM exports with its rollout unrolled over the horizon: short horizons keep it quick
 SHORT_HORIZONS = {"rd-exp": {"n_frames": 10, "T": 0.0125}, "rd-pt": {"n_frames": 10, "T": 0.06}, "arz": {"T": 20.0}}
-
-
-def rel_l2(a: np.ndarray, b: np.ndarray) -> float:
-    """The paper's metric: per-instance relative L2 difference over frames 1..K, averaged."""
-    n = a.shape[0]
-    num = np.linalg.norm((a - b)[:, 1:].reshape(n, -1), axis=1)
-    return float(np.mean(num / np.linalg.norm(b[:, 1:].reshape(n, -1), axis=1)))
 
 
 class SmokePipelines:

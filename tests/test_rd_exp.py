@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from helpers import rel_l2
+from edge_runtime.metrics import rel_l2_whole_state
 from sim.rd_exp import RdExp, p1, p10
 from sim.simulate import simulate
 
@@ -60,8 +60,8 @@ def test_frames_agree_with_4x_finer_run(ic):
     runs = [simulate(RdExp(steps_per_frame=b.p.steps_per_frame * m), u0, u_hat0) for m in (1, 4, 16)]
     for field in ("u", "u_hat"):
         coarse, fine, finest = (getattr(r, field) for r in runs)
-        err_coarse, err_fine = rel_l2(coarse, finest), rel_l2(fine, finest)
-        assert rel_l2(coarse, fine) < 1e-3
+        err_coarse, err_fine = rel_l2_whole_state(coarse, finest), rel_l2_whole_state(fine, finest)
+        assert rel_l2_whole_state(coarse, fine) < 1e-3
         assert err_fine < err_coarse / 3
 
 

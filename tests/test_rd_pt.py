@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from helpers import rel_l2
+from edge_runtime.metrics import rel_l2_whole_state
 from sim.rd_pt import RdPt, RdPtParams, gain, gain_by_recursion
 from sim.simulate import simulate
 
@@ -60,6 +60,6 @@ def test_implicit_euler_self_convergence(ic, tolerance):
     k = 71  # frames 0..70: t <= 0.7 T
     for field in ("u", "u_hat"):
         coarse, fine, finest = (getattr(r, field)[:, :k] for r in runs)
-        assert rel_l2(coarse, fine) < tolerance
-        ratio = rel_l2(coarse, finest) / rel_l2(fine, finest)
+        assert rel_l2_whole_state(coarse, fine) < tolerance
+        ratio = rel_l2_whole_state(coarse, finest) / rel_l2_whole_state(fine, finest)
         assert 3.0 < ratio < 6.0

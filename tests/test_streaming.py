@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from helpers import rel_l2
+from edge_runtime.metrics import rel_l2_whole_state
 from sim import make_benchmark
 from sim.simulate import StreamingObserver, simulate
 
@@ -32,7 +32,7 @@ def test_substeps_interpolate_measurements(name, tolerance):
     traj = simulate(bench, u0, u_hat0)
     streamed = _stream(bench, u_hat0, traj.y, traj.y[:, 0])
     for s in range(streamed.shape[-1]):
-        err = rel_l2(streamed[..., s], traj.u_hat[..., s])
+        err = rel_l2_whole_state(streamed[..., s], traj.u_hat[..., s])
         assert 0 < err < tolerance
 
 

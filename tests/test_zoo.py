@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from edge_runtime.model import REQUIRED_KEYS, read_model, shipped_models
-from edge_runtime.offline import rel_l2
+from edge_runtime.metrics import rel_l2_paper
 from edge_runtime.runner import OnnxRunner
 from sim.generate import generate
 
@@ -26,7 +26,7 @@ def test_shipped_model(path):
     assert path.stem == f"{info.benchmark}-{info.kind}"
     ds = generate(info.benchmark, 20, seed=9001, variant=info.meta["variant"], progress=False)
     pred = OnnxRunner(info).rollout(ds.u_hat[:, 0], ds.y[:, 1:])
-    err = rel_l2(pred, ds.u_hat[:, 1:pred.shape[1] + 1])
+    err = rel_l2_paper(pred, ds.u_hat[:, 1:pred.shape[1] + 1])
     assert np.isfinite(err) and err <= 1.5 * info.test_rel_l2, (err, info.test_rel_l2)
 
 

@@ -5,7 +5,7 @@ machine (found by measurement, see the README); `smoke` runs in seconds for test
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 
 KINDS = ("feedforward", "recurrent", "lstm")
 PROFILES = ("paper", "cpu", "smoke")

@@ -40,7 +40,7 @@ class ObserverData:
                                f"{self.path}: {self.benchmark} {self.shape} x {self.frames} frames")
 
 
-def rel_l2(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def rel_l2_per_field(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Per instance and state channel: ||pred - target|| / ||target|| over all frames and
     nodes; [B, S].  (arz: rho and v separately, as the spec asks.)"""
     dims = tuple(range(1, pred.ndim - 1))

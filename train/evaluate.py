@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from train.data import ObserverData, rel_l2
+from train.data import ObserverData, rel_l2_per_field
 from train.fit import load_run
 from train.observers import count_parameters
-from train.rollout import predict_horizon
+from train.rollout import chain_windows, predict_horizon
 
 
 def _per_field(err: torch.Tensor, names) -> dict:
@@ -44,7 +44,7 @@ def one_step_error(model, kind, data: ObserverData, limit: int = 100) -> dict:
         pred = pred.reshape(n, k, *pred.shape[1:])
     else:  # lstm
         pred = model(data.u_hat[:n, 0], data.y[:n, 1:], teacher=data.u_hat[:n, 1:])
-    return _per_field(rel_l2(pred, data.u_hat[:n, 1:]), data.meta["state_names"])
+    return _per_field(rel_l2_per_field(pred, data.u_hat[:n, 1:]), data.meta["state_names"])
 
 
 @torch.no_grad()
@@ -89,14 +89,10 @@ def windowed_chaining(model, kind, data: ObserverData, windows: int = 3):
         return {"applicable": False, "why": f"window {w or data.frames} frames x {windows} exceeds the horizon"}
     if not data.meta.get("random_initial_estimate"):
         return {"applicable": False, "why": "test data has no random initial estimates"}
-    start, outs = data.u_hat[:, 0], []
-    for i in range(windows):
-        out = model(start, data.y[:, i * w + 1:(i + 1) * w + 1], torch.full((data.n,), i * w * data.h))
-        outs.append(out)
-        start = out[:, -1]
+    outs = chain_windows(model, data.u_hat[:, 0], data.y, data.h, windows)
     pred = torch.cat(outs, dim=1)
-    err = rel_l2(pred, data.u_hat[:, 1:windows * w + 1])
-    per_window = [float(rel_l2(o, data.u_hat[:, i * w + 1:(i + 1) * w + 1]).mean()) for i, o in enumerate(outs)]
+    err = rel_l2_per_field(pred, data.u_hat[:, 1:windows * w + 1])
+    per_window = [float(rel_l2_per_field(o, data.u_hat[:, i * w + 1:(i + 1) * w + 1]).mean()) for i, o in enumerate(outs)]
     return {"applicable": True, "windows": windows, "window": w, "rel_l2": float(err.mean()), "per_window": per_window}
 
 
@@ -114,9 +110,9 @@ def evaluate(run_dir, test_path, figure=None) -> dict:
         "benchmark": bench, "kind": kind, "profile": meta["profile_name"], "params": count_parameters(model),
         "train_hours": summary.get("train_seconds", float("nan")) / 3600, "epochs": summary.get("epochs"),
         "status": summary.get("status", "unfinished"),
-        "train_rel_l2": float(rel_l2(pred_train, train.u_hat[:, 1:1 + pred_train.shape[1]]).mean()),
-        "test_rel_l2": float(rel_l2(pred_test, test.u_hat[:, 1:1 + pred_test.shape[1]]).mean()),
-        "test_rel_l2_fields": _per_field(rel_l2(pred_test, test.u_hat[:, 1:1 + pred_test.shape[1]]), names),
+        "train_rel_l2": float(rel_l2_per_field(pred_train, train.u_hat[:, 1:1 + pred_train.shape[1]]).mean()),
+        "test_rel_l2": float(rel_l2_per_field(pred_test, test.u_hat[:, 1:1 + pred_test.shape[1]]).mean()),
+        "test_rel_l2_fields": _per_field(rel_l2_per_field(pred_test, test.u_hat[:, 1:1 + pred_test.shape[1]]), names),
         "test_metric": "rollout over the whole horizon" if kind != "feedforward" else "feed-forward over the horizon",
         "s_per_instance": seconds_per_instance(model, kind, test),
         "n_test": test.n, "test_file": str(test_path),

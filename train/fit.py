@@ -8,18 +8,16 @@ Checkpoints are plain tensors and numbers, loaded with torch.load(weights_only=T
 from __future__ import annotations
 
 import json
-import math
 import os
 import resource
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
 from train.config import ModelConfig, Profile, TrainConfig, profile as get_profile
-from train.data import ObserverData, rel_l2
+from train.data import ObserverData, rel_l2_per_field
 from train.observers import build, count_parameters
 from train.rollout import predict_horizon, recurrent_rollout
 
@@ -116,7 +114,7 @@ def horizon_error(model, kind, data: ObserverData, limit: int | None = None, bat
     for b in range(0, n, batch):
         sl = slice(b, min(n, b + batch))
         pred = predict_horizon(model, kind, data.u_hat[sl, 0], data.y[sl], data.h)
-        errs.append(rel_l2(pred, data.u_hat[sl, 1:1 + pred.shape[1]]))
+        errs.append(rel_l2_per_field(pred, data.u_hat[sl, 1:1 + pred.shape[1]]))
     model.train()
     return float(torch.cat(errs).mean())
 
@@ -177,7 +175,7 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
         for i, (predict, target) in enumerate(_batches(model, kind, train, cfg, epoch, gen)):
             if cfg.max_batches is not None and i >= cfg.max_batches:
                 break
-            loss = rel_l2(predict(), target).mean()
+            loss = rel_l2_per_field(predict(), target).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -21,9 +21,18 @@ def predict_horizon(model, kind, u_hat0, y, h):
     if kind == "recurrent":
         return recurrent_rollout(model, u_hat0, y[:, 1:], t0, h)
     window = model.config.window or (y.shape[1] - 1)
+    return torch.cat(chain_windows(model, u_hat0, y, h, (y.shape[1] - 1) // window), dim=1)
+
+
+def chain_windows(model, u_hat0, y, h, windows: int) -> list:
+    """The torch side's one path for windowed chaining: `windows` consecutive whole windows
+    from frame 0 (y [B, K+1, M]), each from the previous window's last estimate; the list of
+    per-window estimates [B, W, nx, S]."""
+    w = model.config.window or (y.shape[1] - 1)
+    t0 = torch.zeros(u_hat0.shape[0])
     outs, start = [], u_hat0
-    for s in range(0, y.shape[1] - window, window):  # whole windows, each from the last estimate
-        out = model(start, y[:, s + 1:s + 1 + window], t0 + s * h)
+    for i in range(windows):
+        out = model(start, y[:, i * w + 1:(i + 1) * w + 1], t0 + i * w * h)
         outs.append(out)
         start = out[:, -1]
-    return torch.cat(outs, dim=1)
+    return outs
