@@ -35,11 +35,15 @@ WARMUP = 20
 
 
 def pde_reference(info, ys):
-    """The PDE observer on the same (faulty) stream: [P, K, nx, S]."""
+    """The PDE observer on the same (faulty) stream: [P, K, nx, S]; NaN for an instance on
+    which it fails (arz's positivity and CFL checks refuse a faulty stream's state)."""
     out = []
     for y in ys:
         obs = Classical(info)
-        out.append(np.stack([obs.push(v)[0] for v in y]))
+        try:
+            out.append(np.stack([obs.push(v)[0] for v in y.astype(np.float32)]))
+        except (FloatingPointError, ValueError):
+            out.append(np.full((len(y), info.nx, info.states), np.nan, np.float32))
     return np.stack(out)
 
 
@@ -96,6 +100,13 @@ def study(name, n_clean, n):
         shape = (len(ys), k, info.nx, info.states)
         est_mon = np.stack([r["estimates"][:k] for r in mon]).reshape(shape)
         est_fb = np.stack([r["estimates"][:k] for r in fb]).reshape(shape)
+        ok = np.all(np.isfinite(ref[:, :k]), axis=(1, 2, 3))  # instances where the PDE observer ran
+        if not ok.any():
+            rows.append({"scenario": label, "pde_ok": 0, "of": len(ys)})
+            continue
+        est_mon, est_fb, ref, truth, mon, fb = est_mon[ok], est_fb[ok], ref[ok], truth[ok], \
+            [r for r, g in zip(mon, ok) if g], [r for r, g in zip(fb, ok) if g]
+        st["plants"] = {p: v for (p, v), g in zip(st["plants"].items(), ok) if g}
         delays = []
         for r in fb:
             d = r["monitor"][:, 0]
@@ -107,7 +118,7 @@ def study(name, n_clean, n):
         rows.append({"scenario": label, "err_pde_nn": rel_l2_paper(est_mon, ref[:, :k]), "err_pde_fb": rel_l2_paper(est_fb, ref[:, :k]),
                      "err_truth_fb": rel_l2_paper(est_fb, truth[:, :k]), "err_truth_pde": rel_l2_paper(ref[:, :k], truth[:, :k]),
                      "delay": float(np.median(delays)) if delays else None, "alarmed": int(sum(a > 0 for a in alarms)),
-                     "of": len(ys), "switches_max": int(max(alarms))})
+                     "of": int(ok.sum()), "pde_ok": int(ok.sum()), "n": len(ys), "switches_max": int(max(alarms))})
     return {"model": name, "threshold": threshold, "warmup": WARMUP, "rows": rows}
 
 
@@ -117,11 +128,15 @@ def table(result) -> str:
              "| scenario | vs PDE, neural only | vs PDE, with fallback | vs truth, with fallback (PDE alone) | "
              "alarm delay (frames) | instances alarmed | switches (max) |", "|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
+        if "pde_ok" in r and r["pde_ok"] == 0:
+            lines.append(f"| {r['scenario']} | the PDE observer fails on all {r['of']} instances | | | | | |")
+            continue
         if "err_pde_nn" not in r:
             lines.append(f"| {r['scenario']} | d max {r['d_clean_max']:.3g} | | | | {r['alarmed']}/{r['of']} | |")
             continue
         delay = "-" if r["delay"] is None else f"{r['delay']:g}"
-        lines.append(f"| {r['scenario']} | {r['err_pde_nn']:.2e} | {r['err_pde_fb']:.2e} | {r['err_truth_fb']:.2e} "
+        note = "" if r["pde_ok"] == r["n"] else f" (the PDE observer ran on {r['pde_ok']}/{r['n']})"
+        lines.append(f"| {r['scenario']}{note} | {r['err_pde_nn']:.2e} | {r['err_pde_fb']:.2e} | {r['err_truth_fb']:.2e} "
                      f"({r['err_truth_pde']:.2e}) | {delay} | {r['alarmed']}/{r['of']} | {r['switches_max']} |")
     return "\n".join(lines)
 

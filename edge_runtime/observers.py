@@ -106,10 +106,13 @@ class Classical(_Base):
 
     def reset(self, u_hat0=None) -> None:
         super().reset(u_hat0)
-        self.stream = self._make(self.bench, self.state[None].astype(np.float64))
+        self.stream = None  # built at the first frame: the observer may depend on the stream (arz's rho*)
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
-        self.state = self.stream.step(np.asarray(y, dtype=np.float64)[None])[0].astype(np.float32)
+        y = np.asarray(y, dtype=np.float64)[None]
+        if self.stream is None:
+            self.stream = self._make(self.bench.observer_for(y), self.state[None].astype(np.float64))
+        self.state = self.stream.step(y)[0].astype(np.float32)
         self.frame += 1
         return [self.state]
 

@@ -53,6 +53,7 @@ class Arz(Benchmark):
         if variant != "design":
             raise ValueError(f"arz: unknown variant {variant!r} (only 'design')")
         self.p = p = ArzParams(**overrides)
+        self._overrides = overrides
         self.x = np.linspace(0.0, p.L, p.nx)
         self.dx = self.x[1] - self.x[0]
         self.h = p.h
@@ -171,6 +172,12 @@ class Arz(Benchmark):
     def plant_step(self, state, n):
         rho_in, yc_in, _ = self.interior_step(*state)
         return self._assemble(rho_in, yc_in, self.q_star[0], None)
+
+    def observer_for(self, y):
+        """The observer's gains depend on rho*, which the plant holds at its outlet: rho* =
+        y_out / y_v of the stream's first frame (the neural models derive the same channel)."""
+        y = np.atleast_2d(np.asarray(y, dtype=np.float64))
+        return Arz(self.variant, rho_star=y[:, 2] / y[:, 1], **self._overrides)
 
     def measure(self, state):
         rho, yc = state

@@ -63,6 +63,11 @@ class Benchmark:
     def default_initial_estimate(self, n: int) -> np.ndarray:
         return np.zeros((n, self.nx, len(self.state_names)))
 
+    def observer_for(self, y: np.ndarray) -> "Benchmark":
+        """The benchmark whose observer serves a stream whose first measurements are y [B, M]
+        (a streaming observer knows its plant only from the stream).  Default: itself."""
+        return self
+
     # --- dynamics -----------------------------------------------------------------
     def from_frame(self, frame: np.ndarray):
         raise NotImplementedError

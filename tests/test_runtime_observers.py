@@ -75,3 +75,17 @@ def test_resets_count_against_the_queue_bound(models):
     ch.offer_reset(b"")  # the fourth item: the oldest measurement goes, counted
     assert len(ch.queue) == 3 and ch.counters["dropped_overload"] == 1
     assert [isinstance(item, Reset) for item in ch.queue] == [False, True, True]
+
+
+def test_classical_arz_takes_rho_star_from_the_stream():
+    """The arz observer's gains depend on rho*, which the runtime learns from y_out / y_v."""
+    from sim.generate import generate
+
+    info = read_model("arz-recurrent")
+    ds = generate("arz", 2, seed=11, overrides={"rho_star_low": 0.105, "rho_star_high": 0.106}, progress=False)
+    for i in range(2):
+        obs = Classical(info)
+        obs.reset(ds.u_hat[i, 0])
+        est = np.stack([obs.push(ds.y[i, k])[0] for k in range(1, len(ds.t))])
+        assert np.linalg.norm(est - ds.u_hat[i, 1:]) / np.linalg.norm(ds.u_hat[i, 1:]) < 1e-2
+        assert obs.stream.bench.rho_star[0, 0] == pytest.approx(ds.params["rho_star"][i], rel=1e-5)
