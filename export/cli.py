@@ -18,7 +18,7 @@ def main(argv: list[str] | None = None) -> int:
     from edge_runtime.model import ModelError
     from export.onnx_export import DEFAULT_OPSET, PARITY_TOLERANCE, export, format_rows
     from sim.dataset import DatasetError
-    from train.fit import RunError
+    from train.run import RunError
 
     try:
         path, rows = export(args.run_dir, args.out, args.verify, args.opset or DEFAULT_OPSET)

@@ -18,7 +18,8 @@ from edge_runtime.runner import OnnxRunner
 from sim import __version__, make_benchmark
 from sim.dataset import file_hash
 from train.data import ObserverData
-from train.fit import RunError, load_run
+from train.fit import load_run
+from train.run import RunDir, RunError
 from train.fno import FNO1d
 
 PARITY_TOLERANCE = 1e-5  # relative L2 of the rollout / window, torch vs onnxruntime
@@ -48,7 +49,7 @@ class _Window(nn.Module):
 
 def _metadata(model, meta: dict, run: Path) -> dict:
     bench = make_benchmark(meta["benchmark"], meta["train_meta"]["variant"])
-    evaluation = json.loads((run / "eval.json").read_text())
+    evaluation = RunDir(run).read("eval")
     kind = meta["kind"]
     if meta["benchmark"] == "arz":
         initial = json.dumps(np.round(bench.default_initial_estimate(1)[0], 8).tolist())
@@ -72,6 +73,8 @@ def _metadata(model, meta: dict, run: Path) -> dict:
         "versions": json.dumps({"torch": torch.__version__, "onnx": version("onnx"), "edge-observer": __version__}),
         "train_data_sha256": file_hash(train_path) if train_path.exists() else "",
         "train_data_seed": str(meta["train_meta"].get("seed")), "source_commit": commit,
+        # the zoo's README is rendered from these (models/*.onnx are its only source)
+        "params": str(evaluation.get("params", meta.get("params", ""))), "epochs": str(evaluation.get("epochs", "")),
     }
 
 
@@ -123,8 +126,7 @@ def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path,
     import onnx
 
     run = Path(run_dir)
-    if not (run / "eval.json").exists():
-        raise RunError(f"{run}: not evaluated (no eval.json); run `observer-train evaluate` first")
+    RunDir(run).read("eval")  # refuses a run that was not evaluated
     if not 18 <= opset <= onnx.defs.onnx_opset_version():
         raise RunError(f"opset {opset} is not supported (choose 18..{onnx.defs.onnx_opset_version()})")
     out = Path(out)
@@ -157,6 +159,9 @@ def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path,
     onnx.checker.check_model(str(tmp), full_check=True)
     read_model(str(tmp))  # the runtime's own loader accepts it
     rows = parity(model, kind, meta, tmp, data)
+    entry = proto.metadata_props.add()  # the graph is the one just checked; only the record grows
+    entry.key, entry.value = "parity_rel_l2", repr(max(r["rel_l2"] for r in rows))
+    onnx.save(proto, tmp)
     os.replace(tmp, out)
     return out, rows
 

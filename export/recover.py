@@ -27,7 +27,8 @@ from export.onnx_export import PARITY_TOLERANCE, parity
 from sim.dataset import DatasetError, file_hash
 from train.config import profile as get_profile
 from train.data import ObserverData
-from train.fit import RunError, _save_atomic, fit_normalizer, make_model, run_config
+from train.fit import fit_normalizer, make_model, run_config
+from train.run import RunDir, RunError
 from train.spectral import SpectralConv1d
 
 
@@ -108,9 +109,10 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
                "peak_rss_mb": None}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(run_meta, indent=1))
-    _save_atomic({"model": model.state_dict()}, out / "model.pt")
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    run = RunDir(out)
+    run.write("config", run_meta)
+    run.save_tensors("model", {"model": model.state_dict()})
+    run.write("summary", summary)
     return {"out": str(out), "parity": worst, "matched_by_shape": by_shape}
 
 

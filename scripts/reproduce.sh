@@ -13,9 +13,10 @@ for b in $BENCHES; do
   [ -f data/$b-test.npz ] || $BIN/observer-sim generate $b --n 100 --seed 2 --out data/$b-test.npz
 done
 fit_one() {
-  local b=$1 k=$2 run=runs/$1-$2 resume=""
-  [ -f $run/model.pt ] && return 0
-  [ -f $run/checkpoint.pt ] && resume=--resume
+  local b=$1 k=$2 run=runs/$1-$2 resume="" state
+  state=$($BIN/python -m train.run state $run)  # done / resume / new: train.run owns the file names
+  [ $state = done ] && return 0
+  [ $state = resume ] && resume=--resume
   $BIN/observer-train fit $b --model $k --profile cpu --train data/$b-train.npz --test data/$b-test.npz \
     --out $run $resume > $run.log 2>&1
 }
@@ -34,10 +35,11 @@ for b in $BENCHES; do
   w=${WINDOW[$b]} run=runs/$b-feedforward-w${WINDOW[$b]}
   [ -f data/$b-rie-train.npz ] || $BIN/observer-sim generate $b --n 1000 --seed 3 --random-initial-estimate --out data/$b-rie-train.npz
   [ -f data/$b-rie-test.npz ] || $BIN/observer-sim generate $b --n 100 --seed 4 --random-initial-estimate --out data/$b-rie-test.npz
-  [ -f $run/model.pt ] || $BIN/observer-train fit $b --model feedforward --profile cpu --window $w --epochs ${EPOCHS[$b]} --max-minutes 16 \
-    --train data/$b-rie-train.npz --test data/$b-rie-test.npz --out $run $([ -f $run/checkpoint.pt ] && echo --resume) > $run.log 2>&1
+  state=$($BIN/python -m train.run state $run)
+  [ $state = done ] || $BIN/observer-train fit $b --model feedforward --profile cpu --window $w --epochs ${EPOCHS[$b]} --max-minutes 16 \
+    --train data/$b-rie-train.npz --test data/$b-rie-test.npz --out $run $([ $state = resume ] && echo --resume) > $run.log 2>&1
   $BIN/observer-train evaluate $run --test data/$b-rie-test.npz
-  cp $run/eval.json results/$b-feedforward-window$w-chaining.json
-  cp $run/curve.png results/$b-feedforward-window$w-curve.png
+  cp $($BIN/python -m train.run path $run eval) results/$b-feedforward-window$w-chaining.json
+  cp $($BIN/python -m train.run path $run curve) results/$b-feedforward-window$w-curve.png
 done
 $BIN/python -m export.zoo

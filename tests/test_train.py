@@ -10,7 +10,9 @@ import torch
 from sim.dataset import save
 from sim.generate import generate
 from train.evaluate import evaluate
-from train.fit import RunError, fit, load_checkpoint
+from train.fit import fit
+from train.run import RunError
+from train.run import load_tensors as load_checkpoint
 from train.report import render, report
 
 
@@ -97,3 +99,18 @@ def test_bad_inputs_one_line_reason(data, tmp_path):
         assert len(lines) == 1 and lines[0].startswith("observer-train: error:"), (args, r.stderr[-500:])
     with pytest.raises(RunError, match="not a readable checkpoint"):
         load_checkpoint(run / "model.pt")
+
+
+def test_run_dir_owns_the_file_names(data, tmp_path):
+    from train.run import FILES, RunDir
+
+    run = RunDir(tmp_path / "r")
+    assert run.state() == "new"
+    with pytest.raises(RunError, match="no eval.json; run `observer-train evaluate` first"):
+        run.read("eval")
+    tr, te = data["rd-pt"]
+    fit("rd-pt", "recurrent", "smoke", tr, te, run.path, progress=False, stop_after=1)
+    assert run.state() == "resume" and run.read("config")["benchmark"] == "rd-pt"
+    assert not list(run.path.glob("*.tmp"))  # atomic writes leave no temporaries
+    r = subprocess.run([sys.executable, "-m", "train.run", "path", str(run.path), "eval"], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == str(run.path / FILES["eval"])

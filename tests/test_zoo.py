@@ -30,7 +30,7 @@ def test_shipped_model(path):
     assert np.isfinite(err) and err <= 1.5 * info.test_rel_l2, (err, info.test_rel_l2)
 
 
-def test_zoo_exports_what_it_is_asked_and_keeps_the_other_rows(tmp_path, monkeypatch):
+def test_zoo_exports_what_it_is_asked_and_renders_every_row_from_metadata(tmp_path, monkeypatch):
     import shutil
 
     import export.zoo as zoo
@@ -41,8 +41,7 @@ def test_zoo_exports_what_it_is_asked_and_keeps_the_other_rows(tmp_path, monkeyp
     models = tmp_path / "models"
     models.mkdir()
     shutil.copy(MODELS[0], models / MODELS[0].name)  # a model exported earlier, its run gone
-    kept = f"| {MODELS[0].name} | 1 | 2 | 3 | 4 | 5 | 6 | 7 |"
-    (models / "README.md").write_text(f"# Shipped models\n\n| file |\n|---|\n{kept}\n")
+    (models / "README.md").write_text("# Shipped models\n\n| file |\n|---|\n| stale row |\n")
     train, test = tmp_path / "tr.npz", tmp_path / "te.npz"
     save(generate("rd-pt", 6, seed=1, progress=False), train)
     save(generate("rd-pt", 2, seed=2, progress=False), test)
@@ -54,4 +53,8 @@ def test_zoo_exports_what_it_is_asked_and_keeps_the_other_rows(tmp_path, monkeyp
                      "--kinds", "recurrent"]) == 0
     assert sorted(p.name for p in models.glob("*.onnx")) == sorted({MODELS[0].name, "rd-pt-recurrent.onnx"})
     readme = (models / "README.md").read_text()
-    assert kept in readme and "| rd-pt-recurrent.onnx |" in readme and "feedforward" not in readme.replace(MODELS[0].name, "")
+    assert "stale row" not in readme and "feedforward" not in readme.replace(MODELS[0].name, "")
+    old, new = read_model(str(models / MODELS[0].name)).meta, read_model(str(models / "rd-pt-recurrent.onnx")).meta
+    assert f"| {MODELS[0].name} | {int(old['params']):,} | {old['epochs']} |" in readme
+    assert f"| rd-pt-recurrent.onnx | {int(new['params']):,} | {new['epochs']} |" in readme
+    assert float(new["parity_rel_l2"]) <= 1e-5 and int(new["epochs"]) == 3

@@ -13,6 +13,7 @@ from train.data import ObserverData, rel_l2_per_field
 from train.fit import load_run
 from train.observers import count_parameters
 from train.rollout import chain_windows, predict_horizon
+from train.run import RunDir
 
 
 def _per_field(err: torch.Tensor, names) -> dict:
@@ -105,7 +106,7 @@ def evaluate(run_dir, test_path, figure=None) -> dict:
     names = meta["train_meta"]["state_names"]
     pred_test = _predict(model, kind, test)
     pred_train = _predict(model, kind, train)
-    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    summary = RunDir(run).read("summary", default={})
     result = {
         "benchmark": bench, "kind": kind, "profile": meta["profile_name"], "params": count_parameters(model),
         "train_hours": summary.get("train_seconds", float("nan")) / 3600, "epochs": summary.get("epochs"),
@@ -122,8 +123,8 @@ def evaluate(run_dir, test_path, figure=None) -> dict:
     }
     if kind != "feedforward":
         result["one_step_rel_l2"] = one_step_error(model, kind, test)
-    (run / "eval.json").write_text(json.dumps(result, indent=1))
-    plot_figure(pred_test, test, Path(figure) if figure else run / "figure.png", f"{bench} {kind}")
+    RunDir(run).write("eval", result)
+    plot_figure(pred_test, test, Path(figure) if figure else RunDir(run).file("figure"), f"{bench} {kind}")
     return result
 
 

@@ -7,8 +7,6 @@ Checkpoints are plain tensors and numbers, loaded with torch.load(weights_only=T
 """
 from __future__ import annotations
 
-import json
-import os
 import resource
 import time
 from pathlib import Path
@@ -20,10 +18,8 @@ from train.config import ModelConfig, Profile, TrainConfig, profile as get_profi
 from train.data import ObserverData, rel_l2_per_field
 from train.observers import build, count_parameters
 from train.rollout import predict_horizon, recurrent_rollout
+from train.run import RunDir, RunError
 
-
-class RunError(ValueError):
-    """A run directory or checkpoint that cannot be used; one-line message."""
 
 
 def peak_rss_mb() -> float:
@@ -48,19 +44,6 @@ def run_config(benchmark: str, kind: str, profile_name: str, prof: Profile, mode
             "shape": list(train.shape), "frames": train.frames, "h": train.h}
 
 
-def _save_atomic(obj, path: Path):
-    tmp = path.with_suffix(".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: Path) -> dict:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise RunError(f"{path}: no such checkpoint") from None
-    except Exception as e:  # a truncated or foreign file: zip, pickle and storage errors
-        raise RunError(f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
 
 
 def rollout_length(cfg: TrainConfig, epoch: int, frames: int) -> int:
@@ -132,15 +115,15 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
     train = ObserverData(train_path, benchmark, cfg.max_train)
     test = ObserverData(test_path, benchmark)
     train.check_compatible(test)
-    ckpt_path = out / "checkpoint.pt"
+    run = RunDir(out)
     if resume:
-        if not ckpt_path.exists():
+        if not run.has("checkpoint"):
             raise RunError(f"{out}: nothing to resume (no checkpoint.pt)")
-        saved = json.loads((out / "config.json").read_text())
+        saved = run.read("config")
         prof = Profile(ModelConfig(**saved["profile"]["model"]), TrainConfig(**saved["profile"]["train"]),
                        saved["profile"]["notes"])
         cfg = prof.train
-    elif ckpt_path.exists():
+    elif run.has("checkpoint"):
         raise RunError(f"{out}: already holds a run; use --resume or another --out")
     out.mkdir(parents=True, exist_ok=True)
 
@@ -155,7 +138,7 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
     gen = torch.Generator().manual_seed(cfg.seed)
     start_epoch, elapsed = 0, 0.0
     if resume:
-        state = load_checkpoint(ckpt_path)
+        state = run.load_tensors("checkpoint")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
@@ -163,7 +146,7 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
         start_epoch, elapsed = state["epoch"] + 1, state["elapsed"]
     else:
         meta = run_config(benchmark, kind, profile_name, prof, model, train, test)
-        (out / "config.json").write_text(json.dumps(meta, indent=1))
+        run.write("config", meta)
 
     ran = 0
     bar = tqdm(range(start_epoch, cfg.epochs), desc=f"{benchmark} {kind}", unit="epoch",
@@ -186,10 +169,10 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
         line = {"epoch": epoch, "train_loss": sum(losses) / len(losses), "test_rel_l2_20": test_err,
                 "lr": opt.param_groups[0]["lr"], "elapsed_s": round(elapsed, 2), "peak_rss_mb": round(peak_rss_mb(), 1),
                 "rollout": rollout_length(cfg, epoch, train.frames) if kind == "recurrent" else None}
-        with open(out / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(line) + "\n")
-        _save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                      "generator": gen.get_state(), "epoch": epoch, "elapsed": elapsed}, ckpt_path)
+        run.append_metrics(line)
+        run.save_tensors("checkpoint", {"model": model.state_dict(), "optimizer": opt.state_dict(),
+                                        "scheduler": sched.state_dict(), "generator": gen.get_state(), "epoch": epoch,
+                                        "elapsed": elapsed})
         bar.set_postfix(loss=f"{line['train_loss']:.3e}", test=f"{test_err:.3e}")
         ran += 1
         if stop_after is not None and ran >= stop_after and epoch + 1 < cfg.epochs:
@@ -198,10 +181,10 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
             status = "time budget reached"
             break
     bar.close()
-    _save_atomic({"model": model.state_dict()}, out / "model.pt")
+    run.save_tensors("model", {"model": model.state_dict()})
     summary = {"status": status, "epochs": epoch + 1 if cfg.epochs > start_epoch else start_epoch,
                "train_seconds": elapsed, "peak_rss_mb": peak_rss_mb()}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    run.write("summary", summary)
     plot_curve(out)
     return summary
 
@@ -212,7 +195,8 @@ def plot_curve(out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    run = RunDir(out)
+    lines = run.metrics()
     minutes = [x["elapsed_s"] / 60 for x in lines]
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.semilogy(minutes, [x["train_loss"] for x in lines], label="train loss (rel. L2)")
@@ -221,24 +205,23 @@ def plot_curve(out: Path) -> None:
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "curve.png", dpi=90)
+    fig.savefig(run.file("curve"), dpi=90)
     plt.close(fig)
 
 
 def load_run(run_dir):
     """(model, config) of a finished run, for evaluation and export."""
-    run = Path(run_dir)
-    if not (run / "config.json").exists():
+    run = RunDir(run_dir)
+    if not run.has("config"):
         raise RunError(f"{run}: not a run directory (no config.json)")
-    meta = json.loads((run / "config.json").read_text())
-    weights = run / "model.pt" if (run / "model.pt").exists() else run / "checkpoint.pt"
-    state = load_checkpoint(weights)
+    meta = run.read("config")
+    state = run.weights()
     cfg = ModelConfig(**meta["profile"]["model"])
     nx, s, m = meta["shape"]
     model = build(meta["benchmark"], nx, s, m, cfg, meta["benchmark"] == "rd-pt")
     try:
         model.load_state_dict(state["model"])
     except (KeyError, RuntimeError) as e:
-        raise RunError(f"{weights}: weights do not fit the run's model ({str(e).splitlines()[0][:120]})") from None
+        raise RunError(f"{run}: weights do not fit the run's model ({str(e).splitlines()[0][:120]})") from None
     model.eval()
     return model, meta

@@ -5,6 +5,8 @@ import json
 import shutil
 from pathlib import Path
 
+from train.run import RunDir
+
 # test relative L2 against the PDE observer and s/instance, from the paper's tables (its one home here)
 PAPER = {
     "rd-exp": {"feedforward": 5.68e-4, "recurrent": 0.1903, "lstm": 0.595, "conventional_s": 7.76, "fno_s": 0.0065},
@@ -21,18 +23,15 @@ def report(run_dirs, results_dir="results") -> str:
     out = Path(results_dir)
     out.mkdir(parents=True, exist_ok=True)
     for run in run_dirs:
-        ev = Path(run) / "eval.json"
-        if not ev.exists():
-            raise ValueError(f"{run}: not evaluated (no eval.json); run `observer-train evaluate` first")
-        r = json.loads(ev.read_text())
+        r = RunDir(run).read("eval")
         path = out / f"{r['benchmark']}.json"
         doc = json.loads(path.read_text()) if path.exists() else {"benchmark": r["benchmark"], "models": {}}
         doc["models"][r["kind"]] = {k: r[k] for k in KEYS if k in r} | {"run": str(run)}
         doc["models"][r["kind"]]["error_vs_truth"] = r.get("error_vs_truth")
         path.write_text(json.dumps(doc, indent=1) + "\n")
-        for name in ("curve.png", "figure.png"):  # the error-versus-training-time curve and the Fig. 4 look-alike
-            if (Path(run) / name).exists():
-                shutil.copyfile(Path(run) / name, out / f"{r['benchmark']}-{r['kind']}-{name}")
+        for name in ("curve", "figure"):  # the error-versus-training-time curve and the Fig. 4 look-alike
+            if RunDir(run).has(name):
+                shutil.copyfile(RunDir(run).file(name), out / f"{r['benchmark']}-{r['kind']}-{name}.png")
     table = render(out)
     (out / "README.md").write_text(table)
     return table
