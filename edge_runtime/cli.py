@@ -10,6 +10,7 @@ from pathlib import Path
 from edge_runtime.keys import check_id, check_prefix
 from edge_runtime.model import ModelError, read_model, shipped_models
 from edge_runtime.zenoh_session import ConfigError, build_config, open_session
+from sim import BENCHMARKS
 from sim.dataset import DatasetError
 
 PROG = "edge-observer"
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
     _zenoh_flags(p, default_mode="client")
     dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
-    dm.add_argument("--benchmark", choices=("rd-exp", "rd-pt", "arz"), default="rd-exp")
+    dm.add_argument("--benchmark", choices=sorted(BENCHMARKS), default="rd-exp")
     dm.add_argument("--kind", choices=("recurrent", "feedforward"), default="recurrent")
     dm.add_argument("--model", default=None, help="a model path or name instead of <benchmark>-<kind>")
     dm.add_argument("--backend", choices=("onnx", "classical"), default="onnx")

@@ -51,10 +51,8 @@ def _metadata(model, meta: dict, run: Path) -> dict:
     bench = make_benchmark(meta["benchmark"], meta["train_meta"]["variant"])
     evaluation = RunDir(run).read("eval")
     kind = meta["kind"]
-    if meta["benchmark"] == "arz":
-        initial = json.dumps(np.round(bench.default_initial_estimate(1)[0], 8).tolist())
-    else:
-        initial = "zeros"
+    initial_state = bench.default_initial_estimate(1)[0]
+    initial = json.dumps(np.round(initial_state, 8).tolist()) if np.any(initial_state) else "zeros"
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).parent, timeout=10).stdout.strip()

@@ -18,7 +18,32 @@ try:  # one home for the version: pyproject.toml
 except PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0+unknown"
 
+ENTRY_POINT_GROUP = "edge_observer.benchmarks"
 BENCHMARKS: dict[str, type[Benchmark]] = {"rd-exp": RdExp, "rd-pt": RdPt, "arz": Arz}
+
+
+def register_benchmark(cls: type[Benchmark], name: str | None = None) -> type[Benchmark]:
+    """Make a benchmark known to every layer (generate, train, export, the runtime)."""
+    BENCHMARKS[name or cls.name] = cls
+    return cls
+
+
+def _load_plugins() -> None:
+    """Installed packages add benchmarks through the entry-point group
+    `edge_observer.benchmarks` (name = "module:Class"); the built-ins are listed there too."""
+    import warnings
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name in BENCHMARKS:
+            continue
+        try:
+            register_benchmark(ep.load(), ep.name)
+        except Exception as e:  # noqa: BLE001 - a broken plug-in must not break the package
+            warnings.warn(f"benchmark plug-in {ep.name!r} ({ep.value}) not loaded: {e}", stacklevel=2)
+
+
+_load_plugins()
 
 
 def make_benchmark(name: str, variant: str = "design", **kwargs) -> Benchmark:
@@ -28,4 +53,4 @@ def make_benchmark(name: str, variant: str = "design", **kwargs) -> Benchmark:
     return BENCHMARKS[name](variant=variant, **kwargs)
 
 
-__all__ = ["BENCHMARKS", "Arz", "Benchmark", "CflError", "RdExp", "RdPt", "make_benchmark"]
+__all__ = ["BENCHMARKS", "Arz", "Benchmark", "CflError", "RdExp", "RdPt", "make_benchmark", "register_benchmark"]

@@ -47,6 +47,13 @@ class Arz(Benchmark):
     scheme = "two-step Lax-Wendroff (Richtmyer), characteristic boundaries"
     state_names = ("rho", "v")
     measurement_names = ("y_q", "y_v", "y_out")
+    params_class = ArzParams
+    derived_channel_names = ("rho_out",)
+
+    @staticmethod
+    def derived_channels(y):
+        """The outlet density y_out / y_v = rho*, which sets the observer's gains."""
+        return y[..., 2:3] / y[..., 1:2]
     chunks_in_processes = True  # elementwise numpy, one core per process
 
     def __init__(self, variant: str = "design", rho_star=0.12, **overrides):

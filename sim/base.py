@@ -28,6 +28,15 @@ class Benchmark:
     measurement_names: tuple[str, ...]
     scheme: str  # human-readable name of the time discretisation
     chunks_in_processes = False  # generate's default: solve chunks in worker processes
+    params_class: type  # the parameter dataclass: `--param KEY=VALUE` names its fields
+    time_varying: bool = False  # the observer's gains depend on t: neural models get a time input
+    derived_channel_names: tuple[str, ...] = ()  # input channels computed from the measurements
+
+    @staticmethod
+    def derived_channels(y):
+        """Channels derived from the measurements y [..., M] -> [..., D] (numpy or torch:
+        slicing and arithmetic only); the neural observers append them to their inputs."""
+        return y[..., :0]
 
     @property
     def nx(self) -> int:
@@ -112,7 +121,6 @@ class ParabolicBenchmark(Benchmark):
     state_names = ("u",)
     measurement_names = ("y",)
     unknown: slice  # which nodes of the frame are solver unknowns
-    time_varying: bool = False
 
     def _setup(self, variant: str, variants: tuple[str, ...], params, unknown: slice) -> None:
         """The common grid on [0, 1]: nx nodes, n_frames frames over T."""

@@ -17,9 +17,7 @@ PROG = "observer-sim"
 
 def _parse_overrides(name: str, items: list[str]) -> dict:
     """--param KEY=VALUE pairs, typed by the benchmark's parameter dataclass."""
-    params_cls = {"rd-exp": "RdExpParams", "rd-pt": "RdPtParams", "arz": "ArzParams"}[name]
-    module = sys.modules[BENCHMARKS[name].__module__]
-    fields = {f.name: f.type for f in dataclasses.fields(getattr(module, params_cls))}
+    fields = {f.name: f.type for f in dataclasses.fields(BENCHMARKS[name].params_class)}
     out = {}
     for item in items:
         key, sep, value = item.partition("=")

@@ -17,7 +17,6 @@ import numpy as np
 
 FORMAT = "edge-observer-dataset/1"
 _FIXED_TIME = (1980, 1, 1, 0, 0, 0)
-_KNOWN = {"rd-exp": (("u",), ("y",)), "rd-pt": (("u",), ("y",)), "arz": (("rho", "v"), ("y_q", "y_v", "y_out"))}
 
 
 class DatasetError(ValueError):
@@ -106,12 +105,14 @@ def validate(ds: Dataset, name: str = "dataset") -> None:
     if meta.get("format") != FORMAT:
         raise DatasetError(f"{name}: format is {meta.get('format')!r}, expected {FORMAT!r}")
     bench = meta.get("benchmark")
-    if bench not in _KNOWN:
+    from sim import BENCHMARKS
+
+    if bench not in BENCHMARKS:
         raise DatasetError(f"{name}: unknown benchmark {bench!r}")
     for key in ("h", "state_names", "measurement_names", "variant"):
         if key not in meta:
             raise DatasetError(f"{name}: meta lacks {key!r}")
-    states, measurements = _KNOWN[bench]
+    states, measurements = BENCHMARKS[bench].state_names, BENCHMARKS[bench].measurement_names
     if tuple(meta["state_names"]) != states or tuple(meta["measurement_names"]) != measurements:
         raise DatasetError(f"{name}: state/measurement names {meta['state_names']}/{meta['measurement_names']} "
                            f"do not match benchmark {bench}")

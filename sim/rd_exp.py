@@ -52,6 +52,7 @@ def p10(p: RdExpParams) -> float:
 
 class RdExp(ParabolicBenchmark):
     name = "rd-exp"
+    params_class = RdExpParams
     scheme = "Crank-Nicolson (implicit-Euler start-up), ghost node at x=1"
 
     def __init__(self, variant: str = "design", **overrides):

@@ -82,6 +82,7 @@ class RdPt(ParabolicBenchmark):
     name = "rd-pt"
     scheme = "implicit Euler, y = u_x(1) by 2nd-order one-sided difference"
     time_varying = True
+    params_class = RdPtParams
 
     def __init__(self, variant: str = "design", **overrides):
         params = RdPtParams(**overrides)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+from sim import BENCHMARKS
 from sim.dataset import DatasetError, load
 
 
@@ -20,7 +21,7 @@ class ObserverData:
         self.y = torch.from_numpy(ds.y[sl])
         self.x, self.t, self.h = ds.x, ds.t, ds.h
         self.params = {k: v[sl] for k, v in ds.params.items()}
-        self.time_varying = ds.benchmark == "rd-pt"
+        self.time_varying = BENCHMARKS[ds.benchmark].time_varying
 
     @property
     def n(self) -> int:

@@ -18,6 +18,7 @@ from train.config import ModelConfig, Profile, TrainConfig, profile as get_profi
 from train.data import ObserverData, rel_l2_per_field
 from train.observers import build, count_parameters
 from train.rollout import predict_horizon, recurrent_rollout
+from sim import BENCHMARKS
 from train.run import RunDir, RunError
 
 
@@ -218,7 +219,7 @@ def load_run(run_dir):
     state = run.weights()
     cfg = ModelConfig(**meta["profile"]["model"])
     nx, s, m = meta["shape"]
-    model = build(meta["benchmark"], nx, s, m, cfg, meta["benchmark"] == "rd-pt")
+    model = build(meta["benchmark"], nx, s, m, cfg, BENCHMARKS[meta["benchmark"]].time_varying)
     try:
         model.load_state_dict(state["model"])
     except (KeyError, RuntimeError) as e:

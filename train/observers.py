@@ -15,6 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from sim import BENCHMARKS
 from train.config import ModelConfig
 from train.fno import FNO1d, FNO2d
 
@@ -52,16 +53,15 @@ class _Observer(nn.Module):
         super().__init__()
         self.benchmark, self.nx, self.states, self.measurements = benchmark, nx, states, measurements
         self.config = config
-        self.derived = 1 if benchmark == "arz" else 0
+        self._derive = BENCHMARKS[benchmark].derived_channels  # a fact of the benchmark, from sim
+        self.derived = len(BENCHMARKS[benchmark].derived_channel_names)
         self.uses_time = bool(time_varying and config.time_channel)
         self.norm = Normalizer(states, measurements, self.derived)
         self.channels = states + measurements + self.derived + (1 if self.uses_time else 0)
 
     def derive(self, y):
-        """Measurement-derived channels: arz's outlet density y_out / y_v."""
-        if not self.derived:
-            return y[..., :0]
-        return y[..., 2:3] / y[..., 1:2]
+        """Measurement-derived channels (the benchmark's, e.g. arz's outlet density y_out / y_v)."""
+        return self._derive(y)
 
     def _measurement_channels(self, y):
         n = self.norm

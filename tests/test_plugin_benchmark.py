@@ -1,0 +1,89 @@
+"""A benchmark from outside the package goes through generate, a smoke fit, export and the
+daemon, with no edit to sim/, train/, export/ or edge_runtime/ (registered at run time, as
+an installed package's entry point would register it)."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim
+from edge_runtime.assurance import AssuranceConfig
+from edge_runtime.daemon import DaemonConfig
+from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.model import read_model
+from edge_runtime.observers import make_observer
+from export.onnx_export import export
+from sim.dataset import load, save
+from sim.generate import generate
+from train.evaluate import evaluate
+from train.fit import fit
+
+sys.path.insert(0, str(Path(__file__).parent / "plugins"))  # the plug-in's own "installed" module
+from heat_benchmark import Heat  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def heat(tmp_path_factory):
+    sim.register_benchmark(Heat)
+    yield tmp_path_factory.mktemp("heat")
+    sim.BENCHMARKS.pop("toy-heat")
+
+
+def test_the_toy_observer_converges_faster_than_the_open_loop(heat):
+    errs = []
+    for gain in (200.0, 0.0):
+        ds = generate("toy-heat", 4, seed=0, overrides={"gain": gain}, progress=False)
+        errs.append(np.linalg.norm((ds.u - ds.u_hat)[:, :, :, 0], axis=2))
+    closed, open_loop = errs
+    assert np.all(closed[:, -1] < 0.3 * closed[:, 0]) and np.all(closed[:, -1] < 0.9 * open_loop[:, -1])
+
+
+def test_a_plugin_benchmark_runs_the_whole_pipeline(heat):
+    train, test = heat / "tr.npz", heat / "te.npz"
+    save(generate("toy-heat", 8, seed=1, progress=False), train)
+    save(generate("toy-heat", 3, seed=2, progress=False), test)
+    assert load(test).meta["benchmark"] == "toy-heat"
+    fit("toy-heat", "recurrent", "smoke", train, test, heat / "run", progress=False)
+    evaluate(heat / "run", test)
+    path, parity = export(heat / "run", heat / "heat.onnx")
+    assert max(r["rel_l2"] for r in parity) <= 1e-5
+    info = read_model(str(path))
+    assert (info.benchmark, info.nx, info.state_names) == ("toy-heat", 33, ["u"])
+    ys = load(test).y[:, 1:]
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", shadow=True, assurance=AssuranceConfig(None),
+                                           stale_after=60.0))
+    out = d.stream(ys, info.h, ["a", "b", "c"])
+    for i, p in enumerate("abc"):
+        obs = make_observer(info)
+        want = np.stack([obs.push(y)[0] for y in ys[i].astype(np.float32)]).reshape(40, -1)
+        np.testing.assert_allclose(out[p]["estimates"], want, rtol=1e-5, atol=1e-6)  # batch of 3 vs 1
+        assert out[p]["monitor"].shape == (40, 2) and np.all(np.isfinite(out[p]["monitor"][:, 0]))
+    # the shadow is the plug-in's own PDE observer, through the runtime's classical backend
+    ref = make_observer(info, "classical")
+    pde = np.stack([ref.push(y)[0] for y in ys[0].astype(np.float32)])
+    want = load(test).u_hat[0, 1:, :, 0]  # (the streaming form interpolates the measurements between frames)
+    assert np.linalg.norm(pde[:, :, 0] - want) / np.linalg.norm(want) < 1e-2
+
+
+def test_installed_plugins_register_through_the_entry_point_group(monkeypatch):
+    import importlib.metadata as md
+
+    eps = [md.EntryPoint("toy-heat-ep", "heat_benchmark:Heat", sim.ENTRY_POINT_GROUP),
+           md.EntryPoint("broken", "no_such_module:Nothing", sim.ENTRY_POINT_GROUP)]
+    monkeypatch.setattr(md, "entry_points", lambda group: eps if group == sim.ENTRY_POINT_GROUP else [])
+    try:
+        with pytest.warns(UserWarning, match="broken"):
+            sim._load_plugins()
+        assert sim.BENCHMARKS["toy-heat-ep"] is Heat and "broken" not in sim.BENCHMARKS
+        assert sim.make_benchmark("toy-heat-ep").nx == 33
+    finally:
+        sim.BENCHMARKS.pop("toy-heat-ep", None)
+
+
+def test_the_built_ins_are_declared_in_the_entry_point_group():
+    import importlib.metadata as md
+
+    declared = {ep.name: ep.load() for ep in md.entry_points(group=sim.ENTRY_POINT_GROUP)}
+    assert {name: cls for name, cls in declared.items() if name in ("rd-exp", "rd-pt", "arz")} == \
+        {"rd-exp": sim.RdExp, "rd-pt": sim.RdPt, "arz": sim.Arz}
