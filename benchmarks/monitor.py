@@ -68,8 +68,9 @@ def scenarios(info, n):
     yield "stuck after frame 30", clean, Faults(stuck_after=30), None
     yield "ic smooth", generate(b, n, seed=13, ic="smooth", variant=info.meta["variant"], progress=False), Faults(), None
     if b == "arz":
-        yield "rho* in [0.13, 0.14]", generate(b, n, seed=14, overrides={"rho_star_low": 0.13, "rho_star_high": 0.14},
-                                               progress=False), Faults(), None
+        # below the training range [0.11, 0.12]: above it the plant itself blows up (measured from 0.122)
+        yield "rho* in [0.09, 0.095]", generate(b, n, seed=14, overrides={"rho_star_low": 0.09, "rho_star_high": 0.095},
+                                                progress=False), Faults(), None
 
 
 def faulty(ds, faults, noise, seed=0):

@@ -132,6 +132,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="fault: the sensor repeats frame K's measurement from then on")
     p.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
     _zenoh_flags(p, default_mode="client")
+    ro = sub.add_parser("router", help="a zenoh router where sensors, consumers and daemons meet (loopback default)")
+    ro.add_argument("-c", "--config", default=None, help="zenoh JSON5 config file, applied as given")
+    ro.add_argument("-l", "--listen", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
+    ro.add_argument("-e", "--connect", action="append", default=[], help="another router to connect to")
     dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
     dm.add_argument("--benchmark", choices=sorted(BENCHMARKS), default="rd-exp")
     dm.add_argument("--kind", choices=("recurrent", "feedforward"), default="recurrent")
@@ -150,6 +154,13 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args)
         if args.command == "replay":
             return _replay(args)
+        if args.command == "router":
+            import logging
+
+            from edge_runtime.router import run_router
+
+            logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+            return run_router(args.config, args.listen, args.connect)
         if args.command == "demo":
             from edge_runtime.demo import demo, summary_text
 
