@@ -341,3 +341,30 @@ def test_feed_forward_with_a_hop_shorter_than_the_window(smoke, tmp_path):
         np.testing.assert_array_equal(np.stack([f.values for f in got]), np.stack(want).reshape(60, -1))
     finally:
         assert d.stop() == 0
+
+
+def test_shadow_over_zenoh_clean_return_and_stale(tmp_path):
+    """Over loopback: a clean plant never alarms; a sensor stuck for 20 frames alarms once and
+    returns (hysteresis); a plant gone silent is reported stale with its monitor state kept."""
+    info = read_model("rd-exp-recurrent")
+    ds = generate("rd-exp", 2, seed=21, progress=False)
+    d = Daemon(info.path, tmp_path, "--shadow", "--fallback-threshold", "0.015", "--stale-after", "1.0")
+    try:
+        clean, stuck = ds.y[0, 1:], ds.y[1, 1:].copy()
+        stuck[25:45] = stuck[24]
+        for k in range(1, 101):
+            d.put("clean", encode_frame(k, k * info.h, clean[k - 1]))
+            d.put("stuck", encode_frame(k, k * info.h, stuck[k - 1]))
+            time.sleep(0.004)
+        assert wait_for(lambda: len(d.estimates["clean"]) == 100 and len(d.estimates["stuck"]) == 100)
+        s = d.status()["plants"]
+        assert s["clean"]["monitor"]["alarms"] == 0 and not any(f.flags for f in d.estimates["clean"])
+        assert s["stuck"]["monitor"]["alarms"] == 1 and s["stuck"]["monitor"]["returns"] == 1, s["stuck"]["monitor"]
+        flagged = [f.seq for f in sorted(d.estimates["stuck"], key=lambda f: f.seq) if f.flags & 1]
+        assert flagged == list(range(flagged[0], flagged[-1] + 1)) and flagged[-1] < 100
+        assert s["clean"]["health"] == "ok" and s["stuck"]["health"] == "ok"
+        assert wait_for(lambda: d.status()["plants"]["stuck"]["health"] == "stale", timeout=5)
+        s = d.status()["plants"]["stuck"]
+        assert s["stale"] == 1 and s["monitor"]["alarms"] == 1 and s["monitor"]["fallback_frames"] > 0
+    finally:
+        assert d.stop() == 0

@@ -149,8 +149,8 @@ _key = st.sampled_from(["edge-observer/a/y", "edge-observer/b/y", "edge-observer
                         "elsewhere/a/y", "edge-observer/a/b/y"])
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.lists(st.tuples(_key, _payload), max_size=40))
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(_key, _payload), min_size=1, max_size=60))
 def test_intake_never_raises_counts_add_up_and_publishes_only_finite(info, messages):
     d = make_daemon(info, queue_limit=8)
     expected_bad = 0
