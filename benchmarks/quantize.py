@@ -1,0 +1,156 @@
+"""int8 and fp16 study of the shipped models: accuracy and speed of each variant, measured
+in one run against the float32 model and the classical observer's step.
+
+    python benchmarks/quantize.py [--models rd-exp-recurrent,...] [--n 20] [--out results/quantize.json]
+
+Variants (onnxruntime's own tools):
+- `int8 dynamic`: quantize_dynamic, int8 weights of every MatMul/Gemm, activations quantised
+  per call (per-channel scales fail there: the spectral layers' per-mode blocks are 3-D);
+- `int8 dynamic lift+head+pointwise` (per tensor, and per channel): only the products with a
+  2-D weight, the spectral layers stay float32;
+- `int8 static`: quantize_static (QDQ), activations calibrated on 8 training-like instances;
+- `fp16`: float16 weights and activations (inputs and outputs stay float32).
+Accuracy: the paper's metric of the rollout (recurrent) or the chained windows (feed-forward)
+against the PDE observer on fresh instances (seed 31); speed: one step (recurrent) or one
+window (feed-forward) at batch 1 on one thread, p50, and the classical observer's same work.
+A variant is kept only where its error stays within 1.1x the float32 model's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edge_runtime.metrics import rel_l2_paper
+from edge_runtime.model import read_model
+from edge_runtime.observers import Classical
+from edge_runtime.runner import OnnxRunner, make_session
+from sim.generate import generate
+
+MODELS = ("rd-exp-recurrent", "rd-pt-recurrent", "arz-recurrent", "rd-exp-feedforward", "rd-pt-feedforward",
+          "arz-feedforward")
+
+
+def _p50(fn, repeats=200, warm=20):
+    for _ in range(warm):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+class _Calibration:
+    def __init__(self, runner, ds):
+        self.feeds = []
+        info = runner.info
+        for i in range(min(8, ds.n)):
+            if info.kind == "recurrent":
+                for k in range(1, len(ds.t), 10):
+                    self.feeds.append(runner.feed(ds.u_hat[i:i + 1, k - 1], ds.y[i:i + 1, k], (k - 1) * info.h))
+            else:
+                self.feeds.append(runner.feed(ds.u_hat[i:i + 1, 0], ds.y[i:i + 1, 1:1 + info.window]))
+        self.it = iter(self.feeds)
+
+    def get_next(self):
+        return next(self.it, None)
+
+
+def variants(info, tmp: Path, calib_ds):
+    from onnxruntime.quantization import QuantType, quantize_dynamic, quantize_static
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+    import onnx
+
+    src = str(info.path)
+    yield "float32", src
+    out = tmp / "dyn.onnx"
+    quantize_dynamic(src, str(out), weight_type=QuantType.QInt8)
+    yield "int8 dynamic", str(out)
+    model = onnx.load(src)
+    weights = {i.name: len(i.dims) for i in model.graph.initializer}
+    # the lift, pointwise and head products: a 2-D weight on the right; the spectral layers'
+    # DFT bases (constants on the left) and per-mode blocks (3-D) stay float32
+    outer = [n.name for n in model.graph.node if n.op_type in ("MatMul", "Gemm") and weights.get(n.input[1]) == 2]
+    out = tmp / "dyn-outer.onnx"
+    quantize_dynamic(src, str(out), weight_type=QuantType.QInt8, nodes_to_quantize=outer)
+    yield "int8 dynamic lift+head+pointwise", str(out)
+    out = tmp / "dyn-outer-pc.onnx"
+    quantize_dynamic(src, str(out), weight_type=QuantType.QInt8, nodes_to_quantize=outer, per_channel=True)
+    yield "int8 dynamic lift+head+pointwise, per channel", str(out)
+    out = tmp / "static.onnx"
+    quantize_static(src, str(out), _Calibration(OnnxRunner(info), calib_ds))
+    yield "int8 static", str(out)
+    out = tmp / "fp16.onnx"
+    onnx.save(convert_float_to_float16(onnx.load(src), keep_io_types=True), str(out))
+    yield "fp16", str(out)
+
+
+def study(name, n):
+    info = read_model(name)
+    ds = generate(info.benchmark, n, seed=31, variant=info.meta["variant"], progress=False)
+    calib = generate(info.benchmark, 8, seed=32, variant=info.meta["variant"], progress=False)
+    u0 = np.repeat(info.initial_estimate()[None], n, axis=0)
+    ref = np.stack([np.stack([obs.push(y)[0] for y in ds.y[i, 1:].astype(np.float32)])
+                    for i, obs in enumerate(Classical(info) for _ in range(n))])
+    classical = Classical(info)
+    y1 = ds.y[0, 1].astype(np.float32)
+    frames = 1 if info.kind == "recurrent" else info.window
+    classical.push(y1)
+    t_classical = _p50(lambda: [classical.push(y1) for _ in range(frames)], repeats=50 if frames > 1 else 200)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, path in variants(info, Path(tmp), calib):
+            runner = OnnxRunner(info, make_session(path))
+            try:
+                pred = runner.rollout(u0, ds.y[:, 1:])
+                err = rel_l2_paper(pred, ref[:, :pred.shape[1]])
+            except Exception as e:  # noqa: BLE001 - a variant onnxruntime cannot run is reported, not fatal
+                rows.append({"variant": label, "error": str(e).splitlines()[0][:100]})
+                continue
+            feed = runner.feed(u0[:1], ds.y[:1, 1] if info.kind == "recurrent" else ds.y[:1, 1:1 + info.window])
+            t = _p50(lambda: runner.session.run(None, feed), repeats=200 if frames == 1 else 30)
+            rows.append({"variant": label, "rel_l2": err, "p50_us": t * 1e6, "size_mb": Path(path).stat().st_size / 1e6})
+    base = rows[0]
+    for r in rows:
+        if "rel_l2" in r:
+            r["vs_float32_error"] = r["rel_l2"] / base["rel_l2"]
+            r["speedup"] = base["p50_us"] / r["p50_us"]
+            r["vs_classical"] = r["p50_us"] / (t_classical * 1e6)
+            r["keep"] = r["rel_l2"] <= 1.1 * base["rel_l2"]
+    return {"model": name, "classical_p50_us": t_classical * 1e6, "rows": rows}
+
+
+def table(res) -> str:
+    lines = [f"### {res['model']} (classical observer, same work: {res['classical_p50_us']:.0f} us)", "",
+             "| variant | test rel. L2 | x float32 error | p50 (us) | speed-up | x classical | size (MB) | keep |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        if "rel_l2" not in r:
+            lines.append(f"| {r['variant']} | failed: {r['error']} | | | | | | no |")
+            continue
+        lines.append(f"| {r['variant']} | {r['rel_l2']:.3e} | {r['vs_float32_error']:.2f} | {r['p50_us']:.0f} | "
+                     f"{r['speedup']:.2f} | {r['vs_classical']:.2f} | {r['size_mb']:.1f} | {'yes' if r['keep'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--out", default="results/quantize.json")
+    args = ap.parse_args()
+    results = []
+    for name in args.models.split(","):
+        results.append(study(name, args.n))
+        print(table(results[-1]), "\n", flush=True)
+    Path(args.out).write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
