@@ -22,6 +22,20 @@ class ObserverData:
         self.x, self.t, self.h = ds.x, ds.t, ds.h
         self.params = {k: v[sl] for k, v in ds.params.items()}
         self.time_varying = BENCHMARKS[ds.benchmark].time_varying
+        self.global_n, self.rank, self.world = self.u_hat.shape[0], 0, 1
+
+    def keep_shard(self, rank: int, world: int) -> None:
+        """Distributed training: keep only this rank's instances (global index i with
+        i % world == rank).  Batches are still drawn over all `global_n` instances, and
+        `local(idx)` says which of a batch's entries this rank holds."""
+        self.rank, self.world = rank, world
+        self.u, self.u_hat, self.y = self.u[rank::world], self.u_hat[rank::world], self.y[rank::world]
+        self.params = {k: v[rank::world] for k, v in self.params.items()}
+
+    def local(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mask over the entries of global indices `idx` this rank holds, their local rows)."""
+        mask = idx % self.world == self.rank
+        return mask, idx[mask] // self.world
 
     @property
     def n(self) -> int:

@@ -7,6 +7,7 @@ Checkpoints are plain tensors and numbers, loaded with torch.load(weights_only=T
 """
 from __future__ import annotations
 
+import os
 import resource
 import time
 from pathlib import Path
@@ -52,9 +53,27 @@ def rollout_length(cfg: TrainConfig, epoch: int, frames: int) -> int:
     return max(1, min(length, frames))
 
 
-def _batches(model, kind, data: ObserverData, cfg: TrainConfig, epoch: int, gen: torch.Generator):
-    """Yield (loss-producing closure inputs) for one epoch: (pred_fn args, target)."""
-    n, k = data.n, data.frames
+class _Predict(torch.nn.Module):
+    """One training prediction as one forward call, so that DistributedDataParallel sees one
+    forward per backward (a recurrent rollout calls the model many times)."""
+
+    def __init__(self, model, kind: str, h: float):
+        super().__init__()
+        self.model, self.kind, self.h = model, kind, h
+
+    def forward(self, u0, y, t0, teacher=None):
+        if self.kind == "recurrent":
+            return recurrent_rollout(self.model, u0, y, t0, self.h)
+        if self.kind == "lstm":
+            return self.model(u0, y, teacher=teacher)
+        return self.model(u0, y, t0)
+
+
+def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int, gen: torch.Generator):
+    """Yield (prediction closure, target, global batch size) for one epoch.  Batches are drawn
+    over all instances with the shared generator (the same on every rank); under DDP each
+    rank computes the entries of its shard (`data.local`)."""
+    n, k = data.global_n, data.frames
     perm = torch.randperm(n, generator=gen)
     if kind == "feedforward":
         window = model.config.window or k
@@ -65,11 +84,13 @@ def _batches(model, kind, data: ObserverData, cfg: TrainConfig, epoch: int, gen:
         for b in range(0, len(pairs), cfg.batch):
             idx = torch.tensor([p[0] for p in pairs[b:b + cfg.batch]])
             st = torch.tensor([p[1] for p in pairs[b:b + cfg.batch]])
+            mask, rows = data.local(idx)
+            st = st[mask]
             ar = st[:, None] + torch.arange(1, window + 1)[None]
-            u0 = data.u_hat[idx, st]
-            y = data.y[idx[:, None], ar]
-            target = data.u_hat[idx[:, None], ar]
-            yield (lambda u0=u0, y=y, st=st: model(u0, y, st.float() * data.h)), target
+            u0 = data.u_hat[rows, st]
+            y = data.y[rows[:, None], ar]
+            target = data.u_hat[rows[:, None], ar]
+            yield (lambda u0=u0, y=y, st=st: net(u0, y, st.float() * data.h)), target, len(idx)
     elif kind == "recurrent":
         length = rollout_length(cfg, epoch, k)
         per_instance = max(1, k // length)  # the same number of model steps per epoch for any length
@@ -78,15 +99,18 @@ def _batches(model, kind, data: ObserverData, cfg: TrainConfig, epoch: int, gen:
         starts_all = torch.randint(0, k - length + 1, (len(idx_all),), generator=gen)
         for b in range(0, len(idx_all), cfg.batch):
             idx, st = idx_all[b:b + cfg.batch], starts_all[b:b + cfg.batch]
+            mask, rows = data.local(idx)
+            st = st[mask]
             ar = st[:, None] + torch.arange(1, length + 1)[None]
-            u0, y, target = data.u_hat[idx, st], data.y[idx[:, None], ar], data.u_hat[idx[:, None], ar]
-            yield (lambda u0=u0, y=y, st=st: recurrent_rollout(model, u0, y, st.float() * data.h, data.h)), target
+            u0, y, target = data.u_hat[rows, st], data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
+            yield (lambda u0=u0, y=y, st=st: net(u0, y, st.float() * data.h)), target, len(idx)
     else:  # lstm: whole sequences from frame 0, teacher-forced (the paper) unless rollout > 1
         teacher = cfg.rollout <= 1
         for b in range(0, n, cfg.batch):
             idx = perm[b:b + cfg.batch]
-            u0, y, target = data.u_hat[idx, 0], data.y[idx, 1:], data.u_hat[idx, 1:]
-            yield (lambda u0=u0, y=y, target=target: model(u0, y, teacher=target if teacher else None)), target
+            _, rows = data.local(idx)
+            u0, y, target = data.u_hat[rows, 0], data.y[rows, 1:], data.u_hat[rows, 1:]
+            yield (lambda u0=u0, y=y, target=target: net(u0, y, None, target if teacher else None)), target, len(idx)
 
 
 @torch.no_grad()
@@ -103,11 +127,34 @@ def horizon_error(model, kind, data: ObserverData, limit: int | None = None, bat
     return float(torch.cat(errs).mean())
 
 
+def distributed() -> tuple[int, int]:
+    """(rank, world size).  Under torchrun (WORLD_SIZE > 1 in the environment) the process
+    group is initialised here from its variables: NCCL on GPUs, gloo on CPU; a group the
+    caller initialised is used as it is; otherwise (1 process) (0, 1)."""
+    import torch.distributed as dist
+
+    if not dist.is_available():
+        return 0, 1
+    if not dist.is_initialized() and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend)
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
 def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out_dir, resume: bool = False,
         stop_after: int | None = None, progress: bool | None = None, prof: Profile | None = None,
         threads: int | None = None) -> dict:
     """Train; returns a summary.  `stop_after` ends this call after that many epochs (as a
-    kill would), leaving a checkpoint that `resume=True` continues exactly."""
+    kill would), leaving a checkpoint that `resume=True` continues exactly.
+
+    Distributed (torchrun, or a process group the caller set up): every rank draws the same
+    global batches, computes the entries of its shard of the training set and
+    DistributedDataParallel averages the gradients, weighted so that the step equals one
+    process's on the same global batch; only rank 0 writes the run directory."""
+    rank, world = distributed()
+    lead = rank == 0
     out = Path(out_dir)
     prof = prof or get_profile(profile_name, kind, benchmark)
     cfg = prof.train
@@ -126,11 +173,18 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
         cfg = prof.train
     elif run.has("checkpoint"):
         raise RunError(f"{out}: already holds a run; use --resume or another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    if world > 1:
+        torch.distributed.barrier()  # every rank has checked the directory before rank 0 writes to it
+    if lead:
+        out.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(cfg.seed)
     model = make_model(benchmark, train, prof.model)
-    fit_normalizer(model, train)
+    fit_normalizer(model, train)  # on the whole training set, on every rank
+    net = _Predict(model, kind, train.h)
+    if world > 1:
+        train.keep_shard(rank, world)
+        net = torch.nn.parallel.DistributedDataParallel(net)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if cfg.scheduler == "cosine":
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
@@ -145,35 +199,45 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
         sched.load_state_dict(state["scheduler"])
         gen.set_state(state["generator"])
         start_epoch, elapsed = state["epoch"] + 1, state["elapsed"]
-    else:
+    elif lead:
         meta = run_config(benchmark, kind, profile_name, prof, model, train, test)
+        meta["n_train"], meta["world_size"] = train.global_n, world
         run.write("config", meta)
 
     ran = 0
     bar = tqdm(range(start_epoch, cfg.epochs), desc=f"{benchmark} {kind}", unit="epoch",
-               disable=None if progress is None else not progress)
+               disable=(None if progress is None else not progress) or not lead)
     status = "done"
     for epoch in bar:
         t0 = time.perf_counter()
         losses = []
-        for i, (predict, target) in enumerate(_batches(model, kind, train, cfg, epoch, gen)):
+        for i, (predict, target, global_batch) in enumerate(_batches(net, model, kind, train, cfg, epoch, gen)):
             if cfg.max_batches is not None and i >= cfg.max_batches:
                 break
-            loss = rel_l2_per_field(predict(), target).mean()
+            pred = predict()
+            # the sum over this rank's entries, x world / global batch: DDP's average over the
+            # ranks then gives the global batch's mean, however the entries fall on the ranks
+            loss = rel_l2_per_field(pred, target).mean(dim=1).sum() * (world / global_batch)
             opt.zero_grad()
             loss.backward()
             opt.step()
             losses.append(loss.item())
         sched.step()
         elapsed += time.perf_counter() - t0
-        test_err = horizon_error(model, kind, test, limit=20)
+        if world > 1:  # the global mean loss, and one clock for the time budget (rank 0's)
+            stats = torch.tensor([sum(losses) / world, elapsed])
+            torch.distributed.all_reduce(stats[:1])
+            torch.distributed.broadcast(stats[1:], 0)
+            losses, elapsed = [float(stats[0]) / len(losses)] * len(losses), float(stats[1])
+        test_err = horizon_error(model, kind, test, limit=20) if lead else float("nan")
         line = {"epoch": epoch, "train_loss": sum(losses) / len(losses), "test_rel_l2_20": test_err,
                 "lr": opt.param_groups[0]["lr"], "elapsed_s": round(elapsed, 2), "peak_rss_mb": round(peak_rss_mb(), 1),
                 "rollout": rollout_length(cfg, epoch, train.frames) if kind == "recurrent" else None}
-        run.append_metrics(line)
-        run.save_tensors("checkpoint", {"model": model.state_dict(), "optimizer": opt.state_dict(),
-                                        "scheduler": sched.state_dict(), "generator": gen.get_state(), "epoch": epoch,
-                                        "elapsed": elapsed})
+        if lead:
+            run.append_metrics(line)
+            run.save_tensors("checkpoint", {"model": model.state_dict(), "optimizer": opt.state_dict(),
+                                            "scheduler": sched.state_dict(), "generator": gen.get_state(),
+                                            "epoch": epoch, "elapsed": elapsed})
         bar.set_postfix(loss=f"{line['train_loss']:.3e}", test=f"{test_err:.3e}")
         ran += 1
         if stop_after is not None and ran >= stop_after and epoch + 1 < cfg.epochs:
@@ -182,11 +246,14 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
             status = "time budget reached"
             break
     bar.close()
-    run.save_tensors("model", {"model": model.state_dict()})
     summary = {"status": status, "epochs": epoch + 1 if cfg.epochs > start_epoch else start_epoch,
-               "train_seconds": elapsed, "peak_rss_mb": peak_rss_mb()}
-    run.write("summary", summary)
-    plot_curve(out)
+               "train_seconds": elapsed, "peak_rss_mb": peak_rss_mb(), "world_size": world}
+    if lead:
+        run.save_tensors("model", {"model": model.state_dict()})
+        run.write("summary", summary)
+        plot_curve(out)
+    if world > 1:
+        torch.distributed.barrier()  # the run directory is complete before any rank returns
     return summary
 
 
