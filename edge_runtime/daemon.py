@@ -219,18 +219,23 @@ class Daemon:
         ch.published(arrival)
 
     def _assured(self, ch, y, released):
-        """Run-time assurance for one plant's frame: outside fallback the neural estimates go
-        out before the shadow steps (it never delays them); in fallback the PDE estimates do."""
-        shadow, in_fallback = ch.shadow, ch.shadow.in_fallback
-        if not in_fallback:
+        """Run-time assurance for one plant's frame.  Recurrent, outside fallback: the neural
+        estimate goes out before the shadow steps and judges (it never delays it).  In fallback,
+        and for a feed-forward window (its hop of frames is released at once, after W frames of
+        shadow steps), each frame is judged first, so a switch applies from the frame it is
+        decided on."""
+        shadow = ch.shadow
+        judge_first = shadow.in_fallback or self.info.kind != "recurrent"
+        if not judge_first:
             for seq, t, est, arrival in released:
                 self._emit(ch, seq, t, est, arrival)
         shadow.step(y)
-        resync_to, was_fallback = None, in_fallback
+        resync_to, was_fallback = None, shadow.in_fallback
         for seq, t, est, arrival in released:
+            use_pde = shadow.in_fallback
             d, u_pde, resync = shadow.judge(est)
-            if in_fallback:
-                use_pde = u_pde is not None
+            if judge_first:
+                use_pde = (use_pde or shadow.in_fallback) and u_pde is not None
                 self._emit(ch, seq, t, u_pde if use_pde else est, arrival, FLAG_CLASSICAL if use_pde else 0)
             source = SOURCE_CLASSICAL if shadow.in_fallback else SOURCE_NEURAL
             for sink in self.sinks:

@@ -107,8 +107,8 @@ def test_feed_forward_compares_released_frames_and_falls_back(data):
         assert [f for f in r["seq"]] == list(range(1, 61))
         flagged = np.nonzero(r["flags"] & FLAG_CLASSICAL)[0]
         assert st[p]["monitor"]["alarms"] == 1 and flagged.size > 0
-        # the first hop goes out neural (it is judged after publication), the switch applies from then on
-        assert flagged[0] <= 20 and np.array_equal(flagged, np.arange(flagged[0], 60))
+        # a window's frames are judged before they go out: the switch applies within the first hop
+        assert flagged[0] <= 5 and np.array_equal(flagged, np.arange(flagged[0], 60))
         np.testing.assert_array_equal(r["estimates"][flagged], pde(ff, ys[i]).reshape(140, -1)[flagged])
 
 
