@@ -17,8 +17,10 @@ fit_one() {
   state=$($BIN/python -m train.run state $run)  # done / resume / new: train.run owns the file names
   [ $state = done ] && return 0
   [ $state = resume ] && resume=--resume
+  local extra=""  # the shipped recurrent rd-pt and arz runs: 30 epochs, so the cosine schedule ends inside 80 minutes
+  [ $k = recurrent ] && [ $b != rd-exp ] && extra="--epochs 30 --max-minutes 80"
   $BIN/observer-train fit $b --model $k --profile cpu --train data/$b-train.npz --test data/$b-test.npz \
-    --out $run $resume > $run.log 2>&1
+    --out $run $resume $extra > $run.log 2>&1
 }
 export -f fit_one
 export BIN
