@@ -45,9 +45,11 @@ class AssuranceConfig:
 
 def divergence(u_nn: np.ndarray, u_pde: np.ndarray, floor: float = 1e-3) -> float:
     """[nx, S] states: the relative RMS difference per field, averaged over the fields."""
-    diff = np.sqrt(np.mean((np.asarray(u_nn, np.float64) - u_pde) ** 2, axis=0))
-    ref = np.maximum(np.sqrt(np.mean(np.asarray(u_pde, np.float64) ** 2, axis=0)), floor)
-    return float(np.mean(diff / ref))
+    diff = np.asarray(u_nn, np.float32) - u_pde
+    n = diff.shape[0]
+    num = np.sqrt(np.einsum("ij,ij->j", diff, diff) / n)  # one pass each, float32: a monitor, not a metric
+    ref = np.maximum(np.sqrt(np.einsum("ij,ij->j", u_pde, u_pde) / n), floor)
+    return float((num / ref).mean())
 
 
 class Shadow:
