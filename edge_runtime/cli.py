@@ -100,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--rerun-connect", default=None, metavar="URL", help="e.g. rerun+http://127.0.0.1:9876/proxy")
     r.add_argument("--max-plants", type=POSITIVE_INT, default=64)
     r.add_argument("--queue", type=POSITIVE_INT, default=64, help="frames that may wait per plant")
+    r.add_argument("--max-batch", type=POSITIVE_INT, default=256, help="plants per batched observer step (default 256)")
     r.add_argument("--id", default=None, type=_id("--id"), help="daemon id (default host-pid-random)")
     r.add_argument("--log-every", type=POSITIVE, default=5.0, help="seconds between counter log lines")
     ra = r.add_argument_group("run-time assurance")
@@ -228,6 +229,7 @@ def _run(args) -> int:
     assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
     config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, hop=args.hop,
                           threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
+                          max_batch=args.max_batch,
                           daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
                           stale_after=args.stale_after)
     session = _session(args)

@@ -39,6 +39,7 @@ class DaemonConfig:
     threads: int = 1  # onnxruntime intra-op threads
     max_plants: int = 64
     queue_limit: int = 64  # items that may wait per plant
+    max_batch: int = 256  # plants per onnxruntime call: bounds how long one call holds the worker
     daemon_id: str | None = None
     log_every: float = 5.0  # seconds between counter log lines
     shadow: bool = False  # run the PDE observer beside the neural one (run-time assurance)
@@ -193,13 +194,19 @@ class Daemon:
                     sink.measurement(ch.plant, m.frame.seq, m.frame.t, m.frame.values)
         if not ready:
             return False
+        cap = self.config.max_batch
+        for start in range(0, len(ready), cap):  # step and publish batch by batch: the first plants need not wait
+            self._step_batch(ready[start:start + cap])
+        return True
+
+    def _step_batch(self, ready):
         try:
             results = push_many([ch.observer for ch, _ in ready], [m.frame.values for _, m in ready])
         except Exception:  # noqa: BLE001 - a failing step must not stop the daemon
-            log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready])
+            log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready][:20])
             for ch, _ in ready:
                 ch.step_failed()
-            return True
+            return
         for (ch, m), estimates in zip(ready, results):
             released = ch.release(estimates)
             if not released and estimates:  # withheld: both observers restarted, the shadow skips this frame too
@@ -210,7 +217,6 @@ class Daemon:
                     self._emit(ch, seq, t, est, arrival)
             else:
                 self._assured(ch, m.frame.values, released)
-        return True
 
     def _emit(self, ch, seq, t, est, arrival, flags=0):
         latency = time.perf_counter() - arrival

@@ -169,3 +169,16 @@ def test_intake_never_raises_counts_add_up_and_publishes_only_finite(info, messa
     for key, payload in d.session.puts:
         assert key in ("edge-observer/a/estimate", "edge-observer/b/estimate")
         assert np.all(np.isfinite(decode_frame(payload).values))
+
+
+def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
+    import edge_runtime.daemon as daemon_module
+
+    sizes = []
+    real = daemon_module.push_many
+    monkeypatch.setattr(daemon_module, "push_many", lambda obs, ys: sizes.append(len(obs)) or real(obs, ys))
+    d = make_daemon(info, max_batch=3, max_plants=10)
+    for p in range(7):
+        d._on_y(Sample(f"edge-observer/p{p}/y", y_frames(1)[0]))
+    drain(d)
+    assert sizes == [3, 3, 1] and len(d.session.puts) == 7
