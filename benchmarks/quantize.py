@@ -89,6 +89,7 @@ def variants(info, tmp: Path, calib_ds):
     out = tmp / "fp16.onnx"
     onnx.save(convert_float_to_float16(onnx.load(src), keep_io_types=True), str(out))
     yield "fp16", str(out)
+    yield "float32 (again: the drift of the machine over the run)", src
 
 
 def study(name, n):

@@ -23,6 +23,26 @@ from train.run import RunDir, RunError
 from train.fno import FNO1d
 
 PARITY_TOLERANCE = 1e-5  # relative L2 of the rollout / window, torch vs onnxruntime
+# weights below this magnitude change no float32 output (measured: rollouts bit-identical) but
+# their products are denormal numbers, which MLAS's kernels compute ~50x slower: the arz
+# recurrent step went 570 -> 184 us once its 60,646 such weights were set to zero
+DENORMAL_FLOOR = 1e-12
+
+
+def flush_tiny_weights(proto, floor: float = DENORMAL_FLOOR) -> int:
+    """Set the float32 initialisers with 0 < |w| < floor to exactly 0; how many were."""
+    from onnx import numpy_helper
+
+    flushed = 0
+    for init in proto.graph.initializer:
+        w = numpy_helper.to_array(init)
+        if w.dtype != np.float32:
+            continue
+        tiny = (w != 0) & (np.abs(w) < floor)
+        if tiny.any():
+            flushed += int(tiny.sum())
+            init.CopyFrom(numpy_helper.from_array(np.where(tiny, np.float32(0), w), init.name))
+    return flushed
 DEFAULT_OPSET = 20  # 20 has Gelu as one op (18 spells it with Erf in five)
 
 
@@ -150,7 +170,8 @@ def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path,
         program = torch.onnx.export(wrapper, args, input_names=inputs, output_names=outputs, dynamic_shapes=dynamic,
                                     opset_version=opset, dynamo=True, verbose=False)
     proto = program.model_proto
-    for key, value in _metadata(model, meta, run).items():
+    flushed = flush_tiny_weights(proto)  # before the checks: parity is measured on the file as shipped
+    for key, value in {**_metadata(model, meta, run), "flushed_weights": str(flushed)}.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     onnx.save(proto, tmp)

@@ -111,3 +111,26 @@ def test_recover_rebuilds_the_run_from_the_onnx_file(smoke, tmp_path, bench):
     ff_run, ff_test = smoke.run(bench, "feedforward")
     ff, _ = export(ff_run, tmp_path / "ff.onnx", verify=ff_test)
     assert recover_main([str(ff), "--out", str(tmp_path / "y")]) == 2 and not (tmp_path / "y").exists()
+
+
+def test_flush_tiny_weights_zeroes_only_the_denormal_makers():
+    import onnx
+    from onnx import helper, numpy_helper
+
+    from export.onnx_export import DENORMAL_FLOOR, flush_tiny_weights
+
+    w = np.array([1.0, 1e-13, -5e-20, 0.0, 2e-12, -1e-3], np.float32)
+    graph = helper.make_graph([helper.make_node("Identity", ["w"], ["out"])], "g", [],
+                              [helper.make_tensor_value_info("out", onnx.TensorProto.FLOAT, [6])],
+                              [numpy_helper.from_array(w, "w"), numpy_helper.from_array(np.array([3], np.int64), "i")])
+    proto = helper.make_model(graph)
+    assert flush_tiny_weights(proto) == 2 and DENORMAL_FLOOR == 1e-12
+    got = numpy_helper.to_array(proto.graph.initializer[0])
+    np.testing.assert_array_equal(got, np.array([1.0, 0.0, 0.0, 0.0, 2e-12, -1e-3], np.float32))
+    assert numpy_helper.to_array(proto.graph.initializer[1]).tolist() == [3]
+
+
+def test_export_records_the_flushed_weights(smoke, tmp_path):
+    run, _ = smoke.run("rd-exp", "recurrent")
+    path, _ = export(run, tmp_path / "m.onnx")
+    assert read_model(str(path)).meta["flushed_weights"].isdigit()
