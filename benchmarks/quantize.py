@@ -102,8 +102,16 @@ def study(name, n):
     classical = Classical(info)
     y1 = ds.y[0, 1].astype(np.float32)
     frames = 1 if info.kind == "recurrent" else info.window
-    classical.push(y1)
-    t_classical = _p50(lambda: [classical.push(y1) for _ in range(frames)], repeats=50 if frames > 1 else 200)
+
+    def classical_work():  # inside the horizon, where the observer's propagators are cached (rd-pt's vary in t)
+        if classical.frame + frames > len(ds.t) - 1:
+            classical.reset()
+        for _ in range(frames):
+            classical.push(y1)
+
+    for _ in range(len(ds.t)):  # one pass over the horizon first: the propagators are built once
+        classical_work()
+    t_classical = _p50(classical_work, repeats=50 if frames > 1 else 200)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for label, path in variants(info, Path(tmp), calib):
