@@ -10,6 +10,8 @@ time of their input frame since the plant's start (or its last reset).
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from edge_runtime.model import ModelInfo
@@ -92,15 +94,22 @@ class WindowOnnx(_Base):
         return released
 
 
+@functools.lru_cache(maxsize=None)
+def _shared_benchmark(name: str, variant: str):
+    """One benchmark object (and its propagator caches) for every plant of a model."""
+    from sim import make_benchmark
+
+    return make_benchmark(name, variant)
+
+
 class Classical(_Base):
     """The PDE observer itself (sim's streaming form), as a backend without a neural model."""
 
     def __init__(self, info: ModelInfo):
-        from sim import make_benchmark
         from sim.simulate import StreamingObserver
 
         super().__init__(info)
-        self.bench = make_benchmark(info.benchmark, info.meta["variant"])
+        self.bench = _shared_benchmark(info.benchmark, info.meta["variant"])
         self._make = StreamingObserver
         self.reset()
 
@@ -108,13 +117,47 @@ class Classical(_Base):
         super().reset(u_hat0)
         self.stream = None  # built at the first frame: the observer may depend on the stream (arz's rho*)
 
-    def push(self, y: np.ndarray) -> list[np.ndarray]:
-        y = np.asarray(y, dtype=np.float64)[None]
+    def _ensure_stream(self, y: np.ndarray) -> None:
         if self.stream is None:
             self.stream = self._make(self.bench.observer_for(y), self.state[None].astype(np.float64))
+
+    def push(self, y: np.ndarray) -> list[np.ndarray]:
+        y = np.asarray(y, dtype=np.float64)[None]
+        self._ensure_stream(y)
         self.state = self.stream.step(y)[0].astype(np.float32)
         self.frame += 1
         return [self.state]
+
+    @classmethod
+    def push_batch(cls, observers: list, ys: list) -> list[list[np.ndarray]]:
+        """Plants whose streams share a benchmark object and an internal step count (the same
+        propagators) step as one batch of sim's operators; the others one by one.  Parabolic
+        benchmarks share theirs; arz's depends on each stream's rho*, so its plants step alone."""
+        groups: dict = {}
+        for i, (o, y) in enumerate(zip(observers, ys)):
+            o._ensure_stream(np.asarray(y, dtype=np.float64)[None])
+            st = o.stream
+            batchable = isinstance(st.state, np.ndarray) and st.state.shape[0] == 1
+            key = (id(st.bench), st.n, st.y_prev is None) if batchable else ("alone", i)
+            groups.setdefault(key, []).append(i)
+        out: list = [None] * len(observers)
+        for idx in groups.values():
+            if len(idx) == 1:
+                out[idx[0]] = observers[idx[0]].push(ys[idx[0]])
+                continue
+            group = [observers[i] for i in idx]
+            first = group[0].stream
+            batch = first.__class__.__new__(first.__class__)  # one stream over the group's plants
+            batch.bench, batch.n = first.bench, first.n
+            batch.state = np.concatenate([o.stream.state for o in group])
+            batch.y_prev = None if first.y_prev is None else np.concatenate([o.stream.y_prev for o in group])
+            frames = batch.step(np.stack([np.asarray(ys[i], dtype=np.float64) for i in idx]))
+            for j, (i, o) in enumerate(zip(idx, group)):
+                o.stream.state, o.stream.y_prev, o.stream.n = batch.state[j:j + 1], batch.y_prev[j:j + 1], batch.n
+                o.state = frames[j].astype(np.float32)
+                o.frame += 1
+                out[i] = [o.state]
+        return out
 
 
 def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, runner: OnnxRunner | None = None,

@@ -89,3 +89,28 @@ def test_classical_arz_takes_rho_star_from_the_stream():
         est = np.stack([obs.push(ds.y[i, k])[0] for k in range(1, len(ds.t))])
         assert np.linalg.norm(est - ds.u_hat[i, 1:]) / np.linalg.norm(ds.u_hat[i, 1:]) < 1e-2
         assert obs.stream.bench.rho_star[0, 0] == pytest.approx(ds.params["rho_star"][i], rel=1e-5)
+
+
+@pytest.mark.parametrize("name", ["rd-exp-recurrent", "rd-pt-recurrent", "arz-recurrent"])
+def test_classical_plants_step_as_one_batch_as_they_would_alone(name, monkeypatch):
+    """push_batch over plants at different points of their streams equals stepping each alone."""
+    from edge_runtime.observers import push_many
+    from sim.generate import generate
+    from sim.simulate import StreamingObserver
+
+    sizes, step = [], StreamingObserver.step
+    monkeypatch.setattr(StreamingObserver, "step", lambda self, y: sizes.append(len(y)) or step(self, y))
+
+    info = read_model(name)
+    ds = generate(info.benchmark, 5, seed=3, variant=info.meta["variant"], progress=False)
+    alone = [Classical(info) for _ in range(5)]
+    batched = [Classical(info) for _ in range(5)]
+    for obs in (alone[4], batched[4]):  # a plant that starts later: another step count
+        obs.push(ds.y[4, 1])
+    for k in range(1, 12):
+        want = [o.push(ds.y[i, k])[0] for i, o in enumerate(alone)]
+        got = [r[0] for r in push_many(batched, [ds.y[i, k] for i in range(5)])]
+        np.testing.assert_allclose(np.stack(got), np.stack(want), rtol=1e-5, atol=1e-6)
+    assert [o.frame for o in batched] == [o.frame for o in alone]
+    # the first 4 plants share their step count: one batch of 4 a frame (arz: rho* differs, one by one)
+    assert (4 in sizes) == (info.benchmark != "arz")
