@@ -111,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     ra.add_argument("--fallback-frames", type=POSITIVE_INT, default=3, metavar="K",
                     help="consecutive frames over D before the switch (default 3)")
     ra.add_argument("--fallback-dwell", type=POSITIVE_INT, default=20, metavar="N",
-                    help="consecutive frames under D/2 before the switch back (default 20)")
+                    help="probation window: in fallback the neural observer is re-synced every N frames; a "
+                    "window that stays under D/2 switches back (default 20)")
     ra.add_argument("--monitor-warmup", type=NONNEG_INT, default=20, metavar="N",
                     help="frames after a (re)start without alarms (default 20)")
     ra.add_argument("--stale-after", type=POSITIVE, default=None, metavar="S",
