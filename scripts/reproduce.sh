@@ -17,8 +17,9 @@ fit_one() {
   state=$($BIN/python -m train.run state $run)  # done / resume / new: train.run owns the file names
   [ $state = done ] && return 0
   [ $state = resume ] && resume=--resume
-  local extra=""  # the shipped recurrent rd-pt and arz runs: 30 epochs, so the cosine schedule ends inside 80 minutes
-  [ $k = recurrent ] && [ $b != rd-exp ] && extra="--epochs 30 --max-minutes 80"
+  local extra=""  # the shipped recurrent rd-pt (45 epochs) and arz (30) runs: the cosine schedule ends inside the budget
+  [ $k = recurrent ] && [ $b = arz ] && extra="--epochs 30 --max-minutes 80"
+  [ $k = recurrent ] && [ $b = rd-pt ] && extra="--epochs 45 --max-minutes 80"
   $BIN/observer-train fit $b --model $k --profile cpu --train data/$b-train.npz --test data/$b-test.npz \
     --out $run $resume $extra > $run.log 2>&1
 }
