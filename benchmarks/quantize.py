@@ -20,12 +20,12 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from edge_runtime.metrics import rel_l2_paper
+from inference import _timeit  # the sibling script's timer (python puts benchmarks/ first on sys.path)
 from edge_runtime.model import read_model
 from edge_runtime.observers import Classical
 from edge_runtime.runner import OnnxRunner, make_session
@@ -36,14 +36,7 @@ MODELS = ("rd-exp-recurrent", "rd-pt-recurrent", "arz-recurrent", "rd-exp-feedfo
 
 
 def _p50(fn, repeats=200, warm=20):
-    for _ in range(warm):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+    return _timeit(fn, repeats, warm)[0]
 
 
 class _Calibration:

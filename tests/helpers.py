@@ -1,8 +1,20 @@
 """Shared test helpers (imported by the tests; fixtures live in conftest.py)."""
 from __future__ import annotations
 
+import time
+
 # the LSTM exports with its rollout unrolled over the horizon: short horizons keep it quick
 SHORT_HORIZONS = {"rd-exp": {"n_frames": 10, "T": 0.0125}, "rd-pt": {"n_frames": 10, "T": 0.06}, "arz": {"T": 20.0}}
+
+
+def wait_for(cond, timeout: float = 10.0) -> bool:
+    """Poll `cond` every 50 ms until it holds or `timeout` seconds pass."""
+    end = time.time() + timeout
+    while time.time() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
 
 
 class SmokePipelines:

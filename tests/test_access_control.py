@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import wait_for
 
 from edge_runtime.demo import free_port
 from edge_runtime.protocol import decode_frame, encode_frame
@@ -29,14 +30,6 @@ def client(config_name, endpoint, password=None):
 def _password(name):
     return re.search(r'password: "([^"]+)"', (CONFIGS / name).read_text()).group(1)
 
-
-def wait_for(cond, timeout=10.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_only_the_daemon_publishes_estimates(tmp_path):

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import wait_for
 
 from edge_runtime.demo import free_port
 from edge_runtime.model import read_model
@@ -75,14 +76,6 @@ class Daemon:
             self.proc.kill()
             raise
 
-
-def wait_for(cond, timeout=10.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def replay(daemon, test, plant, *extra):
