@@ -130,34 +130,16 @@ class Classical(_Base):
 
     @classmethod
     def push_batch(cls, observers: list, ys: list) -> list[list[np.ndarray]]:
-        """Plants whose streams share a benchmark object and an internal step count (the same
-        propagators) step as one batch of sim's operators; the others one by one.  Parabolic
-        benchmarks share theirs; arz's depends on each stream's rho*, so its plants step alone."""
-        groups: dict = {}
-        for i, (o, y) in enumerate(zip(observers, ys)):
+        """Plants whose streams share a benchmark object and a step count step as one batch of
+        sim's operators (`StreamingObserver.step_together`).  Parabolic benchmarks share theirs;
+        arz's depends on each stream's rho*, so its plants step alone."""
+        for o, y in zip(observers, ys):
             o._ensure_stream(np.asarray(y, dtype=np.float64)[None])
-            st = o.stream
-            batchable = isinstance(st.state, np.ndarray) and st.state.shape[0] == 1
-            key = (id(st.bench), st.n, st.y_prev is None) if batchable else ("alone", i)
-            groups.setdefault(key, []).append(i)
-        out: list = [None] * len(observers)
-        for idx in groups.values():
-            if len(idx) == 1:
-                out[idx[0]] = observers[idx[0]].push(ys[idx[0]])
-                continue
-            group = [observers[i] for i in idx]
-            first = group[0].stream
-            batch = first.__class__.__new__(first.__class__)  # one stream over the group's plants
-            batch.bench, batch.n = first.bench, first.n
-            batch.state = np.concatenate([o.stream.state for o in group])
-            batch.y_prev = None if first.y_prev is None else np.concatenate([o.stream.y_prev for o in group])
-            frames = batch.step(np.stack([np.asarray(ys[i], dtype=np.float64) for i in idx]))
-            for j, (i, o) in enumerate(zip(idx, group)):
-                o.stream.state, o.stream.y_prev, o.stream.n = batch.state[j:j + 1], batch.y_prev[j:j + 1], batch.n
-                o.state = frames[j].astype(np.float32)
-                o.frame += 1
-                out[i] = [o.state]
-        return out
+        frames = observers[0]._make.step_together([o.stream for o in observers], ys)
+        for o, frame in zip(observers, frames):
+            o.state = frame.astype(np.float32)
+            o.frame += 1
+        return [[o.state] for o in observers]
 
 
 def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, runner: OnnxRunner | None = None,

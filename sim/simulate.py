@@ -82,3 +82,30 @@ class StreamingObserver:
         self.bench.check_state(self.state, self.n, "observer")
         self.y_prev = y_next
         return self.bench.to_frame(self.state)
+
+    @classmethod
+    def step_together(cls, streams: list["StreamingObserver"], ys: list) -> list[np.ndarray]:
+        """`step` for many single-instance streams: those that share a benchmark object and an
+        internal step count (the same propagators) run as one batch of the benchmark's
+        operators, the others alone.  Returns each stream's next frame [nx, S]."""
+        groups: dict = {}
+        for i, st in enumerate(streams):
+            batchable = isinstance(st.state, np.ndarray) and st.state.shape[0] == 1  # [1, n] parabolic states
+            key = (id(st.bench), st.n, st.y_prev is None) if batchable else ("alone", i)
+            groups.setdefault(key, []).append(i)
+        out: list = [None] * len(streams)
+        for idx in groups.values():
+            group = [streams[i] for i in idx]
+            y = np.stack([np.asarray(ys[i], dtype=np.float64).reshape(-1) for i in idx])
+            if len(idx) == 1:
+                out[idx[0]] = group[0].step(y)[0]
+                continue
+            batch = cls.__new__(cls)  # one stream over the group's instances
+            batch.bench, batch.n = group[0].bench, group[0].n
+            batch.state = np.concatenate([st.state for st in group])
+            batch.y_prev = None if group[0].y_prev is None else np.concatenate([st.y_prev for st in group])
+            frames = batch.step(y)
+            for j, (i, st) in enumerate(zip(idx, group)):
+                st.state, st.y_prev, st.n = batch.state[j:j + 1], batch.y_prev[j:j + 1], batch.n
+                out[i] = frames[j]
+        return out
