@@ -2,10 +2,13 @@
 in real time, peak memory and start-up time.
 
     python benchmarks/daemon.py [--model rd-exp-recurrent] [--seconds 2]
+    python benchmarks/daemon.py --fleet [--model arz-recurrent] [--plants 1000,2000,5000] [--seconds 30]
 
 End to end = a client publishes a measurement frame and receives the estimate frame
 (same process, same clock).  Real time: P plants publishing at the model's native rate
 (1/h) for --seconds; a plant count passes while p99 end-to-end stays below h.
+Fleet mode (`benchmarks/fleet_daemon.py`): both backends, plants spread over the interval,
+served when every estimate comes back with p99 < h/2.
 """
 from __future__ import annotations
 
@@ -41,12 +44,12 @@ VARIANTS = {"": [], "+shadow": ["--shadow"], "+fallback": ["--shadow", "--fallba
 
 
 class Bench:
-    def __init__(self, model, extra=()):
+    def __init__(self, model, extra=(), max_plants=256):
         self.info = read_model(model)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.t_start = time.perf_counter()
         self.proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--model", model, "-l",
-                                      self.endpoint, "--id", "bench", "--max-plants", "256", "--log-every", "3600", *extra],
+                                      self.endpoint, "--id", "bench", "--max-plants", str(max_plants), "--log-every", "3600", *extra],
                                      stderr=subprocess.DEVNULL)
         while True:
             try:
@@ -69,7 +72,8 @@ class Bench:
             if sent is not None:
                 self.lat.append(now - sent)
 
-    def first_estimate_s(self):
+    def first_estimate_s(self, y=None):
+        y = self.y if y is None else y
         pub = self.session.declare_publisher("edge-observer/warm/y")
         seq = 0
         while True:
@@ -77,7 +81,7 @@ class Bench:
             with self.lock:
                 self.arrivals[("warm", seq)] = time.perf_counter()
                 n = len(self.lat)
-            pub.put(encode_frame(seq, seq * self.info.h, self.y))
+            pub.put(encode_frame(seq, seq * self.info.h, y))
             time.sleep(0.005)
             if n:
                 return self.t_start, time.perf_counter() - self.t_start
@@ -116,7 +120,6 @@ class Bench:
         return float("nan"), float("nan")
 
     def stop(self):
-        self.sub.undeclare()
         self.session.close()
         self.proc.send_signal(signal.SIGTERM)
         self.proc.wait(10)
@@ -136,13 +139,58 @@ def inference_us(model):
     return per_frame * 1e6
 
 
+def fleet(models, counts, seconds, max_batch, backends=("onnx", "classical")):
+    from fleet_daemon import measurements, run_fleet, stage_costs
+
+    for model in models:
+        info = read_model(model)
+        ys = measurements(info)
+        print(f"\n{model}: h = {info.h * 1e3:g} ms, plants spread over the interval, {seconds:g} s each, "
+              f"one inference thread, --max-batch {max_batch}")
+        print("| backend | plants | estimates back | e2e p50 (ms) | e2e p99 (ms) | p99 < h/2 | daemon CPU (s/s) | "
+              "daemon peak RSS (MB) | sending took (s) | load generator CPU (s/s) |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        served, cpu_at = {}, {}
+        for backend in backends:
+            for plants in counts:
+                bench = Bench(model, ["--backend", backend, "--max-batch", str(max_batch)], max_plants=plants + 1)
+                bench.first_estimate_s(ys[0, 1])
+                bench.sub.undeclare()  # the fleet client receives the estimates
+                r = run_fleet(bench, plants, seconds, ys)
+                ok = r["received"] == r["expected"] and r["p99_ms"] < info.h * 1e3 / 2
+                rss = vm_hwm_mb(bench.proc.pid)
+                bench.stop()
+                cpu_at[backend, plants] = r["cpu_s_per_s"]
+                if ok:
+                    served[backend] = max(served.get(backend, 0), plants)
+                print(f"| {backend} | {plants} | {r['received']}/{r['expected']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | "
+                      f"{'yes' if ok else 'no'} | {r['cpu_s_per_s']:.2f} | {rss:.0f} | {r['send_s']:.1f} | {r['generator_cpu_s_per_s']:.2f} |", flush=True)
+        a, b = served.get("onnx", 0), served.get("classical", 0)
+        print(f"largest count served in real time: onnx {a}, classical {b}" +
+              (f" (onnx / classical = {a / b:.2f})" if b else ""))
+        both = [p for p in counts if ("onnx", p) in cpu_at and ("classical", p) in cpu_at]
+        print("daemon CPU onnx / classical at the same count: " +
+              ", ".join(f"{p}: {cpu_at['onnx', p] / cpu_at['classical', p]:.2f}" for p in both))
+        print("where a frame's time goes in the daemon (in process, no zenoh; us per plant-frame):")
+        for backend in backends:
+            costs = stage_costs(info, backend, max(counts), ys)
+            print(f"  {backend}: " + ", ".join(f"{k} {v:.1f}" for k, v in costs.items()))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--model", action="append", default=None)
     ap.add_argument("--seconds", type=float, default=2.0)
     ap.add_argument("--plants", default="1,2,4,8,12,16")
     ap.add_argument("--shadow", action="store_true", help="also run each model with --shadow, monitor only and in fallback")
+    ap.add_argument("--fleet", action="store_true", help="fleet mode: both backends, many plants (see the module text)")
+    ap.add_argument("--max-batch", type=int, default=256, help="fleet mode: the daemon's --max-batch")
+    ap.add_argument("--backends", default="onnx,classical", help="fleet mode: backends to run")
     args = ap.parse_args()
+    if args.fleet:
+        fleet(args.model or ["arz-recurrent"], [int(p) for p in args.plants.split(",")], args.seconds, args.max_batch,
+              args.backends.split(","))
+        return
     models = args.model or ["rd-exp-recurrent", "rd-exp-feedforward"]
     print("| model | h (ms) | plants | e2e p50 (us) | e2e p99 (us) | in daemon p50 / p99 (us) | inference per frame (us) | "
           "p99 < h | estimates received | daemon peak RSS (MB) |")

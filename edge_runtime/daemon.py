@@ -48,16 +48,21 @@ class DaemonConfig:
 
 
 class EstimatePublisher:
-    """The zenoh sink: one declared publisher per plant, on `<prefix>/<plant>/estimate`."""
+    """The zenoh sink: puts on `<prefix>/<plant>/estimate` (and `/monitor`).
+
+    Session puts on cached key expressions, not one declared publisher per plant: a fleet
+    of thousands of declarations costs seconds of CPU on every session of the network
+    (measured: 5,000 declarations took ~2 CPU-s on the sensor side and ~1 on the daemon),
+    while a put costs the same either way (~10 us)."""
 
     def __init__(self, session, keys: KeySpace):
-        self.session, self.keys, self.publishers = session, keys, {}
+        self.session, self.keys, self.key_exprs = session, keys, {}
 
     def _put(self, plant, suffix, payload):
-        pub = self.publishers.get((plant, suffix))
-        if pub is None:
-            pub = self.publishers[plant, suffix] = self.session.declare_publisher(self.keys.key(plant, suffix))
-        pub.put(payload)
+        key = self.key_exprs.get((plant, suffix))
+        if key is None:
+            key = self.key_exprs[plant, suffix] = self.keys.key(plant, suffix)
+        self.session.put(key, payload)
 
     def estimate(self, plant, seq, t, est, _latency_s, flags=0):
         self._put(plant, "estimate", encode_frame(seq, t, est, flags))
@@ -72,8 +77,7 @@ class EstimatePublisher:
         pass
 
     def close(self):
-        for pub in self.publishers.values():
-            pub.undeclare()
+        self.key_exprs.clear()
 
 
 class Daemon:
@@ -90,6 +94,9 @@ class Daemon:
         # the estimate goes out on zenoh first: visualisation never delays it
         self.sinks = [EstimatePublisher(session, self.keys)] + ([rerun] if rerun is not None else [])
         self.channels: dict[str, PlantChannel] = {}
+        # channels with queued work, each once (PlantChannel.scheduled): the worker visits
+        # these, not every plant, so a quiet fleet of thousands costs nothing per frame
+        self.ready: collections.deque[PlantChannel] = collections.deque()
         self.counters = collections.Counter()  # daemon-wide: refused plants, bad keys
         self.lock = threading.Lock()
         self.wake = threading.Event()
@@ -134,8 +141,8 @@ class Daemon:
             if plant is None or self.stopping.is_set():
                 return
             ch = self.channel(plant)
-            if ch is not None:
-                ch.offer(sample.payload.to_bytes(), arrival)
+            if ch is not None and ch.offer(sample.payload.to_bytes(), arrival):
+                self.ready.append(ch)
                 self.wake.set()
         except Exception:  # noqa: BLE001
             log.exception("measurement handler failed")
@@ -144,8 +151,8 @@ class Daemon:
         try:
             plant = self._plant(sample, "reset")
             ch = self.channel(plant) if plant else None
-            if ch is not None:
-                ch.offer_reset(sample.payload.to_bytes())
+            if ch is not None and ch.offer_reset(sample.payload.to_bytes()):
+                self.ready.append(ch)
                 self.wake.set()
         except Exception:  # noqa: BLE001
             log.exception("reset handler failed")
@@ -182,18 +189,20 @@ class Daemon:
 
     # --- worker ----------------------------------------------------------------------
     def work_once(self) -> bool:
-        """One frame from every plant that has one: validated per plant, stepped together."""
-        with self.lock:
-            channels = list(self.channels.values())
+        """One frame from every plant that had work when the round began: validated per plant,
+        stepped together.  False when no plant had work."""
         ready = []
-        for ch in channels:
+        for _ in range(len(self.ready)):
+            ch = self.ready.popleft()
             m = ch.next_measurement()
             if m is not None:
                 ready.append((ch, m))
                 for sink in self.sinks[1:]:
                     sink.measurement(ch.plant, m.frame.seq, m.frame.t, m.frame.values)
+            if ch.still_ready():
+                self.ready.append(ch)
         if not ready:
-            return False
+            return bool(self.ready)
         cap = self.config.max_batch
         for start in range(0, len(ready), cap):  # step and publish batch by batch: the first plants need not wait
             self._step_batch(ready[start:start + cap])
@@ -208,6 +217,10 @@ class Daemon:
                 ch.step_failed()
             return
         for (ch, m), estimates in zip(ready, results):
+            if isinstance(estimates, Exception):  # this plant's own step failed: it restarts alone
+                log.warning("plant %r: observer step failed (%s); observer restarted", ch.plant, estimates)
+                ch.step_failed()
+                continue
             released = ch.release(estimates)
             if not released and estimates:  # withheld: both observers restarted, the shadow skips this frame too
                 log.warning("plant %r: non-finite estimate withheld, observer restarted", ch.plant)
@@ -258,7 +271,7 @@ class Daemon:
     def _worker(self):
         next_log = time.time() + self.config.log_every
         while True:
-            if not self.work_once() and not any(ch.pending() for ch in list(self.channels.values())):
+            if not self.work_once() and not self.ready:
                 if self.stopping.is_set():
                     return
                 self.wake.wait(0.05)

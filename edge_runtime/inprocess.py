@@ -38,6 +38,9 @@ class RecordingSession:
         self.declared.append(key)
         return _Publisher(self, key)
 
+    def put(self, key, payload):
+        self.puts.append((str(key), payload))
+
 
 class _Publisher:
     def __init__(self, session, key):
@@ -64,7 +67,7 @@ class InProcessDaemon:
 
     def drain(self) -> None:
         d = self.daemon
-        while d.work_once() or any(ch.pending() for ch in d.channels.values()):
+        while d.work_once() or d.ready:
             pass
 
     def frames(self, plant: str, suffix: str = "estimate") -> list:

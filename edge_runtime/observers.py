@@ -129,17 +129,23 @@ class Classical(_Base):
         return [self.state]
 
     @classmethod
-    def push_batch(cls, observers: list, ys: list) -> list[list[np.ndarray]]:
-        """Plants whose streams share a benchmark object and a step count step as one batch of
-        sim's operators (`StreamingObserver.step_together`).  Parabolic benchmarks share theirs;
-        arz's depends on each stream's rho*, so its plants step alone."""
+    def push_batch(cls, observers: list, ys: list) -> list:
+        """Plants whose streams stack (sim's `stack_key`: a shared parabolic benchmark, or arz
+        instances that differ only in rho*) and share a step count step as one batch of sim's
+        operators (`StreamingObserver.step_together`).  A plant whose step fails gets the
+        exception in its place (the daemon restarts that plant alone)."""
         for o, y in zip(observers, ys):
             o._ensure_stream(np.asarray(y, dtype=np.float64)[None])
         frames = observers[0]._make.step_together([o.stream for o in observers], ys)
+        out: list = []
         for o, frame in zip(observers, frames):
+            if isinstance(frame, Exception):
+                out.append(frame)
+                continue
             o.state = frame.astype(np.float32)
             o.frame += 1
-        return [[o.state] for o in observers]
+            out.append([o.state])
+        return out
 
 
 def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, runner: OnnxRunner | None = None,
@@ -156,7 +162,8 @@ def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None
 def push_many(observers: list, ys: list) -> list[list[np.ndarray]]:
     """One measurement for each of several plants, in order.  Each observer class steps its
     own instances together (`push_batch`): recurrent ONNX plants share one batched call,
-    which is what lets one daemon keep up with many plants."""
+    which is what lets one daemon keep up with many plants.  An entry is the list of
+    estimates a plant released, or the exception its own step raised."""
     groups: dict = {}
     for i, o in enumerate(observers):
         groups.setdefault(type(o), []).append(i)

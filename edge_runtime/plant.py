@@ -67,29 +67,31 @@ class PlantChannel:
         self.rejected_intake = collections.Counter()
         self.rejected = collections.Counter()
         self.latencies: collections.deque = collections.deque(maxlen=2000)
+        self.scheduled = False  # in the daemon's ready queue (guarded by self.lock)
 
     # --- called from zenoh's receive thread: cheap, never raises ----------------------
-    def offer(self, payload: bytes, arrival: float) -> None:
+    # Each returns True when the channel just became ready: the caller queues it for the
+    # worker once (a fleet's worker then visits only the plants that have work).
+    def offer(self, payload: bytes, arrival: float) -> bool:
         frame = self._decode(payload)
-        if frame is not None:
-            self._enqueue(Measurement(frame, arrival))
+        return frame is not None and self._enqueue(Measurement(frame, arrival))
 
-    def offer_reset(self, payload: bytes) -> None:
+    def offer_reset(self, payload: bytes) -> bool:
         """An empty payload restores the model's initial estimate; else a state frame.  A
         reset waits in the same bounded queue, in order with the measurements."""
         if not payload:
             self.counters["received"] += 1
-            self._enqueue(Reset(None))
-            return
+            return self._enqueue(Reset(None))
         frame = self._decode(payload)
         if frame is None:
-            return
+            return False
         if frame.values.size != math.prod(self.state_shape):
             self.rejected_intake["reset_shape"] += 1
         elif not np.all(np.isfinite(frame.values)):
             self.rejected_intake["reset_non_finite"] += 1
         else:
-            self._enqueue(Reset(frame.values.reshape(self.state_shape)))
+            return self._enqueue(Reset(frame.values.reshape(self.state_shape)))
+        return False
 
     def _decode(self, payload: bytes) -> Frame | None:
         self.counters["received"] += 1
@@ -99,15 +101,24 @@ class PlantChannel:
             self.rejected_intake[e.reason] += 1
             return None
 
-    def _enqueue(self, item) -> None:
+    def _enqueue(self, item) -> bool:
         with self.lock:
             if len(self.queue) >= self.queue_limit:
                 self.queue.popleft()
                 self.counters["dropped_overload"] += 1
             self.queue.append(item)
+            became_ready, self.scheduled = not self.scheduled, True
+            return became_ready
 
     def pending(self) -> bool:
         return bool(self.queue)
+
+    def still_ready(self) -> bool:
+        """Worker, after taking a measurement: True (stay queued) when more items wait, else
+        leave the ready queue; the next offer queues the channel again."""
+        with self.lock:
+            self.scheduled = bool(self.queue)
+            return self.scheduled
 
     # --- called from the worker thread -------------------------------------------------
     def next_measurement(self) -> Measurement | None:

@@ -180,6 +180,17 @@ class Arz(Benchmark):
         rho_in, yc_in, _ = self.interior_step(*state)
         return self._assemble(rho_in, yc_in, self.q_star[0], None)
 
+    instance_axis = 1  # solver arrays are [nx, B]
+
+    def stack_key(self):
+        """Instances that differ only in rho* step together: the gains are rows over B."""
+        return ("arz", self.variant, tuple(sorted(self._overrides.items())))
+
+    @classmethod
+    def stacked(cls, benches):
+        first = benches[0]
+        return cls(first.variant, rho_star=np.concatenate([b.rho_star[0] for b in benches]), **first._overrides)
+
     def observer_for(self, y):
         """The observer's gains depend on rho*, which the plant holds at its outlet: rho* =
         y_out / y_v of the stream's first frame (the neural models derive the same channel)."""

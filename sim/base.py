@@ -77,6 +77,33 @@ class Benchmark:
         (a streaming observer knows its plant only from the stream).  Default: itself."""
         return self
 
+    # --- many streams as one batch (the streaming observer of a fleet) --------------
+    instance_axis = 0  # the axis of a state array that runs over instances
+
+    def stack_key(self):
+        """Benchmarks with equal keys can step their instances as one batch (`stacked`).
+        Default: only instances of this very object (they share its operators)."""
+        return id(self)
+
+    @classmethod
+    def stacked(cls, benches: list["Benchmark"]) -> "Benchmark":
+        """One benchmark whose instances are those of `benches`, in order (equal stack keys).
+        Default: the shared object itself."""
+        return benches[0]
+
+    def stack_states(self, states: list):
+        """The states of single instances as one batch state."""
+        if isinstance(states[0], tuple):
+            return tuple(np.concatenate(parts, axis=self.instance_axis) for parts in zip(*states))
+        return np.concatenate(states, axis=self.instance_axis)
+
+    def instance_state(self, state, i: int):
+        """Instance i of a batch state, as a batch of one."""
+        pick = (slice(None),) * self.instance_axis + (slice(i, i + 1),)
+        if isinstance(state, tuple):
+            return tuple(a[pick] for a in state)
+        return state[pick]
+
     # --- dynamics -----------------------------------------------------------------
     def from_frame(self, frame: np.ndarray):
         raise NotImplementedError

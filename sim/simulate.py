@@ -84,28 +84,41 @@ class StreamingObserver:
         return self.bench.to_frame(self.state)
 
     @classmethod
-    def step_together(cls, streams: list["StreamingObserver"], ys: list) -> list[np.ndarray]:
-        """`step` for many single-instance streams: those that share a benchmark object and an
-        internal step count (the same propagators) run as one batch of the benchmark's
-        operators, the others alone.  Returns each stream's next frame [nx, S]."""
+    def step_together(cls, streams: list["StreamingObserver"], ys: list) -> list:
+        """`step` for many single-instance streams: those whose benchmarks stack (equal
+        `stack_key`) and that share an internal step count run as one batch of the
+        benchmark's operators, the others alone.  Returns each stream's next frame [nx, S],
+        or the exception its step raised (a batch that fails is re-run stream by stream, so
+        one diverging instance fails alone and the others' states are untouched)."""
         groups: dict = {}
         for i, st in enumerate(streams):
-            batchable = isinstance(st.state, np.ndarray) and st.state.shape[0] == 1  # [1, n] parabolic states
-            key = (id(st.bench), st.n, st.y_prev is None) if batchable else ("alone", i)
-            groups.setdefault(key, []).append(i)
+            groups.setdefault((st.bench.stack_key(), st.n, st.y_prev is None), []).append(i)
         out: list = [None] * len(streams)
         for idx in groups.values():
             group = [streams[i] for i in idx]
-            y = np.stack([np.asarray(ys[i], dtype=np.float64).reshape(-1) for i in idx])
-            if len(idx) == 1:
-                out[idx[0]] = group[0].step(y)[0]
-                continue
-            batch = cls.__new__(cls)  # one stream over the group's instances
-            batch.bench, batch.n = group[0].bench, group[0].n
-            batch.state = np.concatenate([st.state for st in group])
-            batch.y_prev = None if group[0].y_prev is None else np.concatenate([st.y_prev for st in group])
-            frames = batch.step(y)
-            for j, (i, st) in enumerate(zip(idx, group)):
-                st.state, st.y_prev, st.n = batch.state[j:j + 1], batch.y_prev[j:j + 1], batch.n
-                out[i] = frames[j]
+            if len(idx) > 1:
+                try:
+                    frames = cls._step_stacked(group, [ys[i] for i in idx])
+                    for i, frame in zip(idx, frames):
+                        out[i] = frame
+                    continue
+                except (FloatingPointError, ValueError, ArithmeticError):
+                    pass
+            for i, st in zip(idx, group):
+                try:
+                    out[i] = st.step(np.asarray(ys[i], dtype=np.float64).reshape(1, -1))[0]
+                except (FloatingPointError, ValueError, ArithmeticError) as e:
+                    out[i] = e
         return out
+
+    @classmethod
+    def _step_stacked(cls, group: list["StreamingObserver"], ys: list) -> np.ndarray:
+        bench = type(group[0].bench).stacked([st.bench for st in group])
+        batch = cls.__new__(cls)  # one stream over the group's instances
+        batch.bench, batch.n = bench, group[0].n
+        batch.state = bench.stack_states([st.state for st in group])
+        batch.y_prev = None if group[0].y_prev is None else np.concatenate([st.y_prev for st in group])
+        frames = batch.step(np.stack([np.asarray(y, dtype=np.float64).reshape(-1) for y in ys]))
+        for j, st in enumerate(group):
+            st.state, st.y_prev, st.n = bench.instance_state(batch.state, j), batch.y_prev[j:j + 1], batch.n
+        return frames

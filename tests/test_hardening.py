@@ -26,7 +26,7 @@ def make_daemon(info, **config):
 
 
 def drain(d):
-    while d.work_once() or any(ch.pending() for ch in d.channels.values()):
+    while d.work_once() or d.ready:
         pass
 
 

@@ -112,5 +112,27 @@ def test_classical_plants_step_as_one_batch_as_they_would_alone(name, monkeypatc
         got = [r[0] for r in push_many(batched, [ds.y[i, k] for i in range(5)])]
         np.testing.assert_allclose(np.stack(got), np.stack(want), rtol=1e-5, atol=1e-6)
     assert [o.frame for o in batched] == [o.frame for o in alone]
-    # the first 4 plants share their step count: one batch of 4 a frame (arz: rho* differs, one by one)
-    assert (4 in sizes) == (info.benchmark != "arz")
+    # the first 4 plants share their step count: one batch of 4 a frame (arz too: rho* is a row)
+    assert 4 in sizes
+
+
+@pytest.mark.parametrize("name", ["rd-exp-recurrent", "arz-recurrent"])
+def test_a_failing_plant_in_a_classical_batch_fails_alone(name):
+    """One plant whose step diverges gets its exception; the others step as they would alone."""
+    from edge_runtime.observers import push_many
+    from sim.generate import generate
+
+    info = read_model(name)
+    ds = generate(info.benchmark, 4, seed=5, variant=info.meta["variant"], progress=False)
+    alone = [Classical(info) for _ in range(4)]
+    batched = [Classical(info) for _ in range(4)]
+    for k in (1, 2):
+        for i, o in enumerate(alone):
+            o.push(ds.y[i, k])
+        push_many(batched, [ds.y[i, k] for i in range(4)])
+    hostile = ds.y[2, 3] * (1e300 if info.benchmark == "rd-exp" else 40.0)  # overflow / CFL or density
+    got = push_many(batched, [hostile if i == 2 else ds.y[i, 3] for i in range(4)])
+    assert isinstance(got[2], Exception)
+    for i in (0, 1, 3):
+        np.testing.assert_allclose(got[i][0], alone[i].push(ds.y[i, 3])[0], rtol=1e-5, atol=1e-6)
+    assert batched[2].frame == 2  # the failed plant did not advance

@@ -26,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
     f.add_argument("--max-minutes", type=float, default=None, help="override the profile's training-time budget")
     f.add_argument("--window", type=int, default=None, help="feed-forward: frames per window (default: the horizon)")
+    for name, what in (("width", "channels of the Fourier layers"), ("modes", "Fourier modes kept (per axis)"),
+                       ("layers", "Fourier layers"), ("head", "width of the projection head")):
+        f.add_argument(f"--{name}", type=int, default=None, help=f"override the profile's {what}")
     f.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
     e = sub.add_parser("evaluate", help="evaluate a run on a test set; writes RUN_DIR/eval.json")
     e.add_argument("run_dir")
@@ -51,8 +54,12 @@ def main(argv: list[str] | None = None) -> int:
             prof = profile(args.profile, args.model, args.benchmark)
             changes = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes)) if v is not None}
             prof = replace(prof, train=replace(prof.train, **changes))
-            if args.window is not None:
-                prof = replace(prof, model=replace(prof.model, window=args.window))
+            sizes = {k: getattr(args, k) for k in ("window", "width", "modes", "layers", "head")
+                     if getattr(args, k) is not None}
+            bad = [k for k, v in sizes.items() if v < 1]
+            if bad:
+                raise ValueError(f"--{bad[0]} must be a positive integer, got {sizes[bad[0]]}")
+            prof = replace(prof, model=replace(prof.model, **sizes))
             summary = fit(args.benchmark, args.model, args.profile, args.train, args.test, args.out,
                           resume=args.resume, stop_after=args.stop_after, threads=args.threads, prof=prof)
             print(f"{args.out}: {summary['status']} after {summary['epochs']} epochs")

@@ -1,0 +1,144 @@
+"""Fleet mode of `benchmarks/daemon.py`: many plants on one daemon, at their native rate.
+
+For each backend (onnx recurrent, classical) and plant count: a fresh daemon process with one
+inference thread, the load generator (this process) sending every plant's frames at 1/h with
+the plants' phases spread evenly over the interval (road segments are not synchronised),
+receiving every estimate.  A count is served in real time when every estimate comes back and
+the end-to-end p99 stays below h/2.  Reports p50/p99, the daemon's peak RSS and its CPU
+seconds per second, and the stage costs of the daemon's path measured in process.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from edge_runtime import daemon as daemon_mod
+from edge_runtime.daemon import DaemonConfig
+from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.protocol import encode_frame
+from sim.generate import generate
+
+TICKS_PER_S = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICKS_PER_S  # utime + stime
+
+
+def measurements(info, trajectories: int = 8, seed: int = 9) -> np.ndarray:
+    """[N, K, M] measurement streams from the benchmark's own solver (arz's observer needs
+    physical streams: its rho* comes from them)."""
+    ds = generate(info.benchmark, trajectories, seed=seed, variant=info.meta["variant"], progress=False)
+    return ds.y.astype(np.float32)
+
+
+class FleetClient:
+    """The load generator's receiving side, kept lean so that it does not become the
+    bottleneck: one callback for every estimate, no lock (numpy element writes under the
+    GIL), the seq read from the frame header alone."""
+
+    def __init__(self, session, plants: int, frames: int):
+        self.index = {f"f{i}-{plants}": i for i in range(plants)}
+        self.sent = np.full((plants, frames + 1), np.nan)
+        self.back = np.full((plants, frames + 1), np.nan)
+        self.extra = 0  # estimates for a (plant, seq) already received: duplicates
+        self.sub = session.declare_subscriber(f"edge-observer/f$*-{plants}/estimate", self._on)
+
+    def _on(self, sample):
+        now = time.perf_counter()
+        i = self.index.get(str(sample.key_expr).split("/")[1])
+        seq = int.from_bytes(sample.payload.to_bytes()[8:16], "little")
+        if i is not None and seq < self.back.shape[1]:
+            if self.back[i, seq] == self.back[i, seq]:  # not NaN: seen before
+                self.extra += 1
+            self.back[i, seq] = now
+
+    def latencies(self) -> np.ndarray:
+        lat = self.back - self.sent
+        return lat[np.isfinite(lat)]
+
+
+def run_fleet(bench, plants: int, seconds: float, ys: np.ndarray, tick: float = 0.005) -> dict:
+    """Every plant sends one frame per h, plant i at phase i/plants of the interval; frames
+    that fall due within one tick go out together."""
+    h = bench.info.h
+    frames = max(2, int(round(seconds / h)))
+    client = FleetClient(bench.session, plants, frames)
+    keys = [f"edge-observer/f{i}-{plants}/y" for i in range(plants)]  # session puts: no declaration storm
+    k_max = ys.shape[1] - 1
+    payloads = {}  # encoded ahead: the generator's time goes to zenoh, not to encoding
+    for k in range(frames):
+        for i in range(plants):
+            payloads[k, i] = encode_frame(k + 1, (k + 1) * h, ys[i % ys.shape[0], 1 + k % k_max])
+    time.sleep(0.5)
+    due = sorted((k * h + i * h / plants, k, i) for k in range(frames) for i in range(plants))
+    start = time.perf_counter()
+    cpu0, own0 = cpu_s(bench.proc.pid), cpu_s(os.getpid())
+    j = 0
+    while j < len(due):
+        now = time.perf_counter() - start
+        while j < len(due) and due[j][0] <= now:
+            _, k, i = due[j]
+            client.sent[i, k + 1] = time.perf_counter()
+            bench.session.put(keys[i], payloads[k, i])
+            j += 1
+        time.sleep(tick)
+    elapsed = time.perf_counter() - start
+    deadline = time.perf_counter() + max(2.0, h)
+    while time.perf_counter() < deadline and np.isnan(client.back[:, 1:]).any():
+        time.sleep(0.01)
+    wall = time.perf_counter() - start
+    cpu, own = (cpu_s(bench.proc.pid) - cpu0) / wall, (cpu_s(os.getpid()) - own0) / wall
+    lat = client.latencies()
+    client.sub.undeclare()
+    return {"plants": plants, "expected": len(due), "received": int(lat.size), "duplicates": client.extra,
+            "send_s": elapsed, "cpu_s_per_s": cpu, "generator_cpu_s_per_s": own,
+            "p50_ms": float(np.percentile(lat, 50) * 1e3) if lat.size else float("nan"),
+            "p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else float("nan")}
+
+
+def stage_costs(info, backend: str, plants: int, ys: np.ndarray, frames: int = 3) -> dict:
+    """Microseconds per plant-frame of each stage of the daemon's own path, in process (no
+    zenoh): intake (decode + validation + queue), batch assembly, the observer call
+    (onnxruntime, or sim's batched operators), publication (encode + put)."""
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="stages", backend=backend, max_plants=plants + 1,
+                                           max_batch=10 ** 6))
+    timers = {"observer step": 0.0, "publish": 0.0}
+
+    def timed(name, fn):
+        def wrapper(*a, **kw):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                timers[name] += time.perf_counter() - t
+        return wrapper
+
+    orig_push, orig_emit = daemon_mod.push_many, d.daemon._emit
+    daemon_mod.push_many = timed("observer step", orig_push)
+    d.daemon._emit = timed("publish", orig_emit)
+    try:
+        intake = work = 0.0
+        for k in range(frames + 1):
+            if k == 1:  # frame 0 warms caches and creates the channels
+                intake = work = 0.0
+                timers.update({n: 0.0 for n in timers})
+            payloads = [(f"edge-observer/s{i}/y", encode_frame(k + 1, (k + 1) * info.h, ys[i % ys.shape[0], 1 + k]))
+                        for i in range(plants)]
+            t = time.perf_counter()
+            for key, p in payloads:
+                d.put(key, p)
+            intake += time.perf_counter() - t
+            t = time.perf_counter()
+            d.drain()
+            work += time.perf_counter() - t
+    finally:
+        daemon_mod.push_many = orig_push
+    n = plants * frames
+    assembly = work - timers["observer step"] - timers["publish"]
+    return {"intake": intake / n * 1e6, "batch assembly + release": assembly / n * 1e6,
+            "observer step": timers["observer step"] / n * 1e6, "publish": timers["publish"] / n * 1e6}
