@@ -103,6 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--max-batch", type=POSITIVE_INT, default=256, help="plants per batched observer step (default 256)")
     r.add_argument("--id", default=None, type=_id("--id"), help="daemon id (default host-pid-random)")
     r.add_argument("--log-every", type=POSITIVE, default=5.0, help="seconds between counter log lines")
+    rc = r.add_argument_group("cluster")
+    rc.add_argument("--cluster", action="store_true", help="share the prefix's plants with the other --cluster "
+                    "daemons on the zenoh network (liveliness membership, rendezvous hashing, warm takeover)")
+    rc.add_argument("--cluster-warmup", type=_number(float, 0), default=None, metavar="S",
+                    help="seconds a joining member only watches (standby records) before it serves (default 1.5 h)")
     ra = r.add_argument_group("run-time assurance")
     ra.add_argument("--shadow", action="store_true", help="run the PDE observer beside the neural one, publish "
                     "<prefix>/<plant>/monitor frames [divergence, source]")
@@ -225,6 +230,10 @@ def _run(args) -> int:
             raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
     if args.fallback_threshold is not None and not args.shadow:
         raise ValueError("--fallback-threshold needs --shadow")
+    if args.cluster_warmup is not None and not args.cluster:
+        raise ValueError("--cluster-warmup needs --cluster")
+    if args.cluster and args.plant:
+        raise ValueError("--cluster shares every plant of the prefix: not with --plant")
     if args.shadow and args.backend == "classical":
         raise ValueError("--shadow runs the classical observer beside a neural one: not with --backend classical")
     assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
@@ -232,7 +241,7 @@ def _run(args) -> int:
                           threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
                           max_batch=args.max_batch,
                           daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
-                          stale_after=args.stale_after)
+                          stale_after=args.stale_after, cluster=args.cluster, cluster_warmup=args.cluster_warmup)
     session = _session(args)
     return run_until_signal(Daemon(session, info, config, rerun))
 

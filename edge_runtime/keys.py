@@ -6,6 +6,7 @@
     <prefix>/<plant>/estimate   daemon -> consumers    estimate frames
     <prefix>/@status/<daemon>   queryable              JSON status
     <prefix>/@alive/<daemon>    liveliness token
+    <prefix>/@cluster/<daemon>  liveliness token of a --cluster member
 
 A plant id (and a daemon id) is ONE literal key chunk: non-empty, at most `MAX_ID_BYTES`
 bytes of UTF-8, none of `/ * $ # ?` and no leading `@` (zenoh's verbatim chunks).  Why:
@@ -70,6 +71,10 @@ class KeySpace:
 
     def alive(self, daemon_id: str) -> str:
         return f"{self.prefix}/@alive/{daemon_id}"
+
+    def member(self, daemon_id: str | None) -> str:
+        """A cluster member's liveliness token (None: every member's)."""
+        return f"{self.prefix}/@cluster/{daemon_id or '*'}"
 
     def plant_of(self, key: str, suffix: str) -> tuple[str | None, str | None]:
         """(plant, None) for `<prefix>/<plant>/<suffix>` with a valid id; (None, reason) otherwise:

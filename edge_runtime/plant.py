@@ -68,6 +68,8 @@ class PlantChannel:
         self.rejected = collections.Counter()
         self.latencies: collections.deque = collections.deque(maxlen=2000)
         self.scheduled = False  # in the daemon's ready queue (guarded by self.lock)
+        self.closed = False  # given up (cluster: another member owns the plant now)
+        self.last_estimate: tuple[int, float, np.ndarray] | None = None  # (seq, t, estimate) last published
 
     # --- called from zenoh's receive thread: cheap, never raises ----------------------
     # Each returns True when the channel just became ready: the caller queues it for the
@@ -181,7 +183,21 @@ class PlantChannel:
         self.counters["internal"] += 1
         self._restart(None)
 
-    def published(self, arrival: float) -> None:
+    def warm_start(self, state: np.ndarray, seq: int, t: float, frame: int) -> None:
+        """Continue a plant another daemon served (cluster takeover): the observer starts from
+        that daemon's last published estimate, at seq/t, `frame` frames into the plant's
+        stream (the clock of time-varying observers)."""
+        state = np.asarray(state, dtype=np.float32).reshape(self.state_shape)
+        self.observer.reset(state)
+        self.observer.frame = frame
+        if self.shadow is not None:
+            self.shadow.restart(state)
+        self.last_seq, self.last_t = seq, t
+        self.last_estimate = (seq, t, state)
+        self.counters["takeovers_warm"] += 1
+
+    def published(self, arrival: float, seq: int, t: float, estimate: np.ndarray) -> None:
+        self.last_estimate = (seq, t, estimate)
         self.counters["published"] += 1
         self.latencies.append(time.perf_counter() - arrival)
 
@@ -217,6 +233,7 @@ class PlantChannel:
             "resets": self.counters["resets"], "resets_requested": self.counters["resets_requested"],
             "non_finite_estimate": self.counters["non_finite_estimate"], "internal": self.counters["internal"],
             "queued": len(self.queue), "health": self.health(), "stale": self.counters["stale"],
+            "takeovers_warm": self.counters["takeovers_warm"],
             **({"monitor": self.shadow.status()} if self.shadow is not None else {}),
             "latency_us": None if lat is None else {"p50": float(np.percentile(lat, 50) * 1e6),
                                                     "p99": float(np.percentile(lat, 99) * 1e6), "n": int(lat.size)},

@@ -273,13 +273,15 @@ def test_mistyped_and_out_of_range_flags_exit_2_naming_the_flag(model, tmp_path)
              (run + ["--back", "classical"], "--back")]  # an abbreviation is not guessed either
     for flag, values in {"--queue": ["0", "-1", "nan", "1.5"], "--max-plants": ["0", "-3", "inf"],
                          "--threads": ["0", "-1", "nan"], "--hop": ["0", "-2"], "--log-every": ["0", "-1", "nan", "inf"],
-                         "--plant": ["a#b", "*", ""], "--id": ["x/y", "**"], "--prefix": ["a/*", "$*"]}.items():
+                         "--plant": ["a#b", "*", ""], "--id": ["x/y", "**"], "--prefix": ["a/*", "$*"],
+                         "--cluster-warmup": ["-1", "nan", "0.5"]}.items():  # 0.5 without --cluster
         cases += [(run + [flag, v], flag) for v in values]
     for flag, values in {"--rate": ["0", "-5", "nan", "inf"], "--noise": ["-0.1", "nan", "inf"],
                          "--drop": ["-0.1", "1", "nan"], "--instance": ["-1", "nan"], "--wait": ["0", "-1", "nan", "inf"],
                          "--plant": ["a#b", "**"], "--seed": ["-1"]}.items():
         cases += [(rep + [flag, v], flag) for v in values]
-    cases += [(run + ["--rerun-save", str(tmp_path / "missing" / "x.rrd")], "--rerun-save")]
+    cases += [(run + ["--rerun-save", str(tmp_path / "missing" / "x.rrd")], "--rerun-save"),
+              (run + ["--cluster", "--plant", "a"], "--cluster")]
     for args, flag in cases:
         r = _cli(*args)
         lines = r.stderr.strip().splitlines()

@@ -1,0 +1,113 @@
+"""A zenoh network on loopback, as processes: one `edge-observer router` and any number of
+`edge-observer run --cluster` daemons, every one a client of the router, plus one client
+session here for the sensors' puts and the consumer's subscription.  Used by the cluster
+tests and `benchmarks/cluster.py`; every process started is stopped by its PID."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from edge_runtime.demo import free_port
+from edge_runtime.zenoh_session import build_config
+
+CLI = [sys.executable, "-m", "edge_runtime.cli"]
+
+
+class LocalNet:
+    def __init__(self, model: str, daemon_args=(), prefix: str = "edge-observer"):
+        import zenoh
+
+        self.model, self.daemon_args, self.prefix = model, list(daemon_args), prefix
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router = subprocess.Popen(CLI + ["router", "-l", self.endpoint], stderr=subprocess.DEVNULL)
+        self.daemons: dict[str, subprocess.Popen] = {}
+        deadline = time.time() + 20
+        while True:
+            try:
+                self.session = zenoh.open(build_config(None, [], [self.endpoint], "client"))
+                break
+            except zenoh.ZError:
+                if time.time() > deadline:
+                    self.close()
+                    raise RuntimeError("the router did not come up") from None
+                time.sleep(0.1)
+        self.lock = threading.Lock()
+        self.received: list[tuple[str, int, float, bytes]] = []  # (plant, seq, arrival, payload)
+        self.sub = self.session.declare_subscriber(f"{prefix}/*/estimate", self._on)
+
+    def _on(self, sample):
+        now = time.perf_counter()
+        payload = sample.payload.to_bytes()
+        with self.lock:
+            self.received.append((str(sample.key_expr).split("/")[-2], int.from_bytes(payload[8:16], "little"),
+                                  now, payload))
+
+    def start(self, daemon_id: str, *extra: str) -> subprocess.Popen:
+        proc = subprocess.Popen(CLI + ["run", "--model", self.model, "--cluster", "-m", "client", "-e", self.endpoint,
+                                       "--id", daemon_id, "--prefix", self.prefix, "--log-every", "3600",
+                                       *self.daemon_args, *extra], stderr=subprocess.DEVNULL)
+        self.daemons[daemon_id] = proc
+        return proc
+
+    def kill(self, daemon_id: str, sig=signal.SIGKILL) -> None:
+        proc = self.daemons.pop(daemon_id)
+        proc.send_signal(sig)
+        proc.wait(10)
+
+    def status(self, daemon_id: str, timeout: float = 2.0) -> dict | None:
+        for reply in self.session.get(f"{self.prefix}/@status/{daemon_id}", timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return None
+
+    def wait_members(self, members: list[str], timeout: float = 20.0) -> dict[str, dict]:
+        """Every daemon in `members` serving with exactly that member set; their statuses."""
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            statuses = {d: self.status(d, 1.0) for d in members}
+            if all(s and s.get("cluster", {}).get("serving") and s["cluster"]["members"] == sorted(members)
+                   for s in statuses.values()):
+                return statuses
+            time.sleep(0.1)
+        raise TimeoutError(f"members {sorted(members)} did not settle")
+
+    def put(self, plant: str, suffix: str, payload: bytes) -> None:
+        self.session.put(f"{self.prefix}/{plant}/{suffix}", payload)
+
+    def estimates(self, since: float = 0.0) -> list[tuple[str, int, float, bytes]]:
+        with self.lock:
+            return [r for r in self.received if r[2] >= since]
+
+    def duplicates(self, since: float = 0.0) -> int:
+        seen = [(p, s) for p, s, _, _ in self.estimates(since)]
+        return len(seen) - len(set(seen))
+
+    def close(self) -> None:
+        for d in list(self.daemons):
+            self.kill(d, signal.SIGTERM)
+        if hasattr(self, "session"):
+            self.session.close()
+        self.router.send_signal(signal.SIGTERM)
+        try:
+            self.router.wait(10)
+        except subprocess.TimeoutExpired:
+            self.router.kill()
+
+
+def owners(statuses: dict[str, dict]) -> dict[str, list[str]]:
+    """plant -> the daemons whose status lists it."""
+    out: dict[str, list[str]] = {}
+    for d, s in statuses.items():
+        for plant in s["plants"]:
+            out.setdefault(plant, []).append(d)
+    return out
+
+
+def rel_error(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
