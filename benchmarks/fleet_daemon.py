@@ -62,10 +62,11 @@ class FleetClient:
         return lat[np.isfinite(lat)]
 
 
-def run_fleet(bench, plants: int, seconds: float, ys: np.ndarray, tick: float = 0.005) -> dict:
+def run_fleet(bench, plants: int, seconds: float, ys: np.ndarray) -> dict:
     """Every plant sends one frame per h, plant i at phase i/plants of the interval; frames
     that fall due within one tick go out together."""
     h = bench.info.h
+    tick = min(0.005, h / 2)
     frames = max(2, int(round(seconds / h)))
     client = FleetClient(bench.session, plants, frames)
     keys = [f"edge-observer/f{i}-{plants}/y" for i in range(plants)]  # session puts: no declaration storm

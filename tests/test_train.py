@@ -114,3 +114,15 @@ def test_run_dir_owns_the_file_names(data, tmp_path):
     assert not list(run.path.glob("*.tmp"))  # atomic writes leave no temporaries
     r = subprocess.run([sys.executable, "-m", "train.run", "path", str(run.path), "eval"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.strip() == str(run.path / FILES["eval"])
+
+
+def test_size_flags_reach_the_model(data, tmp_path):
+    """--width/--modes/--layers/--head override the profile (the Pareto study's sizes); 0 is refused."""
+    train, test = data["rd-pt"]
+    base = ["fit", "rd-pt", "--model", "recurrent", "--profile", "smoke", "--train", str(train), "--test", str(test)]
+    r = _cli(*base, "--out", str(tmp_path / "sized"), "--width", "6", "--modes", "3", "--layers", "1", "--head", "5")
+    assert r.returncode == 0, r.stderr[-500:]
+    model = json.loads((tmp_path / "sized" / "config.json").read_text())["profile"]["model"]
+    assert (model["width"], model["modes"], model["layers"], model["head"]) == (6, 3, 1, 5)
+    r = _cli(*base, "--out", str(tmp_path / "bad"), "--width", "0")
+    assert r.returncode == 2 and "--width" in r.stderr.strip().splitlines()[-1]
