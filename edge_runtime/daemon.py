@@ -110,6 +110,7 @@ class Daemon:
         self.started = time.time()
         self._subs = []
         self.seat = ClusterSeat(self.id, config.queue_limit) if config.cluster else None
+        self.step_us_per_plant: float | None = None  # running mean of the observer call's cost per plant
 
     # --- zenoh side ------------------------------------------------------------------
     def _plant(self, sample, suffix: str) -> str | None:
@@ -261,7 +262,7 @@ class Daemon:
         return {"daemon": self.id, "uptime_s": round(time.time() - self.started, 3), "backend": cfg.backend,
                 "model": {**self.info.identity(), "path": str(self.info.path), "window": self.info.window,
                           "hop": cfg.hop, "test_rel_l2": self.info.test_rel_l2},
-                "plants": plants, "plants_refused_frames": self.counters["plants_refused_frames"],
+                "plants": plants, "batch_cap": self.batch_cap(), "plants_refused_frames": self.counters["plants_refused_frames"],
                 "unknown_keys": self.counters["unknown_key"], "bad_plant_id": self.counters["bad_plant_id"],
                 **({"cluster": self.seat.status(len(plants)), "not_owned_frames": self.counters["not_owned"],
                     "takeovers_cold": self.counters["takeovers_cold"]} if self.seat else {}),
@@ -286,14 +287,28 @@ class Daemon:
                 self.ready.append(ch)
         if not ready:
             return bool(self.ready)
-        cap = self.config.max_batch
-        for start in range(0, len(ready), cap):  # step and publish batch by batch: the first plants need not wait
+        start = 0
+        while start < len(ready):  # step and publish batch by batch: the first plants need not wait
+            cap = self.batch_cap()
             self._step_batch(ready[start:start + cap])
+            start += cap
         return True
+
+    def batch_cap(self) -> int:
+        """Plants per observer call: at most --max-batch, and no more than the last calls'
+        cost per plant lets finish within half a frame interval (the worker is never held
+        longer than that by one call, whatever the fleet's size)."""
+        if self.step_us_per_plant is None:
+            return self.config.max_batch
+        return max(1, min(self.config.max_batch, int(0.5 * self.info.h * 1e6 / self.step_us_per_plant)))
 
     def _step_batch(self, ready):
         try:
+            t0 = time.perf_counter()
             results = push_many([ch.observer for ch, _ in ready], [m.frame.values for _, m in ready])
+            per_plant = (time.perf_counter() - t0) * 1e6 / len(ready)
+            prev = self.step_us_per_plant
+            self.step_us_per_plant = per_plant if prev is None else 0.8 * prev + 0.2 * per_plant
         except Exception:  # noqa: BLE001 - a failing step must not stop the daemon
             log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready][:20])
             for ch, _ in ready:

@@ -182,3 +182,19 @@ def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
         d._on_y(Sample(f"edge-observer/p{p}/y", y_frames(1)[0]))
     drain(d)
     assert sizes == [3, 3, 1] and len(d.session.puts) == 7
+
+
+def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
+    """One observer call never holds the worker for more than h/2 at the measured cost per plant."""
+    import edge_runtime.daemon as daemon_module
+
+    sizes = []
+    real = daemon_module.push_many
+    monkeypatch.setattr(daemon_module, "push_many", lambda obs, ys: sizes.append(len(obs)) or real(obs, ys))
+    d = make_daemon(info, max_batch=256, max_plants=300)
+    d.step_us_per_plant = 0.5 * info.h * 1e6 / 4  # as if a plant's step took h/8: 4 plants fit in h/2
+    for p in range(10):
+        d._on_y(Sample(f"edge-observer/p{p}/y", y_frames(1)[0]))
+    d.work_once()
+    assert sizes[0] == 4 and sum(sizes) == 10
+    assert d.status()["batch_cap"] >= 1
