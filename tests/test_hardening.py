@@ -181,7 +181,8 @@ def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
     for p in range(7):
         d._on_y(Sample(f"edge-observer/p{p}/y", y_frames(1)[0]))
     drain(d)
-    assert sizes == [3, 3, 1] and len(d.session.puts) == 7
+    # at most --max-batch per call (fewer once the measured cost per plant says h/2 is reached)
+    assert sizes[0] == 3 and max(sizes) <= 3 and sum(sizes) == 7 and len(d.session.puts) == 7
 
 
 def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
