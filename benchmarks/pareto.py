@@ -1,12 +1,13 @@
 """Pareto study: model size against test error, step time and fleet throughput.
 
-    python benchmarks/pareto.py [RUN_DIR ...]   (default: runs/<bench>-recurrent, runs/pareto/*)
+    python benchmarks/pareto.py [RUN_DIR_OR_MODEL ...]   (default: the shipped models, runs/pareto/*)
 
-For each evaluated recurrent run: its width, modes, layers, head, parameters and test error
-(eval.json, rollout over the whole horizon), then its ONNX export (parity-checked) timed
-with onnxruntime on one thread: the step at batch 1 (p50) and per plant-frame at batch 64;
-beside it, in the same run, the classical observer: its step at batch 1 and per plant-frame
-batched over the same 64 plants (`Classical.push_batch`).  Writes results/pareto.{json,md}.
+For each evaluated run: its width, modes, layers, head, parameters and test error
+(eval.json), then its ONNX export (parity-checked) timed with onnxruntime on one thread: a
+call at batch 1 (p50; recurrent: one step, feed-forward: one window) and per plant at batch
+64; beside it, in the same run, the classical observer doing the same work (one frame, or
+the window's W frames) at batch 1 and batched over the same 64 plants
+(`Classical.push_batch`).  Writes results/pareto.{json,md}.
 """
 from __future__ import annotations
 
@@ -20,13 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from inference import onnx_latency
-from edge_runtime.model import read_model
+from edge_runtime.model import read_model, shipped_models
 from edge_runtime.observers import Classical, push_many
 from export.onnx_export import export
 from sim.generate import generate
 from train.run import RunDir
 
-GOALS = {"arz": 0.1, "rd-exp": 1.5, "rd-pt": 5.0}  # neural / classical step at batch 1 (models issue)
+# neural / classical at batch 1 (models issue): a recurrent step; a feed-forward window: no slower
+GOALS = {("arz", "recurrent"): 0.1, ("rd-exp", "recurrent"): 1.5, ("rd-pt", "recurrent"): 5.0,
+         ("arz", "feedforward"): 1.0, ("rd-exp", "feedforward"): 1.0, ("rd-pt", "feedforward"): 1.0}
 
 
 def classical_us(info, ys, plants):
@@ -42,30 +45,45 @@ def classical_us(info, ys, plants):
     return float(np.median(times)) / plants * 1e6
 
 
-def measure(run_dir: Path, onnx_dir: Path, rng) -> dict:
-    run = RunDir(run_dir)
-    cfg, ev = run.read("config"), run.read("eval")
-    m = cfg["profile"]["model"]
-    path, _ = export(run_dir, onnx_dir / f"{run_dir.name}.onnx")
-    info = read_model(path)
+def sizes_and_errors(entry: Path, onnx_dir: Path):
+    """(onnx path, model sizes, params, epochs, test error) of a run directory (exported here,
+    parity-checked) or of a shipped model (sizes from the profile its metadata names)."""
+    if entry.is_dir():
+        run = RunDir(entry)
+        m, ev = run.read("config")["profile"]["model"], run.read("eval")
+        path, _ = export(entry, onnx_dir / f"{entry.name}.onnx")
+        return path, m, ev["params"], ev["epochs"], ev["test_rel_l2"]
+    from train.config import profile
+
+    info = read_model(str(entry))
+    m = profile(info.meta["profile"], info.kind, info.benchmark).model
+    return info.path, vars(m), int(info.meta["params"]), int(info.meta["epochs"]), info.test_rel_l2
+
+
+def measure(entry: Path, onnx_dir: Path, rng) -> dict:
+    path, m, params, epochs, err = sizes_and_errors(entry, onnx_dir)
+    info = read_model(str(path))
     ys = generate(info.benchmark, 8, seed=9, variant=info.meta["variant"], progress=False).y.astype(np.float32)
-    b1, _ = onnx_latency(info, 1, rng, 300)
-    b64, _ = onnx_latency(info, 64, rng, 30)
-    c1, c64 = classical_us(info, ys, 1), classical_us(info, ys, 64)
-    return {"run": str(run_dir), "benchmark": info.benchmark, "width": m["width"], "modes": m["modes"],
-            "layers": m["layers"], "head": m["head"], "params": ev["params"], "epochs": ev["epochs"],
-            "test_rel_l2": ev["test_rel_l2"], "step_b1_us": b1 * 1e6, "per_plant_b64_us": b64 / 64 * 1e6,
+    repeats = 300 if info.kind == "recurrent" else 20
+    b1, _ = onnx_latency(info, 1, rng, repeats)
+    b64, _ = onnx_latency(info, 64, rng, max(5, repeats // 10))
+    frames = 1 if info.kind == "recurrent" else info.window
+    c1, c64 = frames * classical_us(info, ys, 1), frames * classical_us(info, ys, 64)
+    return {"model": str(entry), "benchmark": info.benchmark, "kind": info.kind, "width": m["width"],
+            "modes": m["modes"], "layers": m["layers"], "head": m["head"], "params": params, "epochs": epochs,
+            "test_rel_l2": err, "step_b1_us": b1 * 1e6, "per_plant_b64_us": b64 / 64 * 1e6,
             "classical_b1_us": c1, "classical_b64_us": c64}
 
 
 def table(rows) -> str:
     out = []
-    for bench in sorted({r["benchmark"] for r in rows}):
-        out += [f"\n#### {bench} (goal: step <= {GOALS[bench]:g} x classical at batch 1)", "",
-                "| width | modes | layers | head | params | epochs | test rel. L2 | step b1 (us) | classical b1 (us) | "
-                "ratio b1 | per plant-frame b64 (us) | classical batched b64 (us) | ratio b64 |",
+    for bench, kind in sorted({(r["benchmark"], r["kind"]) for r in rows}):
+        call = "step" if kind == "recurrent" else "window"
+        out += [f"\n#### {bench} {kind} (goal: a {call} <= {GOALS[bench, kind]:g} x the classical observer's at batch 1)",
+                "", f"| width | modes | layers | head | params | epochs | test rel. L2 | {call} b1 (us) | classical b1 (us) | "
+                f"ratio b1 | per plant b64 (us) | classical batched b64 (us) | ratio b64 |",
                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-        for r in sorted((r for r in rows if r["benchmark"] == bench), key=lambda r: r["step_b1_us"]):
+        for r in sorted((r for r in rows if (r["benchmark"], r["kind"]) == (bench, kind)), key=lambda r: r["step_b1_us"]):
             out.append(f"| {r['width']} | {r['modes']} | {r['layers']} | {r['head']} | {r['params']:,} | {r['epochs']} | "
                        f"{r['test_rel_l2']:.2e} | {r['step_b1_us']:.0f} | {r['classical_b1_us']:.0f} | "
                        f"{r['step_b1_us'] / r['classical_b1_us']:.2f} | {r['per_plant_b64_us']:.1f} | "
@@ -74,14 +92,14 @@ def table(rows) -> str:
 
 
 def main(argv):
-    dirs = [Path(a) for a in argv] or [Path(f"runs/{b}-recurrent") for b in GOALS] + \
-        [Path(p) for p in sorted(glob.glob("runs/pareto/*-recurrent-*")) if Path(p, "eval.json").exists()]
+    entries = [Path(a) for a in argv] or [p for p in shipped_models() if not p.stem.endswith("-fast")] + \
+        [Path(p) for p in sorted(glob.glob("runs/pareto/*-*-w*")) if Path(p, "eval.json").exists()]
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         rows = []
-        for d in dirs:
-            rows.append(measure(d, Path(tmp), rng))
-            print(json.dumps({k: v for k, v in rows[-1].items() if k != "run"}), flush=True)
+        for entry in entries:
+            rows.append(measure(entry, Path(tmp), rng))
+            print(json.dumps(rows[-1]), flush=True)
     md = table(rows)
     print(md)
     Path("results").mkdir(exist_ok=True)

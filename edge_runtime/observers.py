@@ -23,12 +23,22 @@ class _Base:
         self.info = info
         self.frame = 0  # index of the newest estimate released
         self.state = info.initial_estimate()
+        self.from_stream = True  # the initial estimate is still to be taken from the stream's first frame
 
     def reset(self, u_hat0: np.ndarray | None = None) -> None:
         state = self.info.initial_estimate() if u_hat0 is None else np.asarray(u_hat0, dtype=np.float32)
         if state.shape != (self.info.nx, self.info.states):
             raise ValueError(f"reset state has shape {state.shape}, the model wants {(self.info.nx, self.info.states)}")
         self.state, self.frame = state.copy(), 0
+        self.from_stream = u_hat0 is None
+
+    def _start(self, y) -> None:
+        """Before the first frame after a (re)start without a given state: the initial estimate
+        of this plant, which may depend on its stream (arz: the equilibrium at its rho*, as the
+        training data start; the metadata's default is one rho* for every plant)."""
+        if self.from_stream:
+            self.from_stream = False
+            self.state = stream_initial_estimate(self.info, y)
 
     @classmethod
     def push_batch(cls, observers: list, ys: list) -> list[list[np.ndarray]]:
@@ -47,6 +57,7 @@ class RecurrentOnnx(_Base):
         self.runner = runner
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
+        self._start(y)
         self.state = self.runner.step(self.state[None], np.asarray(y)[None], self.frame * self.info.h)[0]
         self.frame += 1
         return [self.state]
@@ -58,6 +69,8 @@ class RecurrentOnnx(_Base):
         for i, o in enumerate(observers):
             by_runner.setdefault(id(o.runner), []).append(i)
         out: list = [None] * len(observers)
+        for o, y in zip(observers, ys):
+            o._start(y)
         for idx in by_runner.values():
             group = [observers[i] for i in idx]
             runner, h = group[0].runner, group[0].info.h
@@ -83,6 +96,7 @@ class WindowOnnx(_Base):
         self.pending = []
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
+        self._start(y)
         self.pending.append(np.asarray(y, dtype=np.float32))
         if len(self.pending) < self.info.window:
             return []
@@ -102,6 +116,25 @@ def _shared_benchmark(name: str, variant: str):
     return make_benchmark(name, variant)
 
 
+def stream_initial_estimate(info: ModelInfo, y) -> np.ndarray:
+    """The model's initial estimate for a plant whose first measurement is y: the benchmark's
+    own default for the stream's observer (`sim`'s observer_for), or the metadata's where the
+    benchmark's observer does not depend on the stream (or sim does not know the benchmark)."""
+    try:
+        bench = _shared_benchmark(info.benchmark, info.meta["variant"])
+    except Exception:  # noqa: BLE001 - a model of a benchmark this install does not have
+        return info.initial_estimate()
+    try:
+        with np.errstate(all="ignore"):
+            observer = bench.observer_for(np.asarray(y, dtype=np.float64).reshape(1, -1))
+        initial = observer.default_initial_estimate(1)[0]
+    except (ValueError, ArithmeticError):  # a first frame the benchmark cannot read (arz: y_v = 0)
+        return info.initial_estimate()
+    if observer is bench or not np.all(np.isfinite(initial)):
+        return info.initial_estimate()
+    return initial.astype(np.float32).reshape(info.nx, info.states)
+
+
 class Classical(_Base):
     """The PDE observer itself (sim's streaming form), as a backend without a neural model."""
 
@@ -118,6 +151,7 @@ class Classical(_Base):
         self.stream = None  # built at the first frame: the observer may depend on the stream (arz's rho*)
 
     def _ensure_stream(self, y: np.ndarray) -> None:
+        self._start(y[0])
         if self.stream is None:
             self.stream = self._make(self.bench.observer_for(y), self.state[None].astype(np.float64))
 

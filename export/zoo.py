@@ -23,22 +23,27 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default="data")
     ap.add_argument("--benchmarks", default="rd-exp,rd-pt,arz")
     ap.add_argument("--kinds", default="feedforward,recurrent")
+    ap.add_argument("--fast", action="append", default=[], metavar="BENCH=RUN_DIR",
+                    help="export RUN_DIR (a smaller recurrent run of the Pareto study) as <BENCH>-recurrent-fast.onnx")
     ap.add_argument("--flush-shipped", action="store_true",
                     help="flush the denormal-making weights of shipped files exported before the export did it")
     args = ap.parse_args(argv)
-    for bench in args.benchmarks.split(","):
-        for kind in args.kinds.split(","):
-            run = RunDir(Path(args.runs) / f"{bench}-{kind}")
-            if not run.has("eval"):
-                print(f"skip {run}: not evaluated", file=sys.stderr)
-                continue
-            verify = Path(args.data) / f"{bench}-test.npz"
-            path, parity = export(run.path, MODELS_DIR / f"{bench}-{kind}.onnx", verify=verify if verify.exists() else None)
-            worst = max(r["rel_l2"] for r in parity)
-            if worst > PARITY_TOLERANCE:
-                raise SystemExit(f"{path}: parity {worst:.2e} exceeds {PARITY_TOLERANCE}")
-            run.write("parity", parity)
-            print(f"exported {path} ({path.stat().st_size / 1e6:.1f} MB, parity {worst:.1e})")
+    jobs = [(bench, RunDir(Path(args.runs) / f"{bench}-{kind}"), f"{bench}-{kind}")
+            for bench in args.benchmarks.split(",") for kind in args.kinds.split(",")]
+    for spec in args.fast:
+        bench, _, run_dir = spec.partition("=")
+        jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-fast"))
+    for bench, run, name in jobs:
+        if not run.has("eval"):
+            print(f"skip {run}: not evaluated", file=sys.stderr)
+            continue
+        verify = Path(args.data) / f"{bench}-test.npz"
+        path, parity = export(run.path, MODELS_DIR / f"{name}.onnx", verify=verify if verify.exists() else None)
+        worst = max(r["rel_l2"] for r in parity)
+        if worst > PARITY_TOLERANCE:
+            raise SystemExit(f"{path}: parity {worst:.2e} exceeds {PARITY_TOLERANCE}")
+        run.write("parity", parity)
+        print(f"exported {path} ({path.stat().st_size / 1e6:.1f} MB, parity {worst:.1e})")
     if args.flush_shipped:
         for path in sorted(MODELS_DIR.glob("*.onnx")):
             flush_shipped(path)
@@ -87,7 +92,9 @@ def render(models_dir: Path) -> str:
              "training: `observer-train fit BENCH --model KIND --profile cpu` (the epochs and time budget of each",
              "run are in its metadata and in results/); test error: relative L2 against the PDE observer on the",
              "100 test instances (recurrent: rollout over the whole horizon).  This table is rendered from the",
-             "files' metadata (`params`, `epochs`, `test_rel_l2`, `parity_rel_l2`, ...).", "",
+             "files' metadata (`params`, `epochs`, `test_rel_l2`, `parity_rel_l2`, ...).",
+             "`<benchmark>-recurrent-fast.onnx`: the smaller recurrent model of the Pareto study chosen by the",
+             "rule in the project README (`python -m export.zoo --fast BENCH=RUN_DIR`).", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):

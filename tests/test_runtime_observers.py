@@ -136,3 +136,22 @@ def test_a_failing_plant_in_a_classical_batch_fails_alone(name):
     for i in (0, 1, 3):
         np.testing.assert_allclose(got[i][0], alone[i].push(ds.y[i, 3])[0], rtol=1e-5, atol=1e-6)
     assert batched[2].frame == 2  # the failed plant did not advance
+
+
+def test_arz_plants_start_from_their_own_equilibrium():
+    """Without a reset state, an arz plant's observer starts where its training data start: the
+    equilibrium at the plant's rho* (from its first frame), not the metadata's one rho*."""
+    from edge_runtime.observers import stream_initial_estimate
+    from edge_runtime.runner import OnnxRunner
+    from sim.generate import generate
+
+    info = read_model("arz-recurrent")
+    ds = generate("arz", 3, seed=13, overrides={"rho_star_low": 0.104, "rho_star_high": 0.106}, progress=False)
+    for i in range(3):
+        np.testing.assert_allclose(stream_initial_estimate(info, ds.y[i, 1]), ds.u_hat[i, 0], rtol=1e-5)
+    obs = [make_observer(info) for _ in range(3)]
+    got = np.stack([np.stack([o.push(ds.y[i, k])[0] for k in range(1, 11)]) for i, o in enumerate(obs)])
+    want = OnnxRunner(info).rollout(ds.u_hat[:, 0].astype(np.float32), ds.y[:, 1:11])
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    rd = read_model("rd-exp-recurrent")  # a stream-independent observer keeps the metadata's estimate
+    np.testing.assert_array_equal(stream_initial_estimate(rd, np.array([0.3])), rd.initial_estimate())
