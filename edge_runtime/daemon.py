@@ -126,6 +126,8 @@ class Daemon:
         with self.lock:
             ch = self.channels.get(plant)
             if ch is None:
+                if self.seat is not None and self.seat.route(plant) != "serve":
+                    return None  # the member set changed since the frame was routed: not ours now
                 if len(self.channels) >= self.config.max_plants:
                     self.counters["plants_refused_frames"] += 1
                     n = self.counters["plants_refused_frames"]
