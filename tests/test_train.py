@@ -126,3 +126,32 @@ def test_size_flags_reach_the_model(data, tmp_path):
     assert (model["width"], model["modes"], model["layers"], model["head"]) == (6, 3, 1, 5)
     r = _cli(*base, "--out", str(tmp_path / "bad"), "--width", "0")
     assert r.returncode == 2 and "--width" in r.stderr.strip().splitlines()[-1]
+
+
+def test_resolution_curriculum_trains_coarse_then_fine(data, tmp_path, monkeypatch):
+    """--coarse-epochs: the first epochs see every other node and frame (odd node counts keep
+    both ends), later epochs the full grid; the model is the same at both sizes."""
+    import train.fit as fit_module
+    from train.config import profile
+
+    shapes = []
+    real = fit_module._batches
+
+    def spy(net, model, kind, data_, cfg, epoch, gen):
+        for pred, target, n in real(net, model, kind, data_, cfg, epoch, gen):
+            shapes.append((epoch, tuple(target.shape)))
+            yield pred, target, n
+
+    monkeypatch.setattr(fit_module, "_batches", spy)
+    train, test = data["rd-pt"]
+    prof = profile("smoke", "feedforward", "rd-pt")
+    prof = type(prof)(prof.model, type(prof.train)(**{**vars(prof.train), "coarse_epochs": 2}), prof.notes)
+    fit("rd-pt", "feedforward", "smoke", train, test, tmp_path / "run", progress=False, prof=prof)
+    full = {s for e, s in shapes if e == 2}
+    coarse = {s for e, s in shapes if e < 2}
+    assert full and coarse
+    (w, nx, st), = {s[1:] for s in full}
+    assert {s[1:] for s in coarse} == {(w // 2, (nx + 1) // 2, st)}
+    r = _cli("fit", "rd-pt", "--model", "recurrent", "--profile", "smoke", "--train", str(train), "--test", str(test),
+             "--out", str(tmp_path / "bad"), "--coarse-epochs", "2")
+    assert r.returncode == 2 and "--coarse-epochs" in r.stderr

@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, what in (("width", "channels of the Fourier layers"), ("modes", "Fourier modes kept (per axis)"),
                        ("layers", "Fourier layers"), ("head", "width of the projection head")):
         f.add_argument(f"--{name}", type=int, default=None, help=f"override the profile's {what}")
+    f.add_argument("--coarse-epochs", type=int, default=None,
+                   help="feed-forward: train the first N epochs on every other node and frame (resolution curriculum)")
     f.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
     e = sub.add_parser("evaluate", help="evaluate a run on a test set; writes RUN_DIR/eval.json")
     e.add_argument("run_dir")
@@ -52,7 +54,10 @@ def main(argv: list[str] | None = None) -> int:
             from train.fit import fit
 
             prof = profile(args.profile, args.model, args.benchmark)
-            changes = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes)) if v is not None}
+            changes = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
+                                         ("coarse_epochs", args.coarse_epochs)) if v is not None}
+            if args.coarse_epochs is not None and (args.coarse_epochs < 0 or args.model != "feedforward"):
+                raise ValueError("--coarse-epochs must be >= 0 and applies to feed-forward models only")
             prof = replace(prof, train=replace(prof.train, **changes))
             sizes = {k: getattr(args, k) for k in ("window", "width", "modes", "layers", "head")
                      if getattr(args, k) is not None}

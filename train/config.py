@@ -39,6 +39,8 @@ class TrainConfig:
     max_train: int | None = None  # use at most this many training instances
     max_minutes: float | None = None  # stop (checkpointed) after this wall time
     max_batches: int | None = None  # cap on optimiser steps per epoch (smoke runs)
+    coarse_epochs: int = 0  # feed-forward: the first epochs train on every `coarse_stride`-th node and frame
+    coarse_stride: int = 2
     seed: int = 0
 
 

@@ -88,8 +88,12 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
             st = st[mask]
             ar = st[:, None] + torch.arange(1, window + 1)[None]
             u0 = data.u_hat[rows, st]
-            y = data.y[rows[:, None], ar]
-            target = data.u_hat[rows[:, None], ar]
+            if epoch < cfg.coarse_epochs:  # resolution curriculum: the same window on a coarser grid
+                s = cfg.coarse_stride
+                ar, u0 = ar[:, s - 1::s], u0[:, ::s]
+                y, target = data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar][:, :, ::s]
+            else:
+                y, target = data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
             yield (lambda u0=u0, y=y, st=st: net(u0, y, st.float() * data.h)), target, len(idx)
     elif kind == "recurrent":
         length = rollout_length(cfg, epoch, k)

@@ -78,15 +78,18 @@ class FeedForwardObserver(_Observer):
                          config.head, config.padding)
 
     def forward(self, u_hat0, y, t0=None):
-        """u_hat0 [B, nx, S], y [B, W, M] (frames 1..W), t0 [B] start time -> [B, W, nx, S]."""
+        """u_hat0 [B, nx, S], y [B, W, M] (frames 1..W), t0 [B] start time -> [B, W, nx, S].
+        Any grid size works (the Fourier weights do not depend on it): the coarse epochs of
+        the resolution curriculum train on every other node and frame."""
         b, w, _ = y.shape
+        nx = u_hat0.shape[1]
         n = self.norm
         u0 = (u_hat0 - n.u_mean) / n.u_std
-        parts = [u0[:, :, None, :].expand(b, self.nx, w, self.states),
-                 self._measurement_channels(y)[:, None, :, :].expand(b, self.nx, w, -1)]
+        parts = [u0[:, :, None, :].expand(b, nx, w, self.states),
+                 self._measurement_channels(y)[:, None, :, :].expand(b, nx, w, -1)]
         if self.uses_time:
             t0 = torch.zeros(b, dtype=y.dtype, device=y.device) if t0 is None else t0
-            parts.append((t0 / n.t_scale).reshape(b, 1, 1, 1).expand(b, self.nx, w, 1))
+            parts.append((t0 / n.t_scale).reshape(b, 1, 1, 1).expand(b, nx, w, 1))
         out = self.net(torch.cat(parts, dim=-1))  # [B, nx, W, S]
         if self.config.residual:
             out = out + u0[:, :, None, :]
