@@ -75,6 +75,27 @@ def measure(entry: Path, onnx_dir: Path, rng) -> dict:
             "classical_b1_us": c1, "classical_b64_us": c64}
 
 
+# the issue's accuracy bar for a fast variant where it sets one (arz: a test error of at most 1e-2)
+FAST_BAR = {"arz": 1e-2}
+
+
+def fast_picks(rows) -> dict:
+    """The rule for `<benchmark>-recurrent-fast.onnx`: the fastest recurrent model (step at
+    batch 1) whose test error is at most 1.25x the shipped accurate model's, or at most the
+    issue's bar where that is looser; none when that is the accurate model itself."""
+    picks = {}
+    for bench in sorted({r["benchmark"] for r in rows}):
+        rec = [r for r in rows if r["benchmark"] == bench and r["kind"] == "recurrent"]
+        accurate = next((r for r in rec if r["model"].endswith(f"{bench}-recurrent.onnx")), None)
+        if accurate is None:
+            continue
+        bar = max(1.25 * accurate["test_rel_l2"], FAST_BAR.get(bench, 0.0))
+        best = min((r for r in rec if r["test_rel_l2"] <= bar), key=lambda r: r["step_b1_us"])
+        picks[bench] = {"bar": bar, "pick": None if best is accurate else best["model"],
+                        "step_b1_us": best["step_b1_us"], "test_rel_l2": best["test_rel_l2"]}
+    return picks
+
+
 def table(rows) -> str:
     out = []
     for bench, kind in sorted({(r["benchmark"], r["kind"]) for r in rows}):
@@ -101,9 +122,14 @@ def main(argv):
             rows.append(measure(entry, Path(tmp), rng))
             print(json.dumps(rows[-1]), flush=True)
     md = table(rows)
+    picks = fast_picks(rows)
+    md += "\n\nFast variants (rule: the fastest recurrent model within 1.25x the accurate model's test error, or within 1e-2 for arz):\n"
+    for bench, p in picks.items():
+        md += (f"\n- {bench}: bar {p['bar']:.2e}: " + (f"{p['pick']} ({p['test_rel_l2']:.2e}, {p['step_b1_us']:.0f} us)"
+                                                      if p["pick"] else "none faster than the accurate model"))
     print(md)
     Path("results").mkdir(exist_ok=True)
-    Path("results/pareto.json").write_text(json.dumps(rows, indent=1))
+    Path("results/pareto.json").write_text(json.dumps({"rows": rows, "fast": picks}, indent=1))
     Path("results/pareto.md").write_text(md.lstrip() + "\n")
 
 

@@ -14,12 +14,24 @@ it starts the plant's observer from that estimate and replays the frames the old
 did not answer.  Cost per standby plant: one estimate payload (28 + 4 nx S bytes) and the
 frames buffered since it; per frame: a deque append, an 8-byte header read, no decoding.
 A member that knows nothing of a plant starts it cold, from the model's initial estimate.
+
+`Membership` and `StandbyRecord` are the decisions and the data; `ClusterSeat` routes frames
+and computes the moves; `ClusterMember` wires them into a daemon (its subscriptions, its
+channels, its token).
 """
 from __future__ import annotations
 
 import collections
 import hashlib
+import logging
 import threading
+import time
+
+import numpy as np
+
+from edge_runtime.protocol import decode_frame, encode_frame
+
+log = logging.getLogger("edge-observer")
 
 
 def hrw_score(member: str, plant: str) -> int:
@@ -149,3 +161,112 @@ class ClusterSeat:
     def status(self, owned: int) -> dict:
         return {"members": self.membership.members(), "owned": owned, "standby": len(self.records),
                 "serving": self.serving}
+
+
+class ClusterMember:
+    """The daemon's side of `--cluster`: its subscriptions to the estimates and the members'
+    tokens, the routing of its incoming frames, and the moves of plants between members."""
+
+    def __init__(self, daemon):
+        self.daemon = daemon
+        self.seat = ClusterSeat(daemon.id, daemon.config.queue_limit)
+        self.token = None
+
+    def owns(self, plant: str) -> bool:
+        return self.seat.route(plant) == "serve"
+
+    def admit(self, plant: str, payload: bytes, arrival: float) -> bool:
+        """A measurement frame: True when this daemon serves the plant; a standby keeps it."""
+        route = self.seat.route(plant)
+        if route == "keep":
+            self.seat.record(plant).frame(payload, arrival)
+        elif route == "ignore":
+            self.daemon.counters["not_owned"] += 1
+        return route == "serve"
+
+    def admit_reset(self, plant: str) -> bool:
+        route = self.seat.route(plant)
+        if route == "keep":
+            self.seat.record(plant).reset()
+        return route == "serve"
+
+    def _on_estimate(self, sample):
+        """A standby keeps the latest estimate of the plants it may take over."""
+        try:
+            plant, _ = self.daemon.keys.plant_of(str(sample.key_expr), "estimate")
+            if plant is not None and self.seat.route(plant) == "keep":
+                self.seat.record(plant).published(sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001 - zenoh only logs what a callback raises
+            log.exception("estimate handler failed")
+
+    def _on_member(self, sample):
+        import zenoh
+
+        try:
+            member = str(sample.key_expr).rsplit("/", 1)[-1]
+            alive = sample.kind == zenoh.SampleKind.PUT
+            if self.seat.membership.update(member, alive):
+                log.info("cluster: member %s %s; members %s", member, "joined" if alive else "left",
+                         self.seat.membership.members())
+                self.rebalance()
+        except Exception:  # noqa: BLE001
+            log.exception("membership handler failed")
+
+    def rebalance(self) -> None:
+        """Give up the plants another member owns now (keeping a standby record where this
+        daemon is their standby) and take over, warm, the plants this daemon owns now."""
+        d = self.daemon
+        with d.lock:
+            give_up, take = self.seat.moves(list(d.channels))
+            for plant in give_up:
+                ch = d.channels.pop(plant)
+                ch.closed = True
+                if self.seat.route(plant) == "keep" and ch.last_estimate is not None:
+                    seq, t, est = ch.last_estimate
+                    rec = self.seat.record(plant)
+                    rec.published(encode_frame(seq, t, est))
+                    rec.estimate_index = ch.observer.frame
+        for plant, rec in take:
+            self._take_over(plant, rec)
+        if give_up or take:
+            log.info("cluster: gave up %d plants, took over %d; own %d", len(give_up), len(take), len(d.channels))
+
+    def _take_over(self, plant: str, rec: StandbyRecord) -> None:
+        d = self.daemon
+        estimate, index, frames = rec.take()
+        ch = d.channel(plant)
+        if ch is None:
+            return
+        if estimate is not None:
+            f = decode_frame(estimate)
+            if f.values.size == ch.observer.state.size and np.all(np.isfinite(f.values)):
+                ch.warm_start(f.values, f.seq, f.t, index or 0)
+        else:
+            d.counters["takeovers_cold"] += 1
+        queued = False
+        for payload, arrival in frames:
+            queued = ch.offer(payload, arrival) or queued
+        if queued:
+            d.ready.append(ch)
+            d.wake.set()
+
+    def join(self) -> None:
+        """Watch the members and the estimates first (standby records only), then declare the
+        membership token and start serving: a joining member takes its plants over warm."""
+        d = self.daemon
+        d._subs.append(d.session.declare_subscriber(d.keys.subscription(None, "estimate"), self._on_estimate))
+        d._subs.append(d.session.liveliness().declare_subscriber(d.keys.member(None), self._on_member, history=True))
+        warmup = d.config.cluster_warmup
+        time.sleep(1.5 * d.info.h if warmup is None else warmup)
+        self.token = d.session.liveliness().declare_token(d.keys.member(d.id))
+        self.seat.serving = True
+        self.rebalance()
+        log.info("cluster: serving as %s; members %s", d.id, self.seat.membership.members())
+
+    def leave(self) -> None:
+        if self.token is not None:
+            self.token.undeclare()
+
+    def status(self, owned: int) -> dict:
+        return {"cluster": self.seat.status(owned), "not_owned_frames": self.daemon.counters["not_owned"],
+                "takeovers_cold": self.daemon.counters["takeovers_cold"]}

@@ -3,7 +3,9 @@
 Wiring only.  The pieces: `KeySpace` (which keys exist, what a plant id may be),
 `PlantChannel` (intake: decoding, validation, counters, queue, the plant's observer),
 the observers of `edge_runtime.observers`, a list of sinks (the zenoh estimate publisher
-first, then Rerun), zenoh's own queryable for the status and a liveliness token.
+first, then Rerun), zenoh's own queryable for the status and a liveliness token, and with
+`--cluster` a `ClusterMember` (edge_runtime.cluster) that decides which plants are this
+daemon's.
 """
 from __future__ import annotations
 
@@ -17,11 +19,9 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
-import numpy as np
-import zenoh
 
 from edge_runtime.assurance import FLAG_CLASSICAL, SOURCE_CLASSICAL, SOURCE_NEURAL, AssuranceConfig, Shadow
-from edge_runtime.cluster import ClusterSeat
+from edge_runtime.cluster import ClusterMember
 from edge_runtime.keys import KeySpace, check_id
 from edge_runtime.model import ModelInfo
 from edge_runtime.observers import Classical, make_observer, push_many
@@ -109,7 +109,7 @@ class Daemon:
         self.stopping = threading.Event()
         self.started = time.time()
         self._subs = []
-        self.seat = ClusterSeat(self.id, config.queue_limit) if config.cluster else None
+        self.member = ClusterMember(self) if config.cluster else None
         self.step_us_per_plant: float | None = None  # running mean of the observer call's cost per plant
 
     # --- zenoh side ------------------------------------------------------------------
@@ -126,7 +126,7 @@ class Daemon:
         with self.lock:
             ch = self.channels.get(plant)
             if ch is None:
-                if self.seat is not None and self.seat.route(plant) != "serve":
+                if self.member is not None and not self.member.owns(plant):
                     return None  # the member set changed since the frame was routed: not ours now
                 if len(self.channels) >= self.config.max_plants:
                     self.counters["plants_refused_frames"] += 1
@@ -148,7 +148,9 @@ class Daemon:
         try:  # zenoh only logs what a callback raises: never let it escape
             arrival = time.perf_counter()
             plant = self._plant(sample, "y")
-            if plant is None or self.stopping.is_set() or not self._serves(plant, sample, arrival):
+            if plant is None or self.stopping.is_set():
+                return
+            if self.member is not None and not self.member.admit(plant, sample.payload.to_bytes(), arrival):
                 return
             ch = self.channel(plant)
             if ch is not None and ch.offer(sample.payload.to_bytes(), arrival):
@@ -160,9 +162,7 @@ class Daemon:
     def _on_reset(self, sample):
         try:
             plant = self._plant(sample, "reset")
-            if plant is not None and self.seat is not None and self.seat.route(plant) != "serve":
-                if self.seat.route(plant) == "keep":
-                    self.seat.record(plant).reset()
+            if plant is not None and self.member is not None and not self.member.admit_reset(plant):
                 return
             ch = self.channel(plant) if plant else None
             if ch is not None and ch.offer_reset(sample.payload.to_bytes()):
@@ -170,74 +170,6 @@ class Daemon:
                 self.wake.set()
         except Exception:  # noqa: BLE001
             log.exception("reset handler failed")
-
-    # --- cluster ---------------------------------------------------------------------
-    def _serves(self, plant: str, sample, arrival: float) -> bool:
-        """Cluster: True for a plant this daemon owns; a standby keeps the frame instead."""
-        if self.seat is None:
-            return True
-        route = self.seat.route(plant)
-        if route == "keep":
-            self.seat.record(plant).frame(sample.payload.to_bytes(), arrival)
-        elif route == "ignore":
-            self.counters["not_owned"] += 1
-        return route == "serve"
-
-    def _on_estimate(self, sample):
-        """Cluster: a standby keeps the latest estimate of the plants it may take over."""
-        try:
-            plant, problem = self.keys.plant_of(str(sample.key_expr), "estimate")
-            if plant is not None and self.seat.route(plant) == "keep":
-                self.seat.record(plant).published(sample.payload.to_bytes())
-        except Exception:  # noqa: BLE001
-            log.exception("estimate handler failed")
-
-    def _on_member(self, sample):
-        try:
-            member = str(sample.key_expr).rsplit("/", 1)[-1]
-            alive = sample.kind == zenoh.SampleKind.PUT
-            if self.seat.membership.update(member, alive):
-                log.info("cluster: member %s %s; members %s", member, "joined" if alive else "left",
-                         self.seat.membership.members())
-                self.rebalance()
-        except Exception:  # noqa: BLE001
-            log.exception("membership handler failed")
-
-    def rebalance(self) -> None:
-        """Give up the plants another member owns now (keeping a standby record where this
-        daemon is their standby) and take over, warm, the plants this daemon owns now."""
-        with self.lock:
-            give_up, take = self.seat.moves(list(self.channels))
-            for plant in give_up:
-                ch = self.channels.pop(plant)
-                ch.closed = True
-                if self.seat.route(plant) == "keep" and ch.last_estimate is not None:
-                    seq, t, est = ch.last_estimate
-                    rec = self.seat.record(plant)
-                    rec.published(encode_frame(seq, t, est))
-                    rec.estimate_index = ch.observer.frame
-        for plant, rec in take:
-            self._take_over(plant, rec)
-        if give_up or take:
-            log.info("cluster: gave up %d plants, took over %d; own %d", len(give_up), len(take), len(self.channels))
-
-    def _take_over(self, plant: str, rec) -> None:
-        estimate, index, frames = rec.take()
-        ch = self.channel(plant)
-        if ch is None:
-            return
-        if estimate is not None:
-            f = decode_frame(estimate)
-            if f.values.size == ch.observer.state.size and all(np.isfinite(f.values)):
-                ch.warm_start(f.values, f.seq, f.t, index or 0)
-        else:
-            self.counters["takeovers_cold"] += 1
-        queued = False
-        for payload, arrival in frames:
-            queued = ch.offer(payload, arrival) or queued
-        if queued:
-            self.ready.append(ch)
-            self.wake.set()
 
     def _on_truth(self, sample):
         try:
@@ -266,8 +198,7 @@ class Daemon:
                           "hop": cfg.hop, "test_rel_l2": self.info.test_rel_l2},
                 "plants": plants, "batch_cap": self.batch_cap(), "plants_refused_frames": self.counters["plants_refused_frames"],
                 "unknown_keys": self.counters["unknown_key"], "bad_plant_id": self.counters["bad_plant_id"],
-                **({"cluster": self.seat.status(len(plants)), "not_owned_frames": self.counters["not_owned"],
-                    "takeovers_cold": self.counters["takeovers_cold"]} if self.seat else {}),
+                **(self.member.status(len(plants)) if self.member else {}),
                 "shadow": cfg.shadow, "assurance": {"threshold": cfg.assurance.threshold, "frames": cfg.assurance.frames,
                                                     "dwell": cfg.assurance.dwell, "warmup": cfg.assurance.warmup}}
 
@@ -395,25 +326,12 @@ class Daemon:
                 self._subs.append(self.session.declare_subscriber(self.keys.subscription(plant, suffix), handler))
         self.queryable = self.session.declare_queryable(self.keys.status(self.id), self._on_status)
         self.token = self.session.liveliness().declare_token(self.keys.alive(self.id))
-        if self.seat is not None:
-            self._join_cluster()
+        if self.member is not None:
+            self.member.join()
         self.thread = threading.Thread(target=self._worker, name="observer-worker", daemon=True)
         self.thread.start()
         log.info("serving %s (%s, %s backend) as %s under %s/%s", self.info.path.name, self.info.kind,
                  self.config.backend, self.id, self.keys.prefix, ",".join(self.fixed_plants) or "*")
-
-    def _join_cluster(self):
-        """Watch the members and the estimates first (standby records only), then declare the
-        membership token and start serving: a joining member takes its plants over warm."""
-        self._subs.append(self.session.declare_subscriber(self.keys.subscription(None, "estimate"), self._on_estimate))
-        self._subs.append(self.session.liveliness().declare_subscriber(self.keys.member(None), self._on_member,
-                                                                       history=True))
-        warmup = self.config.cluster_warmup
-        time.sleep(1.5 * self.info.h if warmup is None else warmup)
-        self.member_token = self.session.liveliness().declare_token(self.keys.member(self.id))
-        self.seat.serving = True
-        self.rebalance()
-        log.info("cluster: serving as %s; members %s", self.id, self.seat.membership.members())
 
     def stop(self, timeout: float = 5.0):
         """Stop taking input, finish what is queued, flush the sinks, close zenoh."""
@@ -427,8 +345,8 @@ class Daemon:
         for sink in self.sinks:
             sink.close()
         self.token.undeclare()
-        if self.seat is not None:
-            self.member_token.undeclare()
+        if self.member is not None:
+            self.member.leave()
         self.queryable.undeclare()
         self.session.close()
 

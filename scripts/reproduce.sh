@@ -46,3 +46,12 @@ for b in $BENCHES; do
   cp $($BIN/python -m train.run path $run curve) results/$b-feedforward-window$w-curve.png
 done
 $BIN/python -m export.zoo
+# The Pareto study's smaller models (README "Speed: as small as accuracy allows"), the same
+# sizes and epochs as the committed runs, then its table (results/pareto.*): the fast
+# variants it picks are exported with `python -m export.zoo --fast BENCH=RUN_DIR`.
+BENCHES="rd-exp rd-pt arz" SIZES=w16-m8-l4-h64 EPOCHS=20 scripts/train_pareto.sh
+BENCHES=arz SIZES=w16-m16-l4-h128 EPOCHS=30 scripts/train_pareto.sh
+BENCHES="rd-exp rd-pt" SIZES=w12-m8-l3-h32 EPOCHS=20 scripts/train_pareto.sh
+KIND=feedforward BENCHES=rd-pt SIZES=w8-m6-l3-h32 EPOCHS=60 scripts/train_pareto.sh
+KIND=feedforward BENCHES=arz SIZES=w12-m8-l4-h64 EPOCHS=28 scripts/train_pareto.sh
+$BIN/python benchmarks/pareto.py
