@@ -73,10 +73,10 @@ class Membership:
         """(owner, standby) of a plant; standby None with one member."""
         ranks = self._ranks.get(plant)
         if ranks is None:
-            with self.lock:
-                members = self.others | {self.self_id}
+            with self.lock:  # the member set and the cache that belongs to it, together
+                members, cache = self.others | {self.self_id}, self._ranks
             ordered = sorted(members, key=lambda m: hrw_score(m, plant), reverse=True)
-            ranks = self._ranks[plant] = (ordered[0], ordered[1] if len(ordered) > 1 else None)
+            ranks = cache[plant] = (ordered[0], ordered[1] if len(ordered) > 1 else None)
         return ranks
 
     def role(self, plant: str) -> str:
