@@ -139,7 +139,7 @@ def test_resolution_curriculum_trains_coarse_then_fine(data, tmp_path, monkeypat
 
     def spy(net, model, kind, data_, cfg, epoch, gen):
         for pred, target, n in real(net, model, kind, data_, cfg, epoch, gen):
-            shapes.append((epoch, tuple(target.shape)))
+            shapes.append((epoch, tuple(target.shape), model.net.padding))
             yield pred, target, n
 
     monkeypatch.setattr(fit_module, "_batches", spy)
@@ -147,9 +147,11 @@ def test_resolution_curriculum_trains_coarse_then_fine(data, tmp_path, monkeypat
     prof = profile("smoke", "feedforward", "rd-pt")
     prof = type(prof)(prof.model, type(prof.train)(**{**vars(prof.train), "coarse_epochs": 2}), prof.notes)
     fit("rd-pt", "feedforward", "smoke", train, test, tmp_path / "run", progress=False, prof=prof)
-    full = {s for e, s in shapes if e == 2}
-    coarse = {s for e, s in shapes if e < 2}
+    full = {s for e, s, _ in shapes if e == 2}
+    coarse = {s for e, s, _ in shapes if e < 2}
     assert full and coarse
+    padding = prof.model.padding  # the zero padding shrinks with the grid, and comes back
+    assert {p for e, _, p in shapes} == {-(-padding // 2), padding} and {p for e, _, p in shapes if e == 2} == {padding}
     (w, nx, st), = {s[1:] for s in full}
     assert {s[1:] for s in coarse} == {(w // 2, (nx + 1) // 2, st)}
     r = _cli("fit", "rd-pt", "--model", "recurrent", "--profile", "smoke", "--train", str(train), "--test", str(test),

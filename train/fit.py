@@ -7,6 +7,7 @@ Checkpoints are plain tensors and numbers, loaded with torch.load(weights_only=T
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import resource
 import time
@@ -67,6 +68,23 @@ class _Predict(torch.nn.Module):
         if self.kind == "lstm":
             return self.model(u0, y, teacher=teacher)
         return self.model(u0, y, t0)
+
+
+@contextlib.contextmanager
+def _grid_for_epoch(model, kind: str, cfg: TrainConfig, epoch: int):
+    """Coarse epochs of the resolution curriculum: the FNO2d's zero padding shrinks with the
+    grid, so that its Fourier modes keep their physical wavenumbers (a fixed padding of 9
+    cells lengthens a 51-node domain by 18%, a 101-node one by 9%)."""
+    net = getattr(model, "net", None)
+    if kind != "feedforward" or epoch >= cfg.coarse_epochs or not hasattr(net, "padding"):
+        yield
+        return
+    full = net.padding
+    net.padding = -(-full // cfg.coarse_stride)
+    try:
+        yield
+    finally:
+        net.padding = full
 
 
 def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int, gen: torch.Generator):
@@ -215,17 +233,18 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
     for epoch in bar:
         t0 = time.perf_counter()
         losses = []
-        for i, (predict, target, global_batch) in enumerate(_batches(net, model, kind, train, cfg, epoch, gen)):
-            if cfg.max_batches is not None and i >= cfg.max_batches:
-                break
-            pred = predict()
-            # the sum over this rank's entries, x world / global batch: DDP's average over the
-            # ranks then gives the global batch's mean, however the entries fall on the ranks
-            loss = rel_l2_per_field(pred, target).mean(dim=1).sum() * (world / global_batch)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(loss.item())
+        with _grid_for_epoch(model, kind, cfg, epoch):
+            for i, (predict, target, global_batch) in enumerate(_batches(net, model, kind, train, cfg, epoch, gen)):
+                if cfg.max_batches is not None and i >= cfg.max_batches:
+                    break
+                pred = predict()
+                # the sum over this rank's entries, x world / global batch: DDP's average over the
+                # ranks then gives the global batch's mean, however the entries fall on the ranks
+                loss = rel_l2_per_field(pred, target).mean(dim=1).sum() * (world / global_batch)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                losses.append(loss.item())
         sched.step()
         elapsed += time.perf_counter() - t0
         if world > 1:  # the global mean loss, and one clock for the time budget (rank 0's)
