@@ -32,17 +32,22 @@ GOALS = {("arz", "recurrent"): 0.1, ("rd-exp", "recurrent"): 1.5, ("rd-pt", "rec
          ("arz", "feedforward"): 1.0, ("rd-exp", "feedforward"): 1.0, ("rd-pt", "feedforward"): 1.0}
 
 
-def classical_us(info, ys, plants):
-    """Per plant-frame, the classical observer over `plants` plants stepped together."""
+def _classical_pass(info, ys, plants, frames):
     obs = [Classical(info) for _ in range(plants)]
-    frames = [ys[i % len(ys)] for i in range(plants)]
-    push_many(obs, [f[1] for f in frames])  # warm: streams and shared propagators
+    push_many(obs, [ys[i % len(ys), 1] for i in range(plants)])
     times = []
-    for k in range(2, 12):
+    for k in range(2, frames + 1):
         t = time.perf_counter()
-        push_many(obs, [f[k] for f in frames])
+        push_many(obs, [ys[i % len(ys), k] for i in range(plants)])
         times.append(time.perf_counter() - t)
-    return float(np.median(times)) / plants * 1e6
+    return times
+
+
+def classical_us(info, ys, plants, frames: int = 30):
+    """Per plant-frame, the classical observer over `plants` plants stepped together.  A first
+    pass over the same frames builds the shared (time-varying) propagators before timing."""
+    _classical_pass(info, ys, plants, frames)
+    return float(np.median(_classical_pass(info, ys, plants, frames))) / plants * 1e6
 
 
 def sizes_and_errors(entry: Path, onnx_dir: Path):
@@ -64,9 +69,11 @@ def measure(entry: Path, onnx_dir: Path, rng) -> dict:
     path, m, params, epochs, err = sizes_and_errors(entry, onnx_dir)
     info = read_model(str(path))
     ys = generate(info.benchmark, 8, seed=9, variant=info.meta["variant"], progress=False).y.astype(np.float32)
-    repeats = 300 if info.kind == "recurrent" else 20
-    b1, _ = onnx_latency(info, 1, rng, repeats)
-    b64, _ = onnx_latency(info, 64, rng, max(5, repeats // 10))
+    repeats = 2000 if info.kind == "recurrent" else 20
+    # the best of three medians: a fresh session's first thousand calls run slower (measured:
+    # 138 then 94 us for the same arz model)
+    b1 = min(onnx_latency(info, 1, rng, repeats)[0] for _ in range(3))
+    b64 = min(onnx_latency(info, 64, rng, max(5, repeats // 10))[0] for _ in range(3))
     frames = 1 if info.kind == "recurrent" else info.window
     c1, c64 = frames * classical_us(info, ys, 1), frames * classical_us(info, ys, 64)
     return {"model": str(entry), "benchmark": info.benchmark, "kind": info.kind, "width": m["width"],
@@ -81,8 +88,9 @@ FAST_BAR = {"arz": 1e-2}
 
 def fast_picks(rows) -> dict:
     """The rule for `<benchmark>-recurrent-fast.onnx`: the fastest recurrent model (step at
-    batch 1) whose test error is at most 1.25x the shipped accurate model's, or at most the
-    issue's bar where that is looser; none when that is the accurate model itself."""
+    batch 1; steps within 10% of the fastest count as a tie, won by the lower error) whose
+    test error is at most 1.25x the shipped accurate model's, or at most the issue's bar where
+    that is looser; none when that is the accurate model itself."""
     picks = {}
     for bench in sorted({r["benchmark"] for r in rows}):
         rec = [r for r in rows if r["benchmark"] == bench and r["kind"] == "recurrent"]
@@ -90,7 +98,9 @@ def fast_picks(rows) -> dict:
         if accurate is None:
             continue
         bar = max(1.25 * accurate["test_rel_l2"], FAST_BAR.get(bench, 0.0))
-        best = min((r for r in rec if r["test_rel_l2"] <= bar), key=lambda r: r["step_b1_us"])
+        within = [r for r in rec if r["test_rel_l2"] <= bar]
+        floor = min(r["step_b1_us"] for r in within)  # steps within 10% of the fastest are a tie: the more accurate
+        best = min((r for r in within if r["step_b1_us"] <= 1.1 * floor), key=lambda r: r["test_rel_l2"])
         picks[bench] = {"bar": bar, "pick": None if best is accurate else best["model"],
                         "step_b1_us": best["step_b1_us"], "test_rel_l2": best["test_rel_l2"]}
     return picks
@@ -123,7 +133,7 @@ def main(argv):
             print(json.dumps(rows[-1]), flush=True)
     md = table(rows)
     picks = fast_picks(rows)
-    md += "\n\nFast variants (rule: the fastest recurrent model within 1.25x the accurate model's test error, or within 1e-2 for arz):\n"
+    md += "\n\nFast variants (rule: the fastest recurrent model within 1.25x the accurate model's test error, or within 1e-2 for arz; steps within 10% tie, the lower error wins):\n"
     for bench, p in picks.items():
         md += (f"\n- {bench}: bar {p['bar']:.2e}: " + (f"{p['pick']} ({p['test_rel_l2']:.2e}, {p['step_b1_us']:.0f} us)"
                                                       if p["pick"] else "none faster than the accurate model"))
