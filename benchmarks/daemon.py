@@ -22,13 +22,11 @@ import time
 
 import numpy as np
 
-import zenoh
-
 from edge_runtime.demo import free_port
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.zenoh_session import build_config
+from edge_runtime.zenoh_session import open_client
 
 
 
@@ -51,12 +49,7 @@ class Bench:
         self.proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--model", model, "-l",
                                       self.endpoint, "--id", "bench", "--max-plants", str(max_plants), "--log-every", "3600", *extra],
                                      stderr=subprocess.DEVNULL)
-        while True:
-            try:
-                self.session = zenoh.open(build_config(None, [], [self.endpoint], "client"))
-                break
-            except zenoh.ZError:
-                time.sleep(0.05)
+        self.session = open_client(self.endpoint)
         self.arrivals = {}
         self.lat = []
         self.lock = threading.Lock()

@@ -17,7 +17,7 @@ import numpy as np
 from edge_runtime import daemon as daemon_mod
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
-from edge_runtime.protocol import encode_frame
+from edge_runtime.protocol import encode_frame, frame_seq
 from sim.generate import generate
 
 TICKS_PER_S = os.sysconf("SC_CLK_TCK")
@@ -51,7 +51,7 @@ class FleetClient:
     def _on(self, sample):
         now = time.perf_counter()
         i = self.index.get(str(sample.key_expr).split("/")[1])
-        seq = int.from_bytes(sample.payload.to_bytes()[8:16], "little")
+        seq = frame_seq(sample.payload.to_bytes())
         if i is not None and seq < self.back.shape[1]:
             if self.back[i, seq] == self.back[i, seq]:  # not NaN: seen before
                 self.extra += 1

@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.protocol import decode_frame, encode_frame, frame_seq
 
 log = logging.getLogger("edge-observer")
 
@@ -37,11 +37,6 @@ log = logging.getLogger("edge-observer")
 def hrw_score(member: str, plant: str) -> int:
     """The rendezvous weight of (member, plant): stable across processes and hosts."""
     return int.from_bytes(hashlib.blake2b(f"{member}\0{plant}".encode(), digest_size=8).digest(), "big")
-
-
-def frame_seq(payload: bytes) -> int:
-    """The sequence number of an encoded frame (edge_runtime.protocol: bytes 8..16)."""
-    return int.from_bytes(payload[8:16], "little")
 
 
 class Membership:

@@ -19,7 +19,6 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
-
 from edge_runtime.assurance import FLAG_CLASSICAL, SOURCE_CLASSICAL, SOURCE_NEURAL, AssuranceConfig, Shadow
 from edge_runtime.cluster import ClusterMember
 from edge_runtime.keys import KeySpace, check_id
@@ -56,19 +55,16 @@ class DaemonConfig:
 class EstimatePublisher:
     """The zenoh sink: puts on `<prefix>/<plant>/estimate` (and `/monitor`).
 
-    Session puts on cached key expressions, not one declared publisher per plant: a fleet
+    Session puts, not one declared publisher per plant: a fleet
     of thousands of declarations costs seconds of CPU on every session of the network
     (measured: 5,000 declarations took ~2 CPU-s on the sensor side and ~1 on the daemon),
     while a put costs the same either way (~10 us)."""
 
     def __init__(self, session, keys: KeySpace):
-        self.session, self.keys, self.key_exprs = session, keys, {}
+        self.session, self.keys = session, keys
 
     def _put(self, plant, suffix, payload):
-        key = self.key_exprs.get((plant, suffix))
-        if key is None:
-            key = self.key_exprs[plant, suffix] = self.keys.key(plant, suffix)
-        self.session.put(key, payload)
+        self.session.put(self.keys.key(plant, suffix), payload)
 
     def estimate(self, plant, seq, t, est, _latency_s, flags=0):
         self._put(plant, "estimate", encode_frame(seq, t, est, flags))
@@ -83,7 +79,7 @@ class EstimatePublisher:
         pass
 
     def close(self):
-        self.key_exprs.clear()
+        pass
 
 
 class Daemon:

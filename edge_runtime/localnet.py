@@ -14,29 +14,23 @@ import time
 import numpy as np
 
 from edge_runtime.demo import free_port
-from edge_runtime.zenoh_session import build_config
+from edge_runtime.protocol import frame_seq
+from edge_runtime.zenoh_session import ConfigError, open_client
 
 CLI = [sys.executable, "-m", "edge_runtime.cli"]
 
 
 class LocalNet:
     def __init__(self, model: str, daemon_args=(), prefix: str = "edge-observer"):
-        import zenoh
-
         self.model, self.daemon_args, self.prefix = model, list(daemon_args), prefix
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.router = subprocess.Popen(CLI + ["router", "-l", self.endpoint], stderr=subprocess.DEVNULL)
         self.daemons: dict[str, subprocess.Popen] = {}
-        deadline = time.time() + 20
-        while True:
-            try:
-                self.session = zenoh.open(build_config(None, [], [self.endpoint], "client"))
-                break
-            except zenoh.ZError:
-                if time.time() > deadline:
-                    self.close()
-                    raise RuntimeError("the router did not come up") from None
-                time.sleep(0.1)
+        try:
+            self.session = open_client(self.endpoint)
+        except ConfigError:
+            self.close()
+            raise RuntimeError("the router did not come up") from None
         self.lock = threading.Lock()
         self.received: list[tuple[str, int, float, bytes]] = []  # (plant, seq, arrival, payload)
         self.sub = self.session.declare_subscriber(f"{prefix}/*/estimate", self._on)
@@ -45,8 +39,7 @@ class LocalNet:
         now = time.perf_counter()
         payload = sample.payload.to_bytes()
         with self.lock:
-            self.received.append((str(sample.key_expr).split("/")[-2], int.from_bytes(payload[8:16], "little"),
-                                  now, payload))
+            self.received.append((str(sample.key_expr).split("/")[-2], frame_seq(payload), now, payload))
 
     def start(self, daemon_id: str, *extra: str) -> subprocess.Popen:
         proc = subprocess.Popen(CLI + ["run", "--model", self.model, "--cluster", "-m", "client", "-e", self.endpoint,

@@ -116,17 +116,19 @@ def _shared_benchmark(name: str, variant: str):
     return make_benchmark(name, variant)
 
 
-def stream_initial_estimate(info: ModelInfo, y) -> np.ndarray:
+def stream_initial_estimate(info: ModelInfo, y, observer=None) -> np.ndarray:
     """The model's initial estimate for a plant whose first measurement is y: the benchmark's
-    own default for the stream's observer (`sim`'s observer_for), or the metadata's where the
-    benchmark's observer does not depend on the stream (or sim does not know the benchmark)."""
+    own default for the stream's observer (`sim`'s observer_for; pass it when already built),
+    or the metadata's where the benchmark's observer does not depend on the stream (or sim
+    does not know the benchmark)."""
     try:
         bench = _shared_benchmark(info.benchmark, info.meta["variant"])
     except Exception:  # noqa: BLE001 - a model of a benchmark this install does not have
         return info.initial_estimate()
     try:
-        with np.errstate(all="ignore"):
-            observer = bench.observer_for(np.asarray(y, dtype=np.float64).reshape(1, -1))
+        if observer is None:
+            with np.errstate(all="ignore"):
+                observer = bench.observer_for(np.asarray(y, dtype=np.float64).reshape(1, -1))
         initial = observer.default_initial_estimate(1)[0]
     except (ValueError, ArithmeticError):  # a first frame the benchmark cannot read (arz: y_v = 0)
         return info.initial_estimate()
@@ -151,9 +153,12 @@ class Classical(_Base):
         self.stream = None  # built at the first frame: the observer may depend on the stream (arz's rho*)
 
     def _ensure_stream(self, y: np.ndarray) -> None:
-        self._start(y[0])
-        if self.stream is None:
-            self.stream = self._make(self.bench.observer_for(y), self.state[None].astype(np.float64))
+        if self.stream is None:  # after every (re)start: its observer serves this stream's plant
+            observer = self.bench.observer_for(y)
+            if self.from_stream:
+                self.from_stream = False
+                self.state = stream_initial_estimate(self.info, y[0], observer)
+            self.stream = self._make(observer, self.state[None].astype(np.float64))
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
         y = np.asarray(y, dtype=np.float64)[None]

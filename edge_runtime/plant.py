@@ -112,9 +112,6 @@ class PlantChannel:
             became_ready, self.scheduled = not self.scheduled, True
             return became_ready
 
-    def pending(self) -> bool:
-        return bool(self.queue)
-
     def still_ready(self) -> bool:
         """Worker, after taking a measurement: True (stay queued) when more items wait, else
         leave the ready queue; the next offer queues the channel again."""

@@ -57,6 +57,12 @@ def encode_frame(seq: int, t: float, values, flags: int = 0) -> bytes:
     return body + struct.pack("<I", zlib.crc32(body))
 
 
+def frame_seq(data: bytes) -> int:
+    """The sequence number of an encoded frame, from its header alone (no checks): for code
+    that only routes or counts frames."""
+    return int.from_bytes(data[8:16], "little")
+
+
 def decode_frame(data: bytes) -> Frame:
     data = bytes(data)
     if len(data) < HEADER_SIZE + 4:

@@ -35,6 +35,23 @@ def build_config(config_file: str | None = None, listen=(), connect=(), mode: st
     return conf
 
 
+def open_client(endpoint: str, timeout: float = 20.0):
+    """A client session of the zenoh node listening on `endpoint`, retried until it is up
+    (a process just started) or `timeout` seconds have passed (ConfigError then)."""
+    import time
+
+    import zenoh
+
+    deadline = time.time() + timeout
+    while True:
+        try:
+            return zenoh.open(build_config(None, [], [endpoint], "client"))
+        except zenoh.ZError:
+            if time.time() > deadline:
+                raise ConfigError(f"nothing answers on {endpoint}") from None
+            time.sleep(0.05)
+
+
 def open_session(conf):
     import zenoh
 
