@@ -11,9 +11,12 @@ Variants (onnxruntime's own tools):
 - `int8 static`: quantize_static (QDQ), activations calibrated on 8 training-like instances;
 - `fp16`: float16 weights and activations (inputs and outputs stay float32).
 Accuracy: the paper's metric of the rollout (recurrent) or the chained windows (feed-forward)
-against the PDE observer on fresh instances (seed 31); speed: one step (recurrent) or one
-window (feed-forward) at batch 1 on one thread, p50, and the classical observer's same work.
-A variant is kept only where its error stays within 1.1x the float32 model's.
+against the PDE observer on fresh instances (seed 31), both started from each plant's own
+initial estimate (as the daemon starts them); speed: one step (recurrent) or one window
+(feed-forward) at batch 1 on one thread, the best of three medians taken in interleaved
+rounds over the variants (the machine's drift then touches every variant alike), and the
+classical observer's same work.  A variant is kept only where its error stays within 1.1x
+the float32 model's.
 """
 from __future__ import annotations
 
@@ -26,13 +29,12 @@ import numpy as np
 
 from edge_runtime.metrics import rel_l2_paper
 from inference import _timeit  # the sibling script's timer (python puts benchmarks/ first on sys.path)
-from edge_runtime.model import read_model
-from edge_runtime.observers import Classical
+from edge_runtime.model import read_model, shipped_models
+from edge_runtime.observers import Classical, stream_initial_estimate
 from edge_runtime.runner import OnnxRunner, make_session
 from sim.generate import generate
 
-MODELS = ("rd-exp-recurrent", "rd-pt-recurrent", "arz-recurrent", "rd-exp-feedforward", "rd-pt-feedforward",
-          "arz-feedforward")
+ROUNDS = 3
 
 
 def _p50(fn, repeats=200, warm=20):
@@ -82,14 +84,13 @@ def variants(info, tmp: Path, calib_ds):
     out = tmp / "fp16.onnx"
     onnx.save(convert_float_to_float16(onnx.load(src), keep_io_types=True), str(out))
     yield "fp16", str(out)
-    yield "float32 (again: the drift of the machine over the run)", src
 
 
 def study(name, n):
     info = read_model(name)
     ds = generate(info.benchmark, n, seed=31, variant=info.meta["variant"], progress=False)
     calib = generate(info.benchmark, 8, seed=32, variant=info.meta["variant"], progress=False)
-    u0 = np.repeat(info.initial_estimate()[None], n, axis=0)
+    u0 = np.stack([stream_initial_estimate(info, ds.y[i, 1].astype(np.float32)) for i in range(n)])
     ref = np.stack([np.stack([obs.push(y)[0] for y in ds.y[i, 1:].astype(np.float32)])
                     for i, obs in enumerate(Classical(info) for _ in range(n))])
     classical = Classical(info)
@@ -104,8 +105,8 @@ def study(name, n):
 
     for _ in range(len(ds.t)):  # one pass over the horizon first: the propagators are built once
         classical_work()
-    t_classical = _p50(classical_work, repeats=50 if frames > 1 else 200)
-    rows = []
+    t_classical = min(_p50(classical_work, repeats=50 if frames > 1 else 200) for _ in range(ROUNDS))
+    rows, timed = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for label, path in variants(info, Path(tmp), calib):
             runner = OnnxRunner(info, make_session(path))
@@ -116,8 +117,12 @@ def study(name, n):
                 rows.append({"variant": label, "error": str(e).splitlines()[0][:100]})
                 continue
             feed = runner.feed(u0[:1], ds.y[:1, 1] if info.kind == "recurrent" else ds.y[:1, 1:1 + info.window])
-            t = _p50(lambda: runner.session.run(None, feed), repeats=200 if frames == 1 else 30)
-            rows.append({"variant": label, "rel_l2": err, "p50_us": t * 1e6, "size_mb": Path(path).stat().st_size / 1e6})
+            rows.append({"variant": label, "rel_l2": err, "size_mb": Path(path).stat().st_size / 1e6})
+            timed.append((rows[-1], lambda s=runner.session, f=feed: s.run(None, f)))
+        repeats = 2000 if frames == 1 else 30
+        for _ in range(ROUNDS):
+            for row, call in timed:
+                row["p50_us"] = min(row.get("p50_us", np.inf), _p50(call, repeats) * 1e6)
     base = rows[0]
     for r in rows:
         if "rel_l2" in r:
@@ -143,7 +148,7 @@ def table(res) -> str:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--models", default=",".join(p.stem for p in shipped_models()))
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--out", default="results/quantize.json")
     args = ap.parse_args()
