@@ -23,14 +23,12 @@ import numpy as np
 from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
-from edge_runtime.model import read_model
+from edge_runtime.model import read_model, shipped_models
 from edge_runtime.metrics import rel_l2_paper
 from edge_runtime.observers import Classical
 from edge_runtime.replay import Faults
 from sim.generate import generate
 
-MODELS = ("rd-exp-recurrent", "rd-pt-recurrent", "arz-recurrent", "rd-exp-feedforward", "rd-pt-feedforward",
-          "arz-feedforward")
 WARMUP = 20
 
 
@@ -144,7 +142,7 @@ def table(result) -> str:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--models", default=",".join(p.stem for p in shipped_models()))
     ap.add_argument("--n-clean", type=int, default=100)
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--out", default="results/monitor.json")
