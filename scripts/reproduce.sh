@@ -50,8 +50,12 @@ $BIN/python -m export.zoo
 # sizes and epochs as the committed runs, then its table (results/pareto.*): the fast
 # variants it picks are exported with `python -m export.zoo --fast BENCH=RUN_DIR`.
 BENCHES="rd-exp rd-pt arz" SIZES=w16-m8-l4-h64 EPOCHS=20 scripts/train_pareto.sh
-BENCHES=arz SIZES=w16-m16-l4-h128 EPOCHS=30 scripts/train_pareto.sh
+BENCHES=arz SIZES="w16-m16-l4-h128 w16-m16-l3-h64 w16-m16-l4-h64" EPOCHS=30 scripts/train_pareto.sh
 BENCHES="rd-exp rd-pt" SIZES=w12-m8-l3-h32 EPOCHS=20 scripts/train_pareto.sh
-KIND=feedforward BENCHES=rd-pt SIZES=w8-m6-l3-h32 EPOCHS=60 scripts/train_pareto.sh
+KIND=feedforward BENCHES="rd-exp rd-pt" SIZES=w8-m6-l3-h32 EPOCHS=60 scripts/train_pareto.sh
 KIND=feedforward BENCHES=arz SIZES=w12-m8-l4-h64 EPOCHS=28 scripts/train_pareto.sh
 $BIN/python benchmarks/pareto.py
+# int8 / fp16 variants of every shipped model (results/quantize.json), and the run-time
+# assurance study's thresholds and fault scenarios (results/monitor.json)
+$BIN/python benchmarks/quantize.py
+$BIN/python benchmarks/monitor.py
