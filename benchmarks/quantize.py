@@ -3,6 +3,8 @@ in one run against the float32 model and the classical observer's step.
 
     python benchmarks/quantize.py [--models rd-exp-recurrent,...] [--n 20] [--out results/quantize.json]
 
+(a run over some models replaces their entries in --out and keeps the others')
+
 Variants (onnxruntime's own tools):
 - `int8 dynamic`: quantize_dynamic, int8 weights of every MatMul/Gemm, activations quantised
   per call (per-channel scales fail there: the spectral layers' per-mode blocks are 3-D);
@@ -152,11 +154,13 @@ def main():
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--out", default="results/quantize.json")
     args = ap.parse_args()
-    results = []
+    out = Path(args.out)
+    # a run over some models replaces their entries and keeps the others'
+    results = {r["model"]: r for r in (json.loads(out.read_text()) if out.exists() else [])}
     for name in args.models.split(","):
-        results.append(study(name, args.n))
-        print(table(results[-1]), "\n", flush=True)
-    Path(args.out).write_text(json.dumps(results, indent=1))
+        results[name] = study(name, args.n)
+        print(table(results[name]), "\n", flush=True)
+    out.write_text(json.dumps([results[k] for k in sorted(results)], indent=1))
 
 
 if __name__ == "__main__":
