@@ -3,6 +3,8 @@
 
     python benchmarks/monitor.py [--models rd-exp-recurrent,...] [--n-clean 100] [--n 20]
 
+(a run over some models replaces their entries in --out and keeps the others')
+
 Per model: 1. the clean run (fresh test instances, seed 11) in monitor-only mode gives the
 divergence after the warm-up; the threshold is D = 1.5 x its maximum.  2. each scenario
 runs twice at that D: monitor only (the neural estimate always out) and with fallback.
@@ -15,11 +17,10 @@ an alarm; switches into fallback (max per instance).
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
 
+import per_model_results  # a sibling module (python puts benchmarks/ first on sys.path)
 from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
@@ -151,7 +152,7 @@ def main():
     for name in args.models.split(","):
         results.append(study(name, args.n_clean, args.n))
         print(table(results[-1]), "\n", flush=True)
-    Path(args.out).write_text(json.dumps(results, indent=1))
+    per_model_results.update(args.out, results)
 
 
 if __name__ == "__main__":

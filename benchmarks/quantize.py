@@ -23,14 +23,14 @@ the float32 model's.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+import per_model_results  # sibling modules (python puts benchmarks/ first on sys.path)
+from inference import _timeit
 from edge_runtime.metrics import rel_l2_paper
-from inference import _timeit  # the sibling script's timer (python puts benchmarks/ first on sys.path)
 from edge_runtime.model import read_model, shipped_models
 from edge_runtime.observers import Classical, stream_initial_estimate
 from edge_runtime.runner import OnnxRunner, make_session
@@ -154,13 +154,11 @@ def main():
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--out", default="results/quantize.json")
     args = ap.parse_args()
-    out = Path(args.out)
-    # a run over some models replaces their entries and keeps the others'
-    results = {r["model"]: r for r in (json.loads(out.read_text()) if out.exists() else [])}
+    results = []
     for name in args.models.split(","):
-        results[name] = study(name, args.n)
-        print(table(results[name]), "\n", flush=True)
-    out.write_text(json.dumps([results[k] for k in sorted(results)], indent=1))
+        results.append(study(name, args.n))
+        print(table(results[-1]), "\n", flush=True)
+    per_model_results.update(args.out, results)
 
 
 if __name__ == "__main__":
