@@ -242,8 +242,7 @@ class ClusterMember:
         for payload, arrival in frames:
             queued = ch.offer(payload, arrival) or queued
         if queued:
-            d.ready.append(ch)
-            d.wake.set()
+            d.schedule(ch)
 
     def join(self) -> None:
         """Watch the members and the estimates first (standby records only), then declare the

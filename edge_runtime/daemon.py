@@ -146,12 +146,12 @@ class Daemon:
             plant = self._plant(sample, "y")
             if plant is None or self.stopping.is_set():
                 return
-            if self.member is not None and not self.member.admit(plant, sample.payload.to_bytes(), arrival):
+            payload = sample.payload.to_bytes()
+            if self.member is not None and not self.member.admit(plant, payload, arrival):
                 return
             ch = self.channel(plant)
-            if ch is not None and ch.offer(sample.payload.to_bytes(), arrival):
-                self.ready.append(ch)
-                self.wake.set()
+            if ch is not None and ch.offer(payload, arrival):
+                self.schedule(ch)
         except Exception:  # noqa: BLE001
             log.exception("measurement handler failed")
 
@@ -162,10 +162,14 @@ class Daemon:
                 return
             ch = self.channel(plant) if plant else None
             if ch is not None and ch.offer_reset(sample.payload.to_bytes()):
-                self.ready.append(ch)
-                self.wake.set()
+                self.schedule(ch)
         except Exception:  # noqa: BLE001
             log.exception("reset handler failed")
+
+    def schedule(self, ch: PlantChannel) -> None:
+        """A channel whose offer made it ready: into the worker's ready queue, and wake it."""
+        self.ready.append(ch)
+        self.wake.set()
 
     def _on_truth(self, sample):
         try:

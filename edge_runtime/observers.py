@@ -32,13 +32,14 @@ class _Base:
         self.state, self.frame = state.copy(), 0
         self.from_stream = u_hat0 is None
 
-    def _start(self, y) -> None:
+    def _start(self, y, observer=None) -> None:
         """Before the first frame after a (re)start without a given state: the initial estimate
         of this plant, which may depend on its stream (arz: the equilibrium at its rho*, as the
-        training data start; the metadata's default is one rho* for every plant)."""
+        training data start; the metadata's default is one rho* for every plant).  `observer`:
+        the stream's sim observer where the caller has built it already."""
         if self.from_stream:
             self.from_stream = False
-            self.state = stream_initial_estimate(self.info, y)
+            self.state = stream_initial_estimate(self.info, y, observer)
 
     @classmethod
     def push_batch(cls, observers: list, ys: list) -> list[list[np.ndarray]]:
@@ -155,9 +156,7 @@ class Classical(_Base):
     def _ensure_stream(self, y: np.ndarray) -> None:
         if self.stream is None:  # after every (re)start: its observer serves this stream's plant
             observer = self.bench.observer_for(y)
-            if self.from_stream:
-                self.from_stream = False
-                self.state = stream_initial_estimate(self.info, y[0], observer)
+            self._start(y[0], observer)
             self.stream = self._make(observer, self.state[None].astype(np.float64))
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:

@@ -7,6 +7,7 @@ routers, TLS and access control work as zenoh documents them; -l/-e/-m then over
 from __future__ import annotations
 
 import json
+import time
 
 
 class ConfigError(ValueError):
@@ -38,8 +39,6 @@ def build_config(config_file: str | None = None, listen=(), connect=(), mode: st
 def open_client(endpoint: str, timeout: float = 20.0):
     """A client session of the zenoh node listening on `endpoint`, retried until it is up
     (a process just started) or `timeout` seconds have passed (ConfigError then)."""
-    import time
-
     import zenoh
 
     deadline = time.time() + timeout
