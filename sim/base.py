@@ -164,7 +164,12 @@ class ParabolicBenchmark(Benchmark):
         self._theta = theta_schedule
         a, c = self.plant_operator(), self.measurement_row()
         self._plant = LinearPropagator(a, c, None, self.dt, False)
-        self._observer = LinearPropagator(a, c, self.observer_gain, self.dt, self.time_varying)
+        self._observer = LinearPropagator(a, c, self.observer_gain, self.dt, self.time_varying, self.gain_step_key)
+
+    def gain_step_key(self, n: int) -> int:
+        """The internal step whose observer matrices step n shares: n itself for a gain that
+        changes at every step (subclasses clamp it where the gain stops changing)."""
+        return n
 
     def theta(self, n: int) -> float:
         return self._theta(n)

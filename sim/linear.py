@@ -15,6 +15,10 @@ which is exactly the error floor the prescribed-time checks look at.  Each disti
 step is turned once into a dense propagator x_{n+1} = S x_n + g0 y_n + g1 y_{n+1}: with
 at most ~100 unknowns, one GEMM over all B instances per step is cheaper than a solve
 per instance, and the batched solver and the streaming observer share it.
+
+The cache key of a step is the benchmark's to give (`step_key`): a time-varying gain that
+stops changing (rd-pt freezes it at `freeze * T`) maps every later step to one key, so a
+streaming observer that runs past its horizon, for hours, keeps a bounded cache.
 """
 from __future__ import annotations
 
@@ -24,13 +28,17 @@ import numpy as np
 from scipy.linalg import lu_factor, lu_solve
 
 Operator = Callable[[float], np.ndarray | None]
+StepKey = Callable[[int], int]
 
 
 class LinearPropagator:
     def __init__(self, a: np.ndarray, c: np.ndarray, gain: Operator | None, dt: float,
-                 time_varying: bool):
+                 time_varying: bool, step_key: StepKey | None = None):
+        """`step_key(n)`: the step whose matrices step n shares (equal gains at n and n + 1);
+        None: every step of a time-varying gain is its own."""
         self.a, self.c, self.gain, self.dt = a, c, gain, dt
         self.time_varying = time_varying
+        self.step_key = step_key or (lambda n: n)
         self._lu: dict = {}
         self._cache: dict = {}
 
@@ -40,7 +48,11 @@ class LinearPropagator:
         return lu_solve(self._lu[theta], rhs)
 
     def _matrices(self, n: int, theta: float):
-        key = (theta, n) if (self.time_varying and self.gain is not None) else (theta,)
+        if self.time_varying and self.gain is not None:
+            n = self.step_key(n)
+            key = (theta, n)
+        else:
+            key = (theta,)
         if key in self._cache:
             return self._cache[key]
         dt, c = self.dt, self.c

@@ -87,10 +87,23 @@ class RdPt(ParabolicBenchmark):
     def __init__(self, variant: str = "design", **overrides):
         params = RdPtParams(**overrides)
         self._setup(variant, VARIANTS, params, unknown=slice(1, params.nx - 1))
+        # the first internal step at or past freeze * T: from there on the gain is constant
+        t_freeze = params.freeze * params.T
+        n = int(np.ceil(t_freeze / self.dt))
+        while n * self.dt < t_freeze:
+            n += 1
+        while n > 0 and (n - 1) * self.dt >= t_freeze:
+            n -= 1
+        self.frozen_step = n
         self._build_propagators(lambda n: 1.0)
 
     def params_dict(self) -> dict:
         return asdict(self.p)
+
+    def gain_step_key(self, n: int) -> int:
+        """Past `freeze * T` the gain is held (`gain`): every later step is the frozen step,
+        which bounds the propagator cache of an observer that streams for hours."""
+        return min(n, self.frozen_step)
 
     def plant_operator(self) -> np.ndarray:
         m = self.p.nx - 2

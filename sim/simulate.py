@@ -58,6 +58,13 @@ class StreamingObserver:
     It runs the benchmark's own `observer_step`; between frames the measurement is
     interpolated linearly (exact when the benchmark takes one internal step per frame).
     Without `y0` the first frame's measurement is held back to t = 0.
+
+    Past the benchmark's horizon (`n_frames`, the length of its datasets) the observer goes
+    on with the gains the benchmark gives for later times: constant where they do not
+    depend on t (rd-exp, arz); rd-pt's prescribed-time gain is held at its value at
+    `freeze * T` (its convergence in prescribed time is over by then; from there on it is
+    an exponential observer with that gain).  Memory stays bounded: every step past the
+    freeze shares one cached propagator (`gain_step_key`).
     """
 
     def __init__(self, bench: Benchmark, u_hat0: np.ndarray, y0: np.ndarray | None = None):

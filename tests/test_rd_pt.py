@@ -63,3 +63,22 @@ def test_implicit_euler_self_convergence(ic, tolerance):
         assert rel_l2_whole_state(coarse, fine) < tolerance
         ratio = rel_l2_whole_state(coarse, finest) / rel_l2_whole_state(fine, finest)
         assert 3.0 < ratio < 6.0
+
+
+def test_a_stream_past_the_freeze_keeps_a_bounded_cache_and_the_same_estimates():
+    # defect: the propagator cache was keyed by the step index, one entry per step forever
+    from sim.linear import LinearPropagator
+    from sim.simulate import StreamingObserver
+
+    bench = RdPt()
+    stream = StreamingObserver(bench, np.zeros((1, bench.nx, 1)))
+    ys = 0.1 * np.sin(0.01 * np.arange(3000))
+    frames = [stream.step(np.array([[y]])) for y in ys]
+    assert len(bench._observer._cache) == bench.frozen_step + 1 < 100
+    assert bench.frozen_step * bench.dt >= bench.p.freeze * bench.p.T > (bench.frozen_step - 1) * bench.dt
+    # the clamped key gives the very matrices of an unclamped propagator, past the freeze too
+    ref = RdPt()
+    ref._observer = LinearPropagator(ref.plant_operator(), ref.measurement_row(), ref.observer_gain, ref.dt, True)
+    ref_stream = StreamingObserver(ref, np.zeros((1, ref.nx, 1)))
+    for k, y in enumerate(ys[:200]):
+        np.testing.assert_array_equal(ref_stream.step(np.array([[y]])), frames[k])
