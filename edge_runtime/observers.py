@@ -42,9 +42,10 @@ class _Base:
             self.state = stream_initial_estimate(self.info, y, observer)
 
     @classmethod
-    def push_batch(cls, observers: list, ys: list) -> list[list[np.ndarray]]:
-        """`push` for several instances of this class (the default: one by one)."""
-        return [o.push(y) for o, y in zip(observers, ys)]
+    def push_batch(cls, observers: list, ys: list) -> list:
+        """`push` for several instances of this class (the default: one by one).  An entry is
+        the plant's released estimates, or the exception its own step raised."""
+        return [_captured(o.push, y) for o, y in zip(observers, ys)]
 
     def resync(self, state: np.ndarray) -> None:
         """Continue from `state` (run-time assurance: the classical estimate), keeping the
@@ -70,9 +71,12 @@ class RecurrentOnnx(_Base):
         for i, o in enumerate(observers):
             by_runner.setdefault(id(o.runner), []).append(i)
         out: list = [None] * len(observers)
-        for o, y in zip(observers, ys):
-            o._start(y)
+        for i, (o, y) in enumerate(zip(observers, ys)):
+            out[i] = _captured(o._start, y)  # None, or this plant's exception: it sits the batch out
         for idx in by_runner.values():
+            idx = [i for i in idx if out[i] is None]
+            if not idx:
+                continue
             group = [observers[i] for i in idx]
             runner, h = group[0].runner, group[0].info.h
             states = runner.step(np.stack([o.state for o in group]), np.stack([ys[i] for i in idx]),
@@ -155,7 +159,8 @@ class Classical(_Base):
 
     def _ensure_stream(self, y: np.ndarray) -> None:
         if self.stream is None:  # after every (re)start: its observer serves this stream's plant
-            observer = self.bench.observer_for(y)
+            with np.errstate(all="ignore"):  # a hostile first frame fails below with sim's own message
+                observer = self.bench.observer_for(y)
             self._start(y[0], observer)
             self.stream = self._make(observer, self.state[None].astype(np.float64))
 
@@ -172,18 +177,28 @@ class Classical(_Base):
         instances that differ only in rho*) and share a step count step as one batch of sim's
         operators (`StreamingObserver.step_together`).  A plant whose step fails gets the
         exception in its place (the daemon restarts that plant alone)."""
-        for o, y in zip(observers, ys):
-            o._ensure_stream(np.asarray(y, dtype=np.float64)[None])
-        frames = observers[0]._make.step_together([o.stream for o in observers], ys)
-        out: list = []
-        for o, frame in zip(observers, frames):
+        out: list = [_captured(o._ensure_stream, np.asarray(y, dtype=np.float64)[None]) for o, y in zip(observers, ys)]
+        idx = [i for i, e in enumerate(out) if e is None]  # the plants whose stream started
+        if not idx:
+            return out
+        frames = observers[0]._make.step_together([observers[i].stream for i in idx], [ys[i] for i in idx])
+        for i, frame in zip(idx, frames):
+            o = observers[i]
             if isinstance(frame, Exception):
-                out.append(frame)
+                out[i] = frame
                 continue
             o.state = frame.astype(np.float32)
             o.frame += 1
-            out.append([o.state])
+            out[i] = [o.state]
         return out
+
+
+def _captured(fn, *args):
+    """fn(*args), or the exception it raised: one plant's failure stays that plant's."""
+    try:
+        return fn(*args)
+    except Exception as e:  # noqa: BLE001 - whatever a hostile stream makes sim or onnxruntime raise
+        return e
 
 
 def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, runner: OnnxRunner | None = None,

@@ -199,3 +199,22 @@ def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
     d.work_once()
     assert sizes[0] == 4 and sum(sizes) == 10
     assert d.status()["batch_cap"] >= 1
+
+
+@pytest.mark.parametrize("backend", ["classical", "onnx"])
+def test_one_plant_with_a_bad_first_frame_fails_alone(backend):
+    # defect: the classical stream's start ran outside the per-plant capture, so one arz plant
+    # whose first frame has y_v = 0 restarted the whole batch and lost every plant's frame
+    from edge_runtime.inprocess import InProcessDaemon
+    from sim.generate import generate
+
+    arz = read_model("arz-recurrent")
+    ys = generate("arz", 3, seed=5, progress=False).y[:, 1:11].astype(np.float32).copy()
+    ys[1, 0, 1] = 0.0  # plant b: y_v = 0, rho* = y_out / y_v is not a number
+    d = InProcessDaemon(arz, DaemonConfig(daemon_id="t", backend=backend))
+    out = d.stream(ys, arz.h, ["a", "b", "c"])
+    status = d.daemon.status()["plants"]
+    for p in ("a", "c"):
+        assert list(out[p]["seq"]) == list(range(1, 11))
+        assert status[p]["internal"] == status[p]["resets"] == 0
+    assert list(out["b"]["seq"]) == list(range(2, 11))  # b restarts at its next frame
