@@ -18,6 +18,14 @@ machine with hysteresis decides which estimate goes out.
   free-running rd-exp model stays 0.3 away), so each window asks afresh whether, from the
   certified estimate, it tracks the PDE observer now.  A persistent fault fails every
   window (10x: d reaches 0.026 within 20 frames of a re-sync), so it stays in fallback.
+- The certified observer can fail too (arz: its CFL check on a hostile stream).  It then
+  restarts, and while its latest step failed the plant's health is `degraded` (with the
+  reason).  In fallback nothing certified exists for such a frame: it is withheld
+  (counted `withheld`), never sent as neural.
+- One rule for the two signals: a monitor frame's `source` is the source of the estimate
+  with the same seq (the switch applies from the frame it is decided on where the frame is
+  judged before it goes out; a recurrent estimate outside fallback goes out first and is
+  neural, whatever its judgement decides for the next frames).
 - Warm-up: for the first `warmup` frames after a (re)start both observers are in their own
   transient from the initial estimate, where the clean divergence is largest (measured:
   0.2 at frame 1, 0.01 from frame 20 on rd-exp); no alarm is raised there.
@@ -69,6 +77,8 @@ class Shadow:
         self.divergences: collections.deque = collections.deque(maxlen=2000)
         self.step_s: collections.deque = collections.deque(maxlen=2000)
         self.last = float("nan")
+        self.failing = False  # the PDE observer's latest step failed (health `degraded`)
+        self.failure = ""  # why, one line
 
     def restart(self, state=None) -> None:
         """The plant's observers start again (reset, gap): the shadow with them."""
@@ -81,8 +91,10 @@ class Shadow:
         t0 = time.perf_counter()
         try:
             self.pending.extend(self.pde.push(y))
-        except Exception:  # noqa: BLE001 - e.g. arz's CFL check on a hostile stream
+            self.failing = False
+        except Exception as e:  # noqa: BLE001 - e.g. arz's CFL check on a hostile stream
             self.counters["shadow_failed"] += 1
+            self.failing, self.failure = True, str(e).splitlines()[0][:200] if str(e) else type(e).__name__
             self.pde.reset(None)
             self.pending.clear()
             self.pending.append(None)
@@ -118,6 +130,41 @@ class Shadow:
                 self.counters["alarms"] += 1
         return d, u_pde, resync
 
+    def release(self, y, released: list, judge_first: bool, emit, monitor) -> tuple[np.ndarray | None, list]:
+        """The release decision for one accepted frame: what goes out, with which flag, and
+        when the neural observer re-syncs.  `released`: [(seq, t, u_nn, arrival)] the neural
+        observer released for it; `judge_first` False (a recurrent estimate outside fallback)
+        sends the neural estimate before the shadow steps (it never waits for it).  Calls
+        `emit(seq, t, estimate, arrival, flags)` and `monitor(seq, t, d, source, u_nn, u_pde)`;
+        returns (the state to re-sync the neural observer to, or None; [(seq, d, in_fallback)]
+        at each switch)."""
+        judge_first = judge_first or self.in_fallback
+        if not judge_first:
+            for seq, t, est, arrival in released:
+                emit(seq, t, est, arrival, 0)
+        self.step(y)
+        resync_to, switches = None, []
+        for seq, t, est, arrival in released:
+            was_fallback = self.in_fallback
+            d, u_pde, resync = self.judge(est)
+            source = SOURCE_NEURAL
+            if judge_first and (was_fallback or self.in_fallback):
+                if u_pde is None:  # the certified observer failed on this frame: nothing certified to send
+                    self.counters["withheld"] += 1
+                    source = None
+                else:
+                    emit(seq, t, u_pde, arrival, FLAG_CLASSICAL)
+                    source = SOURCE_CLASSICAL
+            elif judge_first:
+                emit(seq, t, est, arrival, 0)
+            if source is not None:
+                monitor(seq, t, d, source, est, u_pde)
+            if resync:
+                resync_to = u_pde
+            if self.in_fallback != was_fallback:
+                switches.append((seq, d, self.in_fallback))
+        return resync_to, switches
+
     def status(self) -> dict:
         d = np.array([x for x in self.divergences if np.isfinite(x)])
         return {"divergence_last": self.last if np.isfinite(self.last) else None,
@@ -125,5 +172,6 @@ class Shadow:
                 "divergence_max": float(d.max()) if d.size else None,
                 "alarms": self.counters["alarms"], "returns": self.counters["returns"],
                 "fallback_frames": self.counters["fallback_frames"], "shadow_failed": self.counters["shadow_failed"],
+                "withheld": self.counters["withheld"],
                 "shadow_step_us_p50": float(np.percentile(self.step_s, 50) * 1e6) if self.step_s else None,
                 "threshold": self.config.threshold}

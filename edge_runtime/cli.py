@@ -9,7 +9,7 @@ from pathlib import Path
 
 from edge_runtime.keys import check_id, check_prefix
 from edge_runtime.model import ModelError, read_model, shipped_models
-from edge_runtime.zenoh_session import ConfigError, build_config, open_session
+from edge_runtime.zenoh_session import ConfigError, build_config, lease_seconds, open_session
 from sim import BENCHMARKS
 from sim.dataset import DatasetError
 
@@ -121,7 +121,11 @@ def main(argv: list[str] | None = None) -> int:
     ra.add_argument("--monitor-warmup", type=NONNEG_INT, default=20, metavar="N",
                     help="frames after a (re)start without alarms (default 20)")
     ra.add_argument("--stale-after", type=POSITIVE, default=None, metavar="S",
-                    help="seconds without an accepted frame before a plant is stale (default 10 h)")
+                    help="seconds without an accepted frame before a plant is stale (default 10 frame intervals, "
+                    "at least 2 s)")
+    r.add_argument("--evict-after", type=POSITIVE, default=None, metavar="S",
+                   help="drop a plant that has been stale for S more seconds (default: a stale plant is dropped "
+                   "only when a new plant needs its slot under --max-plants)")
     _zenoh_flags(r)
     p = sub.add_parser("replay", help="publish one dataset instance as a sensor would")
     p.add_argument("file")
@@ -216,10 +220,21 @@ def _run(args) -> int:
     if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
         raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
     info = read_model(args.model, threads=args.threads)
-    if args.hop is not None and info.kind == "recurrent":
-        raise ValueError("--hop applies to feed-forward models only")
-    if args.hop is not None and not 1 <= args.hop <= info.window:
-        raise ValueError(f"--hop must be in 1..{info.window} for this model")
+    assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
+    if args.cluster:
+        # members meet through a router: in peer mode (zenoh's default) a member connected to
+        # a router never sees the others, owns every plant and every estimate goes out N times
+        if args.mode not in (None, "client"):
+            raise ValueError(f"--cluster members are clients of a zenoh router (-m client, the default with "
+                             f"--cluster): not -m {args.mode}")
+        args.mode = "client"
+    conf = build_config(args.config, args.listen, args.connect, args.mode)
+    config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, hop=args.hop,
+                          threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
+                          max_batch=args.max_batch,
+                          daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
+                          stale_after=args.stale_after, evict_after=args.evict_after, cluster=args.cluster,
+                          cluster_warmup=args.cluster_warmup, lease_s=lease_seconds(conf))
     rerun = None
     if args.rerun_save or args.rerun_connect:
         from edge_runtime.rerun_sink import RerunSink
@@ -228,22 +243,13 @@ def _run(args) -> int:
             rerun = RerunSink(info, args.rerun_save, args.rerun_connect)
         except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
             raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
-    if args.fallback_threshold is not None and not args.shadow:
-        raise ValueError("--fallback-threshold needs --shadow")
-    if args.cluster_warmup is not None and not args.cluster:
-        raise ValueError("--cluster-warmup needs --cluster")
-    if args.cluster and args.plant:
-        raise ValueError("--cluster shares every plant of the prefix: not with --plant")
-    if args.shadow and args.backend == "classical":
-        raise ValueError("--shadow runs the classical observer beside a neural one: not with --backend classical")
-    assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
-    config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, hop=args.hop,
-                          threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
-                          max_batch=args.max_batch,
-                          daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
-                          stale_after=args.stale_after, cluster=args.cluster, cluster_warmup=args.cluster_warmup)
-    session = _session(args)
-    return run_until_signal(Daemon(session, info, config, rerun))
+    session = open_session(conf)
+    try:
+        daemon = Daemon(session, info, config, rerun)
+    except ValueError:
+        session.close()
+        raise
+    return run_until_signal(daemon)
 
 
 def _replay(args) -> int:

@@ -24,11 +24,13 @@ from __future__ import annotations
 import collections
 import hashlib
 import logging
+import math
 import threading
 import time
 
 import numpy as np
 
+from edge_runtime.plant import WarmStart
 from edge_runtime.protocol import decode_frame, encode_frame, frame_seq
 
 log = logging.getLogger("edge-observer")
@@ -40,10 +42,12 @@ def hrw_score(member: str, plant: str) -> int:
 
 
 class Membership:
-    """The live members and each plant's (owner, standby) under them."""
+    """The live members and each plant's (owner, standby) under them.  The ranking cache
+    holds at most `cache_limit` plants (cleared when full: a flood of unseen ids costs
+    recomputation, never memory)."""
 
-    def __init__(self, self_id: str):
-        self.self_id = self_id
+    def __init__(self, self_id: str, cache_limit: int = 65536):
+        self.self_id, self.cache_limit = self_id, cache_limit
         self.others: set[str] = set()
         self.lock = threading.Lock()
         self._ranks: dict[str, tuple[str, str | None]] = {}
@@ -71,7 +75,10 @@ class Membership:
             with self.lock:  # the member set and the cache that belongs to it, together
                 members, cache = self.others | {self.self_id}, self._ranks
             ordered = sorted(members, key=lambda m: hrw_score(m, plant), reverse=True)
-            ranks = cache[plant] = (ordered[0], ordered[1] if len(ordered) > 1 else None)
+            ranks = (ordered[0], ordered[1] if len(ordered) > 1 else None)
+            if len(cache) >= self.cache_limit:
+                cache.clear()
+            cache[plant] = ranks
         return ranks
 
     def role(self, plant: str) -> str:
@@ -80,50 +87,117 @@ class Membership:
         return "owner" if owner == self.self_id else "standby" if standby == self.self_id else "none"
 
 
-class StandbyRecord:
-    """What a standby keeps of one plant: the latest estimate and the frames after it."""
+STANDBY_MAX_FRAMES = 16384  # a record's frame buffer, at most (memory: ~200 bytes a frame, during an outage only)
 
-    def __init__(self, frames: int):
+
+class StandbyRecord:
+    """What a standby keeps of one plant: the latest estimate and the frames after it.
+
+    The frame buffer is sized to cover `cover_s` seconds at the plant's measured frame rate
+    (the lease of a hung owner plus margin; at least `min_frames`, at most
+    STANDBY_MAX_FRAMES).  A frame after the latest estimate that the buffer had to drop makes
+    the record `overflowed`: a takeover from it would skip frames, so it is cold, and a gap.
+
+    An estimate is taken only when it is plausible (`plausible(values)`: finite, within the
+    benchmark's state bounds) and its seq is one of the measurement frames this record saw:
+    anyone may put on an estimate key unless access control says otherwise."""
+
+    def __init__(self, min_frames: int, cover_s: float = 15.0, plausible=None):
         self.estimate: bytes | None = None
-        self.frames: collections.deque = collections.deque(maxlen=frames)  # (seq, payload, arrival, index)
+        self.frames: collections.deque = collections.deque()  # (seq, payload, arrival, index)
+        self.min_frames, self.cover_s, self.plausible = min_frames, cover_s, plausible
         self.seen = 0  # measurement frames seen since the record began or the plant's last reset
+        self.seen_seqs: collections.deque = collections.deque()  # the latest seqs seen (bounded like frames)
+        self.seen_set: set[int] = set()
+        self.interval: float | None = None  # smoothed seconds between frames
+        self.last_arrival: float | None = None
         self.estimate_index: int | None = None  # the plant's frame count at the estimate
+        self.evicted_seq: int | None = None  # the newest seq after the estimate that the buffer dropped
+        self.refused: collections.Counter = collections.Counter()  # estimates not taken, by reason
         self.lock = threading.Lock()
 
-    def frame(self, payload: bytes, arrival: float) -> None:
-        with self.lock:
-            self.seen += 1
-            self.frames.append((frame_seq(payload), payload, arrival, self.seen))
+    def capacity(self) -> int:
+        if self.interval is None or self.interval <= 0:
+            return max(self.min_frames, 1)
+        return int(min(STANDBY_MAX_FRAMES, max(self.min_frames, math.ceil(self.cover_s / self.interval))))
 
-    def published(self, payload: bytes) -> None:
+    def frame(self, payload: bytes, arrival: float) -> None:
         seq = frame_seq(payload)
         with self.lock:
+            if self.last_arrival is not None:
+                dt = max(arrival - self.last_arrival, 0.0)
+                self.interval = dt if self.interval is None else 0.9 * self.interval + 0.1 * dt
+            self.last_arrival = arrival
+            self.seen += 1
+            self.frames.append((seq, payload, arrival, self.seen))
+            self.seen_seqs.append(seq)
+            self.seen_set.add(seq)
+            cap = self.capacity()
+            while len(self.frames) > cap:
+                self.evicted_seq = self.frames.popleft()[0]
+            while len(self.seen_seqs) > cap:
+                self.seen_set.discard(self.seen_seqs.popleft())
+
+    def published(self, payload: bytes) -> bool:
+        """An estimate put by the plant's owner (or by anyone): taken when plausible."""
+        try:
+            f = decode_frame(payload)
+        except ValueError:
+            self.refused["malformed"] += 1
+            return False
+        with self.lock:
+            if f.seq not in self.seen_set:
+                self.refused["unseen_seq"] += 1
+                return False
+        if self.plausible is not None and not self.plausible(f.values):
+            self.refused["implausible"] += 1
+            return False
+        self.own_estimate(payload, f.seq)
+        return True
+
+    def own_estimate(self, payload: bytes, seq: int, index: int | None = None) -> None:
+        """This daemon's own last estimate (trusted), when it gives a plant up to a member
+        whose standby it stays."""
+        with self.lock:
+            if self.estimate is not None and frame_seq(self.estimate) > seq:
+                return  # an older estimate arriving late changes nothing
             self.estimate = payload
-            self.estimate_index = self.seen
+            self.estimate_index = self.seen if index is None else index
             while self.frames and self.frames[0][0] <= seq:
-                self.estimate_index = self.frames.popleft()[3]
+                self.estimate_index = self.frames.popleft()[3] if index is None else index
+            if self.evicted_seq is not None and self.evicted_seq <= seq:
+                self.evicted_seq = None
 
     def reset(self) -> None:
         with self.lock:
-            self.estimate, self.estimate_index, self.seen = None, None, 0
+            self.estimate, self.estimate_index, self.seen, self.evicted_seq = None, None, 0, None
             self.frames.clear()
 
-    def take(self) -> tuple[bytes | None, int | None, list]:
-        """(estimate payload or None, the frame count at it, [(payload, arrival)] after it)."""
+    @property
+    def overflowed(self) -> bool:
+        return self.evicted_seq is not None
+
+    def take(self) -> tuple[bytes | None, int | None, list, bool]:
+        """(estimate payload or None, the frame count at it, [(payload, arrival)] after it,
+        whether frames after it were lost)."""
         with self.lock:
-            return self.estimate, self.estimate_index, [(p, a) for _, p, a, _ in self.frames]
+            return self.estimate, self.estimate_index, [(p, a) for _, p, a, _ in self.frames], self.overflowed
 
 
 class ClusterSeat:
     """One daemon's seat in the cluster: routes each incoming frame (serve, keep as standby,
     ignore) and moves plants when the member set changes.  `serving` turns on when the
     daemon has declared its token (after a warm-up in which it only keeps standby records,
-    so that a joining member takes its plants over warm)."""
+    so that a joining member takes its plants over warm).  At most `max_records` standby
+    records (the daemon's plant limit): a record for a plant it could not serve is no use,
+    and unseen ids must not grow memory (refusals counted)."""
 
-    def __init__(self, self_id: str, frames: int):
-        self.membership = Membership(self_id)
-        self.frames = frames
+    def __init__(self, self_id: str, frames: int, max_records: int = 64, cover_s: float = 15.0, plausible=None):
+        self.membership = Membership(self_id, cache_limit=max(4 * max_records, 4096))
+        self.frames, self.max_records, self.cover_s, self.plausible = frames, max_records, cover_s, plausible
         self.records: dict[str, StandbyRecord] = {}
+        self.records_lock = threading.Lock()
+        self.refused_records = 0
         self.serving = False
 
     def route(self, plant: str) -> str:
@@ -134,10 +208,17 @@ class ClusterSeat:
             return "serve"
         return "keep" if role != "none" else "ignore"
 
-    def record(self, plant: str) -> StandbyRecord:
+    def record(self, plant: str, create: bool = True) -> StandbyRecord | None:
+        """The plant's record (created when there is room); None when there is none."""
         rec = self.records.get(plant)
-        if rec is None:
-            rec = self.records.setdefault(plant, StandbyRecord(self.frames))
+        if rec is None and create:
+            with self.records_lock:
+                rec = self.records.get(plant)
+                if rec is None:
+                    if len(self.records) >= self.max_records:
+                        self.refused_records += 1
+                        return None
+                    rec = self.records[plant] = StandbyRecord(self.frames, self.cover_s, self.plausible)
         return rec
 
     def moves(self, owned: list[str]) -> tuple[list[str], list[tuple[str, StandbyRecord]]]:
@@ -145,36 +226,64 @@ class ClusterSeat:
         it takes over).  Records of plants it no longer keeps are dropped."""
         give_up = [p for p in owned if self.route(p) != "serve"]
         take = []
-        for plant, rec in list(self.records.items()):
-            r = self.route(plant)
-            if r == "serve":
-                take.append((plant, self.records.pop(plant)))
-            elif r == "ignore":
-                self.records.pop(plant, None)
+        with self.records_lock:
+            for plant, rec in list(self.records.items()):
+                r = self.route(plant)
+                if r == "serve":
+                    take.append((plant, self.records.pop(plant)))
+                elif r == "ignore":
+                    self.records.pop(plant, None)
         return give_up, take
 
     def status(self, owned: int) -> dict:
+        refused = collections.Counter()
+        for rec in list(self.records.values()):
+            refused.update(rec.refused)
         return {"members": self.membership.members(), "owned": owned, "standby": len(self.records),
-                "serving": self.serving}
+                "standby_refused": self.refused_records, "estimates_refused": dict(refused),
+                "rank_cache": len(self.membership._ranks), "serving": self.serving}
 
 
 class ClusterMember:
     """The daemon's side of `--cluster`: its subscriptions to the estimates and the members'
-    tokens, the routing of its incoming frames, and the moves of plants between members."""
+    tokens, the routing of its incoming frames, and the moves of plants between members.
 
-    def __init__(self, daemon):
+    It talks to the daemon through a narrow face: `owned()`, `give_up(plant)`,
+    `take_over(plant, WarmStart)` (the worker applies it: only the worker touches
+    observers), `counters`, and the session, keys, id and config.
+
+    A hung host: a member whose clock jumped by more than the zenoh lease (SIGSTOP, a
+    frozen VM) has been dropped by the others, who took its plants over.  It drops every
+    plant and record it had (all stale), withdraws its token and joins again after a
+    warm-up, taking its plants back warm from fresh records."""
+
+    def __init__(self, daemon, lease_s: float = 10.0):
         self.daemon = daemon
-        self.seat = ClusterSeat(daemon.id, daemon.config.queue_limit)
+        self.lease_s = lease_s
+        cfg = daemon.config
+        self.seat = ClusterSeat(daemon.id, cfg.queue_limit, cfg.max_plants, cover_s=1.5 * lease_s + 1.0,
+                                plausible=self._plausible)
         self.token = None
+        self.last_tick = time.monotonic()
+        self.hang_lock = threading.Lock()
+        self.joining: threading.Thread | None = None
+
+    def _plausible(self, values) -> bool:
+        d = self.daemon
+        return values.size == d.info.nx * d.info.states and d.bounds.state_ok(values.reshape(d.info.nx, d.info.states))
 
     def owns(self, plant: str) -> bool:
         return self.seat.route(plant) == "serve"
 
     def admit(self, plant: str, payload: bytes, arrival: float) -> bool:
-        """A measurement frame: True when this daemon serves the plant; a standby keeps it."""
+        """A measurement frame: True when this daemon serves the plant; a standby keeps it.
+        (Under the daemon's lock: a frame is routed either before a membership change, into
+        the record a takeover then carries, or after it, behind the takeover.)"""
         route = self.seat.route(plant)
         if route == "keep":
-            self.seat.record(plant).frame(payload, arrival)
+            rec = self.seat.record(plant)
+            if rec is not None:
+                rec.frame(payload, arrival)
         elif route == "ignore":
             self.daemon.counters["not_owned"] += 1
         return route == "serve"
@@ -182,7 +291,9 @@ class ClusterMember:
     def admit_reset(self, plant: str) -> bool:
         route = self.seat.route(plant)
         if route == "keep":
-            self.seat.record(plant).reset()
+            rec = self.seat.record(plant, create=False)
+            if rec is not None:
+                rec.reset()
         return route == "serve"
 
     def _on_estimate(self, sample):
@@ -190,7 +301,9 @@ class ClusterMember:
         try:
             plant, _ = self.daemon.keys.plant_of(str(sample.key_expr), "estimate")
             if plant is not None and self.seat.route(plant) == "keep":
-                self.seat.record(plant).published(sample.payload.to_bytes())
+                rec = self.seat.record(plant, create=False)  # a record begins with a measurement frame
+                if rec is not None:
+                    rec.published(sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - zenoh only logs what a callback raises
             log.exception("estimate handler failed")
 
@@ -198,69 +311,101 @@ class ClusterMember:
         import zenoh
 
         try:
-            member = str(sample.key_expr).rsplit("/", 1)[-1]
+            self.check_hang(time.monotonic())
+            member = self.daemon.keys.member_of(str(sample.key_expr))
+            if member is None:
+                return
             alive = sample.kind == zenoh.SampleKind.PUT
-            if self.seat.membership.update(member, alive):
-                log.info("cluster: member %s %s; members %s", member, "joined" if alive else "left",
-                         self.seat.membership.members())
-                self.rebalance()
+            with self.daemon.lock:  # the member set and the moves it causes, as one step for the frames' routing
+                if self.seat.membership.update(member, alive):
+                    log.info("cluster: member %s %s; members %s", member, "joined" if alive else "left",
+                             self.seat.membership.members())
+                    self.rebalance()
         except Exception:  # noqa: BLE001
             log.exception("membership handler failed")
 
     def rebalance(self) -> None:
         """Give up the plants another member owns now (keeping a standby record where this
-        daemon is their standby) and take over, warm, the plants this daemon owns now."""
+        daemon is their standby) and take over, warm, the plants this daemon owns now.
+        (Under the daemon's lock, with the membership change that caused it.)"""
         d = self.daemon
-        with d.lock:
-            give_up, take = self.seat.moves(list(d.channels))
-            for plant in give_up:
-                ch = d.channels.pop(plant)
-                ch.closed = True
-                if self.seat.route(plant) == "keep" and ch.last_estimate is not None:
-                    seq, t, est = ch.last_estimate
-                    rec = self.seat.record(plant)
-                    rec.published(encode_frame(seq, t, est))
-                    rec.estimate_index = ch.observer.frame
+        give_up, take = self.seat.moves(d.owned())
+        for plant in give_up:
+            ch = d.give_up(plant)
+            if ch is not None and self.seat.route(plant) == "keep" and ch.last_estimate is not None:
+                seq, t, est = ch.last_estimate
+                rec = self.seat.record(plant)
+                if rec is not None:
+                    rec.own_estimate(encode_frame(seq, t, est), seq, ch.observer.frame)
         for plant, rec in take:
             self._take_over(plant, rec)
         if give_up or take:
-            log.info("cluster: gave up %d plants, took over %d; own %d", len(give_up), len(take), len(d.channels))
+            log.info("cluster: gave up %d plants, took over %d; own %d", len(give_up), len(take), len(d.owned()))
 
     def _take_over(self, plant: str, rec: StandbyRecord) -> None:
-        d = self.daemon
-        estimate, index, frames = rec.take()
-        ch = d.channel(plant)
-        if ch is None:
-            return
+        estimate, index, frames, overflowed = rec.take()
+        state = seq = t = None
         if estimate is not None:
             f = decode_frame(estimate)
-            if f.values.size == ch.observer.state.size and np.all(np.isfinite(f.values)):
-                ch.warm_start(f.values, f.seq, f.t, index or 0)
-        else:
-            d.counters["takeovers_cold"] += 1
-        queued = False
-        for payload, arrival in frames:
-            queued = ch.offer(payload, arrival) or queued
-        if queued:
-            d.schedule(ch)
+            if self._plausible(f.values):  # (checked when taken; the bounds may be the only check)
+                state, seq, t = f.values, f.seq, f.t
+        if state is None or overflowed:
+            self.daemon.counters["takeovers_cold"] += 1
+            if overflowed:
+                log.warning("cluster: plant %r taken over cold: its standby buffer overflowed (%d frames kept)",
+                            plant, len(frames))
+        self.daemon.take_over(plant, WarmStart(state, seq, t, index or 0, frames, overflowed))
 
-    def join(self) -> None:
+    def join(self, warmup: float | None = None) -> None:
         """Watch the members and the estimates first (standby records only), then declare the
         membership token and start serving: a joining member takes its plants over warm."""
         d = self.daemon
-        d._subs.append(d.session.declare_subscriber(d.keys.subscription(None, "estimate"), self._on_estimate))
-        d._subs.append(d.session.liveliness().declare_subscriber(d.keys.member(None), self._on_member, history=True))
-        warmup = d.config.cluster_warmup
+        if not d._cluster_subscribed:
+            d.subscribe(d.keys.subscription(None, "estimate"), self._on_estimate)
+            d.subscribe_members(d.keys.member(None), self._on_member)
+            d._cluster_subscribed = True
+        warmup = d.config.cluster_warmup if warmup is None else warmup
         time.sleep(1.5 * d.info.h if warmup is None else warmup)
+        if d.stopping.is_set():
+            return
         self.token = d.session.liveliness().declare_token(d.keys.member(d.id))
-        self.seat.serving = True
-        self.rebalance()
+        with self.hang_lock, d.lock:
+            self.last_tick = time.monotonic()  # the warm-up is no hang
+            self.seat.serving = True
+            self.rebalance()
         log.info("cluster: serving as %s; members %s", d.id, self.seat.membership.members())
+
+    def tick(self, now: float) -> None:
+        """The worker's clock: a jump past the lease is a hang this host just woke from."""
+        self.check_hang(now)
+
+    def check_hang(self, now: float) -> None:
+        with self.hang_lock:
+            gap, self.last_tick = now - self.last_tick, now
+            if gap <= self.lease_s or not self.seat.serving:
+                return
+            self.daemon.counters["hangs"] += 1
+            log.warning("cluster: this member was stopped for %.1f s (past the %.1f s lease): the others have "
+                        "taken its plants over; dropping them and joining again", gap, self.lease_s)
+            self.seat.serving = False
+            if self.token is not None:
+                self.token.undeclare()
+                self.token = None
+            dropped = 0
+            for plant in self.daemon.owned():
+                dropped += self.daemon.give_up(plant) is not None
+            with self.seat.records_lock:
+                self.seat.records.clear()
+            self.daemon.counters["dropped_after_hang"] += dropped
+            self.joining = threading.Thread(target=self.join, name="cluster-rejoin", daemon=True)
+            self.joining.start()
 
     def leave(self) -> None:
         if self.token is not None:
             self.token.undeclare()
 
     def status(self, owned: int) -> dict:
-        return {"cluster": self.seat.status(owned), "not_owned_frames": self.daemon.counters["not_owned"],
-                "takeovers_cold": self.daemon.counters["takeovers_cold"]}
+        c = self.daemon.counters
+        return {"cluster": {**self.seat.status(owned), "lease_s": self.lease_s, "hangs": c["hangs"],
+                            "dropped_after_hang": c["dropped_after_hang"]},
+                "not_owned_frames": c["not_owned"], "takeovers_cold": c["takeovers_cold"]}

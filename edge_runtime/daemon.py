@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import os
 import signal
 import threading
@@ -19,21 +20,29 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
-from edge_runtime.assurance import FLAG_CLASSICAL, SOURCE_CLASSICAL, SOURCE_NEURAL, AssuranceConfig, Shadow
+from edge_runtime.assurance import AssuranceConfig, Shadow
 from edge_runtime.cluster import ClusterMember
-from edge_runtime.keys import KeySpace, check_id
+from edge_runtime.keys import KeySpace, check_id, check_prefix
 from edge_runtime.model import ModelInfo
-from edge_runtime.observers import Classical, make_observer, push_many
+from edge_runtime.observers import Classical, benchmark_problem, make_observer, push_many, value_bounds
 from edge_runtime.runner import OnnxRunner
-from edge_runtime.plant import PlantChannel
+from edge_runtime.plant import PlantChannel, WarmStart
+
+BACKENDS = ("onnx", "classical")
+UNSERVED_IDS_KEPT = 1024  # plant ids refused at the plant limit that the status lists (the count is exact)
+TICK_S = 0.5  # how often the worker lets time pass (stale states, eviction)
 from edge_runtime.protocol import decode_frame, encode_frame
 
 log = logging.getLogger("edge-observer")
 
 
+STALE_MIN_S = 2.0  # the default `stale` time is 10 frame intervals, never less than this
+
+
 @dataclass
 class DaemonConfig:
-    """What `edge-observer run` decides; the CLI checks the ranges."""
+    """What `edge-observer run` decides.  Checked here (`__post_init__`), so the API and the
+    CLI refuse the same things: a bad value raises ValueError naming the field and its flag."""
 
     prefix: str = "edge-observer"
     plants: list[str] = field(default_factory=list)  # serve only these (default: any valid id)
@@ -47,9 +56,66 @@ class DaemonConfig:
     log_every: float = 5.0  # seconds between counter log lines
     shadow: bool = False  # run the PDE observer beside the neural one (run-time assurance)
     assurance: AssuranceConfig = field(default_factory=AssuranceConfig)
-    stale_after: float | None = None  # seconds without an accepted frame: `stale` (default 10 h)
+    # seconds without an accepted frame: `stale` (default: 10 frame intervals, at least
+    # STALE_MIN_S: rd-exp's 10 intervals are 12.5 ms, shorter than a GC pause or a reconnect)
+    stale_after: float | None = None
+    evict_after: float | None = None  # seconds stale before a plant is dropped (default: only when its slot is needed)
     cluster: bool = False  # share the prefix's plants with the other --cluster daemons on the network
     cluster_warmup: float | None = None  # seconds of standby-only watching before joining (default 1.5 h)
+    # zenoh's transport lease (-c key transport/link/tx/lease, in ms there): how long the others
+    # wait before they take a hung member's plants over; a member whose clock jumps past it rejoins
+    lease_s: float = 10.0
+
+    def __post_init__(self):
+        def bad(name, flag, why):
+            raise ValueError(f"{name} ({flag}) {why}")
+
+        def whole(name, flag, low, high=None, optional=False):
+            v = getattr(self, name)
+            if v is None and optional:
+                return
+            if isinstance(v, bool) or not isinstance(v, int) or v < low or (high is not None and v > high):
+                bad(name, flag, f"must be a whole number in [{low}, {high if high is not None else 'inf'}], got {v!r}")
+
+        def positive(name, flag, optional=True, zero=False):
+            v = getattr(self, name)
+            if v is None and optional:
+                return
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (v == 0 and not zero):
+                bad(name, flag, f"must be a finite number {'>= 0' if zero else '> 0'}, got {v!r}")
+
+        check_prefix(self.prefix)
+        self.plants = [check_id(p, "plant id (--plant)") for p in self.plants]
+        if self.daemon_id is not None:
+            check_id(self.daemon_id, "daemon id (--id)")
+        if self.backend not in BACKENDS:
+            bad("backend", "--backend", f"must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        whole("hop", "--hop", 1, optional=True)
+        whole("threads", "--threads", 1, 256)
+        whole("max_plants", "--max-plants", 1)
+        whole("queue_limit", "--queue", 1)
+        whole("max_batch", "--max-batch", 1)
+        positive("log_every", "--log-every", optional=False)
+        positive("stale_after", "--stale-after")
+        positive("evict_after", "--evict-after")
+        positive("cluster_warmup", "--cluster-warmup", zero=True)
+        positive("lease_s", "-c transport/link/tx/lease", optional=False)
+        a = self.assurance
+        if a.threshold is not None and not (math.isfinite(a.threshold) and a.threshold > 0):
+            bad("assurance.threshold", "--fallback-threshold", f"must be a finite number > 0, got {a.threshold!r}")
+        for name, flag, low in (("frames", "--fallback-frames", 1), ("dwell", "--fallback-dwell", 1),
+                                ("warmup", "--monitor-warmup", 0)):
+            v = getattr(a, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                bad(f"assurance.{name}", flag, f"must be a whole number >= {low}, got {v!r}")
+        if a.threshold is not None and not self.shadow:
+            raise ValueError("--fallback-threshold needs --shadow")
+        if self.cluster_warmup is not None and not self.cluster:
+            raise ValueError("--cluster-warmup needs --cluster")
+        if self.cluster and self.plants:
+            raise ValueError("--cluster shares every plant of the prefix: not with --plant")
+        if self.shadow and self.backend == "classical":
+            raise ValueError("--shadow runs the classical observer beside a neural one: not with --backend classical")
 
 
 class EstimatePublisher:
@@ -91,8 +157,19 @@ class Daemon:
         self.fixed_plants = [check_id(p) for p in config.plants]
         self.id = check_id(config.daemon_id or f"{os.uname().nodename}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
                            "daemon id")
+        if config.backend == "classical" or config.shadow:  # refuse at start, not at every frame
+            problem = benchmark_problem(info)
+            if problem:
+                raise ValueError(f"{'--backend classical' if config.backend == 'classical' else '--shadow'} needs "
+                                 f"the PDE observer, and {problem}")
+        if info.kind == "recurrent" and config.hop is not None:
+            raise ValueError("--hop applies to feed-forward models only")
+        if info.window is not None and config.hop is not None and config.hop > info.window:
+            raise ValueError(f"--hop must be in 1..{info.window} for this model, got {config.hop}")
         # one runner (one onnxruntime session) for every plant: their frames are stepped together
         self.runner = None if config.backend == "classical" else OnnxRunner(info, onnx_session, config.threads)
+        self.bounds = value_bounds(info)
+        self.stale_after = config.stale_after if config.stale_after is not None else max(10 * info.h, STALE_MIN_S)
         # the estimate goes out on zenoh first: visualisation never delays it
         self.sinks = [EstimatePublisher(session, self.keys)] + ([rerun] if rerun is not None else [])
         self.channels: dict[str, PlantChannel] = {}
@@ -100,12 +177,18 @@ class Daemon:
         # these, not every plant, so a quiet fleet of thousands costs nothing per frame
         self.ready: collections.deque[PlantChannel] = collections.deque()
         self.counters = collections.Counter()  # daemon-wide: refused plants, bad keys
-        self.lock = threading.Lock()
+        self.unserved: collections.OrderedDict[str, None] = collections.OrderedDict()  # ids refused at the limit
+        self.next_tick = 0.0
+        self.evictable: list[PlantChannel] = []  # stale plants at the last tick, longest silent last
+        # guards the channel table, and in a cluster the routing of frames with the membership
+        # changes (re-entrant: a rebalance creates and closes channels under it)
+        self.lock = threading.RLock()
         self.wake = threading.Event()
         self.stopping = threading.Event()
         self.started = time.time()
         self._subs = []
-        self.member = ClusterMember(self) if config.cluster else None
+        self._cluster_subscribed = False
+        self.member = ClusterMember(self, config.lease_s) if config.cluster else None
         self.step_us_per_plant: float | None = None  # running mean of the observer call's cost per plant
 
     # --- zenoh side ------------------------------------------------------------------
@@ -124,21 +207,83 @@ class Daemon:
             if ch is None:
                 if self.member is not None and not self.member.owns(plant):
                     return None  # the member set changed since the frame was routed: not ours now
-                if len(self.channels) >= self.config.max_plants:
-                    self.counters["plants_refused_frames"] += 1
-                    n = self.counters["plants_refused_frames"]
-                    if n == 1 or n % 1000 == 0:
-                        log.warning("plant limit %d reached: refusing plant %r (%d frames refused so far)",
-                                    self.config.max_plants, plant, n)
+                if len(self.channels) >= self.config.max_plants and not self._evict_for(plant):
+                    self._refuse(plant)
                     return None
-                cfg = self.config
-                obs = make_observer(self.info, cfg.backend, cfg.hop, runner=self.runner)
-                shadow = Shadow(Classical(self.info), cfg.assurance) if cfg.shadow else None
-                stale = cfg.stale_after if cfg.stale_after is not None else 10 * self.info.h
-                ch = self.channels[plant] = PlantChannel(plant, obs, self.info.measurements, cfg.queue_limit, shadow,
-                                                         stale)
-                log.info("new plant %r", plant)
+                ch = self._new_channel(plant)
             return ch
+
+    def _new_channel(self, plant: str) -> PlantChannel:
+        """(under self.lock)"""
+        cfg = self.config
+        obs = make_observer(self.info, cfg.backend, cfg.hop, runner=self.runner)
+        shadow = Shadow(Classical(self.info), cfg.assurance) if cfg.shadow else None
+        ch = self.channels[plant] = PlantChannel(plant, obs, self.info.measurements, cfg.queue_limit, shadow,
+                                                 self.stale_after, self.bounds)
+        self.unserved.pop(plant, None)
+        log.info("new plant %r", plant)
+        return ch
+
+    def _refuse(self, plant: str) -> None:
+        """(under self.lock) A plant over the limit: counted, listed in the status (unserved)."""
+        self.counters["plants_refused_frames"] += 1
+        self.unserved[plant] = None
+        self.unserved.move_to_end(plant)
+        if len(self.unserved) > UNSERVED_IDS_KEPT:
+            self.unserved.popitem(last=False)
+            self.counters["unserved_ids_forgotten"] += 1
+        n = self.counters["plants_refused_frames"]
+        if n == 1 or n % 1000 == 0:
+            log.warning("plant limit %d reached: refusing plant %r (%d frames refused so far)",
+                        self.config.max_plants, plant, n)
+
+    def _evict_for(self, plant: str) -> bool:
+        """(under self.lock) At the plant limit: drop the plant silent longest, if it is stale
+        (silent for the stale time; a plant that never sent a valid frame counts from its
+        first), to make room for `plant`."""
+        now = time.monotonic()
+        while self.evictable:  # stale plants, longest silent last, as the last tick found them (no scan per frame)
+            victim = self.evictable.pop()
+            if self.channels.get(victim.plant) is victim and victim.silent_for(now) > self.stale_after:
+                self._evict(victim, f"to make room for plant {plant!r}")
+                return True
+        return False
+
+    def _evict(self, ch: PlantChannel, why: str) -> None:
+        """(under self.lock)"""
+        del self.channels[ch.plant]
+        ch.closed = True
+        self.counters["evicted"] += 1
+        log.info("plant %r evicted after %.1f s of silence (%s); %d evicted so far", ch.plant,
+                 ch.silent_for(time.monotonic()), why, self.counters["evicted"])
+
+    def take_over(self, plant: str, item: WarmStart) -> bool:
+        """Cluster: serve `plant` from a takeover.  The channel is created (or found) and the
+        WarmStart queued ahead of its frames in one step under the lock, so no frame can start
+        the plant cold in between; the worker applies it (it alone touches observers)."""
+        with self.lock:
+            ch = self.channels.get(plant)
+            if ch is None:
+                if len(self.channels) >= self.config.max_plants and not self._evict_for(plant):
+                    self._refuse(plant)
+                    return False
+                ch = self._new_channel(plant)
+            ready = ch.offer_warm_start(item)
+        if ready:
+            self.schedule(ch)
+        return True
+
+    def give_up(self, plant: str) -> PlantChannel | None:
+        """Cluster: stop serving `plant` (another member owns it now); its channel, closed."""
+        with self.lock:
+            ch = self.channels.pop(plant, None)
+            if ch is not None:
+                ch.closed = True
+            return ch
+
+    def owned(self) -> list[str]:
+        with self.lock:
+            return list(self.channels)
 
     def _on_y(self, sample):
         try:  # zenoh only logs what a callback raises: never let it escape
@@ -147,9 +292,11 @@ class Daemon:
             if plant is None or self.stopping.is_set():
                 return
             payload = sample.payload.to_bytes()
-            if self.member is not None and not self.member.admit(plant, payload, arrival):
-                return
-            ch = self.channel(plant)
+            if self.member is None:
+                ch = self.channel(plant)
+            else:
+                with self.lock:
+                    ch = self.channel(plant) if self.member.admit(plant, payload, arrival) else None
             if ch is not None and ch.offer(payload, arrival):
                 self.schedule(ch)
         except Exception:  # noqa: BLE001
@@ -185,7 +332,9 @@ class Daemon:
 
     def _on_status(self, query):
         try:
-            query.reply(query.key_expr, json.dumps(self.status()))
+            # on this daemon's own key: a wildcard query of a cluster gets one reply per member
+            # (zenoh's default consolidation keeps one reply per key)
+            query.reply(self.keys.status(self.id), json.dumps(self.status()))
         except Exception:  # noqa: BLE001
             log.exception("status query failed")
 
@@ -197,6 +346,8 @@ class Daemon:
                 "model": {**self.info.identity(), "path": str(self.info.path), "window": self.info.window,
                           "hop": cfg.hop, "test_rel_l2": self.info.test_rel_l2},
                 "plants": plants, "batch_cap": self.batch_cap(), "plants_refused_frames": self.counters["plants_refused_frames"],
+                "plants_unserved": len(self.unserved), "unserved": list(self.unserved)[-20:],
+                "evicted": self.counters["evicted"], "stale_after_s": self.stale_after,
                 "unknown_keys": self.counters["unknown_key"], "bad_plant_id": self.counters["bad_plant_id"],
                 **(self.member.status(len(plants)) if self.member else {}),
                 "shadow": cfg.shadow, "assurance": {"threshold": cfg.assurance.threshold, "frames": cfg.assurance.frames,
@@ -254,7 +405,7 @@ class Daemon:
                 continue
             released = ch.release(estimates)
             if not released and estimates:  # withheld: both observers restarted, the shadow skips this frame too
-                log.warning("plant %r: non-finite estimate withheld, observer restarted", ch.plant)
+                log.warning("plant %r: non-finite or out-of-range estimate withheld, observer restarted", ch.plant)
                 continue
             if ch.shadow is None:
                 for seq, t, est, arrival in released:
@@ -269,39 +420,45 @@ class Daemon:
         ch.published(arrival, seq, t, est)
 
     def _assured(self, ch, y, released):
-        """Run-time assurance for one plant's frame.  Recurrent, outside fallback: the neural
-        estimate goes out before the shadow steps and judges (it never delays it).  In fallback,
-        and for a feed-forward window (its hop of frames is released at once, after W frames of
-        shadow steps), each frame is judged first, so a switch applies from the frame it is
-        decided on."""
-        shadow = ch.shadow
-        judge_first = shadow.in_fallback or self.info.kind != "recurrent"
-        if not judge_first:
-            for seq, t, est, arrival in released:
-                self._emit(ch, seq, t, est, arrival)
-        shadow.step(y)
-        resync_to, was_fallback = None, shadow.in_fallback
-        for seq, t, est, arrival in released:
-            use_pde = shadow.in_fallback
-            d, u_pde, resync = shadow.judge(est)
-            if judge_first:
-                use_pde = (use_pde or shadow.in_fallback) and u_pde is not None
-                self._emit(ch, seq, t, u_pde if use_pde else est, arrival, FLAG_CLASSICAL if use_pde else 0)
-            source = SOURCE_CLASSICAL if shadow.in_fallback else SOURCE_NEURAL
+        """Run-time assurance for one plant's frame: assurance.Shadow.release decides, this
+        only emits (recurrent outside fallback: the neural estimate before the shadow steps)."""
+        def monitor(seq, t, d, source, u_nn, u_pde):
             for sink in self.sinks:
-                sink.monitor(ch.plant, seq, t, d, source, est, u_pde)
-            if resync:
-                resync_to = u_pde
-            if shadow.in_fallback != was_fallback:
-                was_fallback = shadow.in_fallback
-                log.warning("plant %r: %s at seq %d (divergence %.3g)", ch.plant,
-                            "fallback to the PDE observer" if was_fallback else "back to the neural observer", seq, d)
+                sink.monitor(ch.plant, seq, t, d, source, u_nn, u_pde)
+
+        resync_to, switches = ch.shadow.release(y, released, self.info.kind != "recurrent",
+                                                lambda seq, t, est, arrival, flags: self._emit(ch, seq, t, est, arrival,
+                                                                                              flags), monitor)
+        for seq, d, fallback in switches:
+            log.warning("plant %r: %s at seq %d (divergence %.3g)", ch.plant,
+                        "fallback to the PDE observer" if fallback else "back to the neural observer", seq, d)
         if resync_to is not None:
             ch.observer.resync(resync_to)
+
+    def tick(self, now: float | None = None) -> None:
+        """Where time passes (the worker, every TICK_S): stale states, eviction by --evict-after."""
+        now = time.monotonic() if now is None else now
+        with self.lock:
+            channels = list(self.channels.values())
+        for ch in channels:
+            ch.tick(now)
+        stale = sorted((c for c in channels if c.silent_for(now) > self.stale_after), key=lambda c: c.silent_for(now))
+        with self.lock:
+            self.evictable = stale
+        evict_after = self.config.evict_after
+        if evict_after is not None:
+            with self.lock:
+                for ch in [c for c in self.channels.values() if c.silent_for(now) > self.stale_after + evict_after]:
+                    self._evict(ch, f"--evict-after {evict_after:g}")
+        if self.member is not None:
+            self.member.tick(now)
 
     def _worker(self):
         next_log = time.time() + self.config.log_every
         while True:
+            if time.monotonic() >= self.next_tick:
+                self.next_tick = time.monotonic() + TICK_S
+                self.tick()
             if not self.work_once() and not self.ready:
                 if self.stopping.is_set():
                     return
@@ -320,10 +477,24 @@ class Daemon:
                      s["resets"], s["non_finite_estimate"], lat.get("p50", float("nan")), lat.get("p99", float("nan")))
 
     # --- life cycle ------------------------------------------------------------------
+    def subscribe(self, key: str, handler) -> None:
+        self._subs.append(self.session.declare_subscriber(key, handler))
+
+    def subscribe_members(self, key: str, handler) -> None:
+        """Liveliness tokens under `key`, the present ones first."""
+        self._subs.append(self.session.liveliness().declare_subscriber(key, handler, history=True))
+
+    def id_in_use(self, timeout: float = 1.0) -> bool:
+        """Whether another daemon holds this id's @alive token on the network now."""
+        return any(r.ok is not None for r in self.session.liveliness().get(self.keys.alive(self.id), timeout=timeout))
+
     def start(self):
+        if self.id_in_use():  # two daemons under one id would serve the same plants twice
+            raise ValueError(f"daemon id {self.id!r} is already in use on this network "
+                             f"(its token {self.keys.alive(self.id)} exists): choose another --id")
         for plant in self.fixed_plants or [None]:
             for suffix, handler in (("y", self._on_y), ("reset", self._on_reset), ("truth", self._on_truth)):
-                self._subs.append(self.session.declare_subscriber(self.keys.subscription(plant, suffix), handler))
+                self.subscribe(self.keys.subscription(plant, suffix), handler)
         self.queryable = self.session.declare_queryable(self.keys.status(self.id), self._on_status)
         self.token = self.session.liveliness().declare_token(self.keys.alive(self.id))
         if self.member is not None:

@@ -66,9 +66,11 @@ class InProcessDaemon:
         self.handlers[key.rsplit("/", 1)[-1]](Sample(key, payload))
 
     def drain(self) -> None:
+        """The worker's work until nothing is queued, then its clock (`tick`)."""
         d = self.daemon
         while d.work_once() or d.ready:
             pass
+        d.tick()
 
     def frames(self, plant: str, suffix: str = "estimate") -> list:
         key = self.daemon.keys.key(plant, suffix)

@@ -4,7 +4,8 @@
     <prefix>/<plant>/reset      anyone -> daemon       a state frame, or empty
     <prefix>/<plant>/truth      simulator -> anyone    true state frames (shown in Rerun)
     <prefix>/<plant>/estimate   daemon -> consumers    estimate frames
-    <prefix>/@status/<daemon>   queryable              JSON status
+    <prefix>/<plant>/monitor    daemon -> anyone       [divergence, source] frames (--shadow)
+    <prefix>/@status/<daemon>   queryable              JSON status (each daemon replies on its own key)
     <prefix>/@alive/<daemon>    liveliness token
     <prefix>/@cluster/<daemon>  liveliness token of a --cluster member
 
@@ -75,6 +76,12 @@ class KeySpace:
     def member(self, daemon_id: str | None) -> str:
         """A cluster member's liveliness token (None: every member's)."""
         return f"{self.prefix}/@cluster/{daemon_id or '*'}"
+
+    def member_of(self, key: str) -> str | None:
+        """The daemon id of a cluster member's token key, or None for any other key."""
+        head = f"{self.prefix}/@cluster/"
+        member = key[len(head):] if key.startswith(head) else ""
+        return None if id_problem(member) else member
 
     def plant_of(self, key: str, suffix: str) -> tuple[str | None, str | None]:
         """(plant, None) for `<prefix>/<plant>/<suffix>` with a valid id; (None, reason) otherwise:

@@ -42,7 +42,8 @@ class LocalNet:
             self.received.append((str(sample.key_expr).split("/")[-2], frame_seq(payload), now, payload))
 
     def start(self, daemon_id: str, *extra: str) -> subprocess.Popen:
-        proc = subprocess.Popen(CLI + ["run", "--model", self.model, "--cluster", "-m", "client", "-e", self.endpoint,
+        # no -m: the mode a user gets with --cluster by default (client)
+        proc = subprocess.Popen(CLI + ["run", "--model", self.model, "--cluster", "-e", self.endpoint,
                                        "--id", daemon_id, "--prefix", self.prefix, "--log-every", "3600",
                                        *self.daemon_args, *extra], stderr=subprocess.DEVNULL)
         self.daemons[daemon_id] = proc

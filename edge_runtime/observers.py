@@ -121,6 +121,32 @@ def _shared_benchmark(name: str, variant: str):
     return make_benchmark(name, variant)
 
 
+def value_bounds(info: ModelInfo):
+    """The plausible states and measurements of the model's benchmark (sim's bounds; sim's
+    generic limit for a benchmark this install does not have)."""
+    from edge_runtime.plant import Bounds
+    from sim.base import VALUE_LIMIT
+
+    try:
+        bench = _shared_benchmark(info.benchmark, info.meta["variant"])
+        (s_lo, s_hi), (m_lo, m_hi) = bench.state_bounds(), bench.measurement_bounds()
+    except Exception:  # noqa: BLE001 - a model of a benchmark this install does not have
+        s_lo, s_hi = np.full(info.states, -VALUE_LIMIT), np.full(info.states, VALUE_LIMIT)
+        m_lo, m_hi = np.full(info.measurements, -VALUE_LIMIT), np.full(info.measurements, VALUE_LIMIT)
+    return Bounds(*(np.asarray(a, np.float64) for a in (s_lo, s_hi, m_lo, m_hi)))
+
+
+def benchmark_problem(info: ModelInfo) -> str | None:
+    """Why the classical observer of this model cannot run here (its benchmark is not
+    installed, or does not build), or None."""
+    try:
+        _shared_benchmark(info.benchmark, info.meta["variant"])
+    except Exception as e:  # noqa: BLE001
+        return f"the model's benchmark {info.benchmark!r} (variant {info.meta['variant']!r}) is not usable here: " \
+               f"{str(e).splitlines()[0][:160] if str(e) else type(e).__name__}"
+    return None
+
+
 def stream_initial_estimate(info: ModelInfo, y, observer=None) -> np.ndarray:
     """The model's initial estimate for a plant whose first measurement is y: the benchmark's
     own default for the stream's observer (`sim`'s observer_for; pass it when already built),

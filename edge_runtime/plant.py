@@ -16,8 +16,20 @@ Policies (documented in the README):
   full, the OLDEST waiting one is dropped (counted `dropped_overload`), so estimates stay
   fresh; a dropped measurement then shows up as a gap for the observer.
 
+- A frame with reserved flag bits set (a sensor sets none), a reset state or a measurement
+  outside the benchmark's value bounds (`sim`'s `state_bounds` / `measurement_bounds`:
+  finite but absurd, e.g. 3e38) is rejected like a malformed one; an estimate outside the
+  state bounds is withheld like a non-finite one (`out_of_range_estimate`).
+- A cluster takeover is a `WarmStart` item: the worker applies it, then replays the frames
+  the old owner did not answer, before anything queued after it.
+
+Threads: zenoh's receive threads only decode and queue (`offer*`, under `self.lock`); the
+worker owns the observer, the shadow and every validation counter; `tick` (the worker, about
+twice a second) is where time passes for the `stale` state.  A status read changes nothing.
+
 Counters add up: received = accepted + rejected_total + dropped_overload + queued, where
-received and accepted count measurement and reset frames alike.
+received and accepted count measurement and reset frames alike (a takeover's replayed
+frames count as received when the takeover is queued).
 """
 from __future__ import annotations
 
@@ -31,10 +43,12 @@ import numpy as np
 
 from edge_runtime.protocol import Frame, FrameError, decode_frame
 
-REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non_finite", "duplicate",
-                  "out_of_order", "time_backwards", "reset_shape", "reset_non_finite")
-# an accepted frame whose estimate is not published (the observer restarts)
-ESTIMATE_FAILURES = ("non_finite_estimate", "internal")
+REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non_finite", "out_of_range",
+                  "reserved_flags", "duplicate", "out_of_order", "time_backwards", "reset_shape", "reset_non_finite",
+                  "reset_out_of_range")
+# an accepted frame whose estimate is not published (the observer restarts, or assurance withholds it)
+ESTIMATE_FAILURES = ("non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded")
+HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale")
 
 
 class Measurement(NamedTuple):
@@ -46,14 +60,45 @@ class Reset(NamedTuple):
     state: np.ndarray | None  # [nx, S], or None for the model's initial estimate
 
 
+class WarmStart(NamedTuple):
+    """A cluster takeover: continue from another member's last estimate (`state` at seq/t,
+    `frame` frames into the plant's stream), or cold (`state` None: nothing usable was known,
+    or the frames since the estimate overflowed the standby's buffer: counted as a gap), then
+    the frames the old owner did not answer."""
+    state: np.ndarray | None
+    seq: int | None
+    t: float | None
+    frame: int
+    frames: list  # [(payload bytes, arrival)] as the standby received them
+    overflowed: bool = False
+
+
+class Bounds(NamedTuple):
+    """What a plausible state and measurement of the model's benchmark can be: per-field
+    (low, high) arrays, [S] for states, [M] for measurements (sim's bounds)."""
+    state_low: np.ndarray
+    state_high: np.ndarray
+    measurement_low: np.ndarray
+    measurement_high: np.ndarray
+
+    def state_ok(self, state: np.ndarray) -> bool:
+        """state [..., S] finite and within the bounds."""
+        return bool(np.all(np.isfinite(state)) and np.all(state >= self.state_low) and np.all(state <= self.state_high))
+
+    def measurement_ok(self, y: np.ndarray) -> bool:
+        return bool(np.all(y >= self.measurement_low) and np.all(y <= self.measurement_high))
+
+
 class PlantChannel:
     def __init__(self, plant: str, observer, measurements: int, queue_limit: int = 64, shadow=None,
-                 stale_after: float | None = None):
+                 stale_after: float | None = None, bounds: Bounds | None = None):
         self.plant, self.observer, self.measurements = plant, observer, measurements
+        self.bounds = bounds
         self.shadow = shadow  # edge_runtime.assurance.Shadow, or None
         self.stale_after = stale_after  # seconds without an accepted frame before the plant is `stale`
         self.last_accepted: float | None = None  # time.monotonic()
-        self.was_stale = False
+        self.created = time.monotonic()
+        self.was_stale = False  # as of the last tick (the worker's)
         self.state_shape = observer.state.shape
         self.queue: collections.deque = collections.deque()
         self.queue_limit = queue_limit
@@ -70,6 +115,9 @@ class PlantChannel:
         self.scheduled = False  # in the daemon's ready queue (guarded by self.lock)
         self.closed = False  # given up (cluster: another member owns the plant now)
         self.last_estimate: tuple[int, float, np.ndarray] | None = None  # (seq, t, estimate) last published
+        self.replay: collections.deque = collections.deque()  # a takeover's frames, before the queue's
+        self.warm_queued = 0  # WarmStart items in the queue (not frames: `queued` leaves them out)
+        self.warm_frames = 0  # the frames those items carry (frames: `queued` counts them)
 
     # --- called from zenoh's receive thread: cheap, never raises ----------------------
     # Each returns True when the channel just became ready: the caller queues it for the
@@ -89,8 +137,12 @@ class PlantChannel:
             return False
         if frame.values.size != math.prod(self.state_shape):
             self.rejected_intake["reset_shape"] += 1
+        elif frame.flags:
+            self.rejected_intake["reserved_flags"] += 1
         elif not np.all(np.isfinite(frame.values)):
             self.rejected_intake["reset_non_finite"] += 1
+        elif self.bounds is not None and not self.bounds.state_ok(frame.values.reshape(self.state_shape)):
+            self.rejected_intake["reset_out_of_range"] += 1
         else:
             return self._enqueue(Reset(frame.values.reshape(self.state_shape)))
         return False
@@ -105,10 +157,22 @@ class PlantChannel:
 
     def _enqueue(self, item) -> bool:
         with self.lock:
-            if len(self.queue) >= self.queue_limit:
-                self.queue.popleft()
+            if len(self.queue) - self.warm_queued >= self.queue_limit:
+                # the oldest waiting frame goes; a takeover waiting at the head stays
+                del self.queue[1 if isinstance(self.queue[0], WarmStart) else 0]
                 self.counters["dropped_overload"] += 1
             self.queue.append(item)
+            became_ready, self.scheduled = not self.scheduled, True
+            return became_ready
+
+    def offer_warm_start(self, item: WarmStart) -> bool:
+        """A takeover (cluster thread): ahead of every frame queued so far, its replayed
+        frames counted as received."""
+        with self.lock:
+            self.counters["received"] += len(item.frames)
+            self.queue.appendleft(item)
+            self.warm_queued += 1
+            self.warm_frames += len(item.frames)
             became_ready, self.scheduled = not self.scheduled, True
             return became_ready
 
@@ -116,7 +180,7 @@ class PlantChannel:
         """Worker, after taking a measurement: True (stay queued) when more items wait, else
         leave the ready queue; the next offer queues the channel again."""
         with self.lock:
-            self.scheduled = bool(self.queue)
+            self.scheduled = bool(self.queue) or bool(self.replay)
             return self.scheduled
 
     # --- called from the worker thread -------------------------------------------------
@@ -124,10 +188,19 @@ class PlantChannel:
         """Apply queued resets and reject bad frames until one measurement is ready for the
         observer (booked as accepted), or the queue is empty."""
         while True:
-            with self.lock:
-                item = self.queue.popleft() if self.queue else None
+            if self.replay:
+                item = self.replay.popleft()
+            else:
+                with self.lock:
+                    item = self.queue.popleft() if self.queue else None
+                    if isinstance(item, WarmStart):
+                        self.warm_queued -= 1
+                        self.warm_frames -= len(item.frames)
             if item is None:
                 return None
+            if isinstance(item, WarmStart):
+                self._warm_start(item)
+                continue
             if isinstance(item, Reset):
                 self.counters["accepted"] += 1
                 self.counters["resets_requested"] += 1
@@ -144,6 +217,7 @@ class PlantChannel:
                 self._restart(None)
             self.last_seq, self.last_t = frame.seq, frame.t
             self.last_accepted = time.monotonic()
+            self.was_stale = False
             self.counters["accepted"] += 1
             self.window_frames.append((frame.seq, frame.t, item.arrival))
             return item
@@ -151,8 +225,12 @@ class PlantChannel:
     def validate(self, frame: Frame) -> str | None:
         if frame.values.size != self.measurements:
             return "count"
+        if frame.flags:
+            return "reserved_flags"
         if not np.all(np.isfinite(frame.values)) or not math.isfinite(frame.t):
             return "non_finite"
+        if self.bounds is not None and not self.bounds.measurement_ok(frame.values):
+            return "out_of_range"
         if self.last_seq is not None:
             if frame.seq == self.last_seq:
                 return "duplicate"
@@ -169,6 +247,10 @@ class PlantChannel:
             self.counters["non_finite_estimate"] += 1
             self._restart(None)
             return []
+        if self.bounds is not None and not all(self.bounds.state_ok(e) for e in estimates):
+            self.counters["out_of_range_estimate"] += 1
+            self._restart(None)
+            return []
         out = []
         for est in estimates:
             seq, t, arr = self.window_frames.pop(0)
@@ -180,18 +262,32 @@ class PlantChannel:
         self.counters["internal"] += 1
         self._restart(None)
 
-    def warm_start(self, state: np.ndarray, seq: int, t: float, frame: int) -> None:
-        """Continue a plant another daemon served (cluster takeover): the observer starts from
-        that daemon's last published estimate, at seq/t, `frame` frames into the plant's
-        stream (the clock of time-varying observers)."""
-        state = np.asarray(state, dtype=np.float32).reshape(self.state_shape)
-        self.observer.reset(state)
-        self.observer.frame = frame
-        if self.shadow is not None:
-            self.shadow.restart(state)
-        self.last_seq, self.last_t = seq, t
-        self.last_estimate = (seq, t, state)
-        self.counters["takeovers_warm"] += 1
+    def _warm_start(self, item: WarmStart) -> None:
+        """Worker: continue a plant another daemon served (cluster takeover), from that daemon's
+        last published estimate at seq/t, `frame` frames into the plant's stream (the clock of
+        time-varying observers); cold when there is none, or when frames since it were lost
+        (a gap).  Then the frames the old owner did not answer, before anything newer."""
+        if item.state is not None and not item.overflowed:
+            state = np.asarray(item.state, dtype=np.float32).reshape(self.state_shape)
+            self.observer.reset(state)
+            self.observer.frame = item.frame
+            if self.shadow is not None:
+                self.shadow.restart(state)
+            self.last_seq, self.last_t = item.seq, item.t
+            self.last_estimate = (item.seq, item.t, state)
+            self.counters["takeovers_warm"] += 1
+        else:
+            self.counters["takeovers_cold"] += 1
+            if item.overflowed:
+                self.counters["gaps"] += 1
+            self._restart(None)
+            self.last_seq = self.last_t = None
+        self.window_frames = []
+        for payload, arrival in item.frames:
+            try:
+                self.replay.append(Measurement(decode_frame(payload), arrival))
+            except FrameError as e:
+                self.rejected[e.reason] += 1
 
     def published(self, arrival: float, seq: int, t: float, estimate: np.ndarray) -> None:
         self.last_estimate = (seq, t, estimate)
@@ -205,16 +301,30 @@ class PlantChannel:
         self.window_frames = []
         self.counters["resets"] += 1
 
-    def health(self) -> str:
-        """`stale` when no frame was accepted for `stale_after` s (counted once per episode; the
-        monitor's state survives it), else `fallback` while run-time assurance holds, else `ok`."""
+    def tick(self, now: float) -> None:
+        """Worker, about twice a second: where time passes.  A plant silent for `stale_after`
+        s turns `stale`, counted once per episode (however often anyone reads the status)."""
         stale = self.stale_after is not None and self.last_accepted is not None and \
-            time.monotonic() - self.last_accepted > self.stale_after
+            now - self.last_accepted > self.stale_after
         if stale and not self.was_stale:
             self.counters["stale"] += 1
         self.was_stale = stale
-        if stale:
+
+    def silent_for(self, now: float) -> float:
+        """Seconds since the last accepted frame (since the channel began, if none yet)."""
+        return now - (self.last_accepted if self.last_accepted is not None else self.created)
+
+    def health(self) -> str:
+        """`waiting` before the first accepted frame; `stale` when the last tick found the plant
+        silent (the monitor's state survives it); `degraded` while the certified PDE observer
+        fails (run-time assurance has nothing certified to send); `fallback` while it holds;
+        else `ok`.  A read: it changes nothing."""
+        if self.last_accepted is None:
+            return "waiting"
+        if self.was_stale:
             return "stale"
+        if self.shadow is not None and self.shadow.failing:
+            return "degraded"
         return "fallback" if self.shadow is not None and self.shadow.in_fallback else "ok"
 
     def status(self) -> dict:
@@ -228,9 +338,13 @@ class PlantChannel:
             "gaps": self.counters["gaps"], "duplicates": rejected["duplicate"],
             "out_of_order": rejected["out_of_order"], "dropped_overload": self.counters["dropped_overload"],
             "resets": self.counters["resets"], "resets_requested": self.counters["resets_requested"],
-            "non_finite_estimate": self.counters["non_finite_estimate"], "internal": self.counters["internal"],
-            "queued": len(self.queue), "health": self.health(), "stale": self.counters["stale"],
-            "takeovers_warm": self.counters["takeovers_warm"],
+            "non_finite_estimate": self.counters["non_finite_estimate"],
+            "out_of_range_estimate": self.counters["out_of_range_estimate"], "internal": self.counters["internal"],
+            "withheld_degraded": self.shadow.counters["withheld"] if self.shadow is not None else 0,
+            "queued": len(self.queue) - self.warm_queued + self.warm_frames + len(self.replay), "health": self.health(),
+            **({"degraded_reason": self.shadow.failure} if self.shadow is not None and self.shadow.failing else {}),
+            "stale": self.counters["stale"],
+            "takeovers_warm": self.counters["takeovers_warm"], "takeovers_cold": self.counters["takeovers_cold"],
             **({"monitor": self.shadow.status()} if self.shadow is not None else {}),
             "latency_us": None if lat is None else {"p50": float(np.percentile(lat, 50) * 1e6),
                                                     "p99": float(np.percentile(lat, 99) * 1e6), "n": int(lat.size)},

@@ -28,10 +28,22 @@ def make_session(path, threads: int = 1):
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
+def session_threads(session) -> int | None:
+    """The intra-op thread count a session was made with (None: unknown, e.g. a stand-in)."""
+    try:
+        return int(session.get_session_options().intra_op_num_threads)
+    except Exception:  # noqa: BLE001
+        return None
+
+
 class OnnxRunner:
     def __init__(self, info: ModelInfo, session=None, threads: int = 1):
+        """`session`: an onnxruntime session to run (as given); else the loader's session when it
+        runs `threads` intra-op threads, else a new one that does."""
         self.info = info
-        self.session = session or info.session or make_session(info.path, threads)
+        if session is None and info.session is not None and session_threads(info.session) == threads:
+            session = info.session
+        self.session = session or make_session(info.path, threads)
         self.names = list(contract_io(info.kind, time_varying=info.time_varying)[0])  # state, y[, t]
 
     def feed(self, state: np.ndarray, y: np.ndarray, t=None) -> dict:

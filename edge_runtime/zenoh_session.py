@@ -36,6 +36,15 @@ def build_config(config_file: str | None = None, listen=(), connect=(), mode: st
     return conf
 
 
+def lease_seconds(conf) -> float:
+    """The session's transport lease (`transport/link/tx/lease`, ms): how long the others
+    keep this session's declarations (liveliness tokens) after it stops answering."""
+    try:
+        return float(json.loads(conf.get_json("transport/link/tx/lease"))) / 1000.0
+    except Exception:  # noqa: BLE001 - a zenoh without the key: its documented default
+        return 10.0
+
+
 def open_client(endpoint: str, timeout: float = 20.0):
     """A client session of the zenoh node listening on `endpoint`, retried until it is up
     (a process just started) or `timeout` seconds have passed (ConfigError then)."""

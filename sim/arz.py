@@ -191,6 +191,12 @@ class Arz(Benchmark):
         first = benches[0]
         return cls(first.variant, rho_star=np.concatenate([b.rho_star[0] for b in benches]), **first._overrides)
 
+    def state_bounds(self):
+        """Densities in [0, 2 rho_m] and speeds in [-v_m, 2 v_m]: twice the physical range (a
+        density above rho_m or a speed above v_m is already a jam or a violation of the model,
+        so an estimate past these is no estimate)."""
+        return np.array([0.0, -self.p.v_m]), np.array([2 * self.p.rho_m, 2 * self.p.v_m])
+
     def observer_for(self, y):
         """The observer's gains depend on rho*, which the plant holds at its outlet: rho* =
         y_out / y_v of the stream's first frame (the neural models derive the same channel)."""

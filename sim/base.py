@@ -15,6 +15,12 @@ import numpy as np
 from sim.linear import LinearPropagator
 
 
+# No state or measurement of these benchmarks comes near this magnitude (their design-variant
+# datasets stay within 1e3: rd-exp's open-loop growth reaches 857); a larger finite value is a
+# fault or a forgery, not an operating point.
+VALUE_LIMIT = 1e6
+
+
 class Benchmark:
     """Base class: subclasses set the attributes below and implement the methods."""
 
@@ -71,6 +77,18 @@ class Benchmark:
 
     def default_initial_estimate(self, n: int) -> np.ndarray:
         return np.zeros((n, self.nx, len(self.state_names)))
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) per state field [S]: what a plausible state of this benchmark can be.
+        The runtime refuses a reset or a takeover state outside them and withholds such an
+        estimate.  Default: magnitudes up to VALUE_LIMIT."""
+        s = len(self.state_names)
+        return np.full(s, -VALUE_LIMIT), np.full(s, VALUE_LIMIT)
+
+    def measurement_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) per measurement [M]; the runtime rejects a frame outside them."""
+        m = len(self.measurement_names)
+        return np.full(m, -VALUE_LIMIT), np.full(m, VALUE_LIMIT)
 
     def observer_for(self, y: np.ndarray) -> "Benchmark":
         """The benchmark whose observer serves a stream whose first measurements are y [B, M]

@@ -100,6 +100,12 @@ class RdPt(ParabolicBenchmark):
     def params_dict(self) -> dict:
         return asdict(self.p)
 
+    def state_bounds(self):
+        """The printed sign's transient grows by orders of magnitude (4e12 measured on its
+        datasets): that variant's estimates are legitimately huge."""
+        low, high = super().state_bounds()
+        return (low * 1e10, high * 1e10) if self.variant == "paper" else (low, high)
+
     def gain_step_key(self, n: int) -> int:
         """Past `freeze * T` the gain is held (`gain`): every later step is the frozen step,
         which bounds the propagator cache of an observer that streams for hours."""

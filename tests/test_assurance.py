@@ -121,6 +121,7 @@ def test_a_silent_plant_is_stale_and_keeps_its_monitor(rec, data):
     s = d.daemon.status()["plants"]["a"]
     assert s["health"] == "fallback" and s["stale"] == 0
     time.sleep(0.3)
+    d.drain()  # time passes on the worker (its tick), not in a status read
     s = d.daemon.status()["plants"]["a"]
     assert s["health"] == "stale" and s["stale"] == 1 and s["monitor"]["alarms"] == 1
     d.put("edge-observer/a/y", encode_frame(41, 41 * rec.h, ys[40]))
@@ -142,3 +143,51 @@ def test_a_reset_restarts_the_shadow_with_the_observer(rec, data):
     want = np.stack([obs.push(v)[0] for v in y[:5].astype(np.float32)])
     ch = d.daemon.channels["a"]
     np.testing.assert_array_equal(ch.shadow.pde.state, want[-1])
+
+
+def test_a_stale_episode_is_counted_once_whether_or_not_anyone_reads_the_status(rec, data):
+    # defect: health() counted a stale episode in the status read, so the count depended on
+    # how often a consumer polled (never polled: never counted)
+    ys = data.y[0, 1:]
+    counts = []
+    for polls in (0, 50):
+        d = InProcessDaemon(rec, DaemonConfig(daemon_id="t", stale_after=0.05))
+        for episode in range(3):
+            d.put("edge-observer/a/y", encode_frame(episode + 1, (episode + 1) * rec.h, ys[episode]))
+            d.drain()
+            end = time.monotonic() + 0.12
+            while time.monotonic() < end:
+                for _ in range(polls):
+                    d.daemon.status()
+                time.sleep(0.01)
+            d.drain()
+        before = d.daemon.status()["plants"]["a"]
+        again = [d.daemon.status()["plants"]["a"]["stale"] for _ in range(5)]
+        assert again == [before["stale"]] * 5 and before["health"] == "stale"
+        counts.append(before["stale"])
+    assert counts == [3, 3]
+
+
+def test_a_failing_certified_observer_is_degraded_and_fallback_never_sends_neural(data):
+    # defect: under fallback, when the PDE observer itself failed (arz: y x0.9, then x3), health
+    # said `fallback`, the monitor said source 1 with d = NaN, and neural estimates went out
+    # with flags 0; at every switch the monitor's source and the estimate's flag disagreed
+    from edge_runtime.model import read_model
+    from sim.generate import generate
+
+    arz = read_model("arz-recurrent")
+    y = generate("arz", 1, seed=3, progress=False).y[0, 1:].astype(np.float32).copy()
+    y[30:] *= 0.9
+    y[60:] *= 3.0
+    d = InProcessDaemon(arz, DaemonConfig(daemon_id="t", shadow=True, assurance=AssuranceConfig(0.01, 2, 10, 5)))
+    out = d.stream(y[None], arz.h, ["a"])["a"]
+    s = d.daemon.status()["plants"]["a"]
+    est = {int(seq): int(flag) for seq, flag in zip(out["seq"], out["flags"])}
+    mon = {f.seq: int(f.values[1]) for f in d.frames("a", "monitor")}
+    assert est and set(mon) == set(est)  # a monitor frame for every estimate, and for nothing else
+    assert all(mon[q] == est[q] for q in est)  # source = the estimate's own flag, at every frame
+    assert s["monitor"]["alarms"] >= 1 and s["monitor"]["shadow_failed"] > 0
+    assert s["health"] == "degraded" and s["degraded_reason"]
+    withheld = s["withheld_degraded"]
+    lost = s["non_finite_estimate"] + s["out_of_range_estimate"]  # the neural estimate itself withheld
+    assert withheld > 0 and len(est) == s["published"] and s["published"] + withheld + lost == len(y)

@@ -31,14 +31,101 @@ def test_rendezvous_ownership_is_shared_stable_and_moves_only_what_it_must():
 
 
 def test_standby_record_keeps_the_frames_after_the_latest_estimate():
-    rec = StandbyRecord(frames=4)
+    rec = StandbyRecord(min_frames=4)
     for k in range(1, 4):
         rec.frame(encode_frame(k, k * 0.1, [k]), float(k))
-    rec.published(encode_frame(2, 0.2, [0.0] * 3))
+    assert rec.published(encode_frame(2, 0.2, [0.0] * 3))
     rec.frame(encode_frame(4, 0.4, [4]), 4.0)
-    estimate, index, frames = rec.take()
-    assert decode_frame(estimate).seq == 2 and index == 2
+    estimate, index, frames, overflowed = rec.take()
+    assert decode_frame(estimate).seq == 2 and index == 2 and not overflowed
     assert [decode_frame(p).seq for p, _ in frames] == [3, 4]
+
+
+def test_a_standby_takes_only_plausible_estimates_of_frames_it_saw():
+    # defect: one forged put on <prefix>/<plant>/estimate poisoned a warm takeover (seq 1e12:
+    # every real frame then out_of_order; values 777: estimates grew to 9e7, unflagged)
+    info = read_model("arz-recurrent")
+    from edge_runtime.observers import value_bounds
+
+    bounds = value_bounds(info)
+    rec = StandbyRecord(8, plausible=lambda v: bounds.state_ok(v.reshape(info.nx, info.states)))
+    state = info.initial_estimate()
+    for k in range(1, 4):
+        rec.frame(encode_frame(k, 2.0 * k, [1.4, 12.9, 1.4]), float(k))
+    assert not rec.published(encode_frame(10**12, 2.0, state))  # a seq it never saw
+    assert not rec.published(encode_frame(3, 6.0, np.full_like(state, 777.0)))  # no density is 777
+    assert not rec.published(encode_frame(3, 6.0, np.full_like(state, np.nan)))
+    assert rec.take()[0] is None and dict(rec.refused) == {"unseen_seq": 1, "implausible": 2}
+    assert rec.published(encode_frame(3, 6.0, state))  # the owner's real estimate is taken
+    assert decode_frame(rec.take()[0]).seq == 3
+
+
+def test_a_standby_buffer_that_overflowed_makes_a_cold_takeover():
+    # defect: the standby kept --queue frames against 100 missed and still counted the takeover warm
+    rec = StandbyRecord(min_frames=4, cover_s=0.5)
+    for k in range(1, 3):
+        rec.frame(encode_frame(k, 0.1 * k, [0.1]), 0.1 * k)
+    rec.published(encode_frame(2, 0.2, np.zeros(3)))
+    for k in range(3, 9):  # 10 frames/s: 0.5 s cover 5 frames; the owner is silent
+        rec.frame(encode_frame(k, 0.1 * k, [0.1]), 0.1 * k)
+    _, _, frames, overflowed = rec.take()
+    assert overflowed and len(frames) == rec.capacity() == 5
+    rec.published(encode_frame(8, 0.8, np.zeros(3)))  # a newer estimate covers the loss again
+    assert not rec.take()[3]
+    info = read_model("rd-exp-recurrent")
+    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.plant import WarmStart
+
+    d = InProcessDaemon(info)
+    payloads = [(encode_frame(k, k * info.h, [0.2]), 0.0) for k in range(10, 13)]
+    d.daemon.take_over("a", WarmStart(np.ones(info.nx, np.float32), 9, 9 * info.h, 9, payloads, overflowed=True))
+    d.drain()
+    s = d.daemon.status()["plants"]["a"]
+    assert s["takeovers_cold"] == 1 and s["takeovers_warm"] == 0 and s["gaps"] == 1 and s["published"] == 3
+    assert s["received"] == s["accepted"] == 3 and s["queued"] == 0
+
+
+def test_a_takeover_is_applied_by_the_worker_before_any_newer_frame():
+    # defect: the takeover reset the observer on the liveliness thread while the worker could be
+    # stepping it, and a frame arriving in between started the plant cold
+    info = read_model("rd-exp-recurrent")
+    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.plant import WarmStart
+
+    ys = [np.array([0.1 + 0.01 * k], np.float32) for k in range(20)]
+    ref = make_observer(info)
+    states = [ref.push(y)[0] for y in ys]
+    d = InProcessDaemon(info)
+    replay = [(encode_frame(k + 1, (k + 1) * info.h, ys[k]), 0.0) for k in (10, 11)]
+    d.daemon.take_over("a", WarmStart(states[9], 10, 10 * info.h, 10, replay))
+    d.put("edge-observer/a/y", encode_frame(13, 13 * info.h, ys[12]))  # newer, queued behind the takeover
+    ch = d.daemon.channels["a"]
+    assert ch.observer.frame == 0  # nothing applied off the worker
+    d.drain()
+    out = d.frames("a")
+    assert [f.seq for f in out] == [11, 12, 13]
+    assert rel_error(out[-1].values.reshape(states[12].shape), states[12]) < 1e-5
+    s = d.daemon.status()["plants"]["a"]
+    assert s["takeovers_warm"] == 1 and s["gaps"] == 0 and s["resets"] == 0
+
+
+def test_unseen_plant_ids_do_not_grow_a_member_s_memory():
+    # defect: `admit` created a standby record for any id before the limit applied, and the
+    # ranking cached every id it had seen
+    from edge_runtime.cluster import ClusterSeat
+
+    seat = ClusterSeat("dA", frames=4, max_records=16)
+    for m in ("dB", "dC"):
+        seat.membership.update(m, True)
+    seat.membership.cache_limit = 256
+    for i in range(5000):
+        plant = f"unseen-{i}"
+        if seat.route(plant) == "keep":
+            rec = seat.record(plant)
+            if rec is not None:
+                rec.frame(encode_frame(1, 0.1, [0.1]), 0.0)
+    st = seat.status(0)
+    assert st["standby"] == 16 and st["standby_refused"] > 2000 and st["rank_cache"] <= 256
 
 
 @pytest.fixture

@@ -116,20 +116,54 @@ def test_a_reset_clears_the_sequence(info, with_state):
     np.testing.assert_array_equal(got, want)
 
 
-def test_a_non_finite_estimate_is_withheld_and_the_observer_restarts(info):
-    d = make_daemon(info)
-    frames = y_frames(3) + [encode_frame(4, 5e-3, [3e38])] + y_frames(3, start=5)
+class _BlowsUpAt:
+    """An onnxruntime stand-in: the real model, except that a measurement of `trigger` gives
+    `value` everywhere (a model driven outside its range)."""
+
+    def __init__(self, info, trigger, value):
+        self.real, self.trigger, self.value = info.session, trigger, value
+
+    def run(self, names, feed):
+        out = self.real.run(names, feed)
+        hit = np.isclose(feed["y"][:, 0], self.trigger)
+        out[0][hit] = self.value
+        return out
+
+
+@pytest.mark.parametrize("value, counter", [(np.nan, "non_finite_estimate"), (3e38, "out_of_range_estimate")])
+def test_an_estimate_that_is_not_finite_or_absurd_is_withheld_and_the_observer_restarts(info, value, counter):
+    d = Daemon(RecordingSession(), info, DaemonConfig(daemon_id="t"), onnx_session=_BlowsUpAt(info, 0.77, value))
+    frames = y_frames(3) + [encode_frame(4, 5e-3, [0.77])] + y_frames(3, start=5)
     for f in frames:
         d._on_y(Sample("edge-observer/a/y", f))
     drain(d)
     s = d.status()["plants"]["a"]
-    assert s["non_finite_estimate"] == 1 and s["accepted"] == 7 and s["published"] == 6 and s["resets"] == 1
+    assert s[counter] == 1 and s["accepted"] == 7 and s["published"] == 6 and s["resets"] == 1
     pub = published(d, "a")
     assert [f.seq for f in pub] == [1, 2, 3, 5, 6, 7]
-    assert all(np.all(np.isfinite(f.values)) for f in pub)
+    assert all(np.all(np.isfinite(f.values)) and np.abs(f.values).max() < 1e6 for f in pub)
     # after the withheld estimate the observer starts again from the model's initial estimate
     want = offline(info, [decode_frame(f).values for f in frames[4:]])
     np.testing.assert_array_equal(np.stack([f.values.reshape(info.nx, info.states) for f in pub[3:]]), want)
+
+
+def test_finite_but_absurd_input_and_reserved_flag_bits_are_rejected_and_counted(info):
+    # defect: a reset state of 3e38 was accepted and ~2e38 estimates went out unflagged; a
+    # sensor frame with reserved flag bits set was accepted
+    d = make_daemon(info)
+    d._on_y(Sample("edge-observer/a/y", y_frames(1)[0]))
+    d._on_reset(Sample("edge-observer/a/reset", encode_frame(0, 0.0, np.full(info.nx, 3e38))))
+    d._on_reset(Sample("edge-observer/a/reset", encode_frame(0, 0.0, np.zeros(info.nx), flags=0x01)))
+    d._on_y(Sample("edge-observer/a/y", encode_frame(2, 2.5e-3, [3e38])))
+    d._on_y(Sample("edge-observer/a/y", encode_frame(3, 3.75e-3, [0.3], flags=0x80)))
+    for f in y_frames(2, start=4):
+        d._on_y(Sample("edge-observer/a/y", f))
+    drain(d)
+    s = d.status()["plants"]["a"]
+    assert s["rejected"] == {"reset_out_of_range": 1, "reserved_flags": 2, "out_of_range": 1}
+    assert s["received"] == s["accepted"] + s["rejected_total"] + s["dropped_overload"] + s["queued"]
+    assert s["resets_requested"] == 0 and [f.seq for f in published(d, "a")] == [1, 4, 5]
+    assert all(np.abs(f.values).max() < 1e6 for f in published(d, "a"))
 
 
 def test_the_status_names_the_model(info):
