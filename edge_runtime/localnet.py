@@ -41,13 +41,18 @@ class LocalNet:
         with self.lock:
             self.received.append((str(sample.key_expr).split("/")[-2], frame_seq(payload), now, payload))
 
-    def start(self, daemon_id: str, *extra: str) -> subprocess.Popen:
+    def start(self, daemon_id: str, *extra: str, stderr=subprocess.DEVNULL) -> subprocess.Popen:
         # no -m: the mode a user gets with --cluster by default (client)
         proc = subprocess.Popen(CLI + ["run", "--model", self.model, "--cluster", "-e", self.endpoint,
                                        "--id", daemon_id, "--prefix", self.prefix, "--log-every", "3600",
-                                       *self.daemon_args, *extra], stderr=subprocess.DEVNULL)
+                                       *self.daemon_args, *extra], stderr=stderr, text=True)
         self.daemons[daemon_id] = proc
         return proc
+
+    def statuses(self, timeout: float = 2.0) -> list[dict]:
+        """Every member's status from one wildcard query with zenoh's default options."""
+        return [json.loads(r.ok.payload.to_bytes()) for r in self.session.get(f"{self.prefix}/@status/**", timeout=timeout)
+                if r.ok is not None]
 
     def kill(self, daemon_id: str, sig=signal.SIGKILL) -> None:
         proc = self.daemons.pop(daemon_id)
