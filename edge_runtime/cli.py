@@ -253,14 +253,16 @@ def _run(args) -> int:
 
 
 def _replay(args) -> int:
-    from edge_runtime.replay import Faults, replay
+    from edge_runtime.replay import Faults, check_replay, replay
     from sim.dataset import load
 
     ds = load(args.file)
+    faults = Faults(args.scale, args.bias, args.stuck_after)
+    check_replay(ds, args.instance, args.rate, args.noise, args.drop, faults, args.truth)  # before any socket
     session = _session(args)
     try:
         out = replay(session, ds, args.instance, args.plant, args.prefix, args.rate, args.truth, args.noise,
-                     args.drop, args.seed, args.wait, faults=Faults(args.scale, args.bias, args.stuck_after))
+                     args.drop, args.seed, args.wait, faults=faults)
     finally:
         session.close()
     print(f"replayed instance {args.instance} of {args.file} as plant {args.plant}: {out['sent']} frames sent, "

@@ -1,12 +1,16 @@
 """`edge-observer replay`: publish one dataset instance as a sensor would."""
 from __future__ import annotations
 
+import math
 import time
 from typing import NamedTuple
 
 import numpy as np
 
 from edge_runtime.protocol import encode_frame
+
+MIN_RATE, MAX_RATE = 1e-3, 1e6  # frames per second: one frame per 1000 s at the slowest
+F32_MAX = float(np.finfo(np.float32).max)
 
 
 def wait_for_match(publisher, timeout: float) -> bool:
@@ -32,16 +36,36 @@ class Faults(NamedTuple):
         return self.scale * np.asarray(y_of(k_src), dtype=np.float64) + self.bias
 
 
+def check_replay(dataset, instance: int, rate: float | None, noise: float, drop: float, faults: "Faults",
+                 truth: bool = False) -> None:
+    """ValueError (one line, naming the flag) for a replay that makes no sense: an instance
+    not in the file, a rate that would never finish, a stuck sensor past the end, or faults
+    whose values a float32 frame cannot hold (they would go out as Inf)."""
+    if not 0 <= instance < dataset.n:
+        raise ValueError(f"--instance {instance} is out of range: the file holds {dataset.n} instances")
+    if not 0 <= drop < 1 or not 0 <= noise < math.inf:
+        raise ValueError("--drop must be in [0, 1) and --noise a finite number >= 0")
+    if rate is not None and not MIN_RATE <= rate <= MAX_RATE:
+        raise ValueError(f"--rate {rate:g} must be in [{MIN_RATE:g}, {MAX_RATE:g}] frames per second")
+    frames = len(dataset.t) - 1
+    if faults.stuck_after is not None and not 1 <= faults.stuck_after <= frames:
+        raise ValueError(f"--stuck-after {faults.stuck_after} is past the instance's {frames} frames")
+    with np.errstate(all="ignore"):  # the check itself must not warn: it reports
+        y_all = faults.scale * dataset.y[instance, 1:].astype(np.float64) + faults.bias
+        peak = float(np.max(np.abs(y_all))) + 6.0 * noise
+        truth_peak = abs(faults.scale) * float(np.max(np.abs(dataset.u[instance]))) if truth else 0.0
+    if not (peak <= F32_MAX and truth_peak <= F32_MAX):
+        raise ValueError(f"--scale {faults.scale:g} / --bias {faults.bias:g} / --noise {noise:g} make values of "
+                         f"{max(peak, truth_peak):.3g}, beyond what a float32 frame holds ({F32_MAX:.3g})")
+
+
 def replay(session, dataset, instance: int, plant: str, prefix: str = "edge-observer", rate: float | None = None,
            truth: bool = False, noise: float = 0.0, drop: float = 0.0, seed: int = 0, wait: float = 10.0,
            start_seq: int = 1, faults: Faults = Faults()) -> dict:
     """Frames 1..K of one instance: y on <prefix>/<plant>/y (seq = start_seq + k - 1, t = k h),
     optionally the true state on <prefix>/<plant>/truth, at `rate` Hz (default 1/h), with
     `faults` applied (the truth is scaled too: it is the plant at that operating point)."""
-    if not 0 <= instance < dataset.n:
-        raise ValueError(f"--instance {instance} is out of range: the file holds {dataset.n} instances")
-    if not 0 <= drop < 1 or noise < 0:
-        raise ValueError("--drop must be in [0, 1) and --noise >= 0")
+    check_replay(dataset, instance, rate, noise, drop, faults, truth)
     rng = np.random.default_rng(seed)
     rate = rate or 1.0 / dataset.h
     pub_y = session.declare_publisher(f"{prefix}/{plant}/y")

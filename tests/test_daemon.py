@@ -228,8 +228,8 @@ def test_wildcard_plant_keys_cannot_spoof_estimates(model, tmp_path):
 
 
 def test_resets_and_huge_measurements_over_zenoh(model, tmp_path):
-    """A non-finite reset is refused; a reset clears the sequence; y = 3e38 never yields a
-    published NaN (the observer restarts, counted).  The shipped model: it overflows at 3e38."""
+    """A non-finite reset is refused; a reset clears the sequence; y = 3e38 is refused at intake
+    (out of the benchmark's bounds: the shipped model would overflow on it), its seq then a gap."""
     _, test = model
     path = read_model("rd-exp-recurrent").path
     ys = load(test).y[0, 1:]
@@ -248,10 +248,10 @@ def test_resets_and_huge_measurements_over_zenoh(model, tmp_path):
             d.put("g", encode_frame(k, k * 1e-3, ys[k - 1]))
         d.put("g", encode_frame(4, 4e-3, [3e38]))
         d.put("g", encode_frame(5, 5e-3, ys[4]))
-        assert wait_for(lambda: (d.status() or {}).get("plants", {}).get("g", {}).get("accepted") == 9), d.status()["plants"]
+        assert wait_for(lambda: (d.status() or {}).get("plants", {}).get("g", {}).get("accepted") == 8), d.status()["plants"]
         s = d.status()["plants"]["g"]
-        assert s["rejected"] == {"reset_non_finite": 1}, s
-        assert s["non_finite_estimate"] == 1 and s["published"] == 7 and s["resets_requested"] == 1
+        assert s["rejected"] == {"reset_non_finite": 1, "out_of_range": 1}, s
+        assert s["non_finite_estimate"] == 0 and s["gaps"] == 1 and s["published"] == 7 and s["resets_requested"] == 1
         got = d.estimates["g"]
         assert [f.seq for f in got] == [1, 2, 3, 1, 2, 3, 5] and all(np.all(np.isfinite(f.values)) for f in got)
         np.testing.assert_array_equal(np.stack([f.values.reshape(-1, 1) for f in got[3:6]]), offline(path, ys[:3]))
@@ -278,8 +278,11 @@ def test_mistyped_and_out_of_range_flags_exit_2_naming_the_flag(model, tmp_path)
         cases += [(run + [flag, v], flag) for v in values]
     for flag, values in {"--rate": ["0", "-5", "nan", "inf"], "--noise": ["-0.1", "nan", "inf"],
                          "--drop": ["-0.1", "1", "nan"], "--instance": ["-1", "nan"], "--wait": ["0", "-1", "nan", "inf"],
-                         "--plant": ["a#b", "**"], "--seed": ["-1"]}.items():
+                         "--plant": ["a#b", "**"], "--seed": ["-1"], "--stuck-after": ["100000"]}.items():
         cases += [(rep + [flag, v], flag) for v in values]
+    # finite but absurd: a rate that never finishes, faults that overflow a float32 frame
+    cases += [(rep + ["--rate", "1e-300"], "--rate"), (rep + ["--scale", "1e308"], "--scale"),
+              (rep + ["--bias", "1e39"], "--bias"), (rep + ["--noise", "1e308"], "--noise")]
     cases += [(run + ["--rerun-save", str(tmp_path / "missing" / "x.rrd")], "--rerun-save"),
               (run + ["--cluster", "--plant", "a"], "--cluster")]
     for args, flag in cases:

@@ -252,3 +252,68 @@ def test_one_plant_with_a_bad_first_frame_fails_alone(backend):
         assert list(out[p]["seq"]) == list(range(1, 11))
         assert status[p]["internal"] == status[p]["resets"] == 0
     assert list(out["b"]["seq"]) == list(range(2, 11))  # b restarts at its next frame
+
+
+@pytest.mark.parametrize("field, value, flag", [("max_batch", 0, "--max-batch"), ("threads", 0, "--threads"),
+                                                ("queue_limit", -1, "--queue"), ("max_plants", 0, "--max-plants"),
+                                                ("stale_after", float("nan"), "--stale-after"),
+                                                ("log_every", 0.0, "--log-every"), ("backend", "gpu", "--backend"),
+                                                ("hop", 0, "--hop"), ("evict_after", -1.0, "--evict-after")])
+def test_the_daemon_config_refuses_what_the_cli_refuses(field, value, flag):
+    # defect: only the CLI validated; DaemonConfig(max_batch=0) made work_once hang
+    with pytest.raises(ValueError, match=flag):
+        DaemonConfig(**{field: value})
+
+
+def test_the_cli_and_the_api_refuse_the_same_cross_field_mistakes(info):
+    from edge_runtime.cli import main
+
+    for kwargs, argv, match in (({"shadow": True, "backend": "classical"}, ["--shadow", "--backend", "classical"],
+                                 "not with --backend classical"),
+                                ({"cluster_warmup": 1.0}, ["--cluster-warmup", "1"], "needs --cluster")):
+        with pytest.raises(ValueError, match=match):
+            DaemonConfig(**kwargs)
+        assert main(["run", "--model", "rd-exp-recurrent", *argv]) == 2
+    with pytest.raises(ValueError, match="feed-forward models only"):
+        make_daemon(info, hop=2)
+
+
+def test_threads_reach_the_runner(info):
+    # defect: the loader's one-thread session was preferred over DaemonConfig.threads
+    from edge_runtime.runner import session_threads
+
+    assert session_threads(make_daemon(info, threads=2).runner.session) == 2
+    assert make_daemon(info).runner.session is info.session  # the default reuses the loader's session
+
+
+def test_a_quiet_plant_is_evicted_when_a_new_plant_needs_its_slot(info):
+    # defect: with --max-plants 3, three plants gone quiet blocked a 4th plant for good
+    d = make_daemon(info, max_plants=3, stale_after=0.05)
+    for p in "abc":
+        d._on_y(Sample(f"edge-observer/{p}/y", y_frames(1)[0]))
+    drain(d)
+    d._on_y(Sample("edge-observer/d/y", y_frames(1)[0]))  # all three are fresh: d waits outside
+    assert "d" not in d.channels and d.status()["plants_unserved"] == 1 and d.status()["unserved"] == ["d"]
+    import time
+
+    time.sleep(0.1)
+    d.tick()
+    for f in y_frames(2):
+        d._on_y(Sample("edge-observer/d/y", f))
+    drain(d)
+    s = d.status()
+    assert "d" in d.channels and len(d.channels) == 3 and s["evicted"] == 1 and s["plants_unserved"] == 0
+    assert s["plants"]["d"]["published"] == 2
+
+
+def test_evict_after_drops_stale_plants_and_a_plant_with_no_frame_is_waiting(info):
+    import time
+
+    d = make_daemon(info, stale_after=0.02, evict_after=0.02)
+    d._on_y(Sample("edge-observer/a/y", encode_frame(1, 0.0, [np.nan])))  # rejected: no frame accepted yet
+    d._on_y(Sample("edge-observer/b/y", y_frames(1)[0]))
+    drain(d)
+    assert d.status()["plants"]["a"]["health"] == "waiting" and d.status()["plants"]["b"]["health"] == "ok"
+    time.sleep(0.06)
+    d.tick()
+    assert d.channels == {} and d.status()["evicted"] == 2

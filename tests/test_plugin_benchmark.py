@@ -87,3 +87,23 @@ def test_the_built_ins_are_declared_in_the_entry_point_group():
     declared = {ep.name: ep.load() for ep in md.entry_points(group=sim.ENTRY_POINT_GROUP)}
     assert {name: cls for name, cls in declared.items() if name in ("rd-exp", "rd-pt", "arz")} == \
         {"rd-exp": sim.RdExp, "rd-pt": sim.RdPt, "arz": sim.Arz}
+
+
+@pytest.mark.parametrize("flag", [["--shadow"], ["--backend", "classical"]])
+def test_a_model_whose_benchmark_is_not_installed_is_refused_at_start_where_it_needs_the_pde(heat, monkeypatch,
+                                                                                            capsys, flag):
+    # defect: it started, then logged a full `unknown benchmark` traceback for every frame
+    from edge_runtime.cli import main
+    from edge_runtime.observers import _shared_benchmark
+
+    path = heat / "heat.onnx"
+    if not path.exists():
+        pytest.skip("needs the exported plug-in model of the pipeline test")
+    monkeypatch.delitem(sim.BENCHMARKS, "toy-heat")
+    _shared_benchmark.cache_clear()
+    try:
+        assert main(["run", "--model", str(path), *flag]) == 2
+    finally:
+        _shared_benchmark.cache_clear()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "toy-heat" in err[0] and "not usable here" in err[0], err

@@ -157,3 +157,19 @@ def test_resolution_curriculum_trains_coarse_then_fine(data, tmp_path, monkeypat
     r = _cli("fit", "rd-pt", "--model", "recurrent", "--profile", "smoke", "--train", str(train), "--test", str(test),
              "--out", str(tmp_path / "bad"), "--coarse-epochs", "2")
     assert r.returncode == 2 and "--coarse-epochs" in r.stderr
+
+
+def test_the_progress_bar_stays_out_of_a_log_file(tmp_path):
+    # defect: `disable=(None if progress is None else not progress) or not lead` was always
+    # False for the lead rank, so a non-terminal stderr got the bar (13.5 KB for 60 epochs)
+    import subprocess
+    import sys
+
+    from train.fit import progress_disabled
+
+    assert progress_disabled(None) is None and progress_disabled(True) is False and progress_disabled(False) is True
+    assert progress_disabled(True, lead=False) is True
+    code = ("from tqdm import tqdm; from train.fit import progress_disabled\n"
+            "for _ in tqdm(range(50), disable=progress_disabled(None)): pass")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stderr == ""

@@ -165,6 +165,15 @@ def distributed() -> tuple[int, int]:
     return 0, 1
 
 
+def progress_disabled(progress: bool | None, lead: bool = True) -> bool | None:
+    """tqdm's `disable` for a progress flag: None (tqdm's own choice: off unless stderr is a
+    terminal) when not asked either way; always off on a non-lead DDP rank.  (`None or
+    False` was False: the bar wrote 13.5 KB into a log for 60 epochs.)"""
+    if not lead:
+        return True
+    return None if progress is None else not progress
+
+
 def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out_dir, resume: bool = False,
         stop_after: int | None = None, progress: bool | None = None, prof: Profile | None = None,
         threads: int | None = None) -> dict:
@@ -228,7 +237,7 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
 
     ran = 0
     bar = tqdm(range(start_epoch, cfg.epochs), desc=f"{benchmark} {kind}", unit="epoch",
-               disable=(None if progress is None else not progress) or not lead)
+               disable=progress_disabled(progress, lead))
     status = "done"
     for epoch in bar:
         t0 = time.perf_counter()
