@@ -80,3 +80,91 @@ def test_only_the_daemon_publishes_estimates(tmp_path):
         except subprocess.TimeoutExpired:
             proc.kill()
             raise
+
+
+def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(tmp_path):
+    # defect: a standby took the latest estimate from anyone who put on <prefix>/<plant>/estimate;
+    # behind the shipped cluster router only daemons put estimates and hold @cluster tokens
+    from edge_runtime.localnet import owners
+    from edge_runtime.model import read_model
+    from edge_runtime.observers import make_observer
+    from sim.generate import generate
+
+    (tmp_path / "credentials.txt").write_text(
+        f"daemon:{_password('cluster-daemon.json5')}\nsensor:{_password('sensor.json5')}\n"
+        f"consumer:{_password('consumer.json5')}\n")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cli = [sys.executable, "-m", "edge_runtime.cli"]
+    procs = {"router": subprocess.Popen(cli + ["router", "-c", str(CONFIGS / "cluster-router-acl.json5"), "-l", endpoint],
+                                        cwd=tmp_path, stderr=subprocess.DEVNULL)}
+    sessions = []
+
+    def status(member):
+        for r in consumer.get(f"edge-observer/@status/{member}", timeout=2.0):
+            if r.ok is not None:
+                return json.loads(r.ok.payload.to_bytes())
+        return None
+
+    try:
+        deadline = time.time() + 30
+        while True:
+            try:
+                consumer = client("consumer.json5", endpoint)
+                break
+            except zenoh.ZError:
+                assert time.time() < deadline
+                time.sleep(0.2)
+        sensor = client("sensor.json5", endpoint)
+        sessions += [consumer, sensor]
+        for d in ("dA", "dB"):
+            procs[d] = subprocess.Popen(cli + ["run", "--model", "rd-exp-recurrent", "--cluster", "--cluster-warmup", "0.2",
+                                               "-c", str(CONFIGS / "cluster-daemon.json5"), "-e", endpoint, "--id", d,
+                                               "--log-every", "3600"], cwd=tmp_path, stderr=subprocess.DEVNULL)
+        assert wait_for(lambda: all((s := status(d)) and s["cluster"]["serving"] and s["cluster"]["members"] == ["dA", "dB"]
+                                    for d in ("dA", "dB")), timeout=30)
+        token = sensor.liveliness().declare_token("edge-observer/@cluster/evil")  # refused by the router
+        info = read_model("rd-exp-recurrent")
+        ys = generate("rd-exp", 2, seed=21, progress=False).y.astype(np.float32)
+        plants = [f"p{i}" for i in range(6)]
+        for k in range(1, 11):
+            for i, p in enumerate(plants):
+                sensor.put(f"edge-observer/{p}/y", encode_frame(k, k * info.h, ys[i % 2, k]))
+            time.sleep(0.05)
+        own = owners({d: status(d) for d in ("dA", "dB")})
+        victims = [p for p, ds in own.items() if ds == ["dB"]]
+        assert victims
+        time.sleep(0.3)
+        for p in victims:  # plausible values at a seq the standby saw: only access control stops these
+            sensor.put(f"edge-observer/{p}/estimate", encode_frame(10, 10 * info.h, np.full(info.nx, 0.5)))
+        time.sleep(0.3)
+        procs.pop("dB").send_signal(signal.SIGTERM)
+        assert wait_for(lambda: (s := status("dA")) and s["cluster"]["members"] == ["dA"], timeout=15)
+        got = {}
+        sub = consumer.declare_subscriber("edge-observer/*/estimate",
+                                          lambda s: got.setdefault(str(s.key_expr).split("/")[1],
+                                                                   decode_frame(s.payload.to_bytes())))
+        time.sleep(0.3)
+        for i, p in enumerate(plants):
+            sensor.put(f"edge-observer/{p}/y", encode_frame(11, 11 * info.h, ys[i % 2, 11]))
+        assert wait_for(lambda: all(p in got for p in victims), timeout=10)
+        for p in victims:  # warm from dB's real estimate: the uninterrupted observer, not the forgery
+            i = plants.index(p)
+            ref = make_observer(info)
+            want = [ref.push(ys[i % 2, k])[0] for k in range(1, 12)][-1]
+            f = got[p]
+            assert f.seq == 11
+            err = np.linalg.norm(f.values.reshape(want.shape) - want) / np.linalg.norm(want)
+            assert err < 1e-3, err
+        s = status("dA")
+        assert s["cluster"]["members"] == ["dA"] and s["plants"][victims[0]]["takeovers_warm"] == 1
+        sub.undeclare()
+        token.undeclare()
+    finally:
+        for s in sessions:
+            s.close()
+        for p in procs.values():
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
