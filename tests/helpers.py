@@ -17,6 +17,18 @@ def wait_for(cond, timeout: float = 10.0) -> bool:
     return False
 
 
+def send_frames(net, plants, ys, start: int, frames: int, h: float = 1.25e-3, period: float = 0.05) -> int:
+    """Frames start..start+frames-1 of `ys` [P, K, M] for every plant (plant i plays row i mod
+    P) through a LocalNet, one round every `period` s; returns the next seq."""
+    from edge_runtime.protocol import encode_frame
+
+    for k in range(start, start + frames):
+        for i, p in enumerate(plants):
+            net.put(p, "y", encode_frame(k, k * h, ys[i % len(ys), k]))
+        time.sleep(period)
+    return start + frames
+
+
 class SmokePipelines:
     """generate -> smoke fit -> evaluate (-> export) once per (benchmark, kind), on first use."""
 

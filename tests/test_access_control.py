@@ -27,6 +27,18 @@ def client(config_name, endpoint, password=None):
     return zenoh.open(conf)
 
 
+def connect_when_up(config_name, endpoint, proc=None, timeout=30.0):
+    """A client of the daemon or router just started (retried while it comes up)."""
+    deadline = time.time() + timeout
+    while True:
+        try:
+            return client(config_name, endpoint)
+        except zenoh.ZError:
+            alive = proc is None or proc.poll() is None
+            assert alive and time.time() < deadline, proc.stderr.read()[-2000:] if proc and proc.poll() else ""
+            time.sleep(0.2)
+
+
 def _password(name):
     return re.search(r'password: "([^"]+)"', (CONFIGS / name).read_text()).group(1)
 
@@ -42,14 +54,7 @@ def test_only_the_daemon_publishes_estimates(tmp_path):
                             cwd=tmp_path, stderr=subprocess.PIPE, text=True)
     sessions = []
     try:
-        deadline = time.time() + 30
-        while True:
-            try:
-                consumer = client("consumer.json5", endpoint)
-                break
-            except zenoh.ZError:
-                assert proc.poll() is None and time.time() < deadline, proc.stderr.read()[-2000:] if proc.poll() else ""
-                time.sleep(0.2)
+        consumer = connect_when_up("consumer.json5", endpoint, proc)
         sensor = client("sensor.json5", endpoint)
         other_consumer = client("consumer.json5", endpoint)  # (a session's own puts reach its own subscribers)
         sessions += [consumer, sensor, other_consumer]
@@ -106,14 +111,7 @@ def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(t
         return None
 
     try:
-        deadline = time.time() + 30
-        while True:
-            try:
-                consumer = client("consumer.json5", endpoint)
-                break
-            except zenoh.ZError:
-                assert time.time() < deadline
-                time.sleep(0.2)
+        consumer = connect_when_up("consumer.json5", endpoint)
         sensor = client("sensor.json5", endpoint)
         sessions += [consumer, sensor]
         for d in ("dA", "dB"):

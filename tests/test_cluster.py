@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import send_frames
 
 from edge_runtime.cluster import Membership, StandbyRecord
 from edge_runtime.localnet import LocalNet, owners, rel_error
@@ -135,12 +136,6 @@ def net():
     n.close()
 
 
-def _send(net, plants, ys, start, frames, h=1.25e-3, period=0.05):
-    for k in range(start, start + frames):
-        for i, p in enumerate(plants):
-            net.put(p, "y", encode_frame(k, k * h, ys[i % len(ys), k]))
-        time.sleep(period)
-    return start + frames
 
 
 def test_cluster_ownership_failover_rejoin_and_no_duplicates(net):
@@ -152,11 +147,11 @@ def test_cluster_ownership_failover_rejoin_and_no_duplicates(net):
     for d in MEMBERS:
         net.start(d)
     net.wait_members(MEMBERS)
-    k = _send(net, plants, ys, 1, 15)
+    k = send_frames(net, plants, ys, 1, 15)
     own = owners({d: net.status(d) for d in MEMBERS})
     assert sorted(own) == sorted(plants) and all(len(ds) == 1 for ds in own.values())  # exclusive
     t_steady = time.perf_counter()
-    k = _send(net, plants, ys, k, 10)
+    k = send_frames(net, plants, ys, k, 10)
     assert net.duplicates(t_steady) == 0
     victims = [p for p, ds in own.items() if ds == ["dB"]]
     assert victims
@@ -164,7 +159,7 @@ def test_cluster_ownership_failover_rejoin_and_no_duplicates(net):
     net.kill("dB")  # SIGKILL: no goodbye
     t_kill = time.perf_counter()
     k_kill = k
-    k = _send(net, plants, ys, k, 30)
+    k = send_frames(net, plants, ys, k, 30)
     first = {}
     for p, seq, t, payload in net.estimates(t_kill):
         if p in victims and p not in first:
@@ -187,17 +182,17 @@ def test_cluster_ownership_failover_rejoin_and_no_duplicates(net):
         cold_state = cold.push(ys[i % len(ys), frame.seq])[0]
         assert rel_error(cold_state, ref_state) > 10 * rel_error(frame.values.reshape(ref_state.shape), ref_state)
     t_settled = time.perf_counter()
-    k = _send(net, plants, ys, k, 10)
+    k = send_frames(net, plants, ys, k, 10)
     assert net.duplicates(t_settled) == 0
 
     net.start("dB")  # rejoin: ownership moves back, still exclusive, no duplicates once settled
     net.wait_members(MEMBERS)
-    k = _send(net, plants, ys, k, 10)
+    k = send_frames(net, plants, ys, k, 10)
     own = owners({d: net.status(d) for d in MEMBERS})
     assert sorted(own) == sorted(plants) and all(len(ds) == 1 for ds in own.values())
     assert sorted(p for p, ds in own.items() if ds == ["dB"]) == sorted(victims)  # the same id, the same plants
     t_back = time.perf_counter()
-    _send(net, plants, ys, k, 10)
+    send_frames(net, plants, ys, k, 10)
     assert net.duplicates(t_back) == 0
     counts = [net.status(d) for d in MEMBERS]
     assert sum(s["cluster"]["owned"] for s in counts) == len(plants)

@@ -7,20 +7,14 @@ import time
 
 import numpy as np
 import pytest
+from helpers import send_frames
 
 from edge_runtime.cli import main
 from edge_runtime.localnet import LocalNet, owners
-from edge_runtime.protocol import encode_frame
 
 pytest.importorskip("zenoh")
 
 
-def _send(net, plants, ys, start, frames, h=1.25e-3, period=0.1):
-    for k in range(start, start + frames):
-        for i, p in enumerate(plants):
-            net.put(p, "y", encode_frame(k, k * h, ys[i % len(ys), k]))
-        time.sleep(period)
-    return start + frames
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +32,7 @@ def test_a_wildcard_status_query_answers_for_every_member_and_a_duplicate_id_is_
         for d in ("dA", "dB"):
             net.start(d)
         net.wait_members(["dA", "dB"])
-        _send(net, [f"p{i}" for i in range(8)], ys, 1, 3, period=0.05)
+        send_frames(net, [f"p{i}" for i in range(8)], ys, 1, 3, period=0.05)
         statuses = net.statuses()
         assert sorted(s["daemon"] for s in statuses) == ["dA", "dB"]
         assert sum(s["cluster"]["owned"] for s in statuses) == 8
@@ -73,15 +67,15 @@ def test_a_hung_member_rejoins_and_takes_its_plants_back_warm(tmp_path, ys):
         for d in members:
             net.start(d)
         net.wait_members(members)
-        k = _send(net, plants, ys, 1, 8)
+        k = send_frames(net, plants, ys, 1, 8, period=0.1)
         victims = sorted(p for p, ds in owners({d: net.status(d) for d in members}).items() if ds == ["dB"])
         assert victims
         net.daemons["dB"].send_signal(signal.SIGSTOP)
-        k = _send(net, plants, ys, k, 30)  # 3 s: past the 1 s lease, the others take dB's plants over
+        k = send_frames(net, plants, ys, k, 30, period=0.1)  # 3 s: past the 1 s lease, the others take dB's plants over
         statuses = net.wait_members(["dA", "dC"], timeout=5)
         assert sorted(owners(statuses)) == sorted(plants)
         net.daemons["dB"].send_signal(signal.SIGCONT)
-        k = _send(net, plants, ys, k, 25)
+        k = send_frames(net, plants, ys, k, 25, period=0.1)
         statuses = net.wait_members(members, timeout=10)
         b = statuses["dB"]
         assert b["cluster"]["hangs"] == 1 and b["cluster"]["dropped_after_hang"] == len(victims)
@@ -92,7 +86,7 @@ def test_a_hung_member_rejoins_and_takes_its_plants_back_warm(tmp_path, ys):
             s = b["plants"][p]
             assert s["takeovers_warm"] == 1 and s["takeovers_cold"] == 0 and s["gaps"] == 0, s
         t_settled = time.perf_counter()
-        _send(net, plants, ys, k, 10)
+        send_frames(net, plants, ys, k, 10, period=0.1)
         assert net.duplicates(t_settled) == 0
     finally:
         if "dB" in net.daemons:
