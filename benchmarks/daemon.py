@@ -26,7 +26,7 @@ from edge_runtime.demo import free_port
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.zenoh_session import open_client
+from edge_runtime.zenoh_transport import open_client
 
 
 
@@ -49,7 +49,7 @@ class Bench:
         self.proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--model", model, "-l",
                                       self.endpoint, "--id", "bench", "--max-plants", str(max_plants), "--log-every", "3600", *extra],
                                      stderr=subprocess.DEVNULL)
-        self.session = open_client(self.endpoint)
+        self.session = open_client(self.endpoint).session  # raw zenoh: the load generator measures the wire itself
         self.arrivals = {}
         self.lat = []
         self.lock = threading.Lock()

@@ -49,7 +49,7 @@ def main():
             classical_1 = [Classical(info) for _ in range(b)]
             # each observer restarts within the horizon, so every step is a step the plant would take
             def restart(obs):
-                if obs[0].frame >= int(info.meta.get("horizon_frames", 100)):
+                if obs[0].frame >= info.horizon_frames:
                     for o in obs:
                         o.reset()
             t_nn = per_plant_frame_us(lambda: push_many(neural, ys), b, frames)

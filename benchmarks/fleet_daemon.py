@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from edge_runtime import daemon as daemon_mod
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.sinks import EstimatePublisher, SinkBase
 from edge_runtime.protocol import encode_frame, frame_seq
 from sim.generate import generate
 
@@ -102,43 +102,46 @@ def run_fleet(bench, plants: int, seconds: float, ys: np.ndarray) -> dict:
             "p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else float("nan")}
 
 
+class TimedSink(SinkBase):
+    """The estimate publisher, timed: the seconds its estimate puts took (the daemon's own
+    sink list, no patching of its internals)."""
+
+    def __init__(self, inner):
+        self.inner, self.seconds = inner, 0.0
+
+    def wrapping(self, transport, keys):
+        self.inner = EstimatePublisher(transport, keys)
+        return self
+
+    def estimate(self, *args):
+        t = time.perf_counter()
+        self.inner.estimate(*args)
+        self.seconds += time.perf_counter() - t
+
+
 def stage_costs(info, backend: str, plants: int, ys: np.ndarray, frames: int = 3) -> dict:
     """Microseconds per plant-frame of each stage of the daemon's own path, in process (no
     zenoh): intake (decode + validation + queue), batch assembly, the observer call
     (onnxruntime, or sim's batched operators), publication (encode + put)."""
+    publish = TimedSink(None)
     d = InProcessDaemon(info, DaemonConfig(daemon_id="stages", backend=backend, max_plants=plants + 1,
-                                           max_batch=10 ** 6))
-    timers = {"observer step": 0.0, "publish": 0.0}
-
-    def timed(name, fn):
-        def wrapper(*a, **kw):
-            t = time.perf_counter()
-            try:
-                return fn(*a, **kw)
-            finally:
-                timers[name] += time.perf_counter() - t
-        return wrapper
-
-    orig_push, orig_emit = daemon_mod.push_many, d.daemon._emit
-    daemon_mod.push_many = timed("observer step", orig_push)
-    d.daemon._emit = timed("publish", orig_emit)
-    try:
-        intake = work = 0.0
-        for k in range(frames + 1):
-            if k == 1:  # frame 0 warms caches and creates the channels
-                intake = work = 0.0
-                timers.update({n: 0.0 for n in timers})
-            payloads = [(f"edge-observer/s{i}/y", encode_frame(k + 1, (k + 1) * info.h, ys[i % ys.shape[0], 1 + k]))
-                        for i in range(plants)]
-            t = time.perf_counter()
-            for key, p in payloads:
-                d.put(key, p)
-            intake += time.perf_counter() - t
-            t = time.perf_counter()
-            d.drain()
-            work += time.perf_counter() - t
-    finally:
-        daemon_mod.push_many = orig_push
+                                           max_batch=10 ** 6), publisher=publish.wrapping)
+    keys = d.daemon.keys
+    intake = work = step0 = 0.0
+    for k in range(frames + 1):
+        if k == 1:  # frame 0 warms caches and creates the channels
+            intake = work = publish.seconds = 0.0
+            step0 = d.daemon.step_seconds
+        payloads = [(keys.key(f"s{i}", "y"), encode_frame(k + 1, (k + 1) * info.h, ys[i % ys.shape[0], 1 + k]))
+                    for i in range(plants)]
+        t = time.perf_counter()
+        for key, p in payloads:
+            d.put(key, p)
+        intake += time.perf_counter() - t
+        t = time.perf_counter()
+        d.drain()
+        work += time.perf_counter() - t
+    timers = {"observer step": d.daemon.step_seconds - step0, "publish": publish.seconds}
     n = plants * frames
     assembly = work - timers["observer step"] - timers["publish"]
     return {"intake": intake / n * 1e6, "batch assembly + release": assembly / n * 1e6,

@@ -77,7 +77,7 @@ def classical_latency(info, rng, repeats):
     ys = [y0 * (1 + 1e-3 * k) for k in range(frames)]
 
     def work():
-        if obs.frame_index + frames > bench.n_frames:  # stay inside the horizon (frozen rd-pt gain after)
+        if obs.frame_index + frames > info.horizon_frames:  # stay inside the horizon, as the other benchmarks
             obs.__init__(bench, bench.default_initial_estimate(1))
         for y in ys:
             obs.step(y)

@@ -52,17 +52,19 @@ def classical_us(info, ys, plants, frames: int = 30):
 
 def sizes_and_errors(entry: Path, onnx_dir: Path):
     """(onnx path, model sizes, params, epochs, test error) of a run directory (exported here,
-    parity-checked) or of a shipped model (sizes from the profile its metadata names)."""
+    parity-checked) or of a shipped model (sizes from its `model_config` metadata)."""
     if entry.is_dir():
         run = RunDir(entry)
         m, ev = run.read("config")["profile"]["model"], run.read("eval")
         path, _ = export(entry, onnx_dir / f"{entry.name}.onnx")
         return path, m, ev["params"], ev["epochs"], ev["test_rel_l2"]
-    from train.config import profile
+    import json
 
     info = read_model(str(entry))
-    m = profile(info.meta["profile"], info.kind, info.benchmark).model
-    return info.path, vars(m), int(info.meta["params"]), int(info.meta["epochs"]), info.test_rel_l2
+    if "model_config" not in info.meta:  # (the profile's name says nothing of a -fast model's sizes)
+        raise SystemExit(f"{entry}: exported before its metadata recorded model_config: pass its run directory")
+    m = json.loads(info.meta["model_config"])
+    return info.path, m, int(info.meta["params"]), int(info.meta["epochs"]), info.test_rel_l2
 
 
 def measure(entry: Path, onnx_dir: Path, rng) -> dict:

@@ -31,9 +31,9 @@ import numpy as np
 import per_model_results  # sibling modules (python puts benchmarks/ first on sys.path)
 from inference import _timeit
 from edge_runtime.metrics import rel_l2_paper
-from edge_runtime.model import read_model, shipped_models
+from edge_runtime.model import make_session, read_model, shipped_models
 from edge_runtime.observers import Classical, stream_initial_estimate
-from edge_runtime.runner import OnnxRunner, make_session
+from edge_runtime.runner import OnnxRunner
 from sim.generate import generate
 
 ROUNDS = 3
@@ -100,7 +100,7 @@ def study(name, n):
     frames = 1 if info.kind == "recurrent" else info.window
 
     def classical_work():  # inside the horizon, where the observer's propagators are cached (rd-pt's vary in t)
-        if classical.frame + frames > len(ds.t) - 1:
+        if classical.frame + frames > info.horizon_frames:
             classical.reset()
         for _ in range(frames):
             classical.push(y1)

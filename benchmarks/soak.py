@@ -47,7 +47,7 @@ def main() -> None:
             for i, key in enumerate(keys):
                 d.put(key, encode_frame(k, k * info.h, ys[i, (k - 1) % ys.shape[1]]))
             d.drain()
-            d.daemon.session.puts.clear()  # the recorder stands in for zenoh: it must not be what grows
+            d.clear()  # the recorder stands in for the network: it must not be what grows
             if k % args.every == 0 or k == 1:
                 gc.collect()
                 print(f"| {name} | {k} | {rss_mb():.1f} | {len(bench._observer._cache)} |", flush=True)

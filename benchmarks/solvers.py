@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from edge_runtime.metrics import rel_l2_global
 import node_loops  # the sibling module: python puts this script's folder first on sys.path
 from sim import BENCHMARKS, make_benchmark
 from sim.simulate import simulate
@@ -96,7 +97,7 @@ def main() -> None:
         loop = (time.perf_counter() - start) / k
         ref = simulate(make_benchmark(name, **{key: v[:k] for key, v in inst.items()}), u0[:k], u_hat0[:k]).u_hat
         ref = ref[..., 0] if name != "arz" else ref
-        agree = max(np.linalg.norm(np.asarray(e) - r) / np.linalg.norm(r) for e, r in zip(loop_est, ref))
+        agree = max(rel_l2_global(np.asarray(e), r) for e, r in zip(loop_est, ref))
         gen_s, gen_mb = generate_1100(name)
         rows.append((name, batched, single, loop, agree, gen_s, gen_mb))
 

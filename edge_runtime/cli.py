@@ -9,7 +9,7 @@ from pathlib import Path
 
 from edge_runtime.keys import check_id, check_prefix
 from edge_runtime.model import ModelError, read_model, shipped_models
-from edge_runtime.zenoh_session import ConfigError, build_config, lease_seconds, open_session
+from edge_runtime.zenoh_transport import ConfigError, build_config, lease_seconds, open_transport
 from sim import BENCHMARKS
 from sim.dataset import DatasetError
 
@@ -206,8 +206,8 @@ def _zenoh_flags(p, default_mode=None):
     p.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=default_mode)
 
 
-def _session(args):
-    return open_session(build_config(args.config, args.listen, args.connect, args.mode))
+def _transport(args):
+    return open_transport(build_config(args.config, args.listen, args.connect, args.mode))
 
 
 def _run(args) -> int:
@@ -215,11 +215,13 @@ def _run(args) -> int:
 
     from edge_runtime.assurance import AssuranceConfig
     from edge_runtime.daemon import Daemon, DaemonConfig, run_until_signal
+    from edge_runtime.keys import KeySpace
+    from edge_runtime.sinks import EstimatePublisher
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
         raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
-    info = read_model(args.model, threads=args.threads)
+    info = read_model(args.model)
     assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
     if args.cluster:
         # members meet through a router: in peer mode (zenoh's default) a member connected to
@@ -235,19 +237,20 @@ def _run(args) -> int:
                           daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
                           stale_after=args.stale_after, evict_after=args.evict_after, cluster=args.cluster,
                           cluster_warmup=args.cluster_warmup, lease_s=lease_seconds(conf))
-    rerun = None
-    if args.rerun_save or args.rerun_connect:
-        from edge_runtime.rerun_sink import RerunSink
-
-        try:
-            rerun = RerunSink(info, args.rerun_save, args.rerun_connect)
-        except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
-            raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
-    session = open_session(conf)
+    transport = open_transport(conf)
+    # the estimate goes out on zenoh first: visualisation never delays it
+    sinks = [EstimatePublisher(transport, KeySpace(config.prefix))]
     try:
-        daemon = Daemon(session, info, config, rerun)
+        if args.rerun_save or args.rerun_connect:
+            from edge_runtime.rerun_sink import RerunSink
+
+            try:
+                sinks.append(RerunSink(info, args.rerun_save, args.rerun_connect))
+            except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
+                raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
+        daemon = Daemon(transport, info, config, sinks)
     except ValueError:
-        session.close()
+        transport.close()
         raise
     return run_until_signal(daemon)
 
@@ -259,12 +262,12 @@ def _replay(args) -> int:
     ds = load(args.file)
     faults = Faults(args.scale, args.bias, args.stuck_after)
     check_replay(ds, args.instance, args.rate, args.noise, args.drop, faults, args.truth)  # before any socket
-    session = _session(args)
+    transport = _transport(args)
     try:
-        out = replay(session, ds, args.instance, args.plant, args.prefix, args.rate, args.truth, args.noise,
+        out = replay(transport, ds, args.instance, args.plant, args.prefix, args.rate, args.truth, args.noise,
                      args.drop, args.seed, args.wait, faults=faults)
     finally:
-        session.close()
+        transport.close()
     print(f"replayed instance {args.instance} of {args.file} as plant {args.plant}: {out['sent']} frames sent, "
           f"{out['dropped']} dropped, {out['seconds']:.2f} s")
     return 0

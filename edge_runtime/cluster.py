@@ -27,6 +27,7 @@ import logging
 import math
 import threading
 import time
+from typing import Protocol
 
 import numpy as np
 
@@ -244,40 +245,51 @@ class ClusterSeat:
                 "rank_cache": len(self.membership._ranks), "serving": self.serving}
 
 
+class ClusterHost(Protocol):
+    """What a `ClusterMember` needs of its daemon, and nothing more."""
+
+    lock: threading.RLock  # frames are routed, and members change, under it
+
+    def owned(self) -> list[str]: ...
+    def give_up(self, plant: str): ...  # -> (seq, t, estimate, frame) of its last estimate, or None
+    def take_over(self, plant: str, item: WarmStart) -> bool: ...
+    def plausible(self, values) -> bool: ...
+
+
 class ClusterMember:
     """The daemon's side of `--cluster`: its subscriptions to the estimates and the members'
     tokens, the routing of its incoming frames, and the moves of plants between members.
 
-    It talks to the daemon through a narrow face: `owned()`, `give_up(plant)`,
-    `take_over(plant, WarmStart)` (the worker applies it: only the worker touches
-    observers), `counters`, and the session, keys, id and config.
+    It talks to its daemon only through `ClusterHost` (the plants it owns, giving one up,
+    taking one over with a `WarmStart` that the daemon's worker applies: only the worker
+    touches observers) and to the network through the transport.
 
     A hung host: a member whose clock jumped by more than the zenoh lease (SIGSTOP, a
     frozen VM) has been dropped by the others, who took its plants over.  It drops every
     plant and record it had (all stale), withdraws its token and joins again after a
     warm-up, taking its plants back warm from fresh records."""
 
-    def __init__(self, daemon, lease_s: float = 10.0):
-        self.daemon = daemon
+    def __init__(self, host: ClusterHost, transport, keys, member_id: str, h: float, queue_limit: int = 64,
+                 max_plants: int = 64, warmup: float | None = None, lease_s: float = 10.0):
+        self.host, self.transport, self.keys, self.id = host, transport, keys, member_id
+        self.warmup = 1.5 * h if warmup is None else warmup
         self.lease_s = lease_s
-        cfg = daemon.config
-        self.seat = ClusterSeat(daemon.id, cfg.queue_limit, cfg.max_plants, cover_s=1.5 * lease_s + 1.0,
-                                plausible=self._plausible)
+        self.seat = ClusterSeat(member_id, queue_limit, max_plants, cover_s=1.5 * lease_s + 1.0,
+                                plausible=host.plausible)
+        self.counters = collections.Counter()
         self.token = None
+        self.declared: list = []
+        self.stopping = threading.Event()
         self.last_tick = time.monotonic()
         self.hang_lock = threading.Lock()
         self.joining: threading.Thread | None = None
-
-    def _plausible(self, values) -> bool:
-        d = self.daemon
-        return values.size == d.info.nx * d.info.states and d.bounds.state_ok(values.reshape(d.info.nx, d.info.states))
 
     def owns(self, plant: str) -> bool:
         return self.seat.route(plant) == "serve"
 
     def admit(self, plant: str, payload: bytes, arrival: float) -> bool:
         """A measurement frame: True when this daemon serves the plant; a standby keeps it.
-        (Under the daemon's lock: a frame is routed either before a membership change, into
+        (Under the host's lock: a frame is routed either before a membership change, into
         the record a takeover then carries, or after it, behind the takeover.)"""
         route = self.seat.route(plant)
         if route == "keep":
@@ -285,7 +297,7 @@ class ClusterMember:
             if rec is not None:
                 rec.frame(payload, arrival)
         elif route == "ignore":
-            self.daemon.counters["not_owned"] += 1
+            self.counters["not_owned"] += 1
         return route == "serve"
 
     def admit_reset(self, plant: str) -> bool:
@@ -296,84 +308,71 @@ class ClusterMember:
                 rec.reset()
         return route == "serve"
 
-    def _on_estimate(self, sample):
+    def _on_estimate(self, key: str, payload: bytes) -> None:
         """A standby keeps the latest estimate of the plants it may take over."""
-        try:
-            plant, _ = self.daemon.keys.plant_of(str(sample.key_expr), "estimate")
-            if plant is not None and self.seat.route(plant) == "keep":
-                rec = self.seat.record(plant, create=False)  # a record begins with a measurement frame
-                if rec is not None:
-                    rec.published(sample.payload.to_bytes())
-        except Exception:  # noqa: BLE001 - zenoh only logs what a callback raises
-            log.exception("estimate handler failed")
+        plant, _ = self.keys.plant_of(key, "estimate")
+        if plant is not None and self.seat.route(plant) == "keep":
+            rec = self.seat.record(plant, create=False)  # a record begins with a measurement frame
+            if rec is not None:
+                rec.published(payload)
 
-    def _on_member(self, sample):
-        import zenoh
-
-        try:
-            self.check_hang(time.monotonic())
-            member = self.daemon.keys.member_of(str(sample.key_expr))
-            if member is None:
-                return
-            alive = sample.kind == zenoh.SampleKind.PUT
-            with self.daemon.lock:  # the member set and the moves it causes, as one step for the frames' routing
-                if self.seat.membership.update(member, alive):
-                    log.info("cluster: member %s %s; members %s", member, "joined" if alive else "left",
-                             self.seat.membership.members())
-                    self.rebalance()
-        except Exception:  # noqa: BLE001
-            log.exception("membership handler failed")
+    def _on_member(self, key: str, alive: bool) -> None:
+        self.check_hang(time.monotonic())
+        member = self.keys.member_of(key)
+        if member is None:
+            return
+        with self.host.lock:  # the member set and the moves it causes, as one step for the frames' routing
+            if self.seat.membership.update(member, alive):
+                log.info("cluster: member %s %s; members %s", member, "joined" if alive else "left",
+                         self.seat.membership.members())
+                self.rebalance()
 
     def rebalance(self) -> None:
         """Give up the plants another member owns now (keeping a standby record where this
         daemon is their standby) and take over, warm, the plants this daemon owns now.
-        (Under the daemon's lock, with the membership change that caused it.)"""
-        d = self.daemon
-        give_up, take = self.seat.moves(d.owned())
+        (Under the host's lock, with the membership change that caused it.)"""
+        host = self.host
+        give_up, take = self.seat.moves(host.owned())
         for plant in give_up:
-            ch = d.give_up(plant)
-            if ch is not None and self.seat.route(plant) == "keep" and ch.last_estimate is not None:
-                seq, t, est = ch.last_estimate
+            last = host.give_up(plant)
+            if last is not None and self.seat.route(plant) == "keep":
+                seq, t, est, frame = last
                 rec = self.seat.record(plant)
                 if rec is not None:
-                    rec.own_estimate(encode_frame(seq, t, est), seq, ch.observer.frame)
+                    rec.own_estimate(encode_frame(seq, t, est), seq, frame)
         for plant, rec in take:
             self._take_over(plant, rec)
         if give_up or take:
-            log.info("cluster: gave up %d plants, took over %d; own %d", len(give_up), len(take), len(d.owned()))
+            log.info("cluster: gave up %d plants, took over %d; own %d", len(give_up), len(take), len(host.owned()))
 
     def _take_over(self, plant: str, rec: StandbyRecord) -> None:
         estimate, index, frames, overflowed = rec.take()
         state = seq = t = None
         if estimate is not None:
             f = decode_frame(estimate)
-            if self._plausible(f.values):  # (checked when taken; the bounds may be the only check)
+            if self.host.plausible(f.values):  # (checked when taken; the bounds may be the only check)
                 state, seq, t = f.values, f.seq, f.t
         if state is None or overflowed:
-            self.daemon.counters["takeovers_cold"] += 1
+            self.counters["takeovers_cold"] += 1
             if overflowed:
                 log.warning("cluster: plant %r taken over cold: its standby buffer overflowed (%d frames kept)",
                             plant, len(frames))
-        self.daemon.take_over(plant, WarmStart(state, seq, t, index or 0, frames, overflowed))
+        self.host.take_over(plant, WarmStart(state, seq, t, index or 0, frames, overflowed))
 
-    def join(self, warmup: float | None = None) -> None:
+    def join(self) -> None:
         """Watch the members and the estimates first (standby records only), then declare the
         membership token and start serving: a joining member takes its plants over warm."""
-        d = self.daemon
-        if not d._cluster_subscribed:
-            d.subscribe(d.keys.subscription(None, "estimate"), self._on_estimate)
-            d.subscribe_members(d.keys.member(None), self._on_member)
-            d._cluster_subscribed = True
-        warmup = d.config.cluster_warmup if warmup is None else warmup
-        time.sleep(1.5 * d.info.h if warmup is None else warmup)
-        if d.stopping.is_set():
+        if not self.declared:
+            self.declared.append(self.transport.subscribe(self.keys.subscription(None, "estimate"), self._on_estimate))
+            self.declared.append(self.transport.watch(self.keys.member(None), self._on_member))
+        if self.stopping.wait(self.warmup):
             return
-        self.token = d.session.liveliness().declare_token(d.keys.member(d.id))
-        with self.hang_lock, d.lock:
+        self.token = self.transport.declare_token(self.keys.member(self.id))
+        with self.hang_lock, self.host.lock:
             self.last_tick = time.monotonic()  # the warm-up is no hang
             self.seat.serving = True
             self.rebalance()
-        log.info("cluster: serving as %s; members %s", d.id, self.seat.membership.members())
+        log.info("cluster: serving as %s; members %s", self.id, self.seat.membership.members())
 
     def tick(self, now: float) -> None:
         """The worker's clock: a jump past the lease is a hang this host just woke from."""
@@ -384,7 +383,7 @@ class ClusterMember:
             gap, self.last_tick = now - self.last_tick, now
             if gap <= self.lease_s or not self.seat.serving:
                 return
-            self.daemon.counters["hangs"] += 1
+            self.counters["hangs"] += 1
             log.warning("cluster: this member was stopped for %.1f s (past the %.1f s lease): the others have "
                         "taken its plants over; dropping them and joining again", gap, self.lease_s)
             self.seat.serving = False
@@ -392,20 +391,27 @@ class ClusterMember:
                 self.token.undeclare()
                 self.token = None
             dropped = 0
-            for plant in self.daemon.owned():
-                dropped += self.daemon.give_up(plant) is not None
-            with self.seat.records_lock:
-                self.seat.records.clear()
-            self.daemon.counters["dropped_after_hang"] += dropped
+            with self.host.lock:
+                for plant in self.host.owned():
+                    self.host.give_up(plant)
+                    dropped += 1
+                with self.seat.records_lock:
+                    self.seat.records.clear()
+            self.counters["dropped_after_hang"] += dropped
             self.joining = threading.Thread(target=self.join, name="cluster-rejoin", daemon=True)
             self.joining.start()
 
     def leave(self) -> None:
+        self.stopping.set()
         if self.token is not None:
             self.token.undeclare()
+            self.token = None
+        for d in self.declared:
+            d.undeclare()
+        self.declared = []
 
     def status(self, owned: int) -> dict:
-        c = self.daemon.counters
+        c = self.counters
         return {"cluster": {**self.seat.status(owned), "lease_s": self.lease_s, "hangs": c["hangs"],
                             "dropped_after_hang": c["dropped_after_hang"]},
                 "not_owned_frames": c["not_owned"], "takeovers_cold": c["takeovers_cold"]}

@@ -1,11 +1,12 @@
-"""The `edge-observer run` daemon: Zenoh measurement source -> per-plant observer -> sinks.
+"""The `edge-observer run` daemon: measurement source -> per-plant observer -> sinks.
 
-Wiring only.  The pieces: `KeySpace` (which keys exist, what a plant id may be),
-`PlantChannel` (intake: decoding, validation, counters, queue, the plant's observer),
-the observers of `edge_runtime.observers`, a list of sinks (the zenoh estimate publisher
-first, then Rerun), zenoh's own queryable for the status and a liveliness token, and with
-`--cluster` a `ClusterMember` (edge_runtime.cluster) that decides which plants are this
-daemon's.
+Wiring only.  The pieces: a `Transport` (edge_runtime.transport: zenoh, or in memory),
+`KeySpace` (which keys exist, what a plant id may be), `PlantChannel` (intake: decoding,
+validation, counters, queue, the plant's observer), a `ModelSlot` (the model, its runner,
+the observer and shadow factories), a list of `Sink`s, the status as a queryable and a
+liveliness token, and with `--cluster` a `ClusterMember` (edge_runtime.cluster) that
+decides which plants are this daemon's.  Threads: see the README ("Threads: who may touch
+what"); only the worker touches observers.
 """
 from __future__ import annotations
 
@@ -20,18 +21,19 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
-from edge_runtime.assurance import AssuranceConfig, Shadow
+from edge_runtime.assurance import AssuranceConfig
 from edge_runtime.cluster import ClusterMember
 from edge_runtime.keys import KeySpace, check_id, check_prefix
 from edge_runtime.model import ModelInfo
-from edge_runtime.observers import Classical, benchmark_problem, make_observer, push_many, value_bounds
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.observers import benchmark_problem, push_many, value_bounds
 from edge_runtime.plant import PlantChannel, WarmStart
+from edge_runtime.protocol import decode_frame
+from edge_runtime.sinks import EstimatePublisher, Sink
+from edge_runtime.slot import ModelSlot
 
 BACKENDS = ("onnx", "classical")
 UNSERVED_IDS_KEPT = 1024  # plant ids refused at the plant limit that the status lists (the count is exact)
 TICK_S = 0.5  # how often the worker lets time pass (stale states, eviction)
-from edge_runtime.protocol import decode_frame, encode_frame
 
 log = logging.getLogger("edge-observer")
 
@@ -118,40 +120,14 @@ class DaemonConfig:
             raise ValueError("--shadow runs the classical observer beside a neural one: not with --backend classical")
 
 
-class EstimatePublisher:
-    """The zenoh sink: puts on `<prefix>/<plant>/estimate` (and `/monitor`).
-
-    Session puts, not one declared publisher per plant: a fleet
-    of thousands of declarations costs seconds of CPU on every session of the network
-    (measured: 5,000 declarations took ~2 CPU-s on the sensor side and ~1 on the daemon),
-    while a put costs the same either way (~10 us)."""
-
-    def __init__(self, session, keys: KeySpace):
-        self.session, self.keys = session, keys
-
-    def _put(self, plant, suffix, payload):
-        self.session.put(self.keys.key(plant, suffix), payload)
-
-    def estimate(self, plant, seq, t, est, _latency_s, flags=0):
-        self._put(plant, "estimate", encode_frame(seq, t, est, flags))
-
-    def monitor(self, plant, seq, t, d, source, _u_nn, _u_pde):
-        self._put(plant, "monitor", encode_frame(seq, t, [d, source]))
-
-    def measurement(self, *_):
-        pass
-
-    def truth_frame(self, *_):
-        pass
-
-    def close(self):
-        pass
-
-
 class Daemon:
-    def __init__(self, session, info: ModelInfo, config: DaemonConfig | None = None, rerun=None,
-                 onnx_session=None):
-        self.session, self.info = session, info
+    """`Daemon(transport, info, config, sinks)`; `sinks` default: the estimate publisher on
+    the transport.  `runner`: an `OnnxRunner` to use instead of the slot's own (a test's
+    stand-in)."""
+
+    def __init__(self, transport, info: ModelInfo, config: DaemonConfig | None = None,
+                 sinks: list[Sink] | None = None, runner=None):
+        self.transport = transport
         self.config = config = config or DaemonConfig()
         self.keys = KeySpace(config.prefix)
         self.fixed_plants = [check_id(p) for p in config.plants]
@@ -167,11 +143,13 @@ class Daemon:
         if info.window is not None and config.hop is not None and config.hop > info.window:
             raise ValueError(f"--hop must be in 1..{info.window} for this model, got {config.hop}")
         # one runner (one onnxruntime session) for every plant: their frames are stepped together
-        self.runner = None if config.backend == "classical" else OnnxRunner(info, onnx_session, config.threads)
+        self.slot = ModelSlot.build(info, config.backend, config.hop, config.threads,
+                                    config.assurance if config.shadow else None, runner)
+        self._next_slot: ModelSlot | None = None
+        self.generation = 1
         self.bounds = value_bounds(info)
         self.stale_after = config.stale_after if config.stale_after is not None else max(10 * info.h, STALE_MIN_S)
-        # the estimate goes out on zenoh first: visualisation never delays it
-        self.sinks = [EstimatePublisher(session, self.keys)] + ([rerun] if rerun is not None else [])
+        self.sinks: list[Sink] = list(sinks) if sinks is not None else [EstimatePublisher(transport, self.keys)]
         self.channels: dict[str, PlantChannel] = {}
         # channels with queued work, each once (PlantChannel.scheduled): the worker visits
         # these, not every plant, so a quiet fleet of thousands costs nothing per frame
@@ -186,19 +164,28 @@ class Daemon:
         self.wake = threading.Event()
         self.stopping = threading.Event()
         self.started = time.time()
-        self._subs = []
-        self._cluster_subscribed = False
-        self.member = ClusterMember(self, config.lease_s) if config.cluster else None
+        self._declared = []
+        self.member = ClusterMember(self, transport, self.keys, self.id, h=info.h, queue_limit=config.queue_limit,
+                                    max_plants=config.max_plants, warmup=config.cluster_warmup,
+                                    lease_s=config.lease_s) if config.cluster else None
         self.step_us_per_plant: float | None = None  # running mean of the observer call's cost per plant
+        self.step_seconds = 0.0  # seconds spent in observer calls in all (the worker's)
 
-    # --- zenoh side ------------------------------------------------------------------
-    def _plant(self, sample, suffix: str) -> str | None:
-        plant, problem = self.keys.plant_of(str(sample.key_expr), suffix)
+    @property
+    def info(self) -> ModelInfo:
+        return self.slot.info
+
+    @property
+    def runner(self):
+        return self.slot.runner
+
+    # --- the transport's side: any of its threads --------------------------------------
+    def _plant(self, key: str, suffix: str) -> str | None:
+        plant, problem = self.keys.plant_of(key, suffix)
         if problem:
             self.counters[problem] += 1
             if self.counters[problem] == 1 or self.counters[problem] % 1000 == 0:
-                log.warning("%s: refused a frame on %r (%d so far)", problem, str(sample.key_expr)[:200],
-                            self.counters[problem])
+                log.warning("%s: refused a frame on %r (%d so far)", problem, key[:200], self.counters[problem])
         return plant
 
     def channel(self, plant: str) -> PlantChannel | None:
@@ -215,11 +202,9 @@ class Daemon:
 
     def _new_channel(self, plant: str) -> PlantChannel:
         """(under self.lock)"""
-        cfg = self.config
-        obs = make_observer(self.info, cfg.backend, cfg.hop, runner=self.runner)
-        shadow = Shadow(Classical(self.info), cfg.assurance) if cfg.shadow else None
-        ch = self.channels[plant] = PlantChannel(plant, obs, self.info.measurements, cfg.queue_limit, shadow,
-                                                 self.stale_after, self.bounds)
+        slot = self.slot
+        ch = self.channels[plant] = PlantChannel(plant, slot.observer(), slot.info.measurements,
+                                                 self.config.queue_limit, slot.shadow(), self.stale_after, self.bounds)
         self.unserved.pop(plant, None)
         log.info("new plant %r", plant)
         return ch
@@ -257,10 +242,28 @@ class Daemon:
         log.info("plant %r evicted after %.1f s of silence (%s); %d evicted so far", ch.plant,
                  ch.silent_for(time.monotonic()), why, self.counters["evicted"])
 
+    # --- the narrow face a ClusterMember uses ----------------------------------------------
+    def owned(self) -> list[str]:
+        with self.lock:
+            return list(self.channels)
+
+    def give_up(self, plant: str):
+        """Stop serving `plant` (another member owns it now): (seq, t, estimate, frame) of its
+        last published estimate, or None."""
+        with self.lock:
+            ch = self.channels.pop(plant, None)
+            if ch is None:
+                return None
+            ch.closed = True
+            if ch.last_estimate is None:
+                return None
+            seq, t, est = ch.last_estimate
+            return seq, t, est, ch.published_frame
+
     def take_over(self, plant: str, item: WarmStart) -> bool:
-        """Cluster: serve `plant` from a takeover.  The channel is created (or found) and the
-        WarmStart queued ahead of its frames in one step under the lock, so no frame can start
-        the plant cold in between; the worker applies it (it alone touches observers)."""
+        """Serve `plant` from a takeover.  The channel is created (or found) and the WarmStart
+        queued ahead of its frames in one step under the lock, so no frame can start the
+        plant cold in between; the worker applies it (it alone touches observers)."""
         with self.lock:
             ch = self.channels.get(plant)
             if ch is None:
@@ -273,78 +276,60 @@ class Daemon:
             self.schedule(ch)
         return True
 
-    def give_up(self, plant: str) -> PlantChannel | None:
-        """Cluster: stop serving `plant` (another member owns it now); its channel, closed."""
-        with self.lock:
-            ch = self.channels.pop(plant, None)
-            if ch is not None:
-                ch.closed = True
-            return ch
+    def plausible(self, values) -> bool:
+        """A state frame's values: finite and within the benchmark's bounds."""
+        info = self.info
+        return values.size == info.nx * info.states and self.bounds.state_ok(values.reshape(info.nx, info.states))
 
-    def owned(self) -> list[str]:
-        with self.lock:
-            return list(self.channels)
+    # --- handlers ------------------------------------------------------------------------
+    def _on_y(self, key: str, payload: bytes) -> None:
+        arrival = time.perf_counter()
+        plant = self._plant(key, "y")
+        if plant is None or self.stopping.is_set():
+            return
+        if self.member is None:
+            ch = self.channel(plant)
+        else:
+            with self.lock:
+                ch = self.channel(plant) if self.member.admit(plant, payload, arrival) else None
+        if ch is not None and ch.offer(payload, arrival):
+            self.schedule(ch)
 
-    def _on_y(self, sample):
-        try:  # zenoh only logs what a callback raises: never let it escape
-            arrival = time.perf_counter()
-            plant = self._plant(sample, "y")
-            if plant is None or self.stopping.is_set():
-                return
-            payload = sample.payload.to_bytes()
-            if self.member is None:
-                ch = self.channel(plant)
-            else:
-                with self.lock:
-                    ch = self.channel(plant) if self.member.admit(plant, payload, arrival) else None
-            if ch is not None and ch.offer(payload, arrival):
-                self.schedule(ch)
-        except Exception:  # noqa: BLE001
-            log.exception("measurement handler failed")
+    def _on_reset(self, key: str, payload: bytes) -> None:
+        plant = self._plant(key, "reset")
+        if plant is not None and self.member is not None and not self.member.admit_reset(plant):
+            return
+        ch = self.channel(plant) if plant else None
+        if ch is not None and ch.offer_reset(payload):
+            self.schedule(ch)
 
-    def _on_reset(self, sample):
+    def _on_truth(self, key: str, payload: bytes) -> None:
+        plant = self._plant(key, "truth")
+        if plant is None:
+            return
         try:
-            plant = self._plant(sample, "reset")
-            if plant is not None and self.member is not None and not self.member.admit_reset(plant):
-                return
-            ch = self.channel(plant) if plant else None
-            if ch is not None and ch.offer_reset(sample.payload.to_bytes()):
-                self.schedule(ch)
-        except Exception:  # noqa: BLE001
-            log.exception("reset handler failed")
+            f = decode_frame(payload)
+        except ValueError:
+            return  # a truth frame is for display only: a malformed one is simply not shown
+        info = self.info
+        if f.values.size == info.nx * info.states:
+            for sink in self.sinks:
+                if sink.wants_truth:
+                    sink.truth_frame(plant, f.seq, f.t, f.values.reshape(info.nx, info.states))
 
     def schedule(self, ch: PlantChannel) -> None:
         """A channel whose offer made it ready: into the worker's ready queue, and wake it."""
         self.ready.append(ch)
         self.wake.set()
 
-    def _on_truth(self, sample):
-        try:
-            plant = self._plant(sample, "truth")
-            if plant is None or len(self.sinks) == 1:  # only the zenoh sink: nobody shows the truth
-                return
-            f = decode_frame(sample.payload.to_bytes())
-            if f.values.size == self.info.nx * self.info.states:
-                for sink in self.sinks:
-                    sink.truth_frame(plant, f.seq, f.t, f.values.reshape(self.info.nx, self.info.states))
-        except Exception:  # noqa: BLE001
-            log.debug("truth frame ignored", exc_info=True)
-
-    def _on_status(self, query):
-        try:
-            # on this daemon's own key: a wildcard query of a cluster gets one reply per member
-            # (zenoh's default consolidation keeps one reply per key)
-            query.reply(self.keys.status(self.id), json.dumps(self.status()))
-        except Exception:  # noqa: BLE001
-            log.exception("status query failed")
-
     def status(self) -> dict:
         with self.lock:
             plants = {p: ch.status() for p, ch in self.channels.items()}
-        cfg = self.config
+        cfg, info = self.config, self.info
         return {"daemon": self.id, "uptime_s": round(time.time() - self.started, 3), "backend": cfg.backend,
-                "model": {**self.info.identity(), "path": str(self.info.path), "window": self.info.window,
-                          "hop": cfg.hop, "test_rel_l2": self.info.test_rel_l2},
+                "model": {**info.identity(), "path": str(info.path), "window": info.window,
+                          "hop": cfg.hop, "test_rel_l2": info.test_rel_l2},
+                "generation": self.generation, "observer_step_s_total": round(self.step_seconds, 6),
                 "plants": plants, "batch_cap": self.batch_cap(), "plants_refused_frames": self.counters["plants_refused_frames"],
                 "plants_unserved": len(self.unserved), "unserved": list(self.unserved)[-20:],
                 "evicted": self.counters["evicted"], "stale_after_s": self.stale_after,
@@ -354,9 +339,27 @@ class Daemon:
                                                     "dwell": cfg.assurance.dwell, "warmup": cfg.assurance.warmup}}
 
     # --- worker ----------------------------------------------------------------------
+    def swap_model(self, slot: ModelSlot) -> None:
+        """Serve `slot` from the worker's next round on (any thread may ask)."""
+        self._next_slot = slot
+        self.wake.set()
+
+    def _apply_swap(self) -> None:
+        """Worker, between rounds: every plant continues from its last estimate in the new slot."""
+        slot, self._next_slot = self._next_slot, None
+        with self.lock:
+            channels = list(self.channels.values())
+            self.slot = slot
+        for ch in channels:
+            ch.observer = slot.continue_from(ch.observer)
+        self.generation += 1
+        log.info("serving %s from now on (generation %d)", slot.info.path.name, self.generation)
+
     def work_once(self) -> bool:
         """One frame from every plant that had work when the round began: validated per plant,
         stepped together.  False when no plant had work."""
+        if self._next_slot is not None:
+            self._apply_swap()
         ready = []
         for _ in range(len(self.ready)):
             ch = self.ready.popleft()
@@ -365,7 +368,7 @@ class Daemon:
             m = ch.next_measurement()
             if m is not None:
                 ready.append((ch, m))
-                for sink in self.sinks[1:]:
+                for sink in self.sinks:
                     sink.measurement(ch.plant, m.frame.seq, m.frame.t, m.frame.values)
             if ch.still_ready():
                 self.ready.append(ch)
@@ -390,7 +393,9 @@ class Daemon:
         try:
             t0 = time.perf_counter()
             results = push_many([ch.observer for ch, _ in ready], [m.frame.values for _, m in ready])
-            per_plant = (time.perf_counter() - t0) * 1e6 / len(ready)
+            spent = time.perf_counter() - t0
+            self.step_seconds += spent
+            per_plant = spent * 1e6 / len(ready)
             prev = self.step_us_per_plant
             self.step_us_per_plant = per_plant if prev is None else 0.8 * prev + 0.2 * per_plant
         except Exception:  # noqa: BLE001 - a failing step must not stop the daemon
@@ -477,26 +482,23 @@ class Daemon:
                      s["resets"], s["non_finite_estimate"], lat.get("p50", float("nan")), lat.get("p99", float("nan")))
 
     # --- life cycle ------------------------------------------------------------------
-    def subscribe(self, key: str, handler) -> None:
-        self._subs.append(self.session.declare_subscriber(key, handler))
-
-    def subscribe_members(self, key: str, handler) -> None:
-        """Liveliness tokens under `key`, the present ones first."""
-        self._subs.append(self.session.liveliness().declare_subscriber(key, handler, history=True))
-
-    def id_in_use(self, timeout: float = 1.0) -> bool:
-        """Whether another daemon holds this id's @alive token on the network now."""
-        return any(r.ok is not None for r in self.session.liveliness().get(self.keys.alive(self.id), timeout=timeout))
+    def subscriptions(self) -> list[tuple[str, object]]:
+        """(key expression, handler) of everything the daemon listens to (`start` declares
+        them; an in-memory test may too)."""
+        wanted = ["y", "reset"] + (["truth"] if any(s.wants_truth for s in self.sinks) else [])
+        handlers = {"y": self._on_y, "reset": self._on_reset, "truth": self._on_truth}
+        return [(self.keys.subscription(plant, suffix), handlers[suffix])
+                for plant in self.fixed_plants or [None] for suffix in wanted]
 
     def start(self):
-        if self.id_in_use():  # two daemons under one id would serve the same plants twice
+        if self.transport.token_exists(self.keys.alive(self.id)):  # two daemons under one id would serve twice
             raise ValueError(f"daemon id {self.id!r} is already in use on this network "
                              f"(its token {self.keys.alive(self.id)} exists): choose another --id")
-        for plant in self.fixed_plants or [None]:
-            for suffix, handler in (("y", self._on_y), ("reset", self._on_reset), ("truth", self._on_truth)):
-                self.subscribe(self.keys.subscription(plant, suffix), handler)
-        self.queryable = self.session.declare_queryable(self.keys.status(self.id), self._on_status)
-        self.token = self.session.liveliness().declare_token(self.keys.alive(self.id))
+        for key, handler in self.subscriptions():
+            self._declared.append(self.transport.subscribe(key, handler))
+        self._declared.append(self.transport.serve(self.keys.status(self.id),
+                                                   lambda: json.dumps(self.status()).encode()))
+        self._declared.append(self.transport.declare_token(self.keys.alive(self.id)))
         if self.member is not None:
             self.member.join()
         self.thread = threading.Thread(target=self._worker, name="observer-worker", daemon=True)
@@ -505,21 +507,19 @@ class Daemon:
                  self.config.backend, self.id, self.keys.prefix, ",".join(self.fixed_plants) or "*")
 
     def stop(self, timeout: float = 5.0):
-        """Stop taking input, finish what is queued, flush the sinks, close zenoh."""
-        for sub in self._subs:
-            sub.undeclare()
-        self._subs = []
+        """Stop taking input, finish what is queued, flush the sinks, close the transport."""
         self.stopping.set()
+        if self.member is not None:
+            self.member.leave()
+        for d in reversed(self._declared):
+            d.undeclare()
+        self._declared = []
         self.wake.set()
         self.thread.join(timeout)
         self.log_counters()
         for sink in self.sinks:
             sink.close()
-        self.token.undeclare()
-        if self.member is not None:
-            self.member.leave()
-        self.queryable.undeclare()
-        self.session.close()
+        self.transport.close()
 
 
 def run_until_signal(daemon: Daemon) -> int:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.keys import KeySpace
 from edge_runtime.metrics import rel_l2_global
 from edge_runtime.model import read_model
 from edge_runtime.protocol import decode_frame
@@ -29,12 +30,15 @@ def free_port() -> int:
     return port
 
 
-def _status(client, daemon_id="demo"):
+KEYS = KeySpace()
+PLANT, DAEMON_ID = "demo", "demo"
+
+
+def _status(client, daemon_id=DAEMON_ID):
     import json
 
-    for reply in client.get(f"edge-observer/@status/{daemon_id}", timeout=2.0):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())
+    for _, payload in client.get(KEYS.status(daemon_id), timeout=2.0):
+        return json.loads(payload)
     return None
 
 
@@ -48,7 +52,7 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
     import sys
 
     from edge_runtime.replay import Faults, replay
-    from edge_runtime.zenoh_session import build_config, open_session
+    from edge_runtime.zenoh_transport import ConfigError, open_client
     from sim.dataset import load, save
     from sim.figure import observer_figure
     from sim.generate import generate
@@ -61,7 +65,7 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
         save(ds, Path(tmp) / "instance.npz")
         ds = load(Path(tmp) / "instance.npz")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    args = [sys.executable, "-m", "edge_runtime.cli", "run", "--model", str(info.path), "-l", endpoint, "--id", "demo",
+    args = [sys.executable, "-m", "edge_runtime.cli", "run", "--model", str(info.path), "-l", endpoint, "--id", DAEMON_ID,
             "--backend", backend, "--rerun-save", str(out / "demo.rrd"), "--log-every", "3600", "--stale-after", "60"]
     args += (["--hop", str(hop)] if hop else []) + (["--shadow"] if shadow else [])
     args += ["--fallback-threshold", str(threshold)] if threshold is not None else []
@@ -74,34 +78,34 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
                 raise ConnectionError("the demo daemon did not start: " + (proc.stderr.read() if proc.poll() is not None
                                                                            else "timeout")[-300:].replace("\n", " "))
             try:
-                client = client or open_session(build_config(None, [], [endpoint], "client"))
-            except Exception:  # noqa: BLE001 - not listening yet
+                client = client or open_client(endpoint, timeout=0.5)
+            except ConfigError:  # not listening yet
                 time.sleep(0.2)
         got, monitor, done = [], {}, threading.Event()
         frames = len(ds.t) - 1
         expected = frames if info.kind == "recurrent" else (frames // (hop or info.window)) * (hop or info.window)
 
-        def collect(sample):
-            got.append(decode_frame(sample.payload.to_bytes()))
+        def collect(_key, payload):
+            got.append(decode_frame(payload))
             if len(got) >= expected:
                 done.set()
 
-        def collect_monitor(sample):
-            f = decode_frame(sample.payload.to_bytes())
+        def collect_monitor(_key, payload):
+            f = decode_frame(payload)
             monitor[f.seq] = f.values
 
-        subs = [client.declare_subscriber("edge-observer/demo/estimate", collect),
-                client.declare_subscriber("edge-observer/demo/monitor", collect_monitor)]
+        subs = [client.subscribe(KEYS.key(PLANT, "estimate"), collect),
+                client.subscribe(KEYS.key(PLANT, "monitor"), collect_monitor)]
         started = time.perf_counter()
-        sent = replay(client, ds, 0, "demo", rate=rate, truth=True, faults=Faults(scale=scale))
+        sent = replay(client, ds, 0, PLANT, rate=rate, truth=True, faults=Faults(scale=scale))
         idle_since, deadline = None, time.time() + 30
         while not done.wait(0.05) and time.time() < deadline:  # all estimates, or nothing left in flight
-            queued = ((_status(client) or {}).get("plants", {}).get("demo") or {}).get("queued", 1)
+            queued = ((_status(client) or {}).get("plants", {}).get(PLANT) or {}).get("queued", 1)
             idle_since = (idle_since or time.time()) if queued == 0 else None
             if idle_since and time.time() - idle_since > 0.5:
                 break
         time.sleep(0.1)  # the last monitor frames
-        status = _status(client)["plants"]["demo"]
+        status = _status(client)["plants"][PLANT]
         wall = time.perf_counter() - started
         for sub in subs:
             sub.undeclare()

@@ -1,7 +1,8 @@
-"""The daemon without a network: the real intake, observers, run-time assurance and sinks,
-with zenoh's session replaced by a recorder of what would be published where.  Used by the
-hostile-input tests and the run-time assurance study, so both exercise the daemon's own
-path frame by frame, deterministically."""
+"""The daemon without a network: the real intake, observers, run-time assurance and sinks
+on an in-memory transport (`edge_runtime.transport.MemoryBus`), with a recorder session that
+keeps every put by key, in order.  Used by the hostile-input tests, the run-time assurance
+study and the soak benchmark, so each exercises the daemon's own path frame by frame,
+deterministically, without sockets."""
 from __future__ import annotations
 
 import collections
@@ -10,60 +11,60 @@ import numpy as np
 
 from edge_runtime.daemon import Daemon, DaemonConfig
 from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.transport import MemoryBus
 
 
-class _Payload:
-    def __init__(self, data: bytes):
-        self.data = data
+class Recorder:
+    """A session on the bus that keeps every put it sees (`puts`: [(key, payload)]), except
+    while `paused` (the test's own sensor puts)."""
 
-    def to_bytes(self) -> bytes:
-        return self.data
-
-
-class Sample:
-    """What a zenoh subscriber callback receives: `.key_expr` and `.payload.to_bytes()`."""
-
-    def __init__(self, key: str, payload: bytes):
-        self.key_expr, self.payload = key, _Payload(payload)
-
-
-class RecordingSession:
-    """Stands in for a zenoh session: records every put by key, in order."""
-
-    def __init__(self):
+    def __init__(self, bus: MemoryBus, key_expr: str = "**"):
+        self.session = bus.session()
         self.puts: list[tuple[str, bytes]] = []
-        self.declared: list[str] = []
+        self.paused = False
+        self.session.subscribe(key_expr, self._on)
 
-    def declare_publisher(self, key):
-        self.declared.append(key)
-        return _Publisher(self, key)
-
-    def put(self, key, payload):
-        self.puts.append((str(key), payload))
-
-
-class _Publisher:
-    def __init__(self, session, key):
-        self.session, self.key = session, key
-
-    def put(self, payload):
-        self.session.puts.append((self.key, payload))
-
-    def undeclare(self):
-        pass
+    def _on(self, key: str, payload: bytes) -> None:
+        if not self.paused:
+            self.puts.append((key, payload))
 
 
 class InProcessDaemon:
-    """`put(key, payload)` hands a sample to the daemon's handler for its suffix; `drain()`
-    runs the worker until nothing is queued; `frames(plant, suffix)` decodes what went out."""
+    """`put(key, payload)` is a sensor's put on the bus (the daemon's subscriptions take it on
+    this thread); `drain()` runs the worker until nothing is queued, then its clock;
+    `frames(plant, suffix)` decodes what went out.  `extra_sinks` follow the estimate
+    publisher on the bus in the daemon's sink list; `publisher(transport, keys)` builds that
+    publisher (a benchmark's timed one)."""
 
-    def __init__(self, info, config: DaemonConfig | None = None):
-        self.daemon = Daemon(RecordingSession(), info, config or DaemonConfig(daemon_id="inprocess"))
-        d = self.daemon
-        self.handlers = {"y": d._on_y, "reset": d._on_reset, "truth": d._on_truth}
+    def __init__(self, info, config: DaemonConfig | None = None, extra_sinks=(), runner=None, publisher=None):
+        from edge_runtime.keys import KeySpace
+        from edge_runtime.sinks import EstimatePublisher
+
+        self.bus = MemoryBus()
+        self.recorder = Recorder(self.bus)
+        config = config or DaemonConfig(daemon_id="inprocess")
+        transport = self.bus.session()
+        sinks = [(publisher or EstimatePublisher)(transport, KeySpace(config.prefix)), *extra_sinks]
+        self.daemon = Daemon(transport, info, config, sinks, runner)
+        self.sensor = self.bus.session()
+        for key, handler in self.daemon.subscriptions():
+            self.daemon.transport.subscribe(key, handler)
+
+    def __getattr__(self, name):
+        # the daemon's own face (status(), channels, work_once(), tick(), ...) on this object
+        return getattr(self.__dict__["daemon"], name)
+
+    @property
+    def puts(self) -> list[tuple[str, bytes]]:
+        """Everything the daemon published, in order."""
+        return self.recorder.puts
 
     def put(self, key: str, payload: bytes) -> None:
-        self.handlers[key.rsplit("/", 1)[-1]](Sample(key, payload))
+        self.recorder.paused = True  # (delivery is synchronous: the daemon only queues here)
+        try:
+            self.sensor.put(key, payload)
+        finally:
+            self.recorder.paused = False
 
     def drain(self) -> None:
         """The worker's work until nothing is queued, then its clock (`tick`)."""
@@ -74,7 +75,11 @@ class InProcessDaemon:
 
     def frames(self, plant: str, suffix: str = "estimate") -> list:
         key = self.daemon.keys.key(plant, suffix)
-        return [decode_frame(p) for k, p in self.daemon.session.puts if k == key]
+        return [decode_frame(p) for k, p in self.recorder.puts if k == key]
+
+    def clear(self) -> None:
+        """Forget what was recorded (a long run must not grow the recorder)."""
+        self.recorder.puts.clear()
 
     def stream(self, ys: np.ndarray, h: float, plants: list[str]) -> dict:
         """ys [P, K, M]: frame k (seq k, t = k h) of every plant, then the worker, frame by

@@ -8,6 +8,8 @@
     <prefix>/@status/<daemon>   queryable              JSON status (each daemon replies on its own key)
     <prefix>/@alive/<daemon>    liveliness token
     <prefix>/@cluster/<daemon>  liveliness token of a --cluster member
+    <prefix>/@admin/<daemon>/<what>  operator -> daemon  commands (planned: a model swap)
+    <prefix>/<plant>/u, /coeffs (planned: the boundary input, per-plant coefficients)
 
 A plant id (and a daemon id) is ONE literal key chunk: non-empty, at most `MAX_ID_BYTES`
 bytes of UTF-8, none of `/ * $ # ?` and no leading `@` (zenoh's verbatim chunks).  Why:
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 MAX_ID_BYTES = 128
 _FORBIDDEN = set("/*$#?")
-SUFFIXES = ("y", "reset", "truth", "estimate")
+SUFFIXES = ("y", "reset", "truth", "estimate", "monitor", "u", "coeffs")
 
 
 def id_problem(chunk: str) -> str | None:
@@ -69,6 +71,14 @@ class KeySpace:
 
     def status(self, daemon_id: str) -> str:
         return f"{self.prefix}/@status/{daemon_id}"
+
+    def all_status(self) -> str:
+        """Every daemon's status queryable (one reply per daemon)."""
+        return f"{self.prefix}/@status/**"
+
+    def admin(self, daemon_id: str, what: str) -> str:
+        """`<prefix>/@admin/<id>/<what>` (e.g. `model`): an operator's command to one daemon."""
+        return f"{self.prefix}/@admin/{daemon_id}/{what}"
 
     def alive(self, daemon_id: str) -> str:
         return f"{self.prefix}/@alive/{daemon_id}"

@@ -11,11 +11,10 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from edge_runtime.demo import free_port
 from edge_runtime.protocol import frame_seq
-from edge_runtime.zenoh_session import ConfigError, open_client
+from edge_runtime.keys import KeySpace
+from edge_runtime.zenoh_transport import ConfigError, open_client
 
 CLI = [sys.executable, "-m", "edge_runtime.cli"]
 
@@ -23,6 +22,7 @@ CLI = [sys.executable, "-m", "edge_runtime.cli"]
 class LocalNet:
     def __init__(self, model: str, daemon_args=(), prefix: str = "edge-observer"):
         self.model, self.daemon_args, self.prefix = model, list(daemon_args), prefix
+        self.keys = KeySpace(prefix)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.router = subprocess.Popen(CLI + ["router", "-l", self.endpoint], stderr=subprocess.DEVNULL)
         self.daemons: dict[str, subprocess.Popen] = {}
@@ -33,13 +33,13 @@ class LocalNet:
             raise RuntimeError("the router did not come up") from None
         self.lock = threading.Lock()
         self.received: list[tuple[str, int, float, bytes]] = []  # (plant, seq, arrival, payload)
-        self.sub = self.session.declare_subscriber(f"{prefix}/*/estimate", self._on)
+        self.sub = self.session.subscribe(self.keys.subscription(None, "estimate"), self._on)
 
-    def _on(self, sample):
+    def _on(self, key: str, payload: bytes):
         now = time.perf_counter()
-        payload = sample.payload.to_bytes()
+        plant, _ = self.keys.plant_of(key, "estimate")
         with self.lock:
-            self.received.append((str(sample.key_expr).split("/")[-2], frame_seq(payload), now, payload))
+            self.received.append((plant, frame_seq(payload), now, payload))
 
     def start(self, daemon_id: str, *extra: str, stderr=subprocess.DEVNULL) -> subprocess.Popen:
         # no -m: the mode a user gets with --cluster by default (client)
@@ -51,8 +51,7 @@ class LocalNet:
 
     def statuses(self, timeout: float = 2.0) -> list[dict]:
         """Every member's status from one wildcard query with zenoh's default options."""
-        return [json.loads(r.ok.payload.to_bytes()) for r in self.session.get(f"{self.prefix}/@status/**", timeout=timeout)
-                if r.ok is not None]
+        return [json.loads(payload) for _, payload in self.session.get(self.keys.all_status(), timeout=timeout)]
 
     def kill(self, daemon_id: str, sig=signal.SIGKILL) -> None:
         proc = self.daemons.pop(daemon_id)
@@ -60,9 +59,8 @@ class LocalNet:
         proc.wait(10)
 
     def status(self, daemon_id: str, timeout: float = 2.0) -> dict | None:
-        for reply in self.session.get(f"{self.prefix}/@status/{daemon_id}", timeout=timeout):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
+        for _, payload in self.session.get(self.keys.status(daemon_id), timeout=timeout):
+            return json.loads(payload)
         return None
 
     def wait_members(self, members: list[str], timeout: float = 20.0) -> dict[str, dict]:
@@ -77,7 +75,7 @@ class LocalNet:
         raise TimeoutError(f"members {sorted(members)} did not settle")
 
     def put(self, plant: str, suffix: str, payload: bytes) -> None:
-        self.session.put(f"{self.prefix}/{plant}/{suffix}", payload)
+        self.session.put(self.keys.key(plant, suffix), payload)
 
     def estimates(self, since: float = 0.0) -> list[tuple[str, int, float, bytes]]:
         with self.lock:
@@ -107,6 +105,3 @@ def owners(statuses: dict[str, dict]) -> dict[str, list[str]]:
             out.setdefault(plant, []).append(d)
     return out
 
-
-def rel_error(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))

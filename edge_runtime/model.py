@@ -1,15 +1,16 @@
 """Loading an observer model for the runtime: onnxruntime only (no torch, no onnx package).
 
-`load_model(name_or_path)` resolves a shipped name (`<benchmark>-<kind>`, from
+`read_model(name_or_path)` resolves a shipped name (`<benchmark>-<kind>`, from
 `edge_runtime/models/`) or a path, reads the contract's metadata and checks the graph's
 inputs and outputs against it.  Anything that does not fit raises `ModelError` with a
-message that names what is wrong.
+message that names what is wrong.  `ModelInfo` is the contract's description only: it holds
+no session (the runner that runs a model opens its own, with its own thread settings).
 """
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
@@ -42,7 +43,6 @@ class ModelInfo:
     test_rel_l2: float
     inputs: dict  # name -> shape
     outputs: dict
-    session: object = field(default=None, repr=False, compare=False)  # the onnxruntime session read_model opened
 
     @property
     def states(self) -> int:
@@ -55,6 +55,15 @@ class ModelInfo:
     @cached_property
     def sha256(self) -> str:
         return hashlib.sha256(self.path.read_bytes()).hexdigest()
+
+    @property
+    def horizon_frames(self) -> int:
+        """Frames of the training streams (the benchmark's horizon): inside it the model saw
+        data; the one answer for code that must stay inside it (benchmarks restart there)."""
+        try:
+            return int(self.meta["horizon_frames"])
+        except (KeyError, ValueError):
+            raise ModelError(f"{self.path}: metadata lacks horizon_frames") from None
 
     def identity(self) -> dict:
         """What a consumer checks before it trusts the estimates: which model, which plant
@@ -109,17 +118,23 @@ def _shape(node_arg) -> list:
     return [d if isinstance(d, int) else None for d in node_arg.shape]
 
 
-def read_model(name_or_path: str, session=None, threads: int = 1) -> ModelInfo:
-    """The model's contract, checked; `.session` is the onnxruntime session it opened (one
-    intra-op thread unless `threads` says otherwise), ready for the observers."""
-    path = resolve(name_or_path)
-    if session is None:
-        from edge_runtime.runner import make_session
+def make_session(path, threads: int = 1):
+    """An onnxruntime CPU session with `threads` intra-op threads (one inter-op)."""
+    import onnxruntime as ort
 
-        try:
-            session = make_session(path, threads)
-        except Exception as e:  # noqa: BLE001 - onnxruntime raises several types for a bad file
-            raise ModelError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})") from None
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def read_model(name_or_path: str) -> ModelInfo:
+    """The model's contract, checked (from a session opened to read it, then let go)."""
+    path = resolve(name_or_path)
+    try:
+        session = make_session(path)
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises several types for a bad file
+        raise ModelError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})") from None
     meta = dict(session.get_modelmeta().custom_metadata_map)
     missing = [k for k in REQUIRED_KEYS if k not in meta]
     if missing:
@@ -152,4 +167,4 @@ def read_model(name_or_path: str, session=None, threads: int = 1) -> ModelInfo:
             if len(got[name]) != len(shape) or any(w is not None and g != w for g, w in zip(got[name], shape)):
                 raise ModelError(f"{path}: {label} {name} has shape {got[name]}, the contract wants {shape}")
     return ModelInfo(path, meta, meta["benchmark"], kind, nx, x, h, window, states, measurements, time_varying,
-                     test_err, got_in, got_out, session)
+                     test_err, got_in, got_out)

@@ -51,13 +51,27 @@ ESTIMATE_FAILURES = ("non_finite_estimate", "out_of_range_estimate", "internal",
 HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale")
 
 
+# Queue items.  Each says how many frames it carries (`frames`: what `received` and `queued`
+# count), whether overload may drop it (`droppable`), and what it does on the worker
+# (`apply(channel)` -> the Measurement to step, or None): a new item type is a new class
+# here, not a change to the channel's loop.
 class Measurement(NamedTuple):
     frame: Frame
-    arrival: float  # time.perf_counter() when zenoh handed it over
+    arrival: float  # time.perf_counter() when the transport handed it over
+    frames = 1
+    droppable = True
+
+    def apply(self, ch: "PlantChannel") -> "Measurement | None":
+        return self if ch._accept(self) else None
 
 
 class Reset(NamedTuple):
     state: np.ndarray | None  # [nx, S], or None for the model's initial estimate
+    frames = 1
+    droppable = True
+
+    def apply(self, ch: "PlantChannel") -> None:
+        ch._requested_reset(self.state)
 
 
 class WarmStart(NamedTuple):
@@ -69,8 +83,16 @@ class WarmStart(NamedTuple):
     seq: int | None
     t: float | None
     frame: int
-    frames: list  # [(payload bytes, arrival)] as the standby received them
+    replayed: list  # [(payload bytes, arrival)] as the standby received them
     overflowed: bool = False
+    droppable = False  # a takeover waiting at the head stays when the queue overflows
+
+    @property
+    def frames(self) -> int:
+        return len(self.replayed)
+
+    def apply(self, ch: "PlantChannel") -> None:
+        ch._warm_start(self)
 
 
 class Bounds(NamedTuple):
@@ -116,8 +138,9 @@ class PlantChannel:
         self.closed = False  # given up (cluster: another member owns the plant now)
         self.last_estimate: tuple[int, float, np.ndarray] | None = None  # (seq, t, estimate) last published
         self.replay: collections.deque = collections.deque()  # a takeover's frames, before the queue's
-        self.warm_queued = 0  # WarmStart items in the queue (not frames: `queued` leaves them out)
-        self.warm_frames = 0  # the frames those items carry (frames: `queued` counts them)
+        self.queued_frames = 0  # frames the queued items carry (guarded by self.lock)
+        self.droppable_queued = 0  # queued items overload may drop (the bound applies to them)
+        self.published_frame = 0  # the observer's frame count at the last published estimate
 
     # --- called from zenoh's receive thread: cheap, never raises ----------------------
     # Each returns True when the channel just became ready: the caller queues it for the
@@ -155,26 +178,32 @@ class PlantChannel:
             self.rejected_intake[e.reason] += 1
             return None
 
-    def _enqueue(self, item) -> bool:
+    def _enqueue(self, item, first: bool = False) -> bool:
+        """(any thread) Into the bounded queue; `first`: ahead of everything queued."""
         with self.lock:
-            if len(self.queue) - self.warm_queued >= self.queue_limit:
-                # the oldest waiting frame goes; a takeover waiting at the head stays
-                del self.queue[1 if isinstance(self.queue[0], WarmStart) else 0]
+            if item.droppable and self.droppable_queued >= self.queue_limit:
+                # overload: the oldest droppable item goes (estimates stay fresh)
+                i = next(i for i, old in enumerate(self.queue) if old.droppable)
+                self._dequeued(self.queue[i])
+                del self.queue[i]
                 self.counters["dropped_overload"] += 1
-            self.queue.append(item)
+            (self.queue.appendleft if first else self.queue.append)(item)
+            self.queued_frames += item.frames
+            self.droppable_queued += item.droppable
             became_ready, self.scheduled = not self.scheduled, True
             return became_ready
+
+    def _dequeued(self, item) -> None:
+        """(under self.lock)"""
+        self.queued_frames -= item.frames
+        self.droppable_queued -= item.droppable
 
     def offer_warm_start(self, item: WarmStart) -> bool:
         """A takeover (cluster thread): ahead of every frame queued so far, its replayed
         frames counted as received."""
         with self.lock:
-            self.counters["received"] += len(item.frames)
-            self.queue.appendleft(item)
-            self.warm_queued += 1
-            self.warm_frames += len(item.frames)
-            became_ready, self.scheduled = not self.scheduled, True
-            return became_ready
+            self.counters["received"] += item.frames
+        return self._enqueue(item, first=True)
 
     def still_ready(self) -> bool:
         """Worker, after taking a measurement: True (stay queued) when more items wait, else
@@ -185,42 +214,44 @@ class PlantChannel:
 
     # --- called from the worker thread -------------------------------------------------
     def next_measurement(self) -> Measurement | None:
-        """Apply queued resets and reject bad frames until one measurement is ready for the
-        observer (booked as accepted), or the queue is empty."""
+        """Apply queued items until one measurement is ready for the observer (booked as
+        accepted), or nothing waits."""
         while True:
             if self.replay:
                 item = self.replay.popleft()
             else:
                 with self.lock:
                     item = self.queue.popleft() if self.queue else None
-                    if isinstance(item, WarmStart):
-                        self.warm_queued -= 1
-                        self.warm_frames -= len(item.frames)
+                    if item is not None:
+                        self._dequeued(item)
             if item is None:
                 return None
-            if isinstance(item, WarmStart):
-                self._warm_start(item)
-                continue
-            if isinstance(item, Reset):
-                self.counters["accepted"] += 1
-                self.counters["resets_requested"] += 1
-                self._restart(item.state)
-                self.last_seq = self.last_t = None
-                continue
-            reason = self.validate(item.frame)
-            if reason:
-                self.rejected[reason] += 1
-                continue
-            frame = item.frame
-            if self.last_seq is not None and frame.seq > self.last_seq + 1:
-                self.counters["gaps"] += 1
-                self._restart(None)
-            self.last_seq, self.last_t = frame.seq, frame.t
-            self.last_accepted = time.monotonic()
-            self.was_stale = False
-            self.counters["accepted"] += 1
-            self.window_frames.append((frame.seq, frame.t, item.arrival))
-            return item
+            m = item.apply(self)
+            if m is not None:
+                return m
+
+    def _requested_reset(self, state) -> None:
+        self.counters["accepted"] += 1
+        self.counters["resets_requested"] += 1
+        self._restart(state)
+        self.last_seq = self.last_t = None
+
+    def _accept(self, item: Measurement) -> bool:
+        """Validate one measurement; a gap restarts the observer.  True when it is to be stepped."""
+        reason = self.validate(item.frame)
+        if reason:
+            self.rejected[reason] += 1
+            return False
+        frame = item.frame
+        if self.last_seq is not None and frame.seq > self.last_seq + 1:
+            self.counters["gaps"] += 1
+            self._restart(None)
+        self.last_seq, self.last_t = frame.seq, frame.t
+        self.last_accepted = time.monotonic()
+        self.was_stale = False
+        self.counters["accepted"] += 1
+        self.window_frames.append((frame.seq, frame.t, item.arrival))
+        return True
 
     def validate(self, frame: Frame) -> str | None:
         if frame.values.size != self.measurements:
@@ -275,6 +306,7 @@ class PlantChannel:
                 self.shadow.restart(state)
             self.last_seq, self.last_t = item.seq, item.t
             self.last_estimate = (item.seq, item.t, state)
+            self.published_frame = item.frame
             self.counters["takeovers_warm"] += 1
         else:
             self.counters["takeovers_cold"] += 1
@@ -283,7 +315,7 @@ class PlantChannel:
             self._restart(None)
             self.last_seq = self.last_t = None
         self.window_frames = []
-        for payload, arrival in item.frames:
+        for payload, arrival in item.replayed:
             try:
                 self.replay.append(Measurement(decode_frame(payload), arrival))
             except FrameError as e:
@@ -291,6 +323,7 @@ class PlantChannel:
 
     def published(self, arrival: float, seq: int, t: float, estimate: np.ndarray) -> None:
         self.last_estimate = (seq, t, estimate)
+        self.published_frame = self.observer.frame
         self.counters["published"] += 1
         self.latencies.append(time.perf_counter() - arrival)
 
@@ -341,7 +374,7 @@ class PlantChannel:
             "non_finite_estimate": self.counters["non_finite_estimate"],
             "out_of_range_estimate": self.counters["out_of_range_estimate"], "internal": self.counters["internal"],
             "withheld_degraded": self.shadow.counters["withheld"] if self.shadow is not None else 0,
-            "queued": len(self.queue) - self.warm_queued + self.warm_frames + len(self.replay), "health": self.health(),
+            "queued": self.queued_frames + len(self.replay), "health": self.health(),
             **({"degraded_reason": self.shadow.failure} if self.shadow is not None and self.shadow.failing else {}),
             "stale": self.counters["stale"],
             "takeovers_warm": self.counters["takeovers_warm"], "takeovers_cold": self.counters["takeovers_cold"],

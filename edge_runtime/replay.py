@@ -7,20 +7,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from edge_runtime.keys import KeySpace
 from edge_runtime.protocol import encode_frame
 
 MIN_RATE, MAX_RATE = 1e-3, 1e6  # frames per second: one frame per 1000 s at the slowest
 F32_MAX = float(np.finfo(np.float32).max)
-
-
-def wait_for_match(publisher, timeout: float) -> bool:
-    """Block until some subscriber matches the publisher (the daemon is connected)."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if publisher.matching_status.matching:
-            return True
-        time.sleep(0.01)
-    return False
 
 
 class Faults(NamedTuple):
@@ -59,7 +50,7 @@ def check_replay(dataset, instance: int, rate: float | None, noise: float, drop:
                          f"{max(peak, truth_peak):.3g}, beyond what a float32 frame holds ({F32_MAX:.3g})")
 
 
-def replay(session, dataset, instance: int, plant: str, prefix: str = "edge-observer", rate: float | None = None,
+def replay(transport, dataset, instance: int, plant: str, prefix: str = "edge-observer", rate: float | None = None,
            truth: bool = False, noise: float = 0.0, drop: float = 0.0, seed: int = 0, wait: float = 10.0,
            start_seq: int = 1, faults: Faults = Faults()) -> dict:
     """Frames 1..K of one instance: y on <prefix>/<plant>/y (seq = start_seq + k - 1, t = k h),
@@ -68,12 +59,12 @@ def replay(session, dataset, instance: int, plant: str, prefix: str = "edge-obse
     check_replay(dataset, instance, rate, noise, drop, faults, truth)
     rng = np.random.default_rng(seed)
     rate = rate or 1.0 / dataset.h
-    pub_y = session.declare_publisher(f"{prefix}/{plant}/y")
-    pub_truth = session.declare_publisher(f"{prefix}/{plant}/truth") if truth else None
-    if not wait_for_match(pub_y, wait):
-        raise ConnectionError(f"no daemon subscribed to {prefix}/{plant}/y within {wait:g} s")
-    if pub_truth is not None:
-        wait_for_match(pub_truth, 1.0)
+    keys = KeySpace(prefix)
+    key_y, key_truth = keys.key(plant, "y"), keys.key(plant, "truth")
+    if not transport.wait_matched(key_y, wait):
+        raise ConnectionError(f"no daemon subscribed to {key_y} within {wait:g} s")
+    if truth:
+        transport.wait_matched(key_truth, 1.0)
     sent = dropped = 0
     start = time.perf_counter()
     for k in range(1, len(dataset.t)):
@@ -81,14 +72,14 @@ def replay(session, dataset, instance: int, plant: str, prefix: str = "edge-obse
         while (delay := due - time.perf_counter()) > 0:
             time.sleep(min(delay, 0.002) if delay > 0.002 else 0)
         seq, t = start_seq + k - 1, float(dataset.t[k])
-        if pub_truth is not None:
-            pub_truth.put(encode_frame(seq, t, faults.scale * dataset.u[instance, k]))
+        if truth:
+            transport.put(key_truth, encode_frame(seq, t, faults.scale * dataset.u[instance, k]))
         if drop and rng.random() < drop:
             dropped += 1
             continue
         y = faults.measurement(lambda j: dataset.y[instance, j], k)
         if noise:
             y = y + noise * rng.standard_normal(y.shape)
-        pub_y.put(encode_frame(seq, t, y))
+        transport.put(key_y, encode_frame(seq, t, y))
         sent += 1
     return {"sent": sent, "dropped": dropped, "seconds": time.perf_counter() - start}

@@ -12,8 +12,12 @@ import threading
 
 import numpy as np
 
+from edge_runtime.metrics import rel_l2_global
+
 
 class RerunSink:
+    wants_truth = True  # it draws the true state beside the estimates
+
     def __init__(self, info, save: str | None = None, connect: str | None = None, app_id: str = "edge-observer",
                  max_pending: int = 20000):
         self.pending: queue.Queue = queue.Queue(max_pending)
@@ -106,7 +110,7 @@ class RerunSink:
         self.rec.log(f"plants/{plant}/latency_us", self.rr.Scalars(latency_s * 1e6))
         truth = self.truth.get((plant, seq))
         if truth is not None:
-            err = np.linalg.norm(state - truth) / max(np.linalg.norm(truth), 1e-12)
+            err = rel_l2_global(state, truth)
             self.rec.log(f"plants/{plant}/error_vs_truth", self.rr.Scalars(float(err)))
 
     def _monitor(self, plant: str, seq: int, t: float, d: float, source: int, u_nn, u_pde):

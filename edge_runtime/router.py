@@ -10,7 +10,7 @@ import logging
 import signal
 import threading
 
-from edge_runtime.zenoh_session import build_config, open_session
+from edge_runtime.zenoh_transport import build_config, open_session
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 log = logging.getLogger("edge-observer")

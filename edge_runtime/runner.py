@@ -1,9 +1,10 @@
 """The ONNX observer contract's one runner, batched over plants (the models' batch axis).
 
 It feeds the contract that `edge_runtime.model.contract_io` defines (`u_hat`, `u_hat0`, `y`,
-`t`; nothing else spells those names at run time): the runtime observers, the offline
-evaluation, the benchmarks and the export's parity check
-all go through it, so the parity check exercises the runtime's real path.
+`t`; nothing else spells those names at run time): the runtime observers, the zoo's
+checks, the benchmarks and the export's parity check all go through it, so the parity check
+exercises the runtime's real path.  A runner owns its onnxruntime session and its thread
+settings (`edge_runtime.model.make_session`); `ModelInfo` holds none.
 
     step(u_hat [B, nx, S], y [B, M], t [B] | None)         -> u_hat_next [B, nx, S]   (recurrent)
     window(u_hat0 [B, nx, S], y [B, W, M], t0 [B] | None)  -> u_hat [B, W, nx, S]     (feed-forward)
@@ -16,16 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge_runtime.model import ModelInfo, contract_io
-
-
-def make_session(path, threads: int = 1):
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+from edge_runtime.model import ModelInfo, contract_io, make_session
 
 
 def session_threads(session) -> int | None:
@@ -38,11 +30,9 @@ def session_threads(session) -> int | None:
 
 class OnnxRunner:
     def __init__(self, info: ModelInfo, session=None, threads: int = 1):
-        """`session`: an onnxruntime session to run (as given); else the loader's session when it
-        runs `threads` intra-op threads, else a new one that does."""
+        """`session`: an onnxruntime session (or a stand-in with `run`) to run as given; by
+        default the runner opens its own with `threads` intra-op threads."""
         self.info = info
-        if session is None and info.session is not None and session_threads(info.session) == threads:
-            session = info.session
         self.session = session or make_session(info.path, threads)
         self.names = list(contract_io(info.kind, time_varying=info.time_varying)[0])  # state, y[, t]
 

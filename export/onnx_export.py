@@ -2,6 +2,7 @@
 parity check that runs on every export."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -17,6 +18,7 @@ from edge_runtime.model import MODEL_FORMAT, contract_io, read_model
 from edge_runtime.runner import OnnxRunner
 from sim import __version__, make_benchmark
 from sim.dataset import file_hash
+from train.rollout import recurrent_rollout
 from train.data import ObserverData
 from train.fit import load_run
 from train.run import RunDir, RunError
@@ -93,6 +95,8 @@ def _metadata(model, meta: dict, run: Path) -> dict:
         "train_data_seed": str(meta["train_meta"].get("seed")), "source_commit": commit,
         # the zoo's README is rendered from these (models/*.onnx are its only source)
         "params": str(evaluation.get("params", meta.get("params", ""))), "epochs": str(evaluation.get("epochs", "")),
+        # the network's sizes (width, modes, layers, head, ...): what a model is, not what its profile said
+        "model_config": json.dumps(dataclasses.asdict(model.config)),
     }
 
 
@@ -113,14 +117,12 @@ def _example_inputs(model, kind, meta, batch: int, data: ObserverData | None, ge
 
 @torch.no_grad()
 def _run_torch(model, kind, u0, y, h):
-    b = u0.shape[0]
+    """The torch reference of the parity check: the training side's own rollout (recurrent)
+    or one window from t = 0 (feed-forward; y holds its W frames)."""
+    t0 = torch.zeros(u0.shape[0])
     if kind == "recurrent":
-        state, outs = u0, []
-        for k in range(y.shape[1]):
-            state = model(state, y[:, k], torch.full((b,), k * h))
-            outs.append(state)
-        return torch.stack(outs, dim=1).numpy()
-    return model(u0, y, torch.zeros(b)).numpy()
+        return recurrent_rollout(model, u0, y, t0, h).numpy()
+    return model(u0, y, t0).numpy()
 
 
 def parity(model, kind, meta, path: Path, data: ObserverData | None, batch: int = 8) -> list[dict]:

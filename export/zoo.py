@@ -25,8 +25,6 @@ def main(argv=None) -> int:
     ap.add_argument("--kinds", default="feedforward,recurrent")
     ap.add_argument("--fast", action="append", default=[], metavar="BENCH=RUN_DIR",
                     help="export RUN_DIR (a smaller recurrent run of the Pareto study) as <BENCH>-recurrent-fast.onnx")
-    ap.add_argument("--flush-shipped", action="store_true",
-                    help="flush the denormal-making weights of shipped files exported before the export did it")
     args = ap.parse_args(argv)
     jobs = [(bench, RunDir(Path(args.runs) / f"{bench}-{kind}"), f"{bench}-{kind}")
             for bench in args.benchmarks.split(",") for kind in args.kinds.split(",")]
@@ -44,43 +42,8 @@ def main(argv=None) -> int:
             raise SystemExit(f"{path}: parity {worst:.2e} exceeds {PARITY_TOLERANCE}")
         run.write("parity", parity)
         print(f"exported {path} ({path.stat().st_size / 1e6:.1f} MB, parity {worst:.1e})")
-    if args.flush_shipped:
-        for path in sorted(MODELS_DIR.glob("*.onnx")):
-            flush_shipped(path)
     (MODELS_DIR / "README.md").write_text(render(MODELS_DIR))
     return 0
-
-
-def flush_shipped(path: Path) -> None:
-    """`flush_tiny_weights` for a shipped file whose run is gone: accepted only if onnxruntime's
-    rollout on fresh instances is within the parity tolerance of the file as it was."""
-    import numpy as np
-    import onnx
-
-    from edge_runtime.metrics import rel_l2_global
-    from edge_runtime.runner import OnnxRunner, make_session
-    from export.onnx_export import flush_tiny_weights
-    from sim.generate import generate
-
-    info = read_model(str(path))
-    if "flushed_weights" in info.meta:
-        return
-    proto = onnx.load(str(path))
-    n = flush_tiny_weights(proto)
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = "flushed_weights", str(n)
-    tmp = path.with_suffix(".tmp.onnx")
-    onnx.save(proto, str(tmp))
-    ds = generate(info.benchmark, 8, seed=5, variant=info.meta["variant"], progress=False)
-    u0 = np.repeat(info.initial_estimate()[None], ds.n, axis=0)
-    before = OnnxRunner(info, make_session(path)).rollout(u0, ds.y[:, 1:])
-    after = OnnxRunner(read_model(str(tmp)), make_session(tmp)).rollout(u0, ds.y[:, 1:])
-    diff = rel_l2_global(after, before)
-    if diff > PARITY_TOLERANCE:
-        tmp.unlink()
-        raise SystemExit(f"{path}: flushing changes the rollout by {diff:.1e}")
-    tmp.replace(path)
-    print(f"flushed {n} weights below the denormal floor in {path.name} (rollout change {diff:.1e})")
 
 
 def render(models_dir: Path) -> str:

@@ -17,12 +17,9 @@ fit_one() {
   state=$($BIN/python -m train.run state $run)  # done / resume / new: train.run owns the file names
   [ $state = done ] && return 0
   [ $state = resume ] && resume=--resume
-  local extra=""  # the shipped recurrent rd-pt (45 epochs) and arz (30) runs: the cosine schedule ends inside the budget
-  [ $k = recurrent ] && [ $b = arz ] && extra="--epochs 30 --max-minutes 80"
-  [ $k = feedforward ] && [ $b = arz ] && extra="--epochs 115 --max-minutes 135"  # the shipped run: ~2 h on one core
-  [ $k = recurrent ] && [ $b = rd-pt ] && extra="--epochs 45 --max-minutes 80"
+  # the cpu profile is the shipped runs' recipe, per benchmark and kind (train/config.py)
   $BIN/observer-train fit $b --model $k --profile cpu --train data/$b-train.npz --test data/$b-test.npz \
-    --out $run $resume $extra > $run.log 2>&1
+    --out $run $resume > $run.log 2>&1
 }
 export -f fit_one
 export BIN

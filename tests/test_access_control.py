@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from helpers import wait_for
 
+from edge_runtime.metrics import rel_l2_global
 from edge_runtime.demo import free_port
 from edge_runtime.protocol import decode_frame, encode_frame
 
@@ -151,7 +152,7 @@ def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(t
             want = [ref.push(ys[i % 2, k])[0] for k in range(1, 12)][-1]
             f = got[p]
             assert f.seq == 11
-            err = np.linalg.norm(f.values.reshape(want.shape) - want) / np.linalg.norm(want)
+            err = rel_l2_global(f.values.reshape(want.shape), want)
             assert err < 1e-3, err
         s = status("dA")
         assert s["cluster"]["members"] == ["dA"] and s["plants"][victims[0]]["takeovers_warm"] == 1

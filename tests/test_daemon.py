@@ -14,7 +14,7 @@ from edge_runtime.demo import free_port
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.zenoh_session import build_config
+from edge_runtime.zenoh_transport import build_config
 from sim.dataset import load, save
 from sim.generate import generate
 

@@ -134,3 +134,9 @@ def test_export_records_the_flushed_weights(smoke, tmp_path):
     run, _ = smoke.run("rd-exp", "recurrent")
     path, _ = export(run, tmp_path / "m.onnx")
     assert read_model(str(path)).meta["flushed_weights"].isdigit()
+    # the network's own sizes, not its profile's name (a -fast model shares the cpu profile's name)
+    import json
+
+    config = json.loads(read_model(str(path)).meta["model_config"])
+    assert (config["kind"], config["width"], config["modes"], config["layers"], config["head"]) == ("recurrent", 8, 4, 2, 16)
+    assert read_model(str(path)).horizon_frames == 100

@@ -1,5 +1,5 @@
-"""Hostile input against the daemon's whole intake path, in process: the zenoh session is
-replaced by a recorder, so every test sees exactly what the daemon would publish where.
+"""Hostile input against the daemon's whole intake path, in process: the daemon runs on the
+in-memory transport, with a recorder, so every test sees exactly what the daemon would publish where.
 (The same paths over real zenoh on loopback are in test_daemon.py.)"""
 import math
 
@@ -9,7 +9,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from edge_runtime.daemon import Daemon, DaemonConfig
-from edge_runtime.inprocess import RecordingSession, Sample
+from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.sinks import SinkBase
+from edge_runtime.transport import intersects
 from edge_runtime.keys import MAX_ID_BYTES, KeySpace, id_problem
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
@@ -21,13 +23,12 @@ def info():
     return read_model("rd-exp-recurrent")
 
 
-def make_daemon(info, **config):
-    return Daemon(RecordingSession(), info, DaemonConfig(**{"daemon_id": "t", **config}))
+def make_daemon(info, extra_sinks=(), **config):
+    return InProcessDaemon(info, DaemonConfig(**{"daemon_id": "t", **config}), extra_sinks)
 
 
 def drain(d):
-    while d.work_once() or d.ready:
-        pass
+    d.drain()
 
 
 def y_frames(n, start=1, value=0.3):
@@ -40,7 +41,17 @@ def offline(info, ys):
 
 
 def published(d, plant):
-    return [decode_frame(p) for k, p in d.session.puts if k == f"edge-observer/{plant}/estimate"]
+    return [decode_frame(p) for k, p in d.puts if k == f"edge-observer/{plant}/estimate"]
+
+
+class TruthCounter(SinkBase):
+    wants_truth = True
+
+    def __init__(self):
+        self.frames = 0
+
+    def truth_frame(self, plant, seq, t, state):
+        self.frames += 1
 
 
 BAD_IDS = ["*", "**", "$*", "a*", "a$b", "a#b", "a?b", "", "x" * (MAX_ID_BYTES + 1), "@status", "a\nb"]
@@ -50,21 +61,23 @@ BAD_IDS = ["*", "**", "$*", "a*", "a$b", "a#b", "a?b", "", "x" * (MAX_ID_BYTES +
 @pytest.mark.parametrize("suffix", ["y", "reset", "truth"])
 def test_a_plant_id_that_is_not_one_literal_chunk_is_refused(info, plant, suffix):
     d = make_daemon(info)
-    handler = {"y": d._on_y, "reset": d._on_reset, "truth": d._on_truth}[suffix]
-    handler(Sample(f"edge-observer/{plant}/{suffix}", y_frames(1)[0] if suffix == "y" else b""))
-    handler(Sample(f"edge-observer/a/b/{suffix}", b""))  # two chunks: no plant either
+    d = make_daemon(info, extra_sinks=[TruthCounter()]) if suffix == "truth" else d  # truth is subscribed to for a sink
+    key = f"edge-observer/{plant}/{suffix}"
+    d.put(key, y_frames(1)[0] if suffix == "y" else b"")
+    d.put(f"edge-observer/a/b/{suffix}", b"")  # two chunks: no subscription matches, no plant either
     drain(d)
-    assert d.channels == {} and d.session.declared == [] and d.session.puts == []
-    assert d.status()["bad_plant_id"] == 2
+    assert d.channels == {} and d.puts == []
+    # refused and counted where the key reaches the daemon (zenoh's `*` never matches an @ chunk)
+    assert d.status()["bad_plant_id"] == int(intersects(f"edge-observer/*/{suffix}", key))
 
 
 def test_plant_ids_at_the_limits_are_served(info):
     d = make_daemon(info)
     for plant in ("a", "x" * MAX_ID_BYTES, "seg-17_b.c", "ü"):
-        d._on_y(Sample(f"edge-observer/{plant}/y", y_frames(1)[0]))
+        d.put(f"edge-observer/{plant}/y", y_frames(1)[0])
     drain(d)
     assert sorted(d.channels) == sorted(["a", "x" * MAX_ID_BYTES, "seg-17_b.c", "ü"])
-    assert d.status()["bad_plant_id"] == 0 and len(d.session.puts) == 4
+    assert d.status()["bad_plant_id"] == 0 and len(d.puts) == 4
     assert id_problem("x" * MAX_ID_BYTES) is None and id_problem("x" * (MAX_ID_BYTES + 1))
 
 
@@ -83,12 +96,12 @@ def test_a_non_finite_reset_is_refused_and_changes_nothing(info, bad):
     d = make_daemon(info)
     frames = y_frames(6)
     for f in frames[:3]:
-        d._on_y(Sample("edge-observer/a/y", f))
+        d.put("edge-observer/a/y", f)
     state = np.full((info.nx, info.states), 0.5, np.float32)
     state[7, 0] = bad
-    d._on_reset(Sample("edge-observer/a/reset", encode_frame(0, 0.0, state)))
+    d.put("edge-observer/a/reset", encode_frame(0, 0.0, state))
     for f in frames[3:]:
-        d._on_y(Sample("edge-observer/a/y", f))
+        d.put("edge-observer/a/y", f)
     drain(d)
     s = d.status()["plants"]["a"]
     assert s["rejected"] == {"reset_non_finite": 1} and s["resets"] == 0
@@ -100,12 +113,12 @@ def test_a_non_finite_reset_is_refused_and_changes_nothing(info, bad):
 def test_a_reset_clears_the_sequence(info, with_state):
     d = make_daemon(info)
     for f in y_frames(5):
-        d._on_y(Sample("edge-observer/a/y", f))
+        d.put("edge-observer/a/y", f)
     state = np.full((info.nx, info.states), 0.25, np.float32)
-    d._on_reset(Sample("edge-observer/a/reset", encode_frame(0, 0.0, state) if with_state else b""))
+    d.put("edge-observer/a/reset", encode_frame(0, 0.0, state) if with_state else b"")
     again = y_frames(4)  # a restarted sensor: seq 1 again, the same times
     for f in again:
-        d._on_y(Sample("edge-observer/a/y", f))
+        d.put("edge-observer/a/y", f)
     drain(d)
     s = d.status()["plants"]["a"]
     assert s["rejected_total"] == 0 and s["published"] == 9 and s["resets_requested"] == 1 and s["gaps"] == 0
@@ -121,7 +134,9 @@ class _BlowsUpAt:
     `value` everywhere (a model driven outside its range)."""
 
     def __init__(self, info, trigger, value):
-        self.real, self.trigger, self.value = info.session, trigger, value
+        from edge_runtime.model import make_session
+
+        self.real, self.trigger, self.value = make_session(info.path), trigger, value
 
     def run(self, names, feed):
         out = self.real.run(names, feed)
@@ -132,10 +147,12 @@ class _BlowsUpAt:
 
 @pytest.mark.parametrize("value, counter", [(np.nan, "non_finite_estimate"), (3e38, "out_of_range_estimate")])
 def test_an_estimate_that_is_not_finite_or_absurd_is_withheld_and_the_observer_restarts(info, value, counter):
-    d = Daemon(RecordingSession(), info, DaemonConfig(daemon_id="t"), onnx_session=_BlowsUpAt(info, 0.77, value))
+    from edge_runtime.runner import OnnxRunner
+
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t"), runner=OnnxRunner(info, _BlowsUpAt(info, 0.77, value)))
     frames = y_frames(3) + [encode_frame(4, 5e-3, [0.77])] + y_frames(3, start=5)
     for f in frames:
-        d._on_y(Sample("edge-observer/a/y", f))
+        d.put("edge-observer/a/y", f)
     drain(d)
     s = d.status()["plants"]["a"]
     assert s[counter] == 1 and s["accepted"] == 7 and s["published"] == 6 and s["resets"] == 1
@@ -151,13 +168,13 @@ def test_finite_but_absurd_input_and_reserved_flag_bits_are_rejected_and_counted
     # defect: a reset state of 3e38 was accepted and ~2e38 estimates went out unflagged; a
     # sensor frame with reserved flag bits set was accepted
     d = make_daemon(info)
-    d._on_y(Sample("edge-observer/a/y", y_frames(1)[0]))
-    d._on_reset(Sample("edge-observer/a/reset", encode_frame(0, 0.0, np.full(info.nx, 3e38))))
-    d._on_reset(Sample("edge-observer/a/reset", encode_frame(0, 0.0, np.zeros(info.nx), flags=0x01)))
-    d._on_y(Sample("edge-observer/a/y", encode_frame(2, 2.5e-3, [3e38])))
-    d._on_y(Sample("edge-observer/a/y", encode_frame(3, 3.75e-3, [0.3], flags=0x80)))
+    d.put("edge-observer/a/y", y_frames(1)[0])
+    d.put("edge-observer/a/reset", encode_frame(0, 0.0, np.full(info.nx, 3e38)))
+    d.put("edge-observer/a/reset", encode_frame(0, 0.0, np.zeros(info.nx), flags=0x01))
+    d.put("edge-observer/a/y", encode_frame(2, 2.5e-3, [3e38]))
+    d.put("edge-observer/a/y", encode_frame(3, 3.75e-3, [0.3], flags=0x80))
     for f in y_frames(2, start=4):
-        d._on_y(Sample("edge-observer/a/y", f))
+        d.put("edge-observer/a/y", f)
     drain(d)
     s = d.status()["plants"]["a"]
     assert s["rejected"] == {"reset_out_of_range": 1, "reserved_flags": 2, "out_of_range": 1}
@@ -190,9 +207,9 @@ def test_intake_never_raises_counts_add_up_and_publishes_only_finite(info, messa
     expected_bad = 0
     for key, payload in messages:
         suffix = key.rsplit("/", 1)[-1]
-        handler = {"y": d._on_y, "reset": d._on_reset, "truth": d._on_truth}[suffix]
-        handler(Sample(key, payload))  # the handlers catch and log; the recorder sees what they published
-        expected_bad += key.startswith("edge-observer/") and KeySpace().plant_of(key, suffix)[1] == "bad_plant_id"
+        d.put(key, payload)  # the transport catches and logs what a handler raises; the recorder sees what went out
+        delivered = suffix in ("y", "reset") and intersects(f"edge-observer/*/{suffix}", key)  # no sink wants truth
+        expected_bad += delivered and KeySpace().plant_of(key, suffix)[1] == "bad_plant_id"
     drain(d)
     s = d.status()
     assert s["bad_plant_id"] == expected_bad
@@ -200,7 +217,7 @@ def test_intake_never_raises_counts_add_up_and_publishes_only_finite(info, messa
     for plant, c in s["plants"].items():
         assert c["received"] == c["accepted"] + c["rejected_total"] + c["dropped_overload"] + c["queued"], c
         assert c["queued"] == 0 and c["internal"] == 0
-    for key, payload in d.session.puts:
+    for key, payload in d.puts:
         assert key in ("edge-observer/a/estimate", "edge-observer/b/estimate")
         assert np.all(np.isfinite(decode_frame(payload).values))
 
@@ -213,10 +230,10 @@ def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
     monkeypatch.setattr(daemon_module, "push_many", lambda obs, ys: sizes.append(len(obs)) or real(obs, ys))
     d = make_daemon(info, max_batch=3, max_plants=10)
     for p in range(7):
-        d._on_y(Sample(f"edge-observer/p{p}/y", y_frames(1)[0]))
+        d.put(f"edge-observer/p{p}/y", y_frames(1)[0])
     drain(d)
     # at most --max-batch per call (fewer once the measured cost per plant says h/2 is reached)
-    assert sizes[0] == 3 and max(sizes) <= 3 and sum(sizes) == 7 and len(d.session.puts) == 7
+    assert sizes[0] == 3 and max(sizes) <= 3 and sum(sizes) == 7 and len(d.puts) == 7
 
 
 def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
@@ -227,9 +244,9 @@ def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
     real = daemon_module.push_many
     monkeypatch.setattr(daemon_module, "push_many", lambda obs, ys: sizes.append(len(obs)) or real(obs, ys))
     d = make_daemon(info, max_batch=256, max_plants=300)
-    d.step_us_per_plant = 0.5 * info.h * 1e6 / 4  # as if a plant's step took h/8: 4 plants fit in h/2
+    d.daemon.step_us_per_plant = 0.5 * info.h * 1e6 / 4  # as if a plant's step took h/8: 4 plants fit in h/2
     for p in range(10):
-        d._on_y(Sample(f"edge-observer/p{p}/y", y_frames(1)[0]))
+        d.put(f"edge-observer/p{p}/y", y_frames(1)[0])
     d.work_once()
     assert sizes[0] == 4 and sum(sizes) == 10
     assert d.status()["batch_cap"] >= 1
@@ -239,7 +256,6 @@ def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
 def test_one_plant_with_a_bad_first_frame_fails_alone(backend):
     # defect: the classical stream's start ran outside the per-plant capture, so one arz plant
     # whose first frame has y_v = 0 restarted the whole batch and lost every plant's frame
-    from edge_runtime.inprocess import InProcessDaemon
     from sim.generate import generate
 
     arz = read_model("arz-recurrent")
@@ -283,23 +299,23 @@ def test_threads_reach_the_runner(info):
     from edge_runtime.runner import session_threads
 
     assert session_threads(make_daemon(info, threads=2).runner.session) == 2
-    assert make_daemon(info).runner.session is info.session  # the default reuses the loader's session
+    assert session_threads(make_daemon(info).runner.session) == 1
 
 
 def test_a_quiet_plant_is_evicted_when_a_new_plant_needs_its_slot(info):
     # defect: with --max-plants 3, three plants gone quiet blocked a 4th plant for good
     d = make_daemon(info, max_plants=3, stale_after=0.05)
     for p in "abc":
-        d._on_y(Sample(f"edge-observer/{p}/y", y_frames(1)[0]))
+        d.put(f"edge-observer/{p}/y", y_frames(1)[0])
     drain(d)
-    d._on_y(Sample("edge-observer/d/y", y_frames(1)[0]))  # all three are fresh: d waits outside
+    d.put("edge-observer/d/y", y_frames(1)[0])  # all three are fresh: d waits outside
     assert "d" not in d.channels and d.status()["plants_unserved"] == 1 and d.status()["unserved"] == ["d"]
     import time
 
     time.sleep(0.1)
     d.tick()
     for f in y_frames(2):
-        d._on_y(Sample("edge-observer/d/y", f))
+        d.put("edge-observer/d/y", f)
     drain(d)
     s = d.status()
     assert "d" in d.channels and len(d.channels) == 3 and s["evicted"] == 1 and s["plants_unserved"] == 0
@@ -310,8 +326,8 @@ def test_evict_after_drops_stale_plants_and_a_plant_with_no_frame_is_waiting(inf
     import time
 
     d = make_daemon(info, stale_after=0.02, evict_after=0.02)
-    d._on_y(Sample("edge-observer/a/y", encode_frame(1, 0.0, [np.nan])))  # rejected: no frame accepted yet
-    d._on_y(Sample("edge-observer/b/y", y_frames(1)[0]))
+    d.put("edge-observer/a/y", encode_frame(1, 0.0, [np.nan]))  # rejected: no frame accepted yet
+    d.put("edge-observer/b/y", y_frames(1)[0])
     drain(d)
     assert d.status()["plants"]["a"]["health"] == "waiting" and d.status()["plants"]["b"]["health"] == "ok"
     time.sleep(0.06)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import sim
+from edge_runtime.metrics import rel_l2_global
 from edge_runtime.assurance import AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
@@ -63,7 +64,7 @@ def test_a_plugin_benchmark_runs_the_whole_pipeline(heat):
     ref = make_observer(info, "classical")
     pde = np.stack([ref.push(y)[0] for y in ys[0].astype(np.float32)])
     want = load(test).u_hat[0, 1:, :, 0]  # (the streaming form interpolates the measurements between frames)
-    assert np.linalg.norm(pde[:, :, 0] - want) / np.linalg.norm(want) < 1e-2
+    assert rel_l2_global(pde[:, :, 0], want) < 1e-2
 
 
 def test_installed_plugins_register_through_the_entry_point_group(monkeypatch):

@@ -11,7 +11,7 @@ import pytest
 
 from edge_runtime.demo import free_port
 from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.zenoh_session import build_config
+from edge_runtime.zenoh_transport import build_config
 
 zenoh = pytest.importorskip("zenoh")
 CLI = [sys.executable, "-m", "edge_runtime.cli"]

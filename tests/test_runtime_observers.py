@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
+from edge_runtime.metrics import rel_l2_global
 from edge_runtime.model import read_model
 from edge_runtime.observers import Classical, make_observer
-from edge_runtime.runner import make_session
+from edge_runtime.model import make_session
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +88,7 @@ def test_classical_arz_takes_rho_star_from_the_stream():
         obs = Classical(info)
         obs.reset(ds.u_hat[i, 0])
         est = np.stack([obs.push(ds.y[i, k])[0] for k in range(1, len(ds.t))])
-        assert np.linalg.norm(est - ds.u_hat[i, 1:]) / np.linalg.norm(ds.u_hat[i, 1:]) < 1e-2
+        assert rel_l2_global(est, ds.u_hat[i, 1:]) < 1e-2
         assert obs.stream.bench.rho_star[0, 0] == pytest.approx(ds.params["rho_star"][i], rel=1e-5)
 
 

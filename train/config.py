@@ -76,6 +76,17 @@ _CPU_TRAIN = {
 }
 
 
+# the shipped runs (edge_runtime/models), their one home (scripts/reproduce.sh trains with these):
+# per benchmark and kind where they differ from _CPU_TRAIN.  arz feed-forward: ~60 s an epoch
+# on one core, 115 epochs let the cosine schedule end inside the budget (8.65e-3; 28 epochs gave
+# 9.95e-3); the recurrent rd-pt and arz runs end their schedules inside 80 minutes.
+_CPU_SHIPPED = {
+    ("arz", "feedforward"): {"epochs": 115, "max_minutes": 135},
+    ("arz", "recurrent"): {"epochs": 30, "max_minutes": 80},
+    ("rd-pt", "recurrent"): {"epochs": 45, "max_minutes": 80},
+}
+
+
 def profile(name: str, kind: str, benchmark: str) -> Profile:
     if kind not in KINDS:
         raise ValueError(f"unknown model kind {kind!r} (choose from {', '.join(KINDS)})")
@@ -83,11 +94,7 @@ def profile(name: str, kind: str, benchmark: str) -> Profile:
         # the paper's recurrent and LSTM models were trained with teacher forcing
         return Profile(_PAPER_MODEL[kind], TrainConfig(epochs=500, batch=20), "the paper's recipe")
     if name == "cpu":
-        train = _CPU_TRAIN[kind]
-        if kind == "feedforward" and benchmark == "arz":
-            # ~120 s an epoch (121 frames x 101 nodes, three fits sharing the cores): 28 epochs let the cosine schedule end
-            # inside the budget (at 60 the run stopped with the learning rate still at half)
-            train = replace(train, epochs=28)
+        train = replace(_CPU_TRAIN[kind], **_CPU_SHIPPED.get((benchmark, kind), {}))
         return Profile(_CPU_MODEL[kind], train, "2-core CPU recipe")
     if name == "smoke":
         tiny = ModelConfig(kind, modes=4, width=8, layers=2, head=16, padding=2, hidden=16, residual=kind == "recurrent")

@@ -1,0 +1,124 @@
+"""The runtime's seams, each on its own: the in-memory transport (zenoh's key-expression
+rules, tokens, queryables), a sink added without touching the daemon, a model swap between
+two worker rounds, and the import graph (no circle, no torch)."""
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge_runtime.daemon import DaemonConfig
+from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.metrics import rel_l2_global
+from edge_runtime.model import read_model
+from edge_runtime.observers import make_observer
+from edge_runtime.protocol import encode_frame
+from edge_runtime.sinks import SinkBase
+from edge_runtime.slot import ModelSlot
+from edge_runtime.transport import MemoryBus, intersects
+
+
+@pytest.mark.parametrize("a, b, want", [("p/*/y", "p/a/y", True), ("p/*/y", "p/@status/y", False),
+                                        ("p/*/y", "p/a/b/y", False), ("p/**", "p/a/b", True), ("p/**", "p", True),
+                                        ("p/*/y", "p/**/y", True), ("p/f$*-5/e", "p/f3-5/e", True),
+                                        ("p/f$*-5/e", "p/g3-5/e", False), ("**", "p/@status/x", False),
+                                        ("p/@status/**", "p/@status/x", True), ("p/a/y", "p/b/y", False)])
+def test_key_expressions_intersect_as_zenoh_says(a, b, want):
+    assert intersects(a, b) is want and intersects(b, a) is want
+
+
+def test_the_memory_bus_delivers_puts_tokens_and_queries_between_sessions():
+    bus = MemoryBus()
+    one, two = bus.session(), bus.session()
+    got, members = [], []
+    one.subscribe("p/*/y", lambda k, v: got.append((k, v)))
+    two.put("p/a/y", b"1")
+    two.put("p/a/estimate", b"2")  # nobody listens there
+    assert got == [("p/a/y", b"1")]
+    token = two.declare_token("p/@cluster/x")
+    one.watch("p/@cluster/*", lambda k, alive: members.append((k, alive)))  # the present ones first
+    token.undeclare()
+    assert members == [("p/@cluster/x", True), ("p/@cluster/x", False)]
+    one.serve("p/@status/d1", lambda: b"one")
+    two.serve("p/@status/d2", lambda: b"two")
+    assert sorted(one.get("p/@status/**")) == [("p/@status/d1", b"one"), ("p/@status/d2", b"two")]
+    assert not one.token_exists("p/@alive/d1") and two.wait_matched("p/z/y", 0.0)
+    one.close()
+    two.put("p/a/y", b"3")
+    assert len(got) == 1  # a closed session's subscriptions are gone
+
+
+class CountingSink(SinkBase):
+    """A toy sink: the daemon's core knows nothing of it."""
+
+    def __init__(self):
+        self.estimates, self.measurements = [], 0
+
+    def measurement(self, plant, seq, t, values):
+        self.measurements += 1
+
+    def estimate(self, plant, seq, t, estimate, latency_s, flags=0):
+        self.estimates.append((plant, seq))
+
+
+def test_a_sink_is_one_more_entry_in_the_list():
+    info = read_model("rd-exp-recurrent")
+    sink = CountingSink()
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t"), extra_sinks=[sink])
+    ys = np.full((2, 5, 1), 0.3, np.float32)
+    d.stream(ys, info.h, ["a", "b"])
+    assert sorted(sink.estimates) == sorted((p, k) for p in "ab" for k in range(1, 6)) and sink.measurements == 10
+    assert len(d.frames("a")) == 5  # the zenoh-side publisher still publishes
+
+
+def test_a_model_swap_between_rounds_loses_no_frame_and_continues_every_plant():
+    info = read_model("rd-exp-recurrent")
+    ys = (0.3 + 0.01 * np.arange(12, dtype=np.float32))[:, None]
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t"))
+    keys = [d.daemon.keys.key(p, "y") for p in ("a", "b")]
+    for k in range(6):
+        for key in keys:
+            d.put(key, encode_frame(k + 1, (k + 1) * info.h, ys[k]))
+        d.drain()
+    d.daemon.swap_model(ModelSlot.build(info))  # the same model in a new slot: estimates continue to float noise
+    for k in range(6, 12):
+        for key in keys:
+            d.put(key, encode_frame(k + 1, (k + 1) * info.h, ys[k]))
+        d.drain()
+    ref = make_observer(info)
+    want = np.stack([ref.push(y)[0] for y in ys])
+    s = d.status()
+    for p in ("a", "b"):
+        got = np.stack([f.values.reshape(want.shape[1:]) for f in d.frames(p)])
+        assert [f.seq for f in d.frames(p)] == list(range(1, 13))
+        assert rel_l2_global(got, want) < 1e-5  # float noise (batch of 2 against 1)
+        assert s["plants"][p]["resets"] == 0 and s["plants"][p]["gaps"] == 0
+    assert s["generation"] == 2
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return out
+
+
+def test_the_runtime_has_no_import_circle_and_imports_zenoh_in_one_module():
+    root = Path(__file__).parents[1] / "edge_runtime"
+    graph = {p.stem: {m.split(".")[1] for m in _imports(p) if m.startswith("edge_runtime.")}
+             for p in root.glob("*.py")}
+    for mod, deps in graph.items():  # depth-first: no module reaches itself
+        seen, todo = set(), list(deps)
+        while todo:
+            m = todo.pop()
+            assert m != mod, f"import circle through edge_runtime.{mod}"
+            if m not in seen:
+                seen.add(m)
+                todo.extend(graph.get(m, ()))
+    zenoh_users = sorted(p.stem for p in root.glob("*.py") if any(m.split(".")[0] == "zenoh" for m in _imports(p)))
+    assert zenoh_users == ["zenoh_transport"]
+    assert not any(m.split(".")[0] in ("torch", "train", "export") for p in root.glob("*.py") for m in _imports(p))
