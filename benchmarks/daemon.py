@@ -14,19 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 
-from edge_runtime.demo import free_port
+from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.zenoh_transport import open_client
 
 
 
@@ -44,12 +40,11 @@ VARIANTS = {"": [], "+shadow": ["--shadow"], "+fallback": ["--shadow", "--fallba
 class Bench:
     def __init__(self, model, extra=(), max_plants=256):
         self.info = read_model(model)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = loopback_endpoint()
         self.t_start = time.perf_counter()
-        self.proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--model", model, "-l",
-                                      self.endpoint, "--id", "bench", "--max-plants", str(max_plants), "--log-every", "3600", *extra],
-                                     stderr=subprocess.DEVNULL)
-        self.session = open_client(self.endpoint).session  # raw zenoh: the load generator measures the wire itself
+        self.proc = Process("run", "--model", model, "-l", self.endpoint, "--id", "bench", "--max-plants", str(max_plants),
+                            "--log-every", "3600", *extra)
+        self.session = self.proc.client(self.endpoint).session  # raw zenoh: the load generator measures the wire itself
         self.arrivals = {}
         self.lat = []
         self.lock = threading.Lock()
@@ -114,8 +109,7 @@ class Bench:
 
     def stop(self):
         self.session.close()
-        self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(10)
+        self.proc.stop()
 
 
 def inference_us(model):

@@ -38,7 +38,7 @@ def main() -> None:
     ys = generate("rd-pt", args.plants, seed=31, progress=False).y[:, 1:].astype(np.float32)
     bench = _shared_benchmark(info.benchmark, info.meta["variant"])
     plants = [f"s{i}" for i in range(args.plants)]
-    print(f"| configuration | frames per plant | RSS MB | propagator cache entries |\n|---|---|---|---|")
+    print("| configuration | frames per plant | RSS MB | propagator cache entries |\n|---|---|---|---|")
     for name, cfg in (("classical", {"backend": "classical"}), ("onnx --shadow", {"shadow": True}),
                       ("onnx", {})):
         d = InProcessDaemon(info, DaemonConfig(daemon_id="soak", stale_after=3600.0, **cfg))

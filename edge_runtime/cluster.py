@@ -29,8 +29,6 @@ import threading
 import time
 from typing import Protocol
 
-import numpy as np
-
 from edge_runtime.plant import WarmStart
 from edge_runtime.protocol import decode_frame, encode_frame, frame_seq
 

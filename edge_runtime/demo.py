@@ -8,7 +8,6 @@ summary.
 """
 from __future__ import annotations
 
-import socket
 import tempfile
 import threading
 import time
@@ -20,14 +19,6 @@ from edge_runtime.keys import KeySpace
 from edge_runtime.metrics import rel_l2_global
 from edge_runtime.model import read_model
 from edge_runtime.protocol import decode_frame
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 KEYS = KeySpace()
@@ -47,12 +38,8 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
     """The daemon runs in its own process (`edge-observer run`, stopped by its PID), as it is
     deployed: sharing a process and its GIL with the simulator and the replay made the
     latency look 4x worse than it is."""
-    import signal
-    import subprocess
-    import sys
-
+    from edge_runtime.launch import Process, loopback_endpoint
     from edge_runtime.replay import Faults, replay
-    from edge_runtime.zenoh_transport import ConfigError, open_client
     from sim.dataset import load, save
     from sim.figure import observer_figure
     from sim.generate import generate
@@ -64,23 +51,25 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
     with tempfile.TemporaryDirectory() as tmp:  # the dataset round trip the sensor side would use
         save(ds, Path(tmp) / "instance.npz")
         ds = load(Path(tmp) / "instance.npz")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    args = [sys.executable, "-m", "edge_runtime.cli", "run", "--model", str(info.path), "-l", endpoint, "--id", DAEMON_ID,
+    endpoint = loopback_endpoint()
+    args = ["run", "--model", str(info.path), "-l", endpoint, "--id", DAEMON_ID,
             "--backend", backend, "--rerun-save", str(out / "demo.rrd"), "--log-every", "3600", "--stale-after", "60"]
     args += (["--hop", str(hop)] if hop else []) + (["--shadow"] if shadow else [])
     args += ["--fallback-threshold", str(threshold)] if threshold is not None else []
-    proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
+    import subprocess
+
+    proc = Process(*args, stderr=subprocess.PIPE)
     client = None
     try:
-        deadline = time.time() + 30
-        while client is None or _status(client) is None:  # the daemon takes a moment to listen
-            if proc.poll() is not None or time.time() > deadline:
-                raise ConnectionError("the demo daemon did not start: " + (proc.stderr.read() if proc.poll() is not None
-                                                                           else "timeout")[-300:].replace("\n", " "))
-            try:
-                client = client or open_client(endpoint, timeout=0.5)
-            except ConfigError:  # not listening yet
-                time.sleep(0.2)
+        try:
+            client = proc.client(endpoint)
+            deadline = time.time() + 30
+            while _status(client) is None:  # listening, not yet serving its status
+                if not proc.alive() or time.time() > deadline:
+                    raise ConnectionError("no status")
+                time.sleep(0.1)
+        except ConnectionError as e:
+            raise ConnectionError(f"the demo daemon did not start: {str(e).replace(chr(10), ' ')[-300:]}") from None
         got, monitor, done = [], {}, threading.Event()
         frames = len(ds.t) - 1
         expected = frames if info.kind == "recurrent" else (frames // (hop or info.window)) * (hop or info.window)
@@ -112,12 +101,7 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
     finally:
         if client is not None:
             client.close()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            raise
+        proc.stop(timeout=15)
     got.sort(key=lambda f: f.seq)
     seqs = np.array([f.seq for f in got])  # frames that got an estimate (a dropped frame has none)
     est = np.stack([f.values.reshape(info.nx, info.states) for f in got])

@@ -7,28 +7,24 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import threading
 import time
 
-from edge_runtime.demo import free_port
-from edge_runtime.protocol import frame_seq
 from edge_runtime.keys import KeySpace
-from edge_runtime.zenoh_transport import ConfigError, open_client
-
-CLI = [sys.executable, "-m", "edge_runtime.cli"]
+from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.protocol import frame_seq
 
 
 class LocalNet:
     def __init__(self, model: str, daemon_args=(), prefix: str = "edge-observer"):
         self.model, self.daemon_args, self.prefix = model, list(daemon_args), prefix
         self.keys = KeySpace(prefix)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.router = subprocess.Popen(CLI + ["router", "-l", self.endpoint], stderr=subprocess.DEVNULL)
-        self.daemons: dict[str, subprocess.Popen] = {}
+        self.endpoint = loopback_endpoint()
+        self.router = Process("router", "-l", self.endpoint)
+        self.daemons: dict[str, Process] = {}
         try:
-            self.session = open_client(self.endpoint)
-        except ConfigError:
+            self.session = self.router.client(self.endpoint)
+        except ConnectionError:
             self.close()
             raise RuntimeError("the router did not come up") from None
         self.lock = threading.Lock()
@@ -41,11 +37,10 @@ class LocalNet:
         with self.lock:
             self.received.append((plant, frame_seq(payload), now, payload))
 
-    def start(self, daemon_id: str, *extra: str, stderr=subprocess.DEVNULL) -> subprocess.Popen:
+    def start(self, daemon_id: str, *extra: str, stderr=subprocess.DEVNULL) -> Process:
         # no -m: the mode a user gets with --cluster by default (client)
-        proc = subprocess.Popen(CLI + ["run", "--model", self.model, "--cluster", "-e", self.endpoint,
-                                       "--id", daemon_id, "--prefix", self.prefix, "--log-every", "3600",
-                                       *self.daemon_args, *extra], stderr=stderr, text=True)
+        proc = Process("run", "--model", self.model, "--cluster", "-e", self.endpoint, "--id", daemon_id,
+                       "--prefix", self.prefix, "--log-every", "3600", *self.daemon_args, *extra, stderr=stderr)
         self.daemons[daemon_id] = proc
         return proc
 
@@ -54,9 +49,7 @@ class LocalNet:
         return [json.loads(payload) for _, payload in self.session.get(self.keys.all_status(), timeout=timeout)]
 
     def kill(self, daemon_id: str, sig=signal.SIGKILL) -> None:
-        proc = self.daemons.pop(daemon_id)
-        proc.send_signal(sig)
-        proc.wait(10)
+        self.daemons.pop(daemon_id).stop(sig)
 
     def status(self, daemon_id: str, timeout: float = 2.0) -> dict | None:
         for _, payload in self.session.get(self.keys.status(daemon_id), timeout=timeout):
@@ -90,11 +83,7 @@ class LocalNet:
             self.kill(d, signal.SIGTERM)
         if hasattr(self, "session"):
             self.session.close()
-        self.router.send_signal(signal.SIGTERM)
-        try:
-            self.router.wait(10)
-        except subprocess.TimeoutExpired:
-            self.router.kill()
+        self.router.stop()
 
 
 def owners(statuses: dict[str, dict]) -> dict[str, list[str]]:

@@ -4,7 +4,6 @@ import json
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -13,7 +12,7 @@ import pytest
 from helpers import wait_for
 
 from edge_runtime.metrics import rel_l2_global
-from edge_runtime.demo import free_port
+from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.protocol import decode_frame, encode_frame
 
 zenoh = pytest.importorskip("zenoh")
@@ -28,18 +27,6 @@ def client(config_name, endpoint, password=None):
     return zenoh.open(conf)
 
 
-def connect_when_up(config_name, endpoint, proc=None, timeout=30.0):
-    """A client of the daemon or router just started (retried while it comes up)."""
-    deadline = time.time() + timeout
-    while True:
-        try:
-            return client(config_name, endpoint)
-        except zenoh.ZError:
-            alive = proc is None or proc.poll() is None
-            assert alive and time.time() < deadline, proc.stderr.read()[-2000:] if proc and proc.poll() else ""
-            time.sleep(0.2)
-
-
 def _password(name):
     return re.search(r'password: "([^"]+)"', (CONFIGS / name).read_text()).group(1)
 
@@ -49,13 +36,12 @@ def test_only_the_daemon_publishes_estimates(tmp_path):
     # credentials live outside the repository: written here from the example client configs
     (tmp_path / "credentials.txt").write_text(
         f"sensor:{_password('sensor.json5')}\nconsumer:{_password('consumer.json5')}\n")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--model", "rd-exp-recurrent",
-                             "-c", str(CONFIGS / "daemon-acl.json5"), "-l", endpoint, "--id", "acl"],
-                            cwd=tmp_path, stderr=subprocess.PIPE, text=True)
+    endpoint = loopback_endpoint()
+    proc = Process("run", "--model", "rd-exp-recurrent", "-c", str(CONFIGS / "daemon-acl.json5"), "-l", endpoint,
+                   "--id", "acl", cwd=tmp_path, stderr=subprocess.PIPE)
     sessions = []
     try:
-        consumer = connect_when_up("consumer.json5", endpoint, proc)
+        consumer = proc.client(endpoint, open_one=lambda ep: client("consumer.json5", ep))
         sensor = client("sensor.json5", endpoint)
         other_consumer = client("consumer.json5", endpoint)  # (a session's own puts reach its own subscribers)
         sessions += [consumer, sensor, other_consumer]
@@ -80,12 +66,7 @@ def test_only_the_daemon_publishes_estimates(tmp_path):
     finally:
         for s in sessions:
             s.close()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            assert proc.wait(10) == 0
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            raise
+        assert proc.stop() == 0
 
 
 def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(tmp_path):
@@ -99,10 +80,8 @@ def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(t
     (tmp_path / "credentials.txt").write_text(
         f"daemon:{_password('cluster-daemon.json5')}\nsensor:{_password('sensor.json5')}\n"
         f"consumer:{_password('consumer.json5')}\n")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cli = [sys.executable, "-m", "edge_runtime.cli"]
-    procs = {"router": subprocess.Popen(cli + ["router", "-c", str(CONFIGS / "cluster-router-acl.json5"), "-l", endpoint],
-                                        cwd=tmp_path, stderr=subprocess.DEVNULL)}
+    endpoint = loopback_endpoint()
+    procs = {"router": Process("router", "-c", str(CONFIGS / "cluster-router-acl.json5"), "-l", endpoint, cwd=tmp_path)}
     sessions = []
 
     def status(member):
@@ -112,13 +91,13 @@ def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(t
         return None
 
     try:
-        consumer = connect_when_up("consumer.json5", endpoint)
+        consumer = procs["router"].client(endpoint, open_one=lambda ep: client("consumer.json5", ep))
         sensor = client("sensor.json5", endpoint)
         sessions += [consumer, sensor]
         for d in ("dA", "dB"):
-            procs[d] = subprocess.Popen(cli + ["run", "--model", "rd-exp-recurrent", "--cluster", "--cluster-warmup", "0.2",
-                                               "-c", str(CONFIGS / "cluster-daemon.json5"), "-e", endpoint, "--id", d,
-                                               "--log-every", "3600"], cwd=tmp_path, stderr=subprocess.DEVNULL)
+            procs[d] = Process("run", "--model", "rd-exp-recurrent", "--cluster", "--cluster-warmup", "0.2",
+                               "-c", str(CONFIGS / "cluster-daemon.json5"), "-e", endpoint, "--id", d,
+                               "--log-every", "3600", cwd=tmp_path)
         assert wait_for(lambda: all((s := status(d)) and s["cluster"]["serving"] and s["cluster"]["members"] == ["dA", "dB"]
                                     for d in ("dA", "dB")), timeout=30)
         token = sensor.liveliness().declare_token("edge-observer/@cluster/evil")  # refused by the router
@@ -162,8 +141,4 @@ def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(t
         for s in sessions:
             s.close()
         for p in procs.values():
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            p.stop()

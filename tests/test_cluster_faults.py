@@ -36,14 +36,13 @@ def test_a_wildcard_status_query_answers_for_every_member_and_a_duplicate_id_is_
         statuses = net.statuses()
         assert sorted(s["daemon"] for s in statuses) == ["dA", "dB"]
         assert sum(s["cluster"]["owned"] for s in statuses) == 8
+        first = net.daemons["dB"]
         dup = net.start("dB", stderr=subprocess.PIPE)
+        net.daemons["dB"] = first  # the first dB runs on; the refused one exits by itself
         assert dup.wait(30) == 2
-        err = dup.stderr.read().strip().splitlines()
+        err = dup.stderr_text().strip().splitlines()
         assert len(err) == 1 and "already in use" in err[0] and "dB" in err[0], err
-        net.daemons.pop("dB")  # the refused one has exited; the first dB runs on
-        net.daemons["dB"] = None
     finally:
-        net.daemons = {k: v for k, v in net.daemons.items() if v is not None}
         net.close()
 
 

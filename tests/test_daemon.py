@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import wait_for
 
-from edge_runtime.demo import free_port
+from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
@@ -32,21 +32,16 @@ class Daemon:
     """The daemon as a subprocess (torch made unimportable), stopped by its PID."""
 
     def __init__(self, model_path, tmp_path, *extra):
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = loopback_endpoint()
         self.rrd = tmp_path / "rec.rrd"
-        self.proc = subprocess.Popen([sys.executable, "-c", NO_TORCH, "run", "--model", str(model_path), "-l", self.endpoint,
-                                      "--id", "test", "--rerun-save", str(self.rrd), *extra],
-                                     stderr=subprocess.PIPE, text=True)
-        self.session = None
-        deadline = time.time() + 30
-        while self.session is None:  # the daemon takes a moment to listen
-            try:
-                self.session = zenoh.open(build_config(None, [], [self.endpoint], "client"))
-            except zenoh.ZError:
-                if time.time() > deadline or self.proc.poll() is not None:
-                    self.proc.kill()
-                    raise
-                time.sleep(0.2)
+        self.proc = Process("run", "--model", str(model_path), "-l", self.endpoint, "--id", "test",
+                            "--rerun-save", str(self.rrd), *extra, argv=[sys.executable, "-c", NO_TORCH],
+                            stderr=subprocess.PIPE)
+        try:  # a raw zenoh client: these tests check the daemon over zenoh itself
+            self.session = self.proc.client(self.endpoint, open_one=lambda ep: zenoh.open(build_config(None, [], [ep], "client")))
+        except ConnectionError:
+            self.proc.stop(signal.SIGKILL)
+            raise
         self.estimates = collections.defaultdict(list)
         self.sub = self.session.declare_subscriber("edge-observer/*/estimate", self._collect)
         deadline = time.time() + 20
@@ -69,12 +64,7 @@ class Daemon:
     def stop(self):
         self.sub.undeclare()
         self.session.close()
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
+        return self.proc.stop()
 
 
 

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from edge_runtime.daemon import Daemon, DaemonConfig
+from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
 from edge_runtime.sinks import SinkBase
 from edge_runtime.transport import intersects

@@ -1,7 +1,6 @@
 """`edge-observer router` on loopback: sensors, a daemon and consumers, all clients of one
 router, meet there; the router exits 0 on SIGTERM."""
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -9,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from edge_runtime.demo import free_port
+from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.protocol import decode_frame, encode_frame
 from edge_runtime.zenoh_transport import build_config
 
@@ -17,33 +16,18 @@ zenoh = pytest.importorskip("zenoh")
 CLI = [sys.executable, "-m", "edge_runtime.cli"]
 
 
-def _open_client(endpoint, deadline):
-    while True:
-        try:
-            return zenoh.open(build_config(None, [], [endpoint], "client"))
-        except zenoh.ZError:
-            assert time.time() < deadline, "router did not come up"
-            time.sleep(0.2)
-
-
-def _stop(proc):
-    proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise
+def _raw_client(endpoint):
+    return zenoh.open(build_config(None, [], [endpoint], "client"))
 
 
 def test_clients_meet_at_the_router():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen(CLI + ["router", "-l", endpoint], stderr=subprocess.PIPE, text=True)
+    endpoint = loopback_endpoint()
+    router = Process("router", "-l", endpoint)
     daemon = sensor = consumer = None
     try:
-        sensor = _open_client(endpoint, time.time() + 20)
-        daemon = subprocess.Popen(CLI + ["run", "--model", "rd-exp-recurrent", "-m", "client", "-e", endpoint,
-                                         "--id", "behind-router"], stderr=subprocess.PIPE, text=True)
-        consumer = _open_client(endpoint, time.time() + 5)
+        sensor = router.client(endpoint, open_one=_raw_client)
+        daemon = Process("run", "--model", "rd-exp-recurrent", "-m", "client", "-e", endpoint, "--id", "behind-router")
+        consumer = router.client(endpoint, open_one=_raw_client)
         got = []
         sub = consumer.declare_subscriber("edge-observer/a/estimate", lambda s: got.append(decode_frame(s.payload.to_bytes())))
         deadline = time.time() + 20
@@ -53,7 +37,7 @@ def test_clients_meet_at_the_router():
                 if reply.ok is not None:
                     status = json.loads(reply.ok.payload.to_bytes())
             time.sleep(0.1)
-        assert status is not None and daemon.poll() is None
+        assert status is not None and daemon.alive()
         for k in range(1, 6):
             sensor.put("edge-observer/a/y", encode_frame(k, k * 1.25e-3, [0.1 * k]))
             time.sleep(0.01)
@@ -67,8 +51,8 @@ def test_clients_meet_at_the_router():
             if s is not None:
                 s.close()
         if daemon is not None:
-            assert _stop(daemon) == 0
-        assert _stop(router) == 0
+            assert daemon.stop() == 0
+        assert router.stop() == 0
 
 
 def test_router_refuses_bad_flags():
