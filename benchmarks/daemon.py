@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from edge_runtime.keys import KeySpace
 from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
@@ -48,12 +49,13 @@ class Bench:
         self.arrivals = {}
         self.lat = []
         self.lock = threading.Lock()
-        self.sub = self.session.declare_subscriber("edge-observer/*/estimate", self._on)
+        self.keys = KeySpace()
+        self.sub = self.session.declare_subscriber(self.keys.subscription(None, "estimate"), self._on)
         self.y = np.ones(self.info.measurements, np.float32)
 
     def _on(self, sample):
         now = time.perf_counter()
-        plant = str(sample.key_expr).split("/")[1]
+        plant, _ = self.keys.plant_of(str(sample.key_expr), "estimate")
         seq = decode_frame(sample.payload.to_bytes()).seq
         with self.lock:
             sent = self.arrivals.pop((plant, seq), None)
@@ -62,7 +64,7 @@ class Bench:
 
     def first_estimate_s(self, y=None):
         y = self.y if y is None else y
-        pub = self.session.declare_publisher("edge-observer/warm/y")
+        pub = self.session.declare_publisher(self.keys.key("warm", "y"))
         seq = 0
         while True:
             seq += 1
@@ -75,7 +77,7 @@ class Bench:
                 return self.t_start, time.perf_counter() - self.t_start
 
     def run_plants(self, plants, seconds, frames_per_window):
-        pubs = [self.session.declare_publisher(f"edge-observer/p{i}-{plants}/y") for i in range(plants)]
+        pubs = [self.session.declare_publisher(self.keys.key(f"p{i}-{plants}", "y")) for i in range(plants)]
         time.sleep(0.3)
         with self.lock:
             self.lat = []
@@ -101,7 +103,7 @@ class Bench:
 
     def daemon_latency_us(self, plant):
         """The daemon's own arrival-to-publication latency for one plant (its status reply)."""
-        for reply in self.session.get("edge-observer/@status/bench", timeout=5.0):
+        for reply in self.session.get(self.keys.status("bench"), timeout=5.0):
             lat = json.loads(reply.ok.payload.to_bytes())["plants"].get(plant, {}).get("latency_us")
             if lat:
                 return lat["p50"], lat["p99"]

@@ -16,6 +16,7 @@ import numpy as np
 
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.keys import KeySpace
 from edge_runtime.sinks import EstimatePublisher, SinkBase
 from edge_runtime.protocol import encode_frame, frame_seq
 from sim.generate import generate
@@ -42,15 +43,17 @@ class FleetClient:
     GIL), the seq read from the frame header alone."""
 
     def __init__(self, session, plants: int, frames: int):
+        self.keys = KeySpace()
         self.index = {f"f{i}-{plants}": i for i in range(plants)}
         self.sent = np.full((plants, frames + 1), np.nan)
         self.back = np.full((plants, frames + 1), np.nan)
         self.extra = 0  # estimates for a (plant, seq) already received: duplicates
-        self.sub = session.declare_subscriber(f"edge-observer/f$*-{plants}/estimate", self._on)
+        # one subscription for this fleet's plants only (zenoh's `$*` within a chunk)
+        self.sub = session.declare_subscriber(self.keys.subscription(f"f$*-{plants}", "estimate"), self._on)
 
     def _on(self, sample):
         now = time.perf_counter()
-        i = self.index.get(str(sample.key_expr).split("/")[1])
+        i = self.index.get(self.keys.plant_of(str(sample.key_expr), "estimate")[0])
         seq = frame_seq(sample.payload.to_bytes())
         if i is not None and seq < self.back.shape[1]:
             if self.back[i, seq] == self.back[i, seq]:  # not NaN: seen before
@@ -69,7 +72,7 @@ def run_fleet(bench, plants: int, seconds: float, ys: np.ndarray) -> dict:
     tick = min(0.005, h / 2)
     frames = max(2, int(round(seconds / h)))
     client = FleetClient(bench.session, plants, frames)
-    keys = [f"edge-observer/f{i}-{plants}/y" for i in range(plants)]  # session puts: no declaration storm
+    keys = [client.keys.key(f"f{i}-{plants}", "y") for i in range(plants)]  # session puts: no declaration storm
     k_max = ys.shape[1] - 1
     payloads = {}  # encoded ahead: the generator's time goes to zenoh, not to encoding
     for k in range(frames):
