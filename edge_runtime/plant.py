@@ -95,20 +95,28 @@ class WarmStart(NamedTuple):
         ch._warm_start(self)
 
 
-class Bounds(NamedTuple):
+class Bounds:
     """What a plausible state and measurement of the model's benchmark can be: per-field
-    (low, high) arrays, [S] for states, [M] for measurements (sim's bounds)."""
-    state_low: np.ndarray
-    state_high: np.ndarray
-    measurement_low: np.ndarray
-    measurement_high: np.ndarray
+    (low, high), [S] for states, [M] for measurements (sim's bounds).  The checks are on the
+    worker's path for every frame: one reduction for a state (NaN and Inf fail it too), plain
+    float comparisons for the few values of a measurement."""
+
+    def __init__(self, state_low, state_high, measurement_low, measurement_high):
+        self.state_low, self.state_high = np.asarray(state_low, np.float64), np.asarray(state_high, np.float64)
+        self._mid = ((self.state_low + self.state_high) / 2).astype(np.float32)
+        self._inv_half = (2 / (self.state_high - self.state_low)).astype(np.float32)
+        self.measurement_bounds = list(zip(np.asarray(measurement_low, float).tolist(),
+                                           np.asarray(measurement_high, float).tolist()))
 
     def state_ok(self, state: np.ndarray) -> bool:
         """state [..., S] finite and within the bounds."""
-        return bool(np.all(np.isfinite(state)) and np.all(state >= self.state_low) and np.all(state <= self.state_high))
+        dev = np.abs(state - self._mid)
+        dev *= self._inv_half
+        return bool(dev.max() <= 1.0)  # NaN: False
 
-    def measurement_ok(self, y: np.ndarray) -> bool:
-        return bool(np.all(y >= self.measurement_low) and np.all(y <= self.measurement_high))
+    def measurement_ok(self, y) -> bool:
+        """y [M], finite values only (checked before)."""
+        return all(lo <= v <= hi for v, (lo, hi) in zip(y, self.measurement_bounds))
 
 
 class PlantChannel:
@@ -258,9 +266,10 @@ class PlantChannel:
             return "count"
         if frame.flags:
             return "reserved_flags"
-        if not np.all(np.isfinite(frame.values)) or not math.isfinite(frame.t):
+        values = frame.values.tolist()  # a few floats: plain comparisons beat numpy's per-call cost
+        if not all(math.isfinite(v) for v in values) or not math.isfinite(frame.t):
             return "non_finite"
-        if self.bounds is not None and not self.bounds.measurement_ok(frame.values):
+        if self.bounds is not None and not self.bounds.measurement_ok(values):
             return "out_of_range"
         if self.last_seq is not None:
             if frame.seq == self.last_seq:
@@ -274,12 +283,11 @@ class PlantChannel:
     def release(self, estimates) -> list:
         """[(seq, t, estimate, arrival)] for the estimates the observer released; none when one
         of them is not finite (the observer restarts then, counted)."""
-        if not all(np.all(np.isfinite(e)) for e in estimates):
-            self.counters["non_finite_estimate"] += 1
-            self._restart(None)
-            return []
-        if self.bounds is not None and not all(self.bounds.state_ok(e) for e in estimates):
-            self.counters["out_of_range_estimate"] += 1
+        ok = all(self.bounds.state_ok(e) for e in estimates) if self.bounds is not None else \
+            all(np.all(np.isfinite(e)) for e in estimates)
+        if not ok:  # (the rare path: which of the two)
+            finite = all(np.all(np.isfinite(e)) for e in estimates)
+            self.counters["non_finite_estimate" if not finite else "out_of_range_estimate"] += 1
             self._restart(None)
             return []
         out = []

@@ -20,6 +20,7 @@ the caller's thread, which makes the daemon's tests deterministic and socket-fre
 """
 from __future__ import annotations
 
+import functools
 import logging
 import re
 import threading
@@ -73,6 +74,7 @@ def _chunks_intersect(a: str, b: str) -> bool:
     return "$*" in b and re.fullmatch(_chunk_regex(b), a.replace("$*", "")) is not None
 
 
+@functools.lru_cache(maxsize=65536)  # the bus asks the same pairs for every put
 def intersects(a: str, b: str) -> bool:
     """Whether key expressions a and b share a key (`*` one chunk, `**` any number, `$*`
     within a chunk; `@` chunks are verbatim)."""
