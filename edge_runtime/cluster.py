@@ -29,8 +29,10 @@ import threading
 import time
 from typing import Protocol
 
+import numpy as np
+
 from edge_runtime.plant import WarmStart
-from edge_runtime.protocol import decode_frame, encode_frame, frame_seq
+from edge_runtime.protocol import HEADER_SIZE, FrameError, decode_frame, encode_frame, frame_seq
 
 log = logging.getLogger("edge-observer")
 
@@ -138,20 +140,24 @@ class StandbyRecord:
                 self.seen_set.discard(self.seen_seqs.popleft())
 
     def published(self, payload: bytes) -> bool:
-        """An estimate put by the plant's owner (or by anyone): taken when plausible."""
-        try:
-            f = decode_frame(payload)
-        except ValueError:
+        """An estimate put by the plant's owner (or by anyone): taken when plausible.  On the
+        path of every estimate a standby sees, so it reads the header and the values only
+        (the takeover decodes and checks the whole frame, checksum included)."""
+        if len(payload) < HEADER_SIZE + 4:
             self.refused["malformed"] += 1
             return False
+        seq, n = frame_seq(payload), int.from_bytes(payload[6:8], "little")
         with self.lock:
-            if f.seq not in self.seen_set:
+            if seq not in self.seen_set:
                 self.refused["unseen_seq"] += 1
                 return False
-        if self.plausible is not None and not self.plausible(f.values):
+        if len(payload) != HEADER_SIZE + 4 * n + 4:
+            self.refused["malformed"] += 1
+            return False
+        if self.plausible is not None and not self.plausible(np.frombuffer(payload, "<f4", n, HEADER_SIZE)):
             self.refused["implausible"] += 1
             return False
-        self.own_estimate(payload, f.seq)
+        self.own_estimate(payload, seq)
         return True
 
     def own_estimate(self, payload: bytes, seq: int, index: int | None = None) -> None:
@@ -347,8 +353,11 @@ class ClusterMember:
         estimate, index, frames, overflowed = rec.take()
         state = seq = t = None
         if estimate is not None:
-            f = decode_frame(estimate)
-            if self.host.plausible(f.values):  # (checked when taken; the bounds may be the only check)
+            try:
+                f = decode_frame(estimate)  # the whole frame, checksum included, once
+            except FrameError:
+                f = None
+            if f is not None and self.host.plausible(f.values):
                 state, seq, t = f.values, f.seq, f.t
         if state is None or overflowed:
             self.counters["takeovers_cold"] += 1

@@ -59,8 +59,11 @@ def check_prefix(prefix: str) -> str:
 class KeySpace:
     """The keys under one prefix."""
 
+    VALID_IDS_KEPT = 65536  # plant ids known valid (cleared when full: unseen ids cost a check, never memory)
+
     def __init__(self, prefix: str = "edge-observer"):
         self.prefix = check_prefix(prefix)
+        self._valid: set[str] = set()  # on the path of every sample: an id is checked once
 
     def key(self, plant: str, suffix: str) -> str:
         return f"{self.prefix}/{plant}/{suffix}"
@@ -100,4 +103,11 @@ class KeySpace:
         if not (key.startswith(head) and key.endswith(tail)) or len(key) < len(head) + len(tail):
             return None, "unknown_key"
         plant = key[len(head):-len(tail)]
-        return (None, "bad_plant_id") if id_problem(plant) else (plant, None)
+        if plant in self._valid:
+            return plant, None
+        if id_problem(plant):
+            return None, "bad_plant_id"
+        if len(self._valid) >= self.VALID_IDS_KEPT:
+            self._valid.clear()
+        self._valid.add(plant)
+        return plant, None

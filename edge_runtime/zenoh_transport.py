@@ -9,9 +9,12 @@ routers, TLS and access control work as zenoh documents them; -l/-e/-m then over
 from __future__ import annotations
 
 import json
+import logging
 import time
 
 from edge_runtime.transport import call_safely
+
+log = logging.getLogger("edge-observer")
 
 
 class ConfigError(ValueError):
@@ -94,8 +97,13 @@ class ZenohTransport:
         self.close()
 
     def subscribe(self, key_expr, handler):
-        return self.session.declare_subscriber(
-            key_expr, lambda s: call_safely(handler, str(s.key_expr), s.payload.to_bytes()))
+        def on_sample(s):  # every sample of a fleet passes here: one Python frame, no more
+            try:
+                handler(str(s.key_expr), s.payload.to_bytes())
+            except Exception:  # noqa: BLE001 - zenoh would only log it
+                log.exception("transport callback failed")
+
+        return self.session.declare_subscriber(key_expr, on_sample)
 
     def watch(self, key_expr, handler):
         put = self._put_kind
