@@ -29,10 +29,9 @@ import threading
 import time
 from typing import Protocol
 
-import numpy as np
 
 from edge_runtime.plant import WarmStart
-from edge_runtime.protocol import HEADER_SIZE, FrameError, decode_frame, encode_frame, frame_seq
+from edge_runtime.protocol import FrameError, decode_frame, encode_frame, frame_seq, frame_values_unchecked
 
 log = logging.getLogger("edge-observer")
 
@@ -143,18 +142,16 @@ class StandbyRecord:
         """An estimate put by the plant's owner (or by anyone): taken when plausible.  On the
         path of every estimate a standby sees, so it reads the header and the values only
         (the takeover decodes and checks the whole frame, checksum included)."""
-        if len(payload) < HEADER_SIZE + 4:
+        values = frame_values_unchecked(payload)
+        if values is None:
             self.refused["malformed"] += 1
             return False
-        seq, n = frame_seq(payload), int.from_bytes(payload[6:8], "little")
+        seq = frame_seq(payload)
         with self.lock:
             if seq not in self.seen_set:
                 self.refused["unseen_seq"] += 1
                 return False
-        if len(payload) != HEADER_SIZE + 4 * n + 4:
-            self.refused["malformed"] += 1
-            return False
-        if self.plausible is not None and not self.plausible(np.frombuffer(payload, "<f4", n, HEADER_SIZE)):
+        if self.plausible is not None and not self.plausible(values):
             self.refused["implausible"] += 1
             return False
         self.own_estimate(payload, seq)

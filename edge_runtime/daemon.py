@@ -130,7 +130,6 @@ class Daemon:
         self.transport = transport
         self.config = config = config or DaemonConfig()
         self.keys = KeySpace(config.prefix)
-        self.fixed_plants = [check_id(p) for p in config.plants]
         self.id = check_id(config.daemon_id or f"{os.uname().nodename}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
                            "daemon id")
         if config.backend == "classical" or config.shadow:  # refuse at start, not at every frame
@@ -488,7 +487,7 @@ class Daemon:
         wanted = ["y", "reset"] + (["truth"] if any(s.wants_truth for s in self.sinks) else [])
         handlers = {"y": self._on_y, "reset": self._on_reset, "truth": self._on_truth}
         return [(self.keys.subscription(plant, suffix), handlers[suffix])
-                for plant in self.fixed_plants or [None] for suffix in wanted]
+                for plant in self.config.plants or [None] for suffix in wanted]
 
     def start(self):
         if self.transport.token_exists(self.keys.alive(self.id)):  # two daemons under one id would serve twice
@@ -504,7 +503,7 @@ class Daemon:
         self.thread = threading.Thread(target=self._worker, name="observer-worker", daemon=True)
         self.thread.start()
         log.info("serving %s (%s, %s backend) as %s under %s/%s", self.info.path.name, self.info.kind,
-                 self.config.backend, self.id, self.keys.prefix, ",".join(self.fixed_plants) or "*")
+                 self.config.backend, self.id, self.keys.prefix, ",".join(self.config.plants) or "*")
 
     def stop(self, timeout: float = 5.0):
         """Stop taking input, finish what is queued, flush the sinks, close the transport."""

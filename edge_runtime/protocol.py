@@ -63,6 +63,18 @@ def frame_seq(data: bytes) -> int:
     return int.from_bytes(data[8:16], "little")
 
 
+def frame_values_unchecked(data: bytes) -> np.ndarray | None:
+    """The values of an encoded frame whose length fits its header, without the checksum or
+    the magic (None otherwise): for a hot path that will decode the frame fully before it
+    relies on it (a cluster standby keeping estimates)."""
+    if len(data) < HEADER_SIZE + 4:
+        return None
+    n = int.from_bytes(data[6:8], "little")
+    if len(data) != HEADER_SIZE + 4 * n + 4:
+        return None
+    return np.frombuffer(data, "<f4", n, HEADER_SIZE)
+
+
 def decode_frame(data: bytes) -> Frame:
     data = bytes(data)
     if len(data) < HEADER_SIZE + 4:
