@@ -7,8 +7,11 @@ import math
 import sys
 from pathlib import Path
 
+from edge_runtime import logs, run_config
 from edge_runtime.keys import check_id, check_prefix
+from edge_runtime.logs import FORMATS
 from edge_runtime.model import ModelError, read_model, shipped_models
+from edge_runtime.prometheus import PLANT_LIMIT, MetricsServer, parse_address
 from edge_runtime.zenoh_transport import ConfigError, build_config, lease_seconds, open_transport
 from sim import BENCHMARKS
 from sim.dataset import DatasetError
@@ -82,7 +85,8 @@ def _prefix(text: str):
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """Every subcommand and flag (the `run` subparser also defines the --config file's keys)."""
     ap = _Parser(prog=PROG, description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
     i = sub.add_parser("info", help="a model's metadata and I/O")
@@ -90,7 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     i.add_argument("--json", action="store_true", help="the raw metadata as JSON")
     sub.add_parser("models", help="list the shipped models with their test errors")
     r = sub.add_parser("run", help="the daemon: measurements in over zenoh, estimates out")
-    r.add_argument("--model", required=True, help="shipped name (<benchmark>-<kind>) or .onnx path")
+    r.add_argument("--config", default=None, metavar="FILE.toml", help="the flags as a TOML file: one key per flag, "
+                   "dashes as underscores (edge_runtime/configs/daemon.example.toml); flags given here override it")
+    r.add_argument("--print-config", action="store_true", help="print the effective configuration (defaults < "
+                   "--config file < flags) as TOML, check it, and exit")
+    r.add_argument("--model", default=None, help="shipped name (<benchmark>-<kind>) or .onnx path (required, "
+                   "here or in the config file)")
     r.add_argument("--plant", action="append", default=[], type=_id("--plant"),
                    help="serve only these plants (repeatable)")
     r.add_argument("--backend", choices=("onnx", "classical"), default="onnx")
@@ -103,11 +112,19 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--max-batch", type=POSITIVE_INT, default=256, help="plants per batched observer step (default 256)")
     r.add_argument("--id", default=None, type=_id("--id"), help="daemon id (default host-pid-random)")
     r.add_argument("--log-every", type=POSITIVE, default=5.0, help="seconds between counter log lines")
+    r.add_argument("--log-format", choices=FORMATS, default="text", help="text (default) or json: one JSON object "
+                   "a line with time, level, event, plant and counters, for journald or a log shipper")
+    r.add_argument("--metrics", default=None, metavar="HOST:PORT", help="serve Prometheus metrics on "
+                   "http://HOST:PORT/metrics (PORT alone: 127.0.0.1; default: off)")
+    r.add_argument("--metrics-plants", type=POSITIVE_INT, default=PLANT_LIMIT, metavar="N",
+                   help=f"per-plant metric series while at most N plants are served, daemon-wide sums only "
+                   f"above (default {PLANT_LIMIT})")
     rc = r.add_argument_group("cluster")
     rc.add_argument("--cluster", action="store_true", help="share the prefix's plants with the other --cluster "
                     "daemons on the zenoh network (liveliness membership, rendezvous hashing, warm takeover)")
     rc.add_argument("--cluster-warmup", type=_number(float, 0), default=None, metavar="S",
-                    help="seconds a joining member only watches (standby records) before it serves (default 1.5 h)")
+                    help="seconds a joining member only watches (standby records) before it serves (default 1.5 frame "
+                    "intervals)")
     ra = r.add_argument_group("run-time assurance")
     ra.add_argument("--shadow", action="store_true", help="run the PDE observer beside the neural one, publish "
                     "<prefix>/<plant>/monitor frames [divergence, source]")
@@ -144,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
     _zenoh_flags(p, default_mode="client")
     ro = sub.add_parser("router", help="a zenoh router where sensors, consumers and daemons meet (loopback default)")
-    ro.add_argument("-c", "--config", default=None, help="zenoh JSON5 config file, applied as given")
+    ro.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
     ro.add_argument("-l", "--listen", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
     ro.add_argument("-e", "--connect", action="append", default=[], help="another router to connect to")
     dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
@@ -159,19 +176,25 @@ def main(argv: list[str] | None = None) -> int:
     dm.add_argument("--shadow", action="store_true", help="run the PDE observer as the shadow (run-time assurance)")
     dm.add_argument("--fallback-threshold", type=POSITIVE, default=None, metavar="D", help="with --shadow")
     dm.add_argument("--scale", type=_number(float), default=1.0, help="fault: measurements times S")
-    args = ap.parse_args(argv)
+    ap.run_parser = r  # the one definition of the run flags and the config file's keys
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    r = ap.run_parser
+    tokens = list(sys.argv[1:] if argv is None else argv)
+    args = ap.parse_args(tokens)
     try:
         if args.command == "run":
-            return _run(args)
+            return _run(run_config.merge(r, args, tokens[1:]), r)
         if args.command == "replay":
             return _replay(args)
         if args.command == "router":
-            import logging
-
             from edge_runtime.router import run_router
 
-            logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-            return run_router(args.config, args.listen, args.connect)
+            logs.setup("text")
+            return run_router(args.zenoh_config, args.listen, args.connect)
         if args.command == "demo":
             from edge_runtime.demo import demo, summary_text
 
@@ -200,25 +223,27 @@ def main(argv: list[str] | None = None) -> int:
 
 def _zenoh_flags(p, default_mode=None):
     p.add_argument("--prefix", default="edge-observer", type=_prefix, help="key prefix (default edge-observer)")
-    p.add_argument("-c", "--config", default=None, help="zenoh JSON5 config file, applied as given")
+    p.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
     p.add_argument("-l", "--listen", action="append", default=[], help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("-e", "--connect", action="append", default=[], help="endpoint to connect to")
     p.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=default_mode)
 
 
 def _transport(args):
-    return open_transport(build_config(args.config, args.listen, args.connect, args.mode))
+    return open_transport(build_config(args.zenoh_config, args.listen, args.connect, args.mode))
 
 
-def _run(args) -> int:
-    import logging
-
+def _run(args, parser) -> int:
     from edge_runtime.assurance import AssuranceConfig
     from edge_runtime.daemon import Daemon, DaemonConfig, run_until_signal
     from edge_runtime.keys import KeySpace
     from edge_runtime.sinks import EstimatePublisher
+    from edge_runtime.supervision import Notifier
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.model is None:
+        raise ValueError("--model is required (a flag, or the key model in the --config file)")
+    if args.metrics is not None:
+        parse_address(args.metrics)
     if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
         raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
     info = read_model(args.model)
@@ -230,13 +255,18 @@ def _run(args) -> int:
             raise ValueError(f"--cluster members are clients of a zenoh router (-m client, the default with "
                              f"--cluster): not -m {args.mode}")
         args.mode = "client"
-    conf = build_config(args.config, args.listen, args.connect, args.mode)
+    conf = build_config(args.zenoh_config, args.listen, args.connect, args.mode)
     config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, hop=args.hop,
                           threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
                           max_batch=args.max_batch,
                           daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
                           stale_after=args.stale_after, evict_after=args.evict_after, cluster=args.cluster,
                           cluster_warmup=args.cluster_warmup, lease_s=lease_seconds(conf))
+    if args.print_config:  # checked as far as it goes without opening a socket
+        print(run_config.to_toml(parser, args), end="")
+        return 0
+    notifier = Notifier.from_environment()
+    logs.setup(args.log_format)
     transport = open_transport(conf)
     # the estimate goes out on zenoh first: visualisation never delays it
     sinks = [EstimatePublisher(transport, KeySpace(config.prefix))]
@@ -248,11 +278,18 @@ def _run(args) -> int:
                 sinks.append(RerunSink(info, args.rerun_save, args.rerun_connect))
             except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
                 raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
-        daemon = Daemon(transport, info, config, sinks)
+        daemon = Daemon(transport, info, config, sinks, notifier=notifier)
+        metrics = MetricsServer(daemon, args.metrics, args.metrics_plants) if args.metrics else None
     except ValueError:
+        for sink in sinks[1:]:
+            sink.close()
         transport.close()
         raise
-    return run_until_signal(daemon)
+    try:
+        return run_until_signal(daemon)
+    finally:
+        if metrics is not None:
+            metrics.close()
 
 
 def _replay(args) -> int:

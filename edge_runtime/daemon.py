@@ -23,13 +23,16 @@ from dataclasses import dataclass, field
 
 from edge_runtime.assurance import AssuranceConfig
 from edge_runtime.cluster import ClusterMember
+from edge_runtime.histogram import Histogram, batch_buckets, latency_buckets
 from edge_runtime.keys import KeySpace, check_id, check_prefix
+from edge_runtime.logs import fields
 from edge_runtime.model import ModelInfo
 from edge_runtime.observers import benchmark_problem, push_many, value_bounds
-from edge_runtime.plant import PlantChannel, WarmStart
+from edge_runtime.plant import PlantChannel, WarmStart, counter_totals
 from edge_runtime.protocol import decode_frame
 from edge_runtime.sinks import EstimatePublisher, Sink
 from edge_runtime.slot import ModelSlot
+from edge_runtime.supervision import Notifier
 
 BACKENDS = ("onnx", "classical")
 UNSERVED_IDS_KEPT = 1024  # plant ids refused at the plant limit that the status lists (the count is exact)
@@ -123,10 +126,12 @@ class DaemonConfig:
 class Daemon:
     """`Daemon(transport, info, config, sinks)`; `sinks` default: the estimate publisher on
     the transport.  `runner`: an `OnnxRunner` to use instead of the slot's own (a test's
-    stand-in)."""
+    stand-in).  `notifier`: systemd supervision (edge_runtime.supervision; default: none,
+    `run` passes `Notifier.from_environment()`): READY after start, WATCHDOG from the worker
+    loop, STOPPING at stop."""
 
     def __init__(self, transport, info: ModelInfo, config: DaemonConfig | None = None,
-                 sinks: list[Sink] | None = None, runner=None):
+                 sinks: list[Sink] | None = None, runner=None, notifier: Notifier | None = None):
         self.transport = transport
         self.config = config = config or DaemonConfig()
         self.keys = KeySpace(config.prefix)
@@ -169,6 +174,12 @@ class Daemon:
                                     lease_s=config.lease_s) if config.cluster else None
         self.step_us_per_plant: float | None = None  # running mean of the observer call's cost per plant
         self.step_seconds = 0.0  # seconds spent in observer calls in all (the worker's)
+        self.latency = Histogram(latency_buckets(info.h))  # arrival -> publication (the worker's)
+        self.batch_sizes = Histogram(batch_buckets(config.max_batch))  # plants per observer call (the worker's)
+        # counters of the plants no longer served here (evicted, given up): the daemon-wide
+        # sums (--metrics) include them, so they never go down (under self.lock)
+        self.retired = collections.Counter()
+        self.notifier = notifier or Notifier(None)
 
     @property
     def info(self) -> ModelInfo:
@@ -184,7 +195,8 @@ class Daemon:
         if problem:
             self.counters[problem] += 1
             if self.counters[problem] == 1 or self.counters[problem] % 1000 == 0:
-                log.warning("%s: refused a frame on %r (%d so far)", problem, key[:200], self.counters[problem])
+                log.warning("%s: refused a frame on %r (%d so far)", problem, key[:200], self.counters[problem],
+                            extra=fields("frame_refused", counters={problem: self.counters[problem]}))
         return plant
 
     def channel(self, plant: str) -> PlantChannel | None:
@@ -205,7 +217,7 @@ class Daemon:
         ch = self.channels[plant] = PlantChannel(plant, slot.observer(), slot.info.measurements,
                                                  self.config.queue_limit, slot.shadow(), self.stale_after, self.bounds)
         self.unserved.pop(plant, None)
-        log.info("new plant %r", plant)
+        log.info("new plant %r", plant, extra=fields("plant_new", plant))
         return ch
 
     def _refuse(self, plant: str) -> None:
@@ -219,7 +231,8 @@ class Daemon:
         n = self.counters["plants_refused_frames"]
         if n == 1 or n % 1000 == 0:
             log.warning("plant limit %d reached: refusing plant %r (%d frames refused so far)",
-                        self.config.max_plants, plant, n)
+                        self.config.max_plants, plant, n,
+                        extra=fields("plant_refused", plant, {"plants_refused_frames": n}))
 
     def _evict_for(self, plant: str) -> bool:
         """(under self.lock) At the plant limit: drop the plant silent longest, if it is stale
@@ -237,9 +250,11 @@ class Daemon:
         """(under self.lock)"""
         del self.channels[ch.plant]
         ch.closed = True
+        self.retired.update(counter_totals(ch.status()))
         self.counters["evicted"] += 1
         log.info("plant %r evicted after %.1f s of silence (%s); %d evicted so far", ch.plant,
-                 ch.silent_for(time.monotonic()), why, self.counters["evicted"])
+                 ch.silent_for(time.monotonic()), why, self.counters["evicted"],
+                 extra=fields("plant_evicted", ch.plant, {"evicted": self.counters["evicted"]}))
 
     # --- the narrow face a ClusterMember uses ----------------------------------------------
     def owned(self) -> list[str]:
@@ -254,6 +269,7 @@ class Daemon:
             if ch is None:
                 return None
             ch.closed = True
+            self.retired.update(counter_totals(ch.status()))
             if ch.last_estimate is None:
                 return None
             seq, t, est = ch.last_estimate
@@ -324,11 +340,15 @@ class Daemon:
     def status(self) -> dict:
         with self.lock:
             plants = {p: ch.status() for p, ch in self.channels.items()}
+            retired = dict(self.retired)
         cfg, info = self.config, self.info
         return {"daemon": self.id, "uptime_s": round(time.time() - self.started, 3), "backend": cfg.backend,
                 "model": {**info.identity(), "path": str(info.path), "window": info.window,
                           "hop": cfg.hop, "test_rel_l2": info.test_rel_l2},
                 "generation": self.generation, "observer_step_s_total": round(self.step_seconds, 6),
+                "observer_step_us_per_plant": self.step_us_per_plant,
+                "histograms": {"latency_s": self.latency.snapshot(), "batch_size": self.batch_sizes.snapshot()},
+                "retired": retired,
                 "plants": plants, "batch_cap": self.batch_cap(), "plants_refused_frames": self.counters["plants_refused_frames"],
                 "plants_unserved": len(self.unserved), "unserved": list(self.unserved)[-20:],
                 "evicted": self.counters["evicted"], "stale_after_s": self.stale_after,
@@ -352,7 +372,8 @@ class Daemon:
         for ch in channels:
             ch.observer = slot.continue_from(ch.observer)
         self.generation += 1
-        log.info("serving %s from now on (generation %d)", slot.info.path.name, self.generation)
+        log.info("serving %s from now on (generation %d)", slot.info.path.name, self.generation,
+                 extra=fields("model_swapped"))
 
     def work_once(self) -> bool:
         """One frame from every plant that had work when the round began: validated per plant,
@@ -393,23 +414,27 @@ class Daemon:
             t0 = time.perf_counter()
             results = push_many([ch.observer for ch, _ in ready], [m.frame.values for _, m in ready])
             spent = time.perf_counter() - t0
+            self.batch_sizes.observe(len(ready))
             self.step_seconds += spent
             per_plant = spent * 1e6 / len(ready)
             prev = self.step_us_per_plant
             self.step_us_per_plant = per_plant if prev is None else 0.8 * prev + 0.2 * per_plant
         except Exception:  # noqa: BLE001 - a failing step must not stop the daemon
-            log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready][:20])
+            log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready][:20],
+                          extra=fields("observer_failed"))
             for ch, _ in ready:
                 ch.step_failed()
             return
         for (ch, m), estimates in zip(ready, results):
             if isinstance(estimates, Exception):  # this plant's own step failed: it restarts alone
-                log.warning("plant %r: observer step failed (%s); observer restarted", ch.plant, estimates)
+                log.warning("plant %r: observer step failed (%s); observer restarted", ch.plant, estimates,
+                            extra=fields("observer_failed", ch.plant))
                 ch.step_failed()
                 continue
             released = ch.release(estimates)
             if not released and estimates:  # withheld: both observers restarted, the shadow skips this frame too
-                log.warning("plant %r: non-finite or out-of-range estimate withheld, observer restarted", ch.plant)
+                log.warning("plant %r: non-finite or out-of-range estimate withheld, observer restarted", ch.plant,
+                            extra=fields("estimate_withheld", ch.plant))
                 continue
             if ch.shadow is None:
                 for seq, t, est, arrival in released:
@@ -419,6 +444,7 @@ class Daemon:
 
     def _emit(self, ch, seq, t, est, arrival, flags=0):
         latency = time.perf_counter() - arrival
+        self.latency.observe(latency)
         for sink in self.sinks:
             sink.estimate(ch.plant, seq, t, est, latency, flags)
         ch.published(arrival, seq, t, est)
@@ -435,7 +461,8 @@ class Daemon:
                                                                                               flags), monitor)
         for seq, d, fallback in switches:
             log.warning("plant %r: %s at seq %d (divergence %.3g)", ch.plant,
-                        "fallback to the PDE observer" if fallback else "back to the neural observer", seq, d)
+                        "fallback to the PDE observer" if fallback else "back to the neural observer", seq, d,
+                        extra=fields("fallback" if fallback else "fallback_return", ch.plant))
         if resync_to is not None:
             ch.observer.resync(resync_to)
 
@@ -460,6 +487,7 @@ class Daemon:
     def _worker(self):
         next_log = time.time() + self.config.log_every
         while True:
+            self.notifier.watchdog()  # here, not on a timer: a stuck worker stops the pings
             if time.monotonic() >= self.next_tick:
                 self.next_tick = time.monotonic() + TICK_S
                 self.tick()
@@ -478,7 +506,9 @@ class Daemon:
             log.info("plant %s: received %d accepted %d published %d rejected %d %s gaps %d dropped %d resets %d "
                      "non-finite estimates %d latency p50 %.0f us p99 %.0f us", plant, s["received"], s["accepted"],
                      s["published"], s["rejected_total"], s["rejected"], s["gaps"], s["dropped_overload"],
-                     s["resets"], s["non_finite_estimate"], lat.get("p50", float("nan")), lat.get("p99", float("nan")))
+                     s["resets"], s["non_finite_estimate"], lat.get("p50", float("nan")), lat.get("p99", float("nan")),
+                     extra=fields("plant_counters", plant, {**counter_totals(s), "health": s["health"],
+                                                            "latency_us": lat or None}))
 
     # --- life cycle ------------------------------------------------------------------
     def subscriptions(self) -> list[tuple[str, object]]:
@@ -500,13 +530,17 @@ class Daemon:
         self._declared.append(self.transport.declare_token(self.keys.alive(self.id)))
         if self.member is not None:
             self.member.join()
+        warm_up_s = self.slot.warm_up()  # the first call of a session is the slowest: not on a plant's frame
+        self.notifier.ready()  # subscribed, warmed up: systemd may start what depends on it
         self.thread = threading.Thread(target=self._worker, name="observer-worker", daemon=True)
         self.thread.start()
-        log.info("serving %s (%s, %s backend) as %s under %s/%s", self.info.path.name, self.info.kind,
-                 self.config.backend, self.id, self.keys.prefix, ",".join(self.config.plants) or "*")
+        log.info("serving %s (%s, %s backend) as %s under %s/%s (warm-up step %.1f ms)", self.info.path.name,
+                 self.info.kind, self.config.backend, self.id, self.keys.prefix, ",".join(self.config.plants) or "*",
+                 warm_up_s * 1e3, extra=fields("serving"))
 
     def stop(self, timeout: float = 5.0):
         """Stop taking input, finish what is queued, flush the sinks, close the transport."""
+        self.notifier.stopping()
         self.stopping.set()
         if self.member is not None:
             self.member.leave()
@@ -519,13 +553,14 @@ class Daemon:
         for sink in self.sinks:
             sink.close()
         self.transport.close()
+        self.notifier.close()
 
 
 def run_until_signal(daemon: Daemon) -> int:
     done = threading.Event()
 
     def handler(signum, _frame):
-        log.info("signal %d: stopping", signum)
+        log.info("signal %d: stopping", signum, extra=fields("stopping"))
         done.set()
 
     signal.signal(signal.SIGTERM, handler)

@@ -34,9 +34,11 @@ class InProcessDaemon:
     this thread); `drain()` runs the worker until nothing is queued, then its clock;
     `frames(plant, suffix)` decodes what went out.  `extra_sinks` follow the estimate
     publisher on the bus in the daemon's sink list; `publisher(transport, keys)` builds that
-    publisher (a benchmark's timed one)."""
+    publisher (a benchmark's timed one); `notifier`: the daemon's systemd notifier.  Its
+    subscriptions are declared here, so `daemon.start()` (the worker thread) is optional."""
 
-    def __init__(self, info, config: DaemonConfig | None = None, extra_sinks=(), runner=None, publisher=None):
+    def __init__(self, info, config: DaemonConfig | None = None, extra_sinks=(), runner=None, publisher=None,
+                 notifier=None):
         from edge_runtime.keys import KeySpace
         from edge_runtime.sinks import EstimatePublisher
 
@@ -45,7 +47,7 @@ class InProcessDaemon:
         config = config or DaemonConfig(daemon_id="inprocess")
         transport = self.bus.session()
         sinks = [(publisher or EstimatePublisher)(transport, KeySpace(config.prefix)), *extra_sinks]
-        self.daemon = Daemon(transport, info, config, sinks, runner)
+        self.daemon = Daemon(transport, info, config, sinks, runner, notifier)
         self.sensor = self.bus.session()
         for key, handler in self.daemon.subscriptions():
             self.daemon.transport.subscribe(key, handler)

@@ -31,10 +31,11 @@ def loopback_endpoint() -> str:
 
 class Process:
     """`edge-observer ARGS...` (or `argv + ARGS`) as a child.  `stderr`: subprocess.DEVNULL
-    (default) or PIPE (then `.stderr_text()` after it ended)."""
+    (default) or PIPE (then `.stderr_text()` after it ended); `env`: its environment (default:
+    this process's)."""
 
-    def __init__(self, *args: str, argv: list[str] | None = None, cwd=None, stderr=subprocess.DEVNULL):
-        self.proc = subprocess.Popen((argv or CLI) + list(args), cwd=cwd, stderr=stderr, text=True)
+    def __init__(self, *args: str, argv: list[str] | None = None, cwd=None, stderr=subprocess.DEVNULL, env=None):
+        self.proc = subprocess.Popen((argv or CLI) + list(args), cwd=cwd, stderr=stderr, text=True, env=env)
 
     @property
     def pid(self) -> int:

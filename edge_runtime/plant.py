@@ -49,6 +49,20 @@ REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non
 # an accepted frame whose estimate is not published (the observer restarts, or assurance withholds it)
 ESTIMATE_FAILURES = ("non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded")
 HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale")
+# the per-plant status fields that only grow (the daemon-wide sums keep them after a plant leaves)
+COUNTER_KEYS = ("received", "accepted", "published", "gaps", "dropped_overload", "resets", "resets_requested",
+                "non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded", "stale",
+                "takeovers_warm", "takeovers_cold")
+MONITOR_COUNTER_KEYS = ("alarms", "returns", "fallback_frames", "shadow_failed")
+
+
+def counter_totals(plant_status: dict) -> dict:
+    """A plant's counters from its status, flat: `rejected:<reason>`, `monitor:<counter>`."""
+    out = {k: plant_status[k] for k in COUNTER_KEYS}
+    out.update({f"rejected:{r}": n for r, n in plant_status["rejected"].items()})
+    if "monitor" in plant_status:
+        out.update({f"monitor:{k}": plant_status["monitor"][k] for k in MONITOR_COUNTER_KEYS})
+    return out
 
 
 # Queue items.  Each says how many frames it carries (`frames`: what `received` and `queued`

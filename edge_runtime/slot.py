@@ -9,7 +9,10 @@ plant restarts.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
+
+import numpy as np
 
 from edge_runtime.assurance import AssuranceConfig, Shadow
 from edge_runtime.model import ModelInfo
@@ -32,6 +35,19 @@ class ModelSlot:
         if backend != "classical" and runner is None:
             runner = OnnxRunner(info, threads=threads)
         return cls(info, None if backend == "classical" else runner, backend, hop, assurance)
+
+    def warm_up(self) -> float:
+        """One step (or window) of the model on the initial estimate and zero measurements,
+        outside any plant: the session's first call allocates.  Seconds it took."""
+        t0, info = time.perf_counter(), self.info
+        u0 = info.initial_estimate()[None].astype(np.float32)
+        if self.runner is None:
+            return 0.0  # the classical backend builds its propagators per plant, on its first frame
+        if info.kind == "recurrent":
+            self.runner.step(u0, np.zeros((1, info.measurements), np.float32))
+        else:
+            self.runner.window(u0, np.zeros((1, info.window, info.measurements), np.float32))
+        return time.perf_counter() - t0
 
     def observer(self):
         """A new plant's observer; plants of one slot share its runner (stepped together)."""

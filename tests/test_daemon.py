@@ -250,11 +250,18 @@ def test_resets_and_huge_measurements_over_zenoh(model, tmp_path):
         assert d.stop() == 0
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-c", NO_TORCH, *args], capture_output=True, text=True, timeout=60)
+def test_mistyped_and_out_of_range_flags_exit_2_naming_the_flag(model, tmp_path, capsys):
+    """In process (cli.main, as the console script calls it: ~55 cases); the subprocess path
+    and its torch-free imports are the other tests' (test_bad_flags_and_models_exit_2)."""
+    from edge_runtime.cli import main
 
+    def cli(*args):
+        try:
+            rc = main(list(args))
+        except SystemExit as e:
+            rc = e.code
+        return rc, capsys.readouterr().err
 
-def test_mistyped_and_out_of_range_flags_exit_2_naming_the_flag(model, tmp_path):
     path, test = model
     run = ["run", "--model", str(path), "-l", "tcp/127.0.0.1:1"]
     rep = ["replay", str(test), "--instance", "0", "--plant", "x", "-e", "tcp/127.0.0.1:1"]
@@ -276,9 +283,9 @@ def test_mistyped_and_out_of_range_flags_exit_2_naming_the_flag(model, tmp_path)
     cases += [(run + ["--rerun-save", str(tmp_path / "missing" / "x.rrd")], "--rerun-save"),
               (run + ["--cluster", "--plant", "a"], "--cluster")]
     for args, flag in cases:
-        r = _cli(*args)
-        lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1 and flag in lines[0] and "error" in lines[0], (args, r.stderr[-400:])
+        rc, err = cli(*args)
+        lines = err.strip().splitlines()
+        assert rc == 2 and len(lines) == 1 and flag in lines[0] and "error" in lines[0], (args, err[-400:])
 
 
 def test_shadow_fallback_over_zenoh(tmp_path):

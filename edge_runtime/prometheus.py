@@ -1,0 +1,233 @@
+"""`edge-observer run --metrics HOST:PORT`: the daemon's status as Prometheus metrics.
+
+A collector, not a second set of counters: every scrape reads `Daemon.status()` (the same
+dict the `@status` queryable answers), so a scrape and a status read agree by construction.
+Served by `prometheus_client`'s own HTTP server on its own thread, on loopback unless the
+operator names another address; the registry is the daemon's own (with the standard
+`process_*` metrics), never the library's global one.
+
+Cardinality: the per-plant families (`edge_observer_plant_*`) are exported while the daemon
+serves at most `plant_limit` plants (`--metrics-plants`, default 100); above it only the
+daemon-wide sums are, so a 5,000-plant daemon costs a Prometheus some 60 series, not 300,000.
+Daemon-wide counters include the plants no longer served (evicted, given up to another
+cluster member: the status's `retired`), so they never go down.
+"""
+from __future__ import annotations
+
+import ipaddress
+import threading
+
+from prometheus_client import CollectorRegistry, ProcessCollector
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+
+from edge_runtime.plant import HEALTH_STATES
+
+NS = "edge_observer"
+DEFAULT_HOST = "127.0.0.1"
+PLANT_LIMIT = 100
+
+# per-plant status counter (plant.COUNTER_KEYS, each one) -> (metric name without namespace and _total, help)
+PLANT_COUNTERS = {
+    "received": ("frames_received", "measurement frames received"),
+    "accepted": ("frames_accepted", "measurement frames that passed validation"),
+    "published": ("estimates_published", "estimates published"),
+    "gaps": ("gaps", "missing sequence numbers seen"),
+    "dropped_overload": ("frames_dropped_overload", "frames dropped because a plant's queue was full"),
+    "resets": ("resets", "observer restarts"),
+    "resets_requested": ("resets_requested", "resets requested on <prefix>/<plant>/reset"),
+    "non_finite_estimate": ("estimates_non_finite", "non-finite estimates withheld"),
+    "out_of_range_estimate": ("estimates_out_of_range", "estimates outside the benchmark's state bounds, withheld"),
+    "internal": ("internal_errors", "observer steps that failed"),
+    "withheld_degraded": ("estimates_withheld_degraded", "estimates withheld while the PDE observer failed"),
+    "stale": ("stale_episodes", "times a plant went stale"),
+    "takeovers_warm": ("takeovers_warm", "plants taken over warm from another cluster member"),
+    "takeovers_cold": ("takeovers_cold", "plants taken over cold"),
+}
+MONITOR_COUNTERS = {
+    "alarms": ("assurance_alarms", "divergence alarms (switches to the PDE observer)"),
+    "returns": ("assurance_returns", "switches back to the neural observer"),
+    "fallback_frames": ("assurance_fallback_frames", "frames published from the PDE observer"),
+    "shadow_failed": ("assurance_shadow_failed", "PDE observer steps that failed"),
+}
+DAEMON_COUNTERS = {
+    "plants_refused_frames": ("max_plants_refused_frames", "frames of plants refused at --max-plants"),
+    "evicted": ("plants_evicted", "plants dropped after their silence"),
+    "unknown_keys": ("unknown_key_frames", "frames on keys the daemon does not serve"),
+    "bad_plant_id": ("bad_plant_id_frames", "frames whose plant id is not valid"),
+}
+
+
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """`HOST:PORT`, `[v6]:PORT`, `:PORT` or `PORT` (host: loopback)."""
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = "", text
+    host = host.strip("[]") or DEFAULT_HOST
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        if host != "localhost":
+            raise ValueError(f"--metrics {text!r}: the host must be an IP address or localhost") from None
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--metrics {text!r}: the port must be a number in 1..65535")
+    return host, int(port)
+
+
+class DaemonCollector:
+    def __init__(self, daemon, plant_limit: int = PLANT_LIMIT):
+        self.daemon = daemon
+        self.plant_limit = plant_limit
+
+    def describe(self):
+        return []  # no describe-time scrape of the status (the registry would call collect)
+
+    def collect(self):
+        s = self.daemon.status()
+        plants, retired = s["plants"], s.get("retired", {})
+        per_plant = len(plants) <= self.plant_limit
+        yield from self._counters(plants, retired, per_plant)
+        yield from self._health(plants, per_plant)
+        yield from self._histograms(s)
+        yield from self._daemon(s)
+        if "cluster" in s:
+            yield from self._cluster(s)
+
+    @staticmethod
+    def _counter(name, doc, labels=()):
+        return CounterMetricFamily(f"{NS}_{name}", doc, labels=list(labels))
+
+    def _counters(self, plants, retired, per_plant):
+        for key, (name, doc) in PLANT_COUNTERS.items():
+            total = self._counter(name, f"{doc}, all plants")
+            total.add_metric([], sum(p[key] for p in plants.values()) + retired.get(key, 0))
+            yield total
+            if per_plant:
+                one = self._counter(f"plant_{name}", f"{doc}, per plant", ["plant"])
+                for plant, p in plants.items():
+                    one.add_metric([plant], p[key])
+                yield one
+        rejected = self._counter("frames_rejected", "measurement frames rejected, per reason, all plants", ["reason"])
+        sums = {k.split(":", 1)[1]: v for k, v in retired.items() if k.startswith("rejected:")}
+        for p in plants.values():
+            for reason, n in p["rejected"].items():
+                sums[reason] = sums.get(reason, 0) + n
+        for reason, n in sorted(sums.items()):
+            rejected.add_metric([reason], n)
+        yield rejected
+        if per_plant:
+            one = self._counter("plant_frames_rejected", "measurement frames rejected, per plant and reason",
+                                ["plant", "reason"])
+            for plant, p in plants.items():
+                for reason, n in p["rejected"].items():
+                    one.add_metric([plant, reason], n)
+            yield one
+        monitored = [p["monitor"] for p in plants.values() if "monitor" in p]
+        if monitored or any(k.startswith("monitor:") for k in retired):
+            for key, (name, doc) in MONITOR_COUNTERS.items():
+                total = self._counter(name, f"{doc}, all plants")
+                total.add_metric([], sum(m[key] for m in monitored) + retired.get(f"monitor:{key}", 0))
+                yield total
+
+    def _health(self, plants, per_plant):
+        count = GaugeMetricFamily(f"{NS}_plants", "plants served, per health state", labels=["health"])
+        states = [p["health"] for p in plants.values()]
+        for state in HEALTH_STATES:
+            count.add_metric([state], states.count(state))
+        yield count
+        divergences = [p["monitor"]["divergence_last"] for p in plants.values()
+                       if p.get("monitor", {}).get("divergence_last") is not None]
+        if divergences:
+            g = GaugeMetricFamily(f"{NS}_divergence_max", "largest last divergence (neural vs PDE observer) of "
+                                  "any plant")
+            g.add_metric([], max(divergences))
+            yield g
+        if per_plant:
+            health = GaugeMetricFamily(f"{NS}_plant_health", "1 for a plant's health state", labels=["plant", "health"])
+            div = GaugeMetricFamily(f"{NS}_plant_divergence", "last divergence, neural vs PDE observer", labels=["plant"])
+            for plant, p in plants.items():
+                for state in HEALTH_STATES:
+                    health.add_metric([plant, state], 1.0 if p["health"] == state else 0.0)
+                d = p.get("monitor", {}).get("divergence_last")
+                if d is not None:
+                    div.add_metric([plant], d)
+            yield health
+            yield div
+
+    def _histograms(self, s):
+        for key, name, doc in (("latency_s", "latency_seconds", "arrival of a measurement to publication of its "
+                                "estimate"),
+                               ("batch_size", "batch_size", "plants per observer call")):
+            h = s["histograms"][key]
+            fam = HistogramMetricFamily(f"{NS}_{name}", doc)
+            buckets = [(("+Inf" if le == "+Inf" else repr(float(le))), c) for le, c in zip(h["le"], h["cumulative"])]
+            fam.add_metric([], buckets, sum_value=h["sum"])
+            yield fam
+        step = self._counter("observer_step_seconds", "seconds spent in observer calls")
+        step.add_metric([], s["observer_step_s_total"])
+        yield step
+        if s.get("observer_step_us_per_plant") is not None:
+            g = GaugeMetricFamily(f"{NS}_observer_step_seconds_per_plant", "running mean of an observer call's "
+                                  "cost per plant")
+            g.add_metric([], s["observer_step_us_per_plant"] * 1e-6)
+            yield g
+
+    def _daemon(self, s):
+        for key, (name, doc) in DAEMON_COUNTERS.items():
+            c = self._counter(name, doc)
+            c.add_metric([], s[key])
+            yield c
+        g = GaugeMetricFamily(f"{NS}_plants_unserved", "plant ids refused at --max-plants")
+        g.add_metric([], s["plants_unserved"])
+        yield g
+        m = s["model"]
+        info = GaugeMetricFamily(f"{NS}_model_info", "the model served (1)",
+                                 labels=["model", "sha256", "benchmark", "kind", "backend", "generation"])
+        info.add_metric([m["name"], m["sha256"], m["benchmark"], m["kind"], s["backend"], str(s["generation"])], 1.0)
+        yield info
+        gen = GaugeMetricFamily(f"{NS}_model_generation", "model generation (1 at start, +1 per swap)")
+        gen.add_metric([], s["generation"])
+        yield gen
+        up = GaugeMetricFamily(f"{NS}_uptime_seconds", "seconds since the daemon started")
+        up.add_metric([], s["uptime_s"])
+        yield up
+
+    def _cluster(self, s):
+        c = s["cluster"]
+        for key, name, doc in (("members", "cluster_members", "live members of the cluster"),
+                               ("owned", "cluster_owned_plants", "plants this member serves"),
+                               ("standby", "cluster_standby_plants", "plants this member keeps a standby record of")):
+            g = GaugeMetricFamily(f"{NS}_{name}", doc)
+            g.add_metric([], len(c[key]) if isinstance(c[key], list) else c[key])
+            yield g
+        hangs = self._counter("cluster_hangs", "times this member found itself stopped past the lease")
+        hangs.add_metric([], c["hangs"])
+        yield hangs
+        cold = self._counter("cluster_takeovers_cold_member", "takeovers without a standby record (the member's)")
+        cold.add_metric([], s["takeovers_cold"])
+        yield cold
+
+
+class MetricsServer:
+    """The scrape endpoint of one daemon: `MetricsServer(daemon, "127.0.0.1:9464").close()`."""
+
+    def __init__(self, daemon, address: str, plant_limit: int = PLANT_LIMIT):
+        from prometheus_client import start_http_server
+
+        self.host, self.port = parse_address(address)
+        self.registry = CollectorRegistry(auto_describe=False)
+        self.registry.register(DaemonCollector(daemon, plant_limit))
+        ProcessCollector(registry=self.registry)
+        try:
+            self.server, self.thread = start_http_server(self.port, self.host, self.registry)
+        except OSError as e:
+            raise ValueError(f"--metrics {address}: cannot listen there ({e.strerror or e})") from None
+        self.port = self.server.server_port
+        self._closed = threading.Event()
+
+    def close(self) -> None:
+        if not self._closed.is_set():
+            self._closed.set()
+            self.server.shutdown()
+            self.server.server_close()
