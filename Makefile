@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: test install bench-solvers clean
+.PHONY: test install bench-solvers clean dist docs
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -15,11 +15,19 @@ install: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# sdist and wheel (the wheel holds the shipped models and configs) in dist/
+dist: $(STAMP)
+	$(PY) -m build --no-isolation --outdir dist .
+
+# the manual (docs/, mkdocs-material) in site/; strict: a broken link or a missing page fails
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build --strict --site-dir site
+
 bench-solvers: $(STAMP)
 	$(PY) benchmarks/solvers.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache
+	rm -rf $(VENV) build dist site *.egg-info .pytest_cache
 
 # Regenerate data, train every observer with the cpu profile, evaluate, write results/ and
 # the model zoo.  Hours on a 2-core machine; not run by CI.

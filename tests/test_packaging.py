@@ -1,0 +1,101 @@
+"""The installable artifact: the wheel `make dist` builds holds the shipped models and configs,
+installs into a fresh venv without torch, and runs `edge-observer models` and a 20-frame
+loopback replay from there; the systemd unit passes `systemd-analyze verify`."""
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+from helpers import wait_for
+
+from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.model import shipped_models
+
+ROOT = Path(__file__).parents[1]
+UNIT = ROOT / "packaging" / "edge-observer@.service"
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dist")
+    r = subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--wheel", "--outdir", str(out), str(ROOT)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (path,) = out.glob("edge_observer-*.whl")
+    return path
+
+
+def test_the_wheel_holds_the_shipped_models_and_configs(wheel):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for model in shipped_models():
+        assert f"edge_runtime/models/{model.name}" in names
+    for conf in (ROOT / "edge_runtime" / "configs").iterdir():
+        assert f"edge_runtime/configs/{conf.name}" in names
+    assert not any(n.startswith(("tests/", "benchmarks/", "results/")) for n in names)
+
+
+def test_the_wheel_runs_in_a_fresh_venv_without_torch(wheel, tmp_path):
+    from sim.dataset import load, save
+    from sim.generate import generate
+
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    py, cli = venv / "bin" / "python", venv / "bin" / "edge-observer"
+    r = subprocess.run([str(py), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "--no-compile",
+                        "-c", str(ROOT / "constraints.txt"), str(wheel)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    r = subprocess.run([str(py), "-c", "import importlib.util as u; print(u.find_spec('torch') is None)"],
+                       capture_output=True, text=True, cwd=tmp_path, env=env, timeout=60)
+    assert r.stdout.strip() == "True", "torch came along with the runtime"
+    r = subprocess.run([str(cli), "models"], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
+    assert r.returncode == 0 and len(r.stdout.splitlines()) == len(shipped_models()), r.stderr
+    assert str(venv) in subprocess.run([str(cli), "info", "rd-exp-recurrent"], capture_output=True, text=True,
+                                       cwd=tmp_path, env=env, timeout=120).stdout  # its own copy of the model
+
+    ds = generate("rd-exp", 1, seed=3, progress=False)
+    short = dataclasses.replace(ds, t=ds.t[:21], u=ds.u[:, :21], u_hat=ds.u_hat[:, :21], y=ds.y[:, :21])
+    data = tmp_path / "twenty.npz"
+    save(short, data)
+    assert load(data).y.shape[1] == 21  # frame 0 and 20 measured frames
+
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "wheel",
+                     argv=[str(cli)], cwd=tmp_path, env=env, stderr=subprocess.PIPE)
+    try:
+        client = daemon.client(endpoint)
+        try:
+            got = []
+            client.subscribe("edge-observer/w1/estimate", lambda k, v: got.append(v))
+            r = subprocess.run([str(cli), "replay", str(data), "--instance", "0", "--plant", "w1", "-e", endpoint,
+                                "--rate", "100"], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
+            assert r.returncode == 0 and "20 frames sent" in r.stdout, r.stderr[-1000:]
+            assert wait_for(lambda: len(got) == 20), len(got)
+        finally:
+            client.close()
+    finally:
+        assert daemon.stop() == 0  # stopped by its PID
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed here")
+def test_the_systemd_unit_verifies(tmp_path):
+    """`systemd-analyze verify` on an instance of the template, its ExecStart pointed at this
+    venv's edge-observer (verify checks that the binary exists); any warning fails."""
+    text = UNIT.read_text()
+    for option in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes", "ProtectSystem=strict",
+                   "NoNewPrivileges=yes", "MemoryMax=", "--config /etc/edge-observer/%i.toml"):
+        assert option in text, option
+    exe = Path(sys.executable).parent / "edge-observer"
+    assert exe.exists()
+    unit = tmp_path / "edge-observer@test.service"
+    unit.write_text(text.replace("/opt/edge-observer/bin/edge-observer", str(exe)))
+    r = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and unit.name not in r.stderr, r.stderr
+    broken = tmp_path / "edge-observer@broken.service"
+    broken.write_text(unit.read_text().replace("Type=notify", "Type=notifyy"))
+    r = subprocess.run(["systemd-analyze", "verify", str(broken)], capture_output=True, text=True, timeout=60)
+    assert broken.name in r.stderr  # the check can fail: a bad option is reported
