@@ -76,6 +76,7 @@ def failover(args, info, ys):
         after = net.duplicates(t_kill + 2.0)
         print(f"failover, {args.plants} plants, a frame every {args.period:g} s, 3 daemons, SIGKILL of one "
               f"({len(victims)} orphaned plants):")
+        print()  # a Markdown table needs a blank line before it
         print("| exclusive before | duplicates before | failover p50 (ms) | failover max (ms) | taken over | "
               "estimates missed | duplicates (all) | duplicates 2 s after | takeover error warm (median) | "
               "cold restart error (median) |")
@@ -83,13 +84,13 @@ def failover(args, info, ys):
         print(f"| {exclusive} | {steady_dups} | {np.median(times) * 1e3:.0f} | {times.max() * 1e3:.0f} | "
               f"{len(first)}/{len(victims)} | {missed} | {net.duplicates()} | {after} | {np.median(warm):.2e} | "
               f"{np.median(cold):.2e} |")
-        print(f"(frames sent {k_kill - 1} before the kill, {k - k_kill} after)")
+        print(f"\n(frames sent {k_kill - 1} before the kill, {k - k_kill} after)")
     finally:
         net.close()
 
 
 def throughput(args, ys):
-    print(f"\nthroughput, {args.plants} plants x {args.burst} frames sent back to back:")
+    print(f"\nthroughput, {args.plants} plants x {args.burst} frames sent back to back:\n")
     print("| daemons | estimates back | seconds | estimates/s |")
     print("|---|---|---|---|")
     for n in (1, 2, 3):

@@ -135,7 +135,7 @@ def fleet(models, counts, seconds, max_batch, backends=("onnx", "classical")):
         info = read_model(model)
         ys = measurements(info)
         print(f"\n{model}: h = {info.h * 1e3:g} ms, plants spread over the interval, {seconds:g} s each, "
-              f"one inference thread, --max-batch {max_batch}")
+              f"one inference thread, --max-batch {max_batch}\n")
         print("| backend | plants | estimates back | e2e p50 (ms) | e2e p99 (ms) | p99 < h/2 | daemon CPU (s/s) | "
               "daemon peak RSS (MB) | sending took (s) | load generator CPU (s/s) |")
         print("|---|---|---|---|---|---|---|---|---|---|")

@@ -5,8 +5,8 @@ Wiring only.  The pieces: a `Transport` (edge_runtime.transport: zenoh, or in me
 validation, counters, queue, the plant's observer), a `ModelSlot` (the model, its runner,
 the observer and shadow factories), a list of `Sink`s, the status as a queryable and a
 liveliness token, and with `--cluster` a `ClusterMember` (edge_runtime.cluster) that
-decides which plants are this daemon's.  Threads: see the README ("Threads: who may touch
-what"); only the worker touches observers.
+decides which plants are this daemon's.  Threads: see docs/architecture.md (who may touch
+what); only the worker touches observers.
 """
 from __future__ import annotations
 

@@ -1,15 +1,5 @@
-"""The daemon's key space, its one owner: which keys exist and what a plant id may be.
-
-    <prefix>/<plant>/y          sensor -> daemon       measurement frames
-    <prefix>/<plant>/reset      anyone -> daemon       a state frame, or empty
-    <prefix>/<plant>/truth      simulator -> anyone    true state frames (shown in Rerun)
-    <prefix>/<plant>/estimate   daemon -> consumers    estimate frames
-    <prefix>/<plant>/monitor    daemon -> anyone       [divergence, source] frames (--shadow)
-    <prefix>/@status/<daemon>   queryable              JSON status (each daemon replies on its own key)
-    <prefix>/@alive/<daemon>    liveliness token
-    <prefix>/@cluster/<daemon>  liveliness token of a --cluster member
-    <prefix>/@admin/<daemon>/<what>  operator -> daemon  commands (planned: a model swap)
-    <prefix>/<plant>/u, /coeffs (planned: the boundary input, per-plant coefficients)
+"""The daemon's key space, its one owner: which keys exist (`KEY_TABLE`; the docs' key
+table is checked against it) and what a plant id may be.
 
 A plant id (and a daemon id) is ONE literal key chunk: non-empty, at most `MAX_ID_BYTES`
 bytes of UTF-8, none of `/ * $ # ?` and no leading `@` (zenoh's verbatim chunks).  Why:
@@ -20,6 +10,20 @@ more such chunks joined by `/`.
 from __future__ import annotations
 
 MAX_ID_BYTES = 128
+# (key, direction, payload): every key the runtime knows, in the order the docs list them
+KEY_TABLE = (
+    ("<prefix>/<plant>/y", "sensor -> daemon", "measurement frame (M values)"),
+    ("<prefix>/<plant>/reset", "anyone -> daemon", "a state frame (nx*S values), or empty for the model default"),
+    ("<prefix>/<plant>/truth", "simulator -> anyone", "true state frame (nx*S values), shown in Rerun"),
+    ("<prefix>/<plant>/estimate", "daemon -> consumers", "estimate frame (nx*S values, node-major then state)"),
+    ("<prefix>/<plant>/monitor", "daemon -> consumers", "with --shadow: [d_k, source] per estimate, its seq and t"),
+    ("<prefix>/<plant>/u", "controller -> anyone", "planned: the boundary input"),
+    ("<prefix>/<plant>/coeffs", "anyone -> daemon", "planned: a parameter-varying plant's coefficients"),
+    ("<prefix>/@status/<daemon>", "queryable", "JSON status; each daemon replies on its own key"),
+    ("<prefix>/@alive/<daemon>", "liveliness token", "present while the daemon runs"),
+    ("<prefix>/@cluster/<daemon>", "liveliness token", "with --cluster: present while the daemon is a serving member"),
+    ("<prefix>/@admin/<daemon>/<what>", "operator -> daemon", "planned: commands such as a model swap"),
+)
 _FORBIDDEN = set("/*$#?")
 SUFFIXES = ("y", "reset", "truth", "estimate", "monitor", "u", "coeffs")
 

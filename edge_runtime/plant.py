@@ -1,7 +1,7 @@
 """One plant's channel in the daemon: intake (decoding, validation, counters, a bounded
 queue) and the plant's observer.  The daemon only wires channels to zenoh and to sinks.
 
-Policies (documented in the README):
+Policies (documented in docs/daemon.md):
 - Every rejected frame is counted by reason and changes nothing: malformed (protocol
   reasons), wrong value count, non-finite values, duplicate seq, out-of-order seq, time
   going backwards; a reset with the wrong shape or non-finite values.

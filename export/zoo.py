@@ -57,7 +57,7 @@ def render(models_dir: Path) -> str:
              "100 test instances (recurrent: rollout over the whole horizon).  This table is rendered from the",
              "files' metadata (`params`, `epochs`, `test_rel_l2`, `parity_rel_l2`, ...).",
              "`<benchmark>-recurrent-fast.onnx`: the smaller recurrent model of the Pareto study chosen by the",
-             "rule in the project README (`python -m export.zoo --fast BENCH=RUN_DIR`).", "",
+             "rule in docs/speed.md (`python -m export.zoo --fast BENCH=RUN_DIR`).", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):

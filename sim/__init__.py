@@ -2,7 +2,7 @@
 batched and streaming solvers, initial-condition samplers and dataset files.
 
 numpy and scipy only; the equations, the corrections to the paper and the checks with known
-answers are summarised in the README ("The benchmarks") and tested in tests/test_<benchmark>.py.
+answers are summarised in docs/training.md ("The benchmarks") and tested in tests/test_<benchmark>.py.
 """
 from __future__ import annotations
 

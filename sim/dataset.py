@@ -1,4 +1,4 @@
-"""Dataset files, format "edge-observer-dataset/1" (layout in the README, "Dataset files").
+"""Dataset files, format "edge-observer-dataset/1" (layout in docs/training.md, "Dataset files").
 
 One module writes and reads them.  The reader validates keys, dtypes, shapes, the
 format tag and the time grid, and raises `DatasetError` with a one-line reason on

@@ -1,4 +1,4 @@
-"""arz: the checks with known answers of the benchmark spec (section 3; README, "The benchmarks")."""
+"""arz: the checks with known answers of the benchmark spec (section 3; docs/training.md, "The benchmarks")."""
 import numpy as np
 import pytest
 

@@ -13,7 +13,7 @@ from edge_runtime.observers import Classical
 from edge_runtime.protocol import encode_frame
 from sim.generate import generate
 
-D = 0.015  # near the study's 1.5 x clean maximum after the warm-up for rd-exp-recurrent (0.0186, README)
+D = 0.015  # near the study's 1.5 x clean maximum after the warm-up for rd-exp-recurrent (0.0186, docs/assurance.md)
 
 
 @pytest.fixture(scope="module")

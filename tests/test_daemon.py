@@ -229,7 +229,7 @@ def test_resets_and_huge_measurements_over_zenoh(model, tmp_path):
             d.put("g", encode_frame(k, k * 1e-3, ys[k - 1]))
         nan_state = np.zeros(101, np.float32)
         nan_state[3] = np.nan
-        time.sleep(0.1)  # zenoh does not order samples across keys in a burst (README): let each arrive
+        time.sleep(0.1)  # zenoh does not order samples across keys in a burst (docs/daemon.md): let each arrive
         d.session.put("edge-observer/g/reset", encode_frame(0, 0.0, nan_state))
         time.sleep(0.1)
         d.session.put("edge-observer/g/reset", b"")

@@ -29,8 +29,17 @@ def test_parity_and_metadata(smoke, tmp_path, bench, kind):
     assert info.nx == {"rd-exp": 101, "rd-pt": 51, "arz": 101}[bench]  # odd grids
     assert info.initial_estimate().shape == (info.nx, info.states)
     if kind != "lstm":  # without a dataset the check draws inputs from the training statistics
-        _, rows = export(run, tmp_path / "n.onnx")
-        assert all(r["rel_l2"] < PARITY_TOLERANCE for r in rows)
+        # (the same file checked again on those inputs: a second export would only repeat the
+        # ~10 s torch.onnx.export, export() runs exactly this parity on the file it wrote)
+        from export.onnx_export import load_run, parity
+        from train.fno import FNO1d
+
+        model, meta_run = load_run(run)
+        for layer in model.modules():
+            if isinstance(layer, FNO1d):
+                layer.freeze_for_export()
+        rows = parity(model.eval(), kind, meta_run, path, None)
+        assert {r["batch"] for r in rows} == {8, 1} and all(r["rel_l2"] < PARITY_TOLERANCE for r in rows)
 
 
 def _cli(*args):

@@ -108,3 +108,26 @@ def test_a_model_whose_benchmark_is_not_installed_is_refused_at_start_where_it_n
         _shared_benchmark.cache_clear()
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "toy-heat" in err[0] and "not usable here" in err[0], err
+
+
+def test_an_installed_plugin_reaches_the_plain_command_line(tmp_path):
+    """An installed package's entry point (a dist-info folder on the path, as pip leaves it)
+    makes `observer-sim generate toy-heat` work in a new process: the choices are built from
+    the entry-point group at import.  register_benchmark in another process would not."""
+    import subprocess
+
+    dist = tmp_path / "toy_heat_plugin-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-heat-plugin\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text(f"[{sim.ENTRY_POINT_GROUP}]\ntoy-heat = heat_benchmark:Heat\n")
+    env = {**__import__("os").environ, "PYTHONPATH": f"{tmp_path}:{Path(__file__).parent / 'plugins'}"}
+    out = tmp_path / "h.npz"
+    r = subprocess.run([sys.executable, "-m", "sim.cli", "generate", "toy-heat", "--n", "2", "--seed", "0", "--out",
+                        str(out)], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr[-800:]
+    r = subprocess.run([sys.executable, "-m", "sim.cli", "info", str(out)], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0 and "toy-heat" in r.stdout, r.stderr[-800:]
+    r = subprocess.run([sys.executable, "-m", "sim.cli", "generate", "toy-heat", "--n", "2", "--seed", "0", "--out",
+                        str(out)], capture_output=True, text=True, timeout=120)  # not installed: refused
+    assert r.returncode == 2 and "toy-heat" in r.stderr

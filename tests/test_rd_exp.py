@@ -1,4 +1,4 @@
-"""rd-exp: the checks with known answers of the benchmark spec (section 1; README, "The benchmarks")."""
+"""rd-exp: the checks with known answers of the benchmark spec (section 1; docs/training.md, "The benchmarks")."""
 import numpy as np
 import pytest
 

@@ -1,4 +1,4 @@
-"""rd-pt: the checks with known answers of the benchmark spec (section 2; README, "The benchmarks")."""
+"""rd-pt: the checks with known answers of the benchmark spec (section 2; docs/training.md, "The benchmarks")."""
 import numpy as np
 import pytest
 

@@ -1,7 +1,7 @@
 """Model configurations and training profiles.
 
 `paper` reproduces the paper's models and recipe; `cpu` is the recipe for a 2-core
-machine (found by measurement, see the README); `smoke` runs in seconds for tests.
+machine (found by measurement, see docs/results.md); `smoke` runs in seconds for tests.
 """
 from __future__ import annotations
 

@@ -1,0 +1,61 @@
+"""The manual: it builds strict, its key table is the key space's, every `run` flag is in its
+flag table, and the README stays short."""
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from edge_runtime.cli import build_parser
+from edge_runtime.keys import KEY_TABLE, SUFFIXES
+
+ROOT = Path(__file__).parents[1]
+DAEMON = (ROOT / "docs" / "daemon.md").read_text()
+
+
+def _table_after(text: str, header: str) -> list[list[str]]:
+    lines = text[text.index(header):].splitlines()
+    rows = []
+    for line in lines[2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip("|").split("|")])
+    return rows
+
+
+def test_the_docs_build_strict(tmp_path):
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
+    r = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    page = (tmp_path / "site" / "results" / "index.html").read_text()
+    assert "ours beside the paper" in page  # results/README.md was included, not pasted
+    assert (tmp_path / "site" / "results" / "demo.png").exists()
+
+
+def test_the_key_table_is_the_key_space():
+    rows = _table_after(DAEMON, "| key | direction | payload |")
+    assert [(r[0].strip("`"), r[1]) for r in rows] == [(k, d) for k, d, _ in KEY_TABLE]
+    for suffix in SUFFIXES:
+        assert f"<prefix>/<plant>/{suffix}" in [k for k, _, _ in KEY_TABLE], suffix
+
+
+def test_every_run_flag_is_in_the_flag_table():
+    rows = _table_after(DAEMON, "| flag | config key | default | what |")
+    documented = {flag.split()[0] for r in rows for flag in re.findall(r"`([^`]+)`", r[0])}
+    keys = {r[1].strip("`") for r in rows}
+    for action in build_parser().run_parser._actions:
+        if action.dest == "help":
+            continue
+        for option in action.option_strings:
+            assert option in documented, f"{option} is not in docs/daemon.md's flag table"
+        if action.dest not in ("config", "print_config"):
+            assert action.dest in keys, f"config key {action.dest} is not in docs/daemon.md's flag table"
+
+
+def test_the_readme_is_short_and_links_the_manual():
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250
+    for page in re.findall(r"\]\((docs/[a-z]+\.md)", readme):
+        assert (ROOT / page).exists(), page
+    assert "make test" in readme and "edge-observer run" in readme
