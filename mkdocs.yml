@@ -30,6 +30,7 @@ nav:
   - The daemon: daemon.md
   - Run-time assurance: assurance.md
   - Fleets and clusters: fleets.md
+  - Model lifecycle: lifecycle.md
   - Training and export: training.md
   - Adding a benchmark: plugins.md
   - Architecture: architecture.md

@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--print-config", action="store_true", help="print the effective configuration (defaults < "
                    "--config file < flags) as TOML, check it, and exit")
     r.add_argument("--model", default=None, help="shipped name (<benchmark>-<kind>) or .onnx path (required, "
-                   "here or in the config file)")
+                   "here or in the config file, unless --model-dir gives it)")
     r.add_argument("--plant", action="append", default=[], type=_id("--plant"),
                    help="serve only these plants (repeatable)")
     r.add_argument("--backend", choices=("onnx", "classical"), default="onnx")
@@ -119,6 +119,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--metrics-plants", type=POSITIVE_INT, default=PLANT_LIMIT, metavar="N",
                    help=f"per-plant metric series while at most N plants are served, daemon-wide sums only "
                    f"above (default {PLANT_LIMIT})")
+    rl = r.add_argument_group("model lifecycle")
+    rl.add_argument("--model-dir", default=None, metavar="DIR", help="serve the newest valid model in DIR (of "
+                    "--model's benchmark and kind, when given) and swap to a newer one through the gate and the "
+                    "canary; also takes <prefix>/@admin/<id>/model puts naming a file in DIR")
+    rl.add_argument("--model-poll", type=POSITIVE, default=5.0, metavar="S",
+                    help="seconds between two looks at --model-dir (default 5)")
+    rl.add_argument("--canary-frames", type=POSITIVE_INT, default=200, metavar="N",
+                    help="frames per sampled plant the candidate runs beside the serving model (default 200)")
+    rl.add_argument("--canary-margin", type=_number(float, 0), default=0.1, metavar="F",
+                    help="promote when the candidate's divergence from the PDE observer is at most the serving "
+                    "model's x (1 + F) (default 0.1)")
+    rl.add_argument("--canary-plants", type=POSITIVE_INT, default=64, metavar="N",
+                    help="plants the canary samples (the first served; default 64)")
     rc = r.add_argument_group("cluster")
     rc.add_argument("--cluster", action="store_true", help="share the prefix's plants with the other --cluster "
                     "daemons on the zenoh network (liveliness membership, rendezvous hashing, warm takeover)")
@@ -240,6 +253,18 @@ def _run(args, parser) -> int:
     from edge_runtime.sinks import EstimatePublisher
     from edge_runtime.supervision import Notifier
 
+    models_dir = None
+    if args.model_dir is not None:
+        from edge_runtime.lifecycle import ModelDir
+
+        models_dir = ModelDir.check_folder(args.model_dir)
+        if args.backend == "classical":
+            raise ValueError("--model-dir swaps neural models: not with --backend classical")
+        given = read_model(args.model) if args.model is not None else None
+        newest = ModelDir(None, models_dir).newest(*((given.benchmark, given.kind) if given else (None, None)))
+        if newest is None and given is None:
+            raise ValueError(f"--model-dir {args.model_dir}: no valid .onnx model there (and no --model)")
+        args.model = str(newest) if newest is not None else args.model
     if args.model is None:
         raise ValueError("--model is required (a flag, or the key model in the --config file)")
     if args.metrics is not None:
@@ -261,7 +286,9 @@ def _run(args, parser) -> int:
                           max_batch=args.max_batch,
                           daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
                           stale_after=args.stale_after, evict_after=args.evict_after, cluster=args.cluster,
-                          cluster_warmup=args.cluster_warmup, lease_s=lease_seconds(conf))
+                          cluster_warmup=args.cluster_warmup, lease_s=lease_seconds(conf),
+                          canary_frames=args.canary_frames, canary_margin=args.canary_margin,
+                          canary_plants=args.canary_plants)
     if args.print_config:  # checked as far as it goes without opening a socket
         print(run_config.to_toml(parser, args), end="")
         return 0
@@ -279,6 +306,10 @@ def _run(args, parser) -> int:
             except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
                 raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
         daemon = Daemon(transport, info, config, sinks, notifier=notifier)
+        if models_dir is not None:
+            from edge_runtime.lifecycle import ModelDir
+
+            daemon.attach_models(ModelDir(daemon, models_dir, args.model_poll, args.threads))
         metrics = MetricsServer(daemon, args.metrics, args.metrics_plants) if args.metrics else None
     except ValueError:
         for sink in sinks[1:]:

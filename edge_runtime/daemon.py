@@ -70,6 +70,11 @@ class DaemonConfig:
     # zenoh's transport lease (-c key transport/link/tx/lease, in ms there): how long the others
     # wait before they take a hung member's plants over; a member whose clock jumps past it rejoins
     lease_s: float = 10.0
+    # the canary of a model swap (edge_runtime.lifecycle): frames per sampled plant before the
+    # decision, the margin a candidate's divergence may exceed the serving model's by, the sample
+    canary_frames: int = 200
+    canary_margin: float = 0.1
+    canary_plants: int = 64
 
     def __post_init__(self):
         def bad(name, flag, why):
@@ -105,6 +110,9 @@ class DaemonConfig:
         positive("evict_after", "--evict-after")
         positive("cluster_warmup", "--cluster-warmup", zero=True)
         positive("lease_s", "-c transport/link/tx/lease", optional=False)
+        whole("canary_frames", "--canary-frames", 1)
+        whole("canary_plants", "--canary-plants", 1)
+        positive("canary_margin", "--canary-margin", optional=False, zero=True)
         a = self.assurance
         if a.threshold is not None and not (math.isfinite(a.threshold) and a.threshold > 0):
             bad("assurance.threshold", "--fallback-threshold", f"must be a finite number > 0, got {a.threshold!r}")
@@ -180,6 +188,12 @@ class Daemon:
         # sums (--metrics) include them, so they never go down (under self.lock)
         self.retired = collections.Counter()
         self.notifier = notifier or Notifier(None)
+        # model lifecycle: a proposal (any thread sets it) becomes the worker's canary
+        self.models = None  # a lifecycle.ModelDir, when attached (--model-dir)
+        self._proposed = None  # (slot, source, probe error) waiting for the worker
+        self.canary = None  # lifecycle.Canary (the worker's)
+        self.last_swap: dict | None = None  # replaced whole, never mutated: any thread reads it
+        self.by_generation = collections.Counter()  # estimates published per model generation (the worker's)
 
     @property
     def info(self) -> ModelInfo:
@@ -341,11 +355,15 @@ class Daemon:
         with self.lock:
             plants = {p: ch.status() for p, ch in self.channels.items()}
             retired = dict(self.retired)
-        cfg, info = self.config, self.info
+        cfg, info, canary, by_gen = self.config, self.info, self.canary, dict(self.by_generation)
         return {"daemon": self.id, "uptime_s": round(time.time() - self.started, 3), "backend": cfg.backend,
                 "model": {**info.identity(), "path": str(info.path), "window": info.window,
                           "hop": cfg.hop, "test_rel_l2": info.test_rel_l2},
-                "generation": self.generation, "observer_step_s_total": round(self.step_seconds, 6),
+                "generation": self.generation, "candidate": self._candidate_status(canary),
+                "last_swap": self.last_swap, "estimates_by_generation": {str(g): n for g, n in by_gen.items()},
+                "swaps": {k: self.counters[f"swaps_{k}"] for k in ("promoted", "rolled_back", "refused")},
+                "admin_requests": self.counters["admin_requests"],
+                "observer_step_s_total": round(self.step_seconds, 6),
                 "observer_step_us_per_plant": self.step_us_per_plant,
                 "histograms": {"latency_s": self.latency.snapshot(), "batch_size": self.batch_sizes.snapshot()},
                 "retired": retired,
@@ -356,6 +374,77 @@ class Daemon:
                 **(self.member.status(len(plants)) if self.member else {}),
                 "shadow": cfg.shadow, "assurance": {"threshold": cfg.assurance.threshold, "frames": cfg.assurance.frames,
                                                     "dwell": cfg.assurance.dwell, "warmup": cfg.assurance.warmup}}
+
+    # --- model lifecycle (edge_runtime.lifecycle) -----------------------------------------
+    def attach_models(self, models) -> None:
+        """A `lifecycle.ModelDir` to take swaps from (before `start`: it adds the admin key)."""
+        self.models = models
+
+    def propose(self, slot: ModelSlot, source: str, probe_error: float | None = None) -> None:
+        """A candidate that passed the gate (any thread): the worker runs its canary from its
+        next round on."""
+        self._proposed = (slot, source, probe_error)
+        log.info("candidate %s (from %s, probe error %s): canary on up to %d plants for %d frames each",
+                 slot.info.path.name, source, "n/a" if probe_error is None else f"{probe_error:.3g}",
+                 self.config.canary_plants, self.config.canary_frames, extra=fields("candidate"))
+        self.wake.set()
+
+    def busy_with_candidate(self) -> bool:
+        return self._proposed is not None or self.canary is not None
+
+    def swap_refused(self, name: str, source: str, reason: str) -> None:
+        """A candidate the gate refused (any thread): counted, logged, in the status."""
+        self._swap_outcome("refused", name, source, reason)
+
+    def _swap_outcome(self, outcome: str, name: str, source: str, reason: str) -> None:
+        self.counters[f"swaps_{outcome}"] += 1
+        self.last_swap = {"outcome": outcome, "candidate": name, "source": source, "reason": reason,
+                          "at": round(time.time(), 3), "generation": self.generation}
+        (log.info if outcome == "promoted" else log.warning)("model swap %s: %s (%s): %s", outcome.replace("_", " "),
+                                                             name, source, reason, extra=fields(f"swap_{outcome}"))
+
+    def _candidate_status(self, canary) -> dict | None:
+        if canary is not None:
+            return {"state": "canary", **canary.status()}
+        proposed = self._proposed
+        if proposed is not None:
+            info = proposed[0].info
+            return {"state": "proposed", "name": info.path.stem, "sha256": info.sha256, "source": proposed[1],
+                    "probe_error": proposed[2]}
+        return None
+
+    def _on_admin_model(self, key: str, payload: bytes) -> None:
+        """`<prefix>/@admin/<id>/model`: a file name in --model-dir (who may put here is the
+        access-control config's to say: the `admin` role)."""
+        self.counters["admin_requests"] += 1
+        if self.models is not None:
+            self.models.request(bytes(payload[:256]).decode("utf-8", "replace").strip())
+
+    def _canary_round(self) -> None:
+        """(worker, at a round's start) Start a proposed canary; end a decided or stale one."""
+        if self._proposed is not None:
+            slot, source, _ = self._proposed
+            self._proposed = None
+            from edge_runtime.lifecycle import Canary
+
+            self.canary = Canary(slot, self.config.canary_frames, self.config.canary_margin,
+                                 self.config.canary_plants, source)
+            self.canary_deadline = time.monotonic() + max(30.0, 20 * self.config.canary_frames * self.info.h)
+        canary = self.canary
+        if canary is None:
+            return
+        decided = canary.decision()
+        name = canary.slot.info.path.name
+        if decided is None and time.monotonic() > self.canary_deadline:
+            decided = (False, f"timed out: {canary.judged} frames judged on {len(canary.plants)} plants")
+        if decided is None:
+            return
+        self.canary = None
+        promote, reason = decided
+        if promote:
+            self._next_slot = canary.slot
+            self._apply_swap()
+        self._swap_outcome("promoted" if promote else "rolled_back", name, canary.source, reason)
 
     # --- worker ----------------------------------------------------------------------
     def swap_model(self, slot: ModelSlot) -> None:
@@ -380,6 +469,8 @@ class Daemon:
         stepped together.  False when no plant had work."""
         if self._next_slot is not None:
             self._apply_swap()
+        if self.canary is not None or self._proposed is not None:
+            self._canary_round()
         ready = []
         for _ in range(len(self.ready)):
             ch = self.ready.popleft()
@@ -410,6 +501,10 @@ class Daemon:
         return max(1, min(self.config.max_batch, int(0.5 * self.info.h * 1e6 / self.step_us_per_plant)))
 
     def _step_batch(self, ready):
+        canary = self.canary
+        if canary is not None:
+            for ch, _ in ready:
+                canary.before_step(ch)
         try:
             t0 = time.perf_counter()
             results = push_many([ch.observer for ch, _ in ready], [m.frame.values for _, m in ready])
@@ -425,6 +520,9 @@ class Daemon:
             for ch, _ in ready:
                 ch.step_failed()
             return
+        if canary is not None:
+            canary.step([(ch, m.frame.values, ch.observer, est) for (ch, m), est in zip(ready, results)
+                         if not isinstance(est, Exception)])
         for (ch, m), estimates in zip(ready, results):
             if isinstance(estimates, Exception):  # this plant's own step failed: it restarts alone
                 log.warning("plant %r: observer step failed (%s); observer restarted", ch.plant, estimates,
@@ -445,6 +543,7 @@ class Daemon:
     def _emit(self, ch, seq, t, est, arrival, flags=0):
         latency = time.perf_counter() - arrival
         self.latency.observe(latency)
+        self.by_generation[self.generation] += 1
         for sink in self.sinks:
             sink.estimate(ch.plant, seq, t, est, latency, flags)
         ch.published(arrival, seq, t, est)
@@ -516,8 +615,11 @@ class Daemon:
         them; an in-memory test may too)."""
         wanted = ["y", "reset"] + (["truth"] if any(s.wants_truth for s in self.sinks) else [])
         handlers = {"y": self._on_y, "reset": self._on_reset, "truth": self._on_truth}
-        return [(self.keys.subscription(plant, suffix), handlers[suffix])
+        subs = [(self.keys.subscription(plant, suffix), handlers[suffix])
                 for plant in self.config.plants or [None] for suffix in wanted]
+        if self.models is not None:
+            subs.append((self.keys.admin(self.id, "model"), self._on_admin_model))
+        return subs
 
     def start(self):
         if self.transport.token_exists(self.keys.alive(self.id)):  # two daemons under one id would serve twice
@@ -530,6 +632,8 @@ class Daemon:
         self._declared.append(self.transport.declare_token(self.keys.alive(self.id)))
         if self.member is not None:
             self.member.join()
+        if self.models is not None:
+            self.models.start()
         warm_up_s = self.slot.warm_up()  # the first call of a session is the slowest: not on a plant's frame
         self.notifier.ready()  # subscribed, warmed up: systemd may start what depends on it
         self.thread = threading.Thread(target=self._worker, name="observer-worker", daemon=True)
@@ -542,6 +646,8 @@ class Daemon:
         """Stop taking input, finish what is queued, flush the sinks, close the transport."""
         self.notifier.stopping()
         self.stopping.set()
+        if self.models is not None:
+            self.models.stop()
         if self.member is not None:
             self.member.leave()
         for d in reversed(self._declared):

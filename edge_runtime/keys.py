@@ -22,7 +22,7 @@ KEY_TABLE = (
     ("<prefix>/@status/<daemon>", "queryable", "JSON status; each daemon replies on its own key"),
     ("<prefix>/@alive/<daemon>", "liveliness token", "present while the daemon runs"),
     ("<prefix>/@cluster/<daemon>", "liveliness token", "with --cluster: present while the daemon is a serving member"),
-    ("<prefix>/@admin/<daemon>/<what>", "operator -> daemon", "planned: commands such as a model swap"),
+    ("<prefix>/@admin/<daemon>/model", "operator -> daemon", "a model swap: a file name in --model-dir (admin role)"),
 )
 _FORBIDDEN = set("/*$#?")
 SUFFIXES = ("y", "reset", "truth", "estimate", "monitor", "u", "coeffs")

@@ -1,0 +1,298 @@
+"""Model lifecycle in the field: the gate a candidate model passes before anything serves
+from it, the model folder a daemon watches, and the canary that judges a valid candidate
+against the serving model with the certified PDE observer as the referee.
+
+Gate (`gate`, on the watcher's thread, never the worker's): the file loads as an ONNX model
+with onnxruntime; its contract matches the serving model's (benchmark, kind, grid, h, state
+and measurement names, input names, time input); a probe rollout on the benchmark's probe
+set (a fixed simulated set, `PROBE_INSTANCES` instances of seed `PROBE_SEED`, the PDE
+observer's estimates as labels, made once per benchmark) stays within `PROBE_FACTOR` times
+the test error its metadata records (at least `PROBE_FLOOR`): a file whose weights do not
+match what its metadata claims is refused.
+
+Canary (`Canary`, owned by the daemon's worker): the candidate runs beside the serving model
+on a sample of the plants (`--canary-plants`, the first served), each started at a window
+boundary from the plant's current estimate, together with a PDE observer started there too
+(the judge: both neural observers start where it starts, so each one's divergence from it
+is its own error).  Divergence per frame as the monitor measures it
+(`assurance.divergence`).  After `--canary-frames` frames per sampled plant in all, the
+candidate is promoted when its mean divergence is at most the serving model's times (1 +
+`--canary-margin`), else rolled back.
+"""
+from __future__ import annotations
+
+import collections
+import functools
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from edge_runtime.assurance import divergence
+from edge_runtime.metrics import rel_l2_whole_state
+from edge_runtime.model import ModelError, ModelInfo, contract_io, read_model
+from edge_runtime.observers import push_many
+
+PROBE_SEED, PROBE_INSTANCES = 424242, 2
+PROBE_FACTOR, PROBE_FLOOR = 5.0, 5e-3
+
+
+class CandidateRefused(ValueError):
+    """A candidate that must not serve; the message is the reason (one line)."""
+
+
+def _contract(info: ModelInfo) -> dict:
+    return {"benchmark": info.benchmark, "kind": info.kind, "nx": info.nx, "h": info.h,
+            "state_names": list(info.state_names), "measurement_names": list(info.measurement_names),
+            "inputs": list(contract_io(info.kind, time_varying=info.time_varying)[0]),
+            "time input": info.time_varying}
+
+
+@functools.lru_cache(maxsize=8)
+def probe_set(benchmark: str, variant: str):
+    """(u_hat [N, K+1, nx, S], y [N, K+1, M]) of the benchmark's probe instances, or None
+    when the benchmark is not installed here."""
+    from sim import BENCHMARKS
+    from sim.generate import generate
+
+    if benchmark not in BENCHMARKS:
+        return None
+    ds = generate(benchmark, PROBE_INSTANCES, seed=PROBE_SEED, variant=variant, progress=False)
+    return ds.u_hat.astype(np.float32), ds.y.astype(np.float32)
+
+
+def probe_error(info: ModelInfo, runner) -> float | None:
+    """Relative L2 of the model's rollout on the probe set against the PDE observer."""
+    probe = probe_set(info.benchmark, info.meta["variant"])
+    if probe is None:
+        return None
+    u_hat, y = probe
+    pred = runner.rollout(u_hat[:, 0], y[:, 1:])
+    k = pred.shape[1]
+    return rel_l2_whole_state(np.concatenate([u_hat[:, :1], pred], 1), u_hat[:, :k + 1])
+
+
+def gate(path: str | Path, serving: ModelInfo, threads: int = 1):
+    """The candidate's (ModelInfo, OnnxRunner, probe error) once it passed; CandidateRefused
+    with the reason otherwise."""
+    from edge_runtime.runner import OnnxRunner
+
+    try:
+        info = read_model(str(path))
+    except ModelError as e:
+        raise CandidateRefused(f"not a valid model: {str(e).splitlines()[0][:200]}") from None
+    want, got = _contract(serving), _contract(info)
+    wrong = [k for k in want if want[k] != got[k]]
+    if wrong:
+        k = wrong[0]
+        raise CandidateRefused(f"contract mismatch: {k} is {got[k]!r}, the serving model's is {want[k]!r}")
+    try:
+        runner = OnnxRunner(info, threads=threads)
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types for a broken graph
+        raise CandidateRefused(f"onnxruntime cannot load it: {str(e).splitlines()[0][:200]}") from None
+    try:
+        err = probe_error(info, runner)
+    except Exception as e:  # noqa: BLE001
+        raise CandidateRefused(f"the probe rollout failed: {str(e).splitlines()[0][:200]}") from None
+    if err is not None:
+        bound = max(PROBE_FACTOR * info.test_rel_l2, PROBE_FLOOR)
+        if not np.isfinite(err) or err > bound:
+            raise CandidateRefused(f"probe rollout error {err:.3g} against the PDE observer exceeds {bound:.3g} "
+                                   f"({PROBE_FACTOR:g} x the recorded test error {info.test_rel_l2:.3g})")
+    return info, runner, err
+
+
+@dataclass
+class _Judged:
+    """One sampled plant in the canary: the candidate's observer and the judge (a PDE
+    observer), both started at the same frame from the serving estimate."""
+
+    candidate: object
+    judge: object
+    pde: dict = field(default_factory=dict)  # frame -> the judge's estimate, until both neural ones are judged
+    serving_d: list = field(default_factory=list)
+    candidate_d: list = field(default_factory=list)
+
+
+class Canary:
+    """The candidate beside the serving model (worker-owned).  `observe(ch, y, released)`
+    after the serving step of a sampled plant's frame; `decision()` once enough frames were
+    judged: (promote, reason)."""
+
+    def __init__(self, slot, frames: int, margin: float, plants: int, source: str):
+        from edge_runtime.slot import ModelSlot
+
+        self.slot, self.frames, self.margin, self.max_plants, self.source = slot, frames, margin, plants, source
+        self.judge_slot = ModelSlot(slot.info, None, "classical")
+        self.plants: dict = {}  # PlantChannel -> _Judged
+        self.started = time.time()
+        self.judged = 0
+
+    def before_step(self, ch) -> None:
+        """(the worker, before the serving observer takes this round's frame) Join a plant at
+        a window boundary, from its current estimate."""
+        if ch in self.plants or len(self.plants) >= self.max_plants or getattr(ch.observer, "pending", None):
+            return
+        if ch.observer.from_stream:  # no estimate of its own yet
+            return
+        self.plants[ch] = _Judged(self.slot.continue_from(ch.observer), self.judge_slot.continue_from(ch.observer))
+
+    def step(self, entries: list) -> None:
+        """entries: (ch, y, serving_observer, serving_released) of the sampled plants this round."""
+        entries = [e for e in entries if e[0] in self.plants and not e[0].closed]
+        if not entries:
+            return
+        judged = [self.plants[ch] for ch, *_ in entries]
+        ys = [y for _, y, _, _ in entries]
+        cand_out = push_many([j.candidate for j in judged], ys)
+        pde_out = push_many([j.judge for j in judged], ys)
+        for (ch, _, serving, released), j, c_rel, p_rel in zip(entries, judged, cand_out, pde_out):
+            if isinstance(c_rel, Exception) or isinstance(p_rel, Exception):
+                self.plants.pop(ch, None)  # a failing observer leaves the sample (it restarts elsewhere)
+                continue
+            for f, est in zip(range(j.judge.frame - len(p_rel) + 1, j.judge.frame + 1), p_rel):
+                j.pde[f] = est
+            s_frames = range(serving.frame - len(released) + 1, serving.frame + 1)
+            c_frames = range(j.candidate.frame - len(c_rel) + 1, j.candidate.frame + 1)
+            s_by, c_by = dict(zip(s_frames, released)), dict(zip(c_frames, c_rel))
+            for f in sorted(set(s_by) & set(c_by) & set(j.pde)):
+                ref = np.asarray(j.pde.pop(f), np.float32)
+                j.serving_d.append(divergence(s_by[f], ref))
+                j.candidate_d.append(divergence(c_by[f], ref))
+                self.judged += 1
+            for f in [f for f in j.pde if f < min(s_frames.start, c_frames.start) - 256]:
+                del j.pde[f]  # never judged (a restart): bounded
+
+    def means(self) -> tuple[float | None, float | None]:
+        s = [d for j in self.plants.values() for d in j.serving_d]
+        c = [d for j in self.plants.values() for d in j.candidate_d]
+        return (float(np.mean(s)) if s else None), (float(np.mean(c)) if c else None)
+
+    def decision(self) -> tuple[bool, str] | None:
+        if not self.plants or self.judged < self.frames * len(self.plants):
+            return None
+        d_s, d_c = self.means()
+        limit = d_s * (1 + self.margin)
+        promote = bool(np.isfinite(d_c) and d_c <= limit + 1e-9)
+        return promote, (f"divergence from the PDE observer over {self.judged} frames on {len(self.plants)} plants: "
+                         f"candidate {d_c:.4g}, serving {d_s:.4g} (limit {limit:.4g} = serving x {1 + self.margin:g})")
+
+    def status(self) -> dict:
+        d_s, d_c = self.means()
+        return {"name": self.slot.info.path.stem, "sha256": self.slot.info.sha256, "source": self.source,
+                "plants": len(self.plants), "frames_judged": self.judged,
+                "frames_needed": self.frames * max(1, len(self.plants)), "divergence_candidate": d_c,
+                "divergence_serving": d_s, "since_s": round(time.time() - self.started, 3)}
+
+
+class ModelDir:
+    """`--model-dir DIR`: the newest valid model of the serving model's benchmark and kind
+    in DIR, polled every `poll_s` seconds on its own thread; `request(name)` (an admin's put)
+    asks for one file by name.  A candidate passes `gate` here, then goes to the daemon
+    (`Daemon.propose`), which runs the canary; a refused file is not tried again until it
+    changes (name, size and mtime)."""
+
+    def __init__(self, daemon, folder: str | Path, poll_s: float = 5.0, threads: int = 1):
+        self.daemon, self.folder, self.poll_s, self.threads = daemon, Path(folder), poll_s, threads
+        self.requests: collections.deque = collections.deque(maxlen=16)
+        self.seen: dict[str, tuple] = {}  # file name -> (size, mtime) when last tried
+        self.wake, self.stopping = threading.Event(), threading.Event()
+        self.thread = threading.Thread(target=self._run, name="model-dir", daemon=True)
+
+    @staticmethod
+    def check_folder(folder) -> Path:
+        p = Path(folder)
+        if not p.is_dir():
+            raise ValueError(f"--model-dir {folder}: not a folder")
+        return p
+
+    def newest(self, benchmark: str | None = None, kind: str | None = None) -> Path | None:
+        """The newest readable .onnx in the folder (of this benchmark and kind, if given)."""
+        best = None
+        for p in self.folder.glob("*.onnx"):
+            try:
+                info = read_model(str(p))
+            except ModelError:
+                continue
+            if (benchmark and info.benchmark != benchmark) or (kind and info.kind != kind):
+                continue
+            if best is None or p.stat().st_mtime > best.stat().st_mtime:
+                best = p
+        return best
+
+    def start(self) -> None:
+        for p in self.folder.glob("*.onnx"):  # what is there at start is known, not a candidate
+            self.seen[p.name] = self._stamp(p)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.stopping.set()
+        self.wake.set()
+        if self.thread.is_alive():
+            self.thread.join(10)
+
+    def request(self, name: str) -> None:
+        """(any thread, never blocks) An admin's swap to `name`, a file in the folder."""
+        self.requests.append(name)
+        self.wake.set()
+
+    @staticmethod
+    def _stamp(p: Path) -> tuple:
+        st = p.stat()
+        return st.st_size, st.st_mtime_ns
+
+    def _run(self) -> None:
+        while not self.stopping.is_set():
+            self.wake.wait(self.poll_s)
+            self.wake.clear()
+            if self.stopping.is_set():
+                return
+            while self.requests:
+                self._requested(self.requests.popleft())
+            self._poll()
+
+    def _requested(self, name: str) -> None:
+        if not name or "/" in name or name.startswith(".") or not name.endswith(".onnx") or os.sep in name:
+            self.daemon.swap_refused(name[:80], "admin", "the name must be a .onnx file name in --model-dir")
+            return
+        path = self.folder / name
+        if not path.is_file():
+            self.daemon.swap_refused(name, "admin", f"no such file in {self.folder}")
+            return
+        self.seen[name] = self._stamp(path)
+        self._try(path, "admin")
+
+    def _poll(self) -> None:
+        serving = self.daemon.info
+        fresh = []
+        for p in self.folder.glob("*.onnx"):
+            try:
+                stamp = self._stamp(p)
+            except OSError:
+                continue
+            if self.seen.get(p.name) != stamp:
+                fresh.append((stamp[1], p))
+        for _, p in sorted(fresh)[-1:]:  # the newest new file; older ones are superseded
+            for _, older in fresh:
+                self.seen[older.name] = self._stamp(older)
+            if p.resolve() != serving.path.resolve():
+                self._try(p, "model-dir")
+
+    def _try(self, path: Path, source: str) -> None:
+        from edge_runtime.slot import ModelSlot
+
+        if self.daemon.busy_with_candidate():
+            self.daemon.swap_refused(path.name, source, "a canary is running; try again after its decision")
+            self.seen.pop(path.name, None)  # tried again at the next poll
+            return
+        serving = self.daemon.slot
+        try:
+            info, runner, err = gate(path, serving.info, self.threads)
+        except CandidateRefused as e:
+            self.daemon.swap_refused(path.name, source, str(e))
+            return
+        slot = ModelSlot.build(info, serving.backend, serving.hop, self.threads, serving.assurance, runner)
+        self.daemon.propose(slot, source, err)
