@@ -7,8 +7,9 @@ import time
 SHORT_HORIZONS = {"rd-exp": {"n_frames": 10, "T": 0.0125}, "rd-pt": {"n_frames": 10, "T": 0.06}, "arz": {"T": 20.0}}
 
 
-def wait_for(cond, timeout: float = 10.0) -> bool:
-    """Poll `cond` every 50 ms until it holds or `timeout` seconds pass."""
+def wait_for(cond, timeout: float = 20.0) -> bool:
+    """Poll `cond` every 50 ms until it holds or `timeout` seconds pass (generous: `make
+    test` runs two workers on two cores, beside the daemons the tests start)."""
     end = time.time() + timeout
     while time.time() < end:
         if cond():
