@@ -5,6 +5,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 from edge_runtime import logs, run_config
@@ -173,6 +174,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fault: the sensor repeats frame K's measurement from then on")
     p.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
     _zenoh_flags(p, default_mode="client")
+    rec = sub.add_parser("record", help="a plain consumer writing measurements, estimates, monitor frames, resets "
+                         "and true states to an MCAP recording (observer-sim info / label read it)")
+    rec.add_argument("--out", required=True, metavar="FILE.mcap")
+    rec.add_argument("--plants", nargs="+", default=[], type=_id("--plants"), metavar="ID",
+                     help="record only these plants (default: every plant under the prefix)")
+    rec.add_argument("--max-mb", type=POSITIVE, default=None, metavar="MB",
+                     help="rotate to a new part (FILE.0001.mcap, ...) past this size (default: one file)")
+    rec.add_argument("--seconds", type=POSITIVE, default=None, help="stop after S seconds (default: SIGINT/SIGTERM)")
+    rec.add_argument("--queue", type=POSITIVE_INT, default=100_000, help="frames that may wait for the writer")
+    _zenoh_flags(rec, default_mode="client")
     ro = sub.add_parser("router", help="a zenoh router where sensors, consumers and daemons meet (loopback default)")
     ro.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
     ro.add_argument("-l", "--listen", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
@@ -203,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run(run_config.merge(r, args, tokens[1:]), r)
         if args.command == "replay":
             return _replay(args)
+        if args.command == "record":
+            return _record(args)
         if args.command == "router":
             from edge_runtime.router import run_router
 
@@ -338,6 +351,35 @@ def _replay(args) -> int:
         transport.close()
     print(f"replayed instance {args.instance} of {args.file} as plant {args.plant}: {out['sent']} frames sent, "
           f"{out['dropped']} dropped, {out['seconds']:.2f} s")
+    return 0
+
+
+def _record(args) -> int:
+    import signal
+    import threading
+
+    from edge_runtime.record import Recorder
+
+    if not Path(args.out).resolve().parent.is_dir():
+        raise ValueError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
+    transport = _transport(args)
+    try:
+        rec = Recorder(transport, args.out, args.prefix, args.plants,
+                       None if args.max_mb is None else int(args.max_mb * 1e6), args.queue)
+        done = threading.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: done.set())
+        rec.start()
+        start = time.monotonic()
+        while not done.wait(0.1):
+            if args.seconds is not None and time.monotonic() - start >= args.seconds:
+                break
+        files = rec.stop()
+    finally:
+        transport.close()
+    c = rec.counters
+    print(f"recorded {c['written']} frames ({c['received']} received, {c['dropped_queue_full']} dropped at a full "
+          f"queue, {c['after_stop']} after the file closed) to {', '.join(str(f) for f in files)}")
     return 0
 
 

@@ -192,6 +192,7 @@ class Daemon:
         self.models = None  # a lifecycle.ModelDir, when attached (--model-dir)
         self._proposed = None  # (slot, source, probe error) waiting for the worker
         self.canary = None  # lifecycle.Canary (the worker's)
+        self.canary_deadline = 0.0  # monotonic time by which the canary must have decided
         self.last_swap: dict | None = None  # replaced whole, never mutated: any thread reads it
         self.by_generation = collections.Counter()  # estimates published per model generation (the worker's)
 

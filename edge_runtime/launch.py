@@ -32,10 +32,12 @@ def loopback_endpoint() -> str:
 class Process:
     """`edge-observer ARGS...` (or `argv + ARGS`) as a child.  `stderr`: subprocess.DEVNULL
     (default) or PIPE (then `.stderr_text()` after it ended); `env`: its environment (default:
-    this process's)."""
+    this process's); `stdout`: inherited by default."""
 
-    def __init__(self, *args: str, argv: list[str] | None = None, cwd=None, stderr=subprocess.DEVNULL, env=None):
-        self.proc = subprocess.Popen((argv or CLI) + list(args), cwd=cwd, stderr=stderr, text=True, env=env)
+    def __init__(self, *args: str, argv: list[str] | None = None, cwd=None, stderr=subprocess.DEVNULL, env=None,
+                 stdout=None):
+        self.proc = subprocess.Popen((argv or CLI) + list(args), cwd=cwd, stderr=stderr, text=True, env=env,
+                                     stdout=stdout)
 
     @property
     def pid(self) -> int:

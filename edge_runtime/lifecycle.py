@@ -142,7 +142,9 @@ class Canary:
 
     def step(self, entries: list) -> None:
         """entries: (ch, y, serving_observer, serving_released) of the sampled plants this round."""
-        entries = [e for e in entries if e[0] in self.plants and not e[0].closed]
+        for ch in [c for c in self.plants if c.closed]:  # evicted or given up meanwhile: out of the sample
+            del self.plants[ch]
+        entries = [e for e in entries if e[0] in self.plants]
         if not entries:
             return
         judged = [self.plants[ch] for ch, *_ in entries]

@@ -1,4 +1,5 @@
-"""`observer-sim`: generate benchmark datasets and inspect them."""
+"""`observer-sim`: generate benchmark datasets, inspect datasets and recordings, and label
+recordings with the PDE observer."""
 from __future__ import annotations
 
 import argparse
@@ -9,7 +10,7 @@ import time
 import numpy as np
 
 from sim import BENCHMARKS, CflError
-from sim.dataset import DatasetError, load, save
+from sim.dataset import DatasetError, file_hash, load, save
 from sim.generate import IC_FAMILIES, generate
 
 PROG = "observer-sim"
@@ -48,8 +49,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="override a benchmark parameter (repeatable), e.g. series_terms=12")
     g.add_argument("--workers", type=int, default=None, help="processes (default: up to 2 for large runs)")
-    i = sub.add_parser("info", help="print a dataset's metadata and shapes")
+    i = sub.add_parser("info", help="print a dataset's or a recording's metadata and contents")
     i.add_argument("file")
+    lb = sub.add_parser("label", help="a dataset from a recording: the PDE observer over its measurements")
+    lb.add_argument("recording", help="an edge-observer record file (.mcap; its rotated parts are read too)")
+    lb.add_argument("--out", required=True, help="output .npz dataset")
+    lb.add_argument("--benchmark", default=None, help="default: the recorded model's benchmark")
+    lb.add_argument("--variant", default=None, help="default: the recorded model's variant, else design")
+    lb.add_argument("--frames", type=int, default=None, help="frames per instance after frame 0 (default: the "
+                    "benchmark's horizon, or what the shortest segment holds)")
+    lb.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="a benchmark parameter")
     return ap
 
 
@@ -62,19 +71,51 @@ def main(argv: list[str] | None = None) -> int:
             ds = generate(args.benchmark, args.n, args.seed, ic=args.ic, variant=args.variant,
                           random_initial_estimate=args.random_initial_estimate, overrides=overrides,
                           workers=args.workers)
-            try:
-                save(ds, args.out)
-            except OSError as e:
-                raise ValueError(f"cannot write {args.out}: {e.strerror or e}") from None
+            _save(ds, args.out)
             print(f"wrote {args.out}: {ds.n} x {args.benchmark} instances, {len(ds.t)} frames, "
                   f"{time.perf_counter() - start:.2f} s")
+        elif args.command == "label":
+            _label(args)
         else:
-            ds = load(args.file)
-            print(info_text(ds))
-    except (DatasetError, CflError, ValueError, FloatingPointError) as e:
+            from sim import recording
+
+            if recording.is_recording(args.file):
+                print(recording.info_text(args.file))
+            else:
+                print(info_text(load(args.file)))
+    except (DatasetError, CflError, ValueError, FloatingPointError, OSError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def _save(ds, out) -> None:
+    try:
+        save(ds, out)
+    except OSError as e:
+        raise ValueError(f"cannot write {out}: {e.strerror or e}") from None
+
+
+def _label(args) -> None:
+    import json
+
+    from sim import recording
+
+    rec = recording.read(args.recording)
+    model = json.loads(rec.meta["model"]) if rec.meta.get("model") else {}
+    bench = args.benchmark or model.get("benchmark")
+    if bench is None:
+        raise ValueError("the recording names no model (no daemon answered when it started): give --benchmark")
+    if bench not in BENCHMARKS:
+        raise ValueError(f"unknown benchmark {bench!r} (choose from {', '.join(BENCHMARKS)})")
+    if args.frames is not None and args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    ds = recording.label(rec, bench, args.variant or model.get("variant", "design"), args.frames,
+                         _parse_overrides(bench, args.param))
+    ds.meta["recording"] = str(args.recording)
+    _save(ds, args.out)
+    print(f"wrote {args.out}: {ds.n} x {bench} instances of {len(ds.t)} frames from "
+          f"{len(recording.segments(rec))} segments, sha256 {file_hash(args.out)}")
 
 
 def info_text(ds) -> str:
@@ -87,7 +128,9 @@ def info_text(ds) -> str:
              f"solver      {m.get('solver', {}).get('scheme')} (internal dt {m.get('solver', {}).get('internal_dt')})"]
     for key in ("u", "u_hat", "y"):
         arr = getattr(ds, key)
-        lines.append(f"{key:<11} {arr.dtype} {list(arr.shape)}  range [{np.min(arr):.4g}, {np.max(arr):.4g}]")
+        finite = arr[np.isfinite(arr)]
+        span = f"range [{finite.min():.4g}, {finite.max():.4g}]" if finite.size else "no values (not recorded)"
+        lines.append(f"{key:<11} {arr.dtype} {list(arr.shape)}  {span}")
     for key, v in ds.params.items():
         lines.append(f"param_{key:<5} [{len(v)}]  range [{np.min(v):.4g}, {np.max(v):.4g}]")
     lines.append(f"params      {m.get('params')}")

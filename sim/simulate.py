@@ -129,3 +129,22 @@ class StreamingObserver:
         for j, st in enumerate(group):
             st.state, st.y_prev, st.n = bench.instance_state(batch.state, j), batch.y_prev[j:j + 1], batch.n
         return frames
+
+
+def observe(bench: Benchmark, y: np.ndarray, u_hat0: np.ndarray | None = None) -> np.ndarray:
+    """The PDE observer over measured frames only (labels for field data): y [N, K+1, M] ->
+    u_hat [N, K+1, nx, S].  Instance i's observer is `bench.observer_for` its first frame,
+    started at that observer's default initial estimate (or u_hat0[i]) with y[i, 0] as the
+    measurement at t = 0.  Between frames the measurement is interpolated linearly: equal to
+    `simulate` where the benchmark takes one internal step per frame, otherwise off by what
+    the plant's measurement does inside a frame (measured in tests/test_recording.py)."""
+    y = np.asarray(y, dtype=np.float64)
+    out = np.empty((y.shape[0], y.shape[1], bench.nx, len(bench.state_names)))
+    for i in range(y.shape[0]):
+        observer = bench.observer_for(y[i, :1])
+        start = observer.default_initial_estimate(1) if u_hat0 is None else np.asarray(u_hat0[i:i + 1], np.float64)
+        stream = StreamingObserver(observer, start, y0=y[i, :1])
+        out[i, 0] = stream.bench.to_frame(stream.state)[0]
+        for k in range(1, y.shape[1]):
+            out[i, k] = stream.step(y[i, k:k + 1])[0]
+    return out

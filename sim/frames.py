@@ -1,0 +1,100 @@
+"""The one frame codec: measurement, truth and estimate frames on the wire.
+
+It lives in `sim` (numpy only) so that the tools reading recordings (`observer-sim info`,
+`observer-sim label`) decode frames without importing the runtime: nothing imports upward.
+The runtime imports it as `edge_runtime.protocol` (the same names).
+
+Byte layout (little-endian), 28 + 4 n bytes:
+
+    offset  size  field
+    0       4     magic  b"EOBF"
+    4       1     version (1)
+    5       1     flags: bit 0 = the estimate comes from the classical (PDE) observer;
+                  other bits reserved (0)
+    6       2     n: number of float32 values (uint16)
+    8       8     seq: sequence number (uint64)
+    16      8     t: frame time in seconds (float64)
+    24      4n    values (float32)
+    24+4n   4     CRC-32 of bytes 0 .. 24+4n (zlib.crc32, uint32)
+
+`decode_frame` raises `FrameError` with a short machine-readable `reason`
+(short, long, magic, version, count, checksum) on anything malformed; it does not judge
+the values (NaN/Inf are the daemon's business).
+"""
+from __future__ import annotations
+
+import struct
+import zlib
+from typing import NamedTuple
+
+import numpy as np
+
+MAGIC = b"EOBF"
+VERSION = 1
+_HEADER = struct.Struct("<4sBBHQd")
+HEADER_SIZE = _HEADER.size  # 24
+MAX_VALUES = 0xFFFF
+
+
+class FrameError(ValueError):
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+class Frame(NamedTuple):
+    seq: int
+    t: float
+    values: np.ndarray  # float32 [n]
+    flags: int = 0
+
+
+def encode_frame(seq: int, t: float, values, flags: int = 0) -> bytes:
+    arr = np.ascontiguousarray(np.asarray(values, dtype="<f4").reshape(-1))
+    if arr.size > MAX_VALUES:
+        raise ValueError(f"a frame holds at most {MAX_VALUES} values, got {arr.size}")
+    if not 0 <= int(seq) < 2**64:
+        raise ValueError(f"seq must fit in uint64, got {seq}")
+    if not 0 <= int(flags) <= 0xFF:
+        raise ValueError(f"flags must fit in one byte, got {flags}")
+    body = _HEADER.pack(MAGIC, VERSION, int(flags), arr.size, int(seq), float(t)) + arr.tobytes()
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def frame_seq(data: bytes) -> int:
+    """The sequence number of an encoded frame, from its header alone (no checks): for code
+    that only routes or counts frames."""
+    return int.from_bytes(data[8:16], "little")
+
+
+def frame_values_unchecked(data: bytes) -> np.ndarray | None:
+    """The values of an encoded frame whose length fits its header, without the checksum or
+    the magic (None otherwise): for a hot path that will decode the frame fully before it
+    relies on it (a cluster standby keeping estimates)."""
+    if len(data) < HEADER_SIZE + 4:
+        return None
+    n = int.from_bytes(data[6:8], "little")
+    if len(data) != HEADER_SIZE + 4 * n + 4:
+        return None
+    return np.frombuffer(data, "<f4", n, HEADER_SIZE)
+
+
+def decode_frame(data: bytes) -> Frame:
+    data = bytes(data)
+    if len(data) < HEADER_SIZE + 4:
+        raise FrameError("short", f"frame of {len(data)} bytes is shorter than the {HEADER_SIZE + 4}-byte minimum")
+    magic, version, flags, n, seq, t = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise FrameError("magic", f"bad magic {magic!r} (expected {MAGIC!r})")
+    if version != VERSION:
+        raise FrameError("version", f"unsupported frame version {version} (this runtime speaks {VERSION})")
+    expected = HEADER_SIZE + 4 * n + 4
+    if len(data) < expected:
+        raise FrameError("short", f"frame of {len(data)} bytes, its header announces {n} values ({expected} bytes)")
+    if len(data) > expected:
+        raise FrameError("long", f"frame of {len(data)} bytes, its header announces {n} values ({expected} bytes)")
+    (crc,) = struct.unpack_from("<I", data, expected - 4)
+    if crc != zlib.crc32(data[: expected - 4]):
+        raise FrameError("checksum", "frame checksum mismatch")
+    values = np.frombuffer(data, dtype="<f4", count=n, offset=HEADER_SIZE).astype(np.float32)
+    return Frame(int(seq), float(t), values, int(flags))
