@@ -173,3 +173,32 @@ def test_the_progress_bar_stays_out_of_a_log_file(tmp_path):
             "for _ in tqdm(range(50), disable=progress_disabled(None)): pass")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stderr == ""
+
+
+def test_a_fine_tune_starts_from_the_source_run(data, tmp_path):
+    """--resume-from: the new run takes the source's sizes, weights and normaliser (its first
+    epoch's test error is the source's last), records where it came from, and refuses
+    another benchmark's or kind's run."""
+    from dataclasses import replace
+
+    from train.config import profile
+    from train.fit import load_run
+
+    train, test = data["rd-pt"]
+    prof = profile("smoke", "recurrent", "rd-pt")
+    fit("rd-pt", "recurrent", "smoke", train, test, tmp_path / "source", progress=False)
+    source, _ = load_run(tmp_path / "source")
+    # a fresh optimiser with a tiny learning rate: the fine-tuned weights stay the source's
+    still = replace(prof, train=replace(prof.train, lr=1e-12, epochs=1))
+    fit("rd-pt", "recurrent", "smoke", train, test, tmp_path / "tuned", progress=False, prof=still,
+        init_from=tmp_path / "source")
+    tuned, meta = load_run(tmp_path / "tuned")
+    assert meta["fine_tuned_from"]["run"] == str(tmp_path / "source")
+    for (name, a), (_, b) in zip(source.state_dict().items(), tuned.state_dict().items()):
+        assert torch.allclose(a, b, atol=1e-6), name
+    def epochs(run):
+        return [json.loads(x)["test_rel_l2_20"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+    assert epochs(tmp_path / "tuned")[0] == pytest.approx(epochs(tmp_path / "source")[-1], rel=1e-3)  # where it ended
+    with pytest.raises(RunError, match="not rd-pt feedforward"):
+        fit("rd-pt", "feedforward", "smoke", train, test, tmp_path / "ff", progress=False, init_from=tmp_path / "source")

@@ -22,6 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--test", required=True, help="test dataset (.npz)")
     f.add_argument("--out", required=True, help="run directory")
     f.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    f.add_argument("--resume-from", default=None, metavar="RUN_DIR",
+                   help="fine-tune: start from a finished run's model (its sizes, weights and normaliser) and "
+                   "train it on --train (a shipped model's run: python -m export.recover MODEL.onnx --out RUN_DIR)")
     f.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     f.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
     f.add_argument("--max-minutes", type=float, default=None, help="override the profile's training-time budget")
@@ -59,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.coarse_epochs is not None and (args.coarse_epochs < 0 or args.model != "feedforward"):
                 raise ValueError("--coarse-epochs must be >= 0 and applies to feed-forward models only")
             prof = replace(prof, train=replace(prof.train, **changes))
+            if args.resume_from is not None and args.resume:
+                raise ValueError("--resume continues this run; --resume-from starts a new one from another: not both")
             sizes = {k: getattr(args, k) for k in ("window", "width", "modes", "layers", "head")
                      if getattr(args, k) is not None}
             bad = [k for k, v in sizes.items() if v < 1]
@@ -66,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(f"--{bad[0]} must be a positive integer, got {sizes[bad[0]]}")
             prof = replace(prof, model=replace(prof.model, **sizes))
             summary = fit(args.benchmark, args.model, args.profile, args.train, args.test, args.out,
-                          resume=args.resume, stop_after=args.stop_after, threads=args.threads, prof=prof)
+                          resume=args.resume, stop_after=args.stop_after, threads=args.threads, prof=prof,
+                          init_from=args.resume_from)
             print(f"{args.out}: {summary['status']} after {summary['epochs']} epochs")
         elif args.command == "evaluate":
             from train.evaluate import evaluate, format_table

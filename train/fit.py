@@ -21,6 +21,7 @@ from train.data import ObserverData, rel_l2_per_field
 from train.observers import build, count_parameters
 from train.rollout import predict_horizon, recurrent_rollout
 from sim import BENCHMARKS
+from sim.dataset import file_hash
 from train.run import RunDir, RunError
 
 
@@ -176,9 +177,14 @@ def progress_disabled(progress: bool | None, lead: bool = True) -> bool | None:
 
 def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out_dir, resume: bool = False,
         stop_after: int | None = None, progress: bool | None = None, prof: Profile | None = None,
-        threads: int | None = None) -> dict:
+        threads: int | None = None, init_from=None) -> dict:
     """Train; returns a summary.  `stop_after` ends this call after that many epochs (as a
     kill would), leaving a checkpoint that `resume=True` continues exactly.
+
+    `init_from`: a finished run of the same benchmark and kind (`--resume-from`, a fine-tune):
+    the new run takes its model sizes, its weights and its normaliser (the model keeps the
+    input scaling it was trained with), and trains them on `train_path` with this profile's
+    schedule and a fresh optimiser.
 
     Distributed (torchrun, or a process group the caller set up): every rank draws the same
     global batches, computes the entries of its shard of the training set and
@@ -204,6 +210,14 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
         cfg = prof.train
     elif run.has("checkpoint"):
         raise RunError(f"{out}: already holds a run; use --resume or another --out")
+    source = None
+    if init_from is not None and not resume:
+        source_model, source_meta = load_run(init_from)
+        if (source_meta["benchmark"], source_meta["kind"]) != (benchmark, kind):
+            raise RunError(f"--resume-from {init_from}: a {source_meta['benchmark']} {source_meta['kind']} run, "
+                           f"not {benchmark} {kind}")
+        prof = Profile(ModelConfig(**source_meta["profile"]["model"]), cfg, prof.notes)
+        source = (source_model.state_dict(), str(init_from), RunDir(init_from).file("model"))
     if world > 1:
         torch.distributed.barrier()  # every rank has checked the directory before rank 0 writes to it
     if lead:
@@ -212,6 +226,8 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
     torch.manual_seed(cfg.seed)
     model = make_model(benchmark, train, prof.model)
     fit_normalizer(model, train)  # on the whole training set, on every rank
+    if source is not None:
+        model.load_state_dict(source[0])  # the source's weights and normaliser
     net = _Predict(model, kind, train.h)
     if world > 1:
         train.keep_shard(rank, world)
@@ -233,6 +249,8 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
     elif lead:
         meta = run_config(benchmark, kind, profile_name, prof, model, train, test)
         meta["n_train"], meta["world_size"] = train.global_n, world
+        if source is not None:
+            meta["fine_tuned_from"] = {"run": source[1], "model_sha256": file_hash(source[2])}
         run.write("config", meta)
 
     ran = 0
