@@ -151,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "window that stays under D/2 switches back (default 20)")
     ra.add_argument("--monitor-warmup", type=NONNEG_INT, default=20, metavar="N",
                     help="frames after a (re)start without alarms (default 20)")
+    ra.add_argument("--record-fallbacks", default=None, metavar="DIR",
+                    help="write the frames around each fallback episode to DIR/<plant>-<seq>.mcap (training material "
+                    "for observer-sim label; needs --fallback-threshold)")
     ra.add_argument("--stale-after", type=POSITIVE, default=None, metavar="S",
                     help="seconds without an accepted frame before a plant is stale (default 10 frame intervals, "
                     "at least 2 s)")
@@ -282,6 +285,10 @@ def _run(args, parser) -> int:
         raise ValueError("--model is required (a flag, or the key model in the --config file)")
     if args.metrics is not None:
         parse_address(args.metrics)
+    if args.record_fallbacks is not None and args.fallback_threshold is None:
+        raise ValueError("--record-fallbacks records fallback episodes: it needs --shadow --fallback-threshold")
+    if args.record_fallbacks is not None and not Path(args.record_fallbacks).is_dir():
+        raise ValueError(f"--record-fallbacks {args.record_fallbacks}: not a folder")
     if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
         raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
     info = read_model(args.model)
@@ -311,6 +318,10 @@ def _run(args, parser) -> int:
     # the estimate goes out on zenoh first: visualisation never delays it
     sinks = [EstimatePublisher(transport, KeySpace(config.prefix))]
     try:
+        if args.record_fallbacks is not None:
+            from edge_runtime.fallback_recorder import FallbackRecorder
+
+            sinks.append(FallbackRecorder(args.record_fallbacks, KeySpace(config.prefix), info.identity()))
         if args.rerun_save or args.rerun_connect:
             from edge_runtime.rerun_sink import RerunSink
 

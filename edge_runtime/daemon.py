@@ -177,6 +177,7 @@ class Daemon:
         self.stopping = threading.Event()
         self.started = time.time()
         self._declared = []
+        self.thread: threading.Thread | None = None  # the worker, from start()
         self.member = ClusterMember(self, transport, self.keys, self.id, h=info.h, queue_limit=config.queue_limit,
                                     max_plants=config.max_plants, warmup=config.cluster_warmup,
                                     lease_s=config.lease_s) if config.cluster else None
@@ -655,7 +656,8 @@ class Daemon:
             d.undeclare()
         self._declared = []
         self.wake.set()
-        self.thread.join(timeout)
+        if self.thread is not None:  # (an in-process daemon driven by hand has no worker thread)
+            self.thread.join(timeout)
         self.log_counters()
         for sink in self.sinks:
             sink.close()

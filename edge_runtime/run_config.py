@@ -6,7 +6,8 @@ argparse parser of `run` is the one definition of the keys, their types and thei
 a file's value goes through the flag's own type check, so the file and the command line
 refuse the same values.  Precedence: defaults < file < flags given on the command line (a
 repeatable flag given on the command line replaces the file's list).  Relative paths in a
-file (`zenoh_config`, `rerun_save`, `model_dir`, a `model` ending in `.onnx`) are relative to the file's
+file (`zenoh_config`, `rerun_save`, `model_dir`, `record_fallbacks`, a `model` ending in
+`.onnx`) are relative to the file's
 folder, so `/etc/edge-observer/a.toml` may name `zenoh_config = "zenoh.json5"`.
 
 `to_toml` writes the effective configuration back (`--print-config`): every key, the unset
@@ -22,7 +23,7 @@ import tomllib
 from pathlib import Path
 
 NOT_KEYS = {"help", "config", "print_config"}  # flags about the file itself, not keys in it
-PATH_KEYS = ("zenoh_config", "rerun_save", "model_dir")
+PATH_KEYS = ("zenoh_config", "rerun_save", "model_dir", "record_fallbacks")
 
 
 class ConfigFileError(ValueError):

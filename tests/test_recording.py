@@ -120,3 +120,39 @@ def test_bad_recordings_and_arguments_exit_2_with_one_line(tmp_path):
         r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and words in lines[0], (argv[-4:], r.stderr[-500:])
+
+
+def test_fallback_episodes_are_recorded_for_labelling(tmp_path):
+    """--record-fallbacks, as a sink of the in-process daemon: a stream at 10x the training
+    amplitude falls back; the episode's file holds the measurements before the switch and
+    every one after, bit for bit, with the monitor frames; `label` makes a dataset of it."""
+    from edge_runtime.assurance import AssuranceConfig
+    from edge_runtime.daemon import DaemonConfig
+    from edge_runtime.fallback_recorder import FallbackRecorder
+    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.keys import KeySpace
+    from edge_runtime.model import read_model
+
+    info = read_model("rd-exp-recurrent")
+    ys = (10 * generate("rd-exp", 2, seed=21, progress=False).y[:, 1:]).astype(np.float32)
+    folder = tmp_path / "fallbacks"
+    folder.mkdir()
+    sink = FallbackRecorder(folder, KeySpace(), info.identity(), frames_around=30)
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", shadow=True, assurance=AssuranceConfig(0.015),
+                                           stale_after=60.0), extra_sinks=[sink])
+    out = d.stream(ys, info.h, ["a", "b"])
+    d.daemon.stop()  # closes the sinks: an episode still open is finished
+    assert sink.counters["episodes"] == 2 and sorted(p.name.split("-")[0] for p in sink.files) == ["a", "b"]
+    for i, plant in enumerate("ab"):
+        (path,) = [p for p in sink.files if p.name.startswith(plant)]
+        first_fallback = int(out[plant]["seq"][np.argmax(out[plant]["flags"] & 1)])
+        assert path.name == f"{plant}-{first_fallback}.mcap"
+        rec = recording.read(path)
+        y = [(f.seq, f.values) for _, f in rec.frames("y")[plant]]
+        seqs = [s for s, _ in y]
+        assert seqs == list(range(max(1, first_fallback - 29), len(ys[i]) + 1))  # 30 before (incl.), all after
+        for s, values in y:
+            np.testing.assert_array_equal(values, ys[i, s - 1])
+        assert rec.frames("monitor")[plant] and rec.meta["first_fallback_seq"] == str(first_fallback)
+        lab = recording.label(rec, "rd-exp", frames=10)
+        assert lab.n >= 1 and np.isfinite(lab.u_hat).all()
