@@ -66,7 +66,7 @@ class DaemonConfig:
     stale_after: float | None = None
     evict_after: float | None = None  # seconds stale before a plant is dropped (default: only when its slot is needed)
     cluster: bool = False  # share the prefix's plants with the other --cluster daemons on the network
-    cluster_warmup: float | None = None  # seconds of standby-only watching before joining (default 1.5 h)
+    cluster_warmup: float | None = None  # seconds of standby-only watching before joining (default 1.5 frame intervals)
     # zenoh's transport lease (-c key transport/link/tx/lease, in ms there): how long the others
     # wait before they take a hung member's plants over; a member whose clock jumps past it rejoins
     lease_s: float = 10.0

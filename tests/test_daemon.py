@@ -296,13 +296,17 @@ def test_shadow_fallback_over_zenoh(tmp_path):
     info = read_model("rd-exp-recurrent")
     data = tmp_path / "one.npz"
     save(generate("rd-exp", 1, seed=21, progress=False), data)
-    d = Daemon(info.path, tmp_path, "--shadow", "--fallback-threshold", "0.015", "--stale-after", "60")
+    # --queue: the replay bursts 100 frames at 400 Hz; on a loaded machine (two test workers) the
+    # default 64 can overflow, and an overload drop is not what this test is about
+    d = Daemon(info.path, tmp_path, "--shadow", "--fallback-threshold", "0.015", "--stale-after", "60",
+               "--queue", "1024")
     monitor = []
     sub = d.session.declare_subscriber("edge-observer/a/monitor", lambda s: monitor.append(decode_frame(s.payload.to_bytes())))
     try:
         r = replay(d, data, "a", "--scale", "10")
         assert r.returncode == 0, r.stderr
-        assert wait_for(lambda: len(d.estimates["a"]) == 100 and len(monitor) == 100)
+        assert wait_for(lambda: len(d.estimates["a"]) == 100 and len(monitor) == 100), \
+            (len(d.estimates["a"]), len(monitor), d.status()["plants"].get("a"))
         s = d.status()["plants"]["a"]
         assert s["health"] == "fallback" and s["monitor"]["alarms"] == 1 and s["monitor"]["fallback_frames"] > 50
         est = sorted(d.estimates["a"], key=lambda f: f.seq)
