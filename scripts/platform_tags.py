@@ -13,7 +13,8 @@ import subprocess
 import sys
 import tempfile
 
-RUNTIME = ("numpy", "scipy", "onnxruntime", "eclipse-zenoh", "rerun-sdk", "prometheus-client", "matplotlib", "tqdm")
+RUNTIME = ("numpy", "scipy", "onnxruntime", "eclipse-zenoh", "rerun-sdk", "prometheus-client", "mcap", "lz4", "zstandard",
+           "matplotlib", "tqdm")
 ARCHES = ("x86_64", "aarch64")
 PYTHONS = ("3.10", "3.11", "3.12", "3.13")
 GLIBC = ("manylinux2014", "manylinux_2_17", "manylinux_2_28", "manylinux_2_34")  # a glibc 2.34 box (Debian 12: 2.36)
