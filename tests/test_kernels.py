@@ -64,3 +64,67 @@ def test_bad_grids_are_refused():
         observer_gains(lambda s: 0 * s, np.array([0.0, 0.3, 1.0, 1.2]))
     with pytest.raises(ValueError, match="refine"):
         observer_gains(lambda s: 0 * s, np.linspace(0, 1, 11), refine=0)
+
+
+@pytest.mark.parametrize("nx", [51, 50])
+@pytest.mark.parametrize("lam, c", [(12.0, 0.0), (12.0, 5.0), (20.0, 1.0)])
+def test_the_control_kernel_equals_the_modified_bessel_kernel_for_constant_lam(nx, lam, c):
+    """rd-pt's constant lam: k(1, y) = -a y I1(sqrt(a (1 - y^2))) / sqrt(a (1 - y^2)), a = lam + c."""
+    from scipy.special import iv
+
+    from sim.kernels import control_gains
+
+    x = np.linspace(0, 1, nx)
+    a = lam + c
+    z = np.sqrt(a * (1 - x**2))
+    exact = np.where(z > 1e-12, -a * x * iv(1, z) / np.where(z > 0, z, 1.0), -a * x / 2)
+    gains = control_gains(lambda s: np.full_like(s, lam), x, c=c)
+    assert np.abs(gains.k1 - exact).max() <= 1e-4 * np.abs(exact).max()
+    assert gains.k11 == pytest.approx(-a / 2, rel=1e-9)
+
+
+def _trapezoid_weights(x):
+    w = np.full(len(x), x[1] - x[0])
+    w[0] = w[-1] = w[0] / 2
+    return w
+
+
+def test_rd_exps_neumann_feedback_puts_the_closed_loop_at_the_target():
+    """u_x(1) = k(1,1) u(1) + int k_x(1, y) u: the rd-exp discretisation (open loop +16.14)
+    closes at the target's -(c + eps (n + 1/2)^2 pi^2), c = 2, to 1 %."""
+    from sim.kernels import control_gains
+
+    p = RdExpParams()
+    x = np.linspace(0, 1, 101)
+    gains = control_gains(lambda s: lam(p, s), x, c=2.0)
+    open_loop, _ = _error_operator(lam(p, x), x, observer_gains(lambda s: lam(p, s), x))
+    feedback = (_trapezoid_weights(x) * gains.kx1)[1:]
+    feedback[-1] += gains.k11
+    closed = open_loop.copy()
+    closed[-1] += 2 * p.eps / (x[1] - x[0]) * feedback  # the ghost node carries u_x(1) = U
+    ev = np.sort(np.linalg.eigvals(closed).real)[::-1][:4]
+    target = -(2.0 + p.eps * ((np.arange(4) + 0.5) * np.pi) ** 2)
+    assert np.linalg.eigvals(open_loop).real.max() == pytest.approx(16.14, abs=0.02)
+    assert np.allclose(ev, target, rtol=1e-2), (ev, target)
+
+
+def test_rd_pts_dirichlet_feedback_puts_the_closed_loop_at_the_target():
+    """u(1) = int_0^1 k(1, y) u(y) dy for lam = 12 (open loop lam - pi^2 = 2.13): closed-loop
+    eigenvalues -(c + eps n^2 pi^2), c = 1, to 1 %."""
+    from sim.kernels import control_gains
+
+    x = np.linspace(0, 1, 51)
+    dx, lam_c, c = x[1] - x[0], 12.0, 1.0
+    gains = control_gains(lambda s: np.full_like(s, lam_c), x, c=c)
+    m = len(x) - 2  # unknowns: the interior nodes (u(0) = 0, u(1) = U)
+    cc = 1.0 / dx**2
+    a = np.diag(np.full(m, -2 * cc + lam_c)) + np.diag(np.full(m - 1, cc), 1) + np.diag(np.full(m - 1, cc), -1)
+    w = _trapezoid_weights(x)
+    # U = sum_interior w k u + w_N k(1,1) U  ->  U = (w k)[interior] . u / (1 - w_N k(1,1))
+    row = (w * gains.k1)[1:-1] / (1 - w[-1] * gains.k1[-1])
+    closed = a.copy()
+    closed[-1] += cc * row
+    assert np.linalg.eigvals(a).real.max() == pytest.approx(12 - np.pi**2, abs=0.02)
+    ev = np.sort(np.linalg.eigvals(closed).real)[::-1][:3]
+    target = -(c + (np.arange(1, 4) * np.pi) ** 2)
+    assert np.allclose(ev, target, rtol=1e-2), (ev, target)
