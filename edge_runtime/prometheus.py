@@ -8,7 +8,8 @@ operator names another address; the registry is the daemon's own (with the stand
 
 Cardinality: the per-plant families (`edge_observer_plant_*`) are exported while the daemon
 serves at most `plant_limit` plants (`--metrics-plants`, default 100); above it only the
-daemon-wide sums are, so a 5,000-plant daemon costs a Prometheus some 60 series, not 300,000.
+daemon-wide sums are, so a 5,000-plant daemon costs a Prometheus 64 series, not 300,000 (a scrape
+reads the status: 102 ms at 5,000 plants, results/scrape.md).
 Daemon-wide counters include the plants no longer served (evicted, given up to another
 cluster member: the status's `retired`), so they never go down.
 """
