@@ -229,3 +229,26 @@ def test_a_swap_on_loopback_while_a_replay_streams(tmp_path):
     ref = make_observer(info)
     want = np.stack([ref.push(y)[0] for y in ds.y[0, 1:].astype(np.float32)])
     assert rel_l2_global(np.stack([f.values for f in frames]).reshape(want.shape), want) < 1e-5
+
+
+def test_a_feed_forward_canary_joins_at_window_boundaries(tmp_path):
+    """rd-exp-feedforward (window 100): proposed mid-window, the canary joins each plant at
+    its next window and decides on whole windows; the same model is promoted, the estimates
+    equal an uninterrupted observer's."""
+    info = read_model("rd-exp-feedforward")
+    base = generate("rd-exp", 2, seed=5, progress=False).y[:, 1:].astype(np.float32)
+    ys = np.concatenate([base, 0.5 * base, 0.25 * base], axis=1)  # three windows
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", stale_after=600.0, canary_frames=50))
+    _feed(d, info, ys, 0, 130, plants=("a", "b"))
+    cand, runner, err = gate(shutil.copy(info.path, tmp_path / "same.onnx"), info)
+    d.daemon.propose(ModelSlot.build(cand, runner=runner), "test", err)
+    _feed(d, info, ys, 130, 200, plants=("a", "b"))
+    assert d.status()["candidate"]["frames_judged"] == 0  # still inside the second window
+    _feed(d, info, ys, 200, 300, plants=("a", "b"))
+    s = d.status()
+    assert s["last_swap"]["outcome"] == "promoted" and "200 frames on 2 plants" in s["last_swap"]["reason"]
+    for i, p in enumerate("ab"):
+        ref = make_observer(info)
+        want = np.stack([e for y in ys[i] for e in ref.push(y)])
+        got = np.stack([f.values for f in d.frames(p)]).reshape(want.shape)
+        assert rel_l2_global(got, want) < 1e-6
