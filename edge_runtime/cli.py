@@ -269,19 +269,20 @@ def _run(args, parser) -> int:
     from edge_runtime.sinks import EstimatePublisher
     from edge_runtime.supervision import Notifier
 
+    from edge_runtime.lifecycle import ModelDir, newest_model
+
+    info = read_model(args.model) if args.model is not None else None
     models_dir = None
     if args.model_dir is not None:
-        from edge_runtime.lifecycle import ModelDir
-
         models_dir = ModelDir.check_folder(args.model_dir)
         if args.backend == "classical":
             raise ValueError("--model-dir swaps neural models: not with --backend classical")
-        given = read_model(args.model) if args.model is not None else None
-        newest = ModelDir(None, models_dir).newest(*((given.benchmark, given.kind) if given else (None, None)))
-        if newest is None and given is None:
+        newest = newest_model(models_dir, *((info.benchmark, info.kind) if info else (None, None)))
+        if newest is None and info is None:
             raise ValueError(f"--model-dir {args.model_dir}: no valid .onnx model there (and no --model)")
-        args.model = str(newest) if newest is not None else args.model
-    if args.model is None:
+        info = newest or info
+        args.model = str(info.path)
+    if info is None:
         raise ValueError("--model is required (a flag, or the key model in the --config file)")
     if args.metrics is not None:
         parse_address(args.metrics)
@@ -291,7 +292,6 @@ def _run(args, parser) -> int:
         raise ValueError(f"--record-fallbacks {args.record_fallbacks}: not a folder")
     if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
         raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
-    info = read_model(args.model)
     assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
     if args.cluster:
         # members meet through a router: in peer mode (zenoh's default) a member connected to
@@ -315,13 +315,14 @@ def _run(args, parser) -> int:
     notifier = Notifier.from_environment()
     logs.setup(args.log_format)
     transport = open_transport(conf)
+    keys = KeySpace(config.prefix)
     # the estimate goes out on zenoh first: visualisation never delays it
-    sinks = [EstimatePublisher(transport, KeySpace(config.prefix))]
+    sinks = [EstimatePublisher(transport, keys)]
     try:
         if args.record_fallbacks is not None:
             from edge_runtime.fallback_recorder import FallbackRecorder
 
-            sinks.append(FallbackRecorder(args.record_fallbacks, KeySpace(config.prefix), info.identity()))
+            sinks.append(FallbackRecorder(args.record_fallbacks, keys, info.identity()))
         if args.rerun_save or args.rerun_connect:
             from edge_runtime.rerun_sink import RerunSink
 
@@ -331,8 +332,6 @@ def _run(args, parser) -> int:
                 raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
         daemon = Daemon(transport, info, config, sinks, notifier=notifier)
         if models_dir is not None:
-            from edge_runtime.lifecycle import ModelDir
-
             daemon.attach_models(ModelDir(daemon, models_dir, args.model_poll, args.threads))
         metrics = MetricsServer(daemon, args.metrics, args.metrics_plants) if args.metrics else None
     except ValueError:

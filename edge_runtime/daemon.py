@@ -444,8 +444,7 @@ class Daemon:
         self.canary = None
         promote, reason = decided
         if promote:
-            self._next_slot = canary.slot
-            self._apply_swap()
+            self._apply_swap(canary.slot)
         self._swap_outcome("promoted" if promote else "rolled_back", name, canary.source, reason)
 
     # --- worker ----------------------------------------------------------------------
@@ -454,9 +453,8 @@ class Daemon:
         self._next_slot = slot
         self.wake.set()
 
-    def _apply_swap(self) -> None:
-        """Worker, between rounds: every plant continues from its last estimate in the new slot."""
-        slot, self._next_slot = self._next_slot, None
+    def _apply_swap(self, slot: ModelSlot) -> None:
+        """Worker, between rounds: every plant continues from its last estimate in `slot`."""
         with self.lock:
             channels = list(self.channels.values())
             self.slot = slot
@@ -470,7 +468,8 @@ class Daemon:
         """One frame from every plant that had work when the round began: validated per plant,
         stepped together.  False when no plant had work."""
         if self._next_slot is not None:
-            self._apply_swap()
+            slot, self._next_slot = self._next_slot, None
+            self._apply_swap(slot)
         if self.canary is not None or self._proposed is not None:
             self._canary_round()
         ready = []

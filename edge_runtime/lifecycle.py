@@ -190,6 +190,21 @@ class Canary:
                 "divergence_serving": d_s, "since_s": round(time.time() - self.started, 3)}
 
 
+def newest_model(folder, benchmark: str | None = None, kind: str | None = None) -> ModelInfo | None:
+    """The newest readable model in `folder` (of this benchmark and kind, if given)."""
+    best = None
+    for p in Path(folder).glob("*.onnx"):
+        try:
+            info = read_model(str(p))
+        except ModelError:
+            continue
+        if (benchmark and info.benchmark != benchmark) or (kind and info.kind != kind):
+            continue
+        if best is None or p.stat().st_mtime > best.path.stat().st_mtime:
+            best = info
+    return best
+
+
 class ModelDir:
     """`--model-dir DIR`: the newest valid model of the serving model's benchmark and kind
     in DIR, polled every `poll_s` seconds on its own thread; `request(name)` (an admin's put)
@@ -210,20 +225,6 @@ class ModelDir:
         if not p.is_dir():
             raise ValueError(f"--model-dir {folder}: not a folder")
         return p
-
-    def newest(self, benchmark: str | None = None, kind: str | None = None) -> Path | None:
-        """The newest readable .onnx in the folder (of this benchmark and kind, if given)."""
-        best = None
-        for p in self.folder.glob("*.onnx"):
-            try:
-                info = read_model(str(p))
-            except ModelError:
-                continue
-            if (benchmark and info.benchmark != benchmark) or (kind and info.kind != kind):
-                continue
-            if best is None or p.stat().st_mtime > best.stat().st_mtime:
-                best = p
-        return best
 
     def start(self) -> None:
         for p in self.folder.glob("*.onnx"):  # what is there at start is known, not a candidate
@@ -276,12 +277,14 @@ class ModelDir:
             except OSError:
                 continue
             if self.seen.get(p.name) != stamp:
-                fresh.append((stamp[1], p))
-        for _, p in sorted(fresh)[-1:]:  # the newest new file; older ones are superseded
-            for _, older in fresh:
-                self.seen[older.name] = self._stamp(older)
-            if p.resolve() != serving.path.resolve():
-                self._try(p, "model-dir")
+                fresh.append((stamp[1], p.name, stamp))
+        if not fresh:
+            return
+        for _, name, stamp in fresh:  # the newest new file is tried; older new ones are superseded
+            self.seen[name] = stamp
+        newest = self.folder / max(fresh)[1]
+        if newest.resolve() != serving.path.resolve():
+            self._try(newest, "model-dir")
 
     def _try(self, path: Path, source: str) -> None:
         from edge_runtime.slot import ModelSlot

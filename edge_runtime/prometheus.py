@@ -15,19 +15,20 @@ cluster member: the status's `retired`), so they never go down.
 """
 from __future__ import annotations
 
+import collections
 import ipaddress
 import threading
 
 from prometheus_client import CollectorRegistry, ProcessCollector
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
-from edge_runtime.plant import HEALTH_STATES
+from edge_runtime.plant import COUNTER_KEYS, HEALTH_STATES, MONITOR_COUNTER_KEYS, counter_totals
 
 NS = "edge_observer"
 DEFAULT_HOST = "127.0.0.1"
 PLANT_LIMIT = 100
 
-# per-plant status counter (plant.COUNTER_KEYS, each one) -> (metric name without namespace and _total, help)
+# plant.COUNTER_KEYS (the one list of a plant's counters) -> (metric name without namespace and _total, help)
 PLANT_COUNTERS = {
     "received": ("frames_received", "measurement frames received"),
     "accepted": ("frames_accepted", "measurement frames that passed validation"),
@@ -100,22 +101,23 @@ class DaemonCollector:
         return CounterMetricFamily(f"{NS}_{name}", doc, labels=list(labels))
 
     def _counters(self, plants, retired, per_plant):
-        for key, (name, doc) in PLANT_COUNTERS.items():
+        flat = {plant: counter_totals(p) for plant, p in plants.items()}  # plant.counter_totals: one flattening
+        totals = collections.Counter(retired)
+        for f in flat.values():
+            totals.update(f)
+        for key in COUNTER_KEYS:
+            name, doc = PLANT_COUNTERS[key]
             total = self._counter(name, f"{doc}, all plants")
-            total.add_metric([], sum(p[key] for p in plants.values()) + retired.get(key, 0))
+            total.add_metric([], totals[key])
             yield total
             if per_plant:
                 one = self._counter(f"plant_{name}", f"{doc}, per plant", ["plant"])
-                for plant, p in plants.items():
-                    one.add_metric([plant], p[key])
+                for plant, f in flat.items():
+                    one.add_metric([plant], f[key])
                 yield one
         rejected = self._counter("frames_rejected", "measurement frames rejected, per reason, all plants", ["reason"])
-        sums = {k.split(":", 1)[1]: v for k, v in retired.items() if k.startswith("rejected:")}
-        for p in plants.values():
-            for reason, n in p["rejected"].items():
-                sums[reason] = sums.get(reason, 0) + n
-        for reason, n in sorted(sums.items()):
-            rejected.add_metric([reason], n)
+        for key in sorted(k for k in totals if k.startswith("rejected:")):
+            rejected.add_metric([key.split(":", 1)[1]], totals[key])
         yield rejected
         if per_plant:
             one = self._counter("plant_frames_rejected", "measurement frames rejected, per plant and reason",
@@ -124,11 +126,11 @@ class DaemonCollector:
                 for reason, n in p["rejected"].items():
                     one.add_metric([plant, reason], n)
             yield one
-        monitored = [p["monitor"] for p in plants.values() if "monitor" in p]
-        if monitored or any(k.startswith("monitor:") for k in retired):
-            for key, (name, doc) in MONITOR_COUNTERS.items():
+        if any(k.startswith("monitor:") for k in totals):
+            for key in MONITOR_COUNTER_KEYS:
+                name, doc = MONITOR_COUNTERS[key]
                 total = self._counter(name, f"{doc}, all plants")
-                total.add_metric([], sum(m[key] for m in monitored) + retired.get(f"monitor:{key}", 0))
+                total.add_metric([], totals[f"monitor:{key}"])
                 yield total
 
     def _health(self, plants, per_plant):

@@ -61,9 +61,8 @@ def _check(path: str, key: str, action: argparse.Action, value):
     items = value if kind == "list" else [value]
     if kind == "list" and not isinstance(value, list):
         refuse(f"must be a list (a repeatable flag), got {value!r}")
-    out = []
+    out, base = [], _base(action)
     for v in items:
-        base = _base(action)
         if base == "int" and (isinstance(v, bool) or not isinstance(v, int)):
             refuse(f"must be a whole number, got {v!r}")
         if base == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))):

@@ -115,7 +115,7 @@ def _label(args) -> None:
     ds.meta["recording"] = str(args.recording)
     _save(ds, args.out)
     print(f"wrote {args.out}: {ds.n} x {bench} instances of {len(ds.t)} frames from "
-          f"{len(recording.segments(rec))} segments, sha256 {file_hash(args.out)}")
+          f"{ds.meta['n_segments']} segments, sha256 {file_hash(args.out)}")
 
 
 def info_text(ds) -> str:

@@ -124,7 +124,6 @@ class Recording:
 
 def read(path) -> Recording:
     """Every part of the recording at `path`, as one."""
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     rec = Recording(meta={})
@@ -146,7 +145,7 @@ def read(path) -> Recording:
                                          message.data))
         except RecordingError:
             raise
-        except (McapError, Exception) as e:  # noqa: BLE001 - a damaged file raises what its bytes make the parser raise
+        except Exception as e:  # noqa: BLE001 - a damaged file raises whatever its bytes make the parser raise
             raise RecordingError(f"{p}: not a readable recording ({type(e).__name__}: {e})".splitlines()[0]) from None
     return rec
 
@@ -234,5 +233,5 @@ def label(rec: Recording, benchmark: str, variant: str = "design", frames: int |
                        "cfl_max_observed": None},
             "package_version": __version__, "source": "label",
             "truth": "recorded" if all(a is not None for a in us) else "absent (NaN) for some instances",
-            "segments": [{"plant": p, "first_seq": q} for p, q in sources]}
+            "n_segments": len(segs), "segments": [{"plant": p, "first_seq": q} for p, q in sources]}
     return Dataset(bench.x.astype(np.float64), np.arange(k + 1) * bench.h, u, u_hat, y, meta)
