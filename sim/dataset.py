@@ -16,6 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 FORMAT = "edge-observer-dataset/1"
+# meta "truth" of a dataset labelled from a recording without the plant's state (observer-sim
+# label): its `u` is NaN where no truth was recorded, the only non-finite values a file may hold
+TRUTH_ABSENT = "absent (NaN) for some instances"
 _FIXED_TIME = (1980, 1, 1, 0, 0, 0)
 
 
@@ -139,6 +142,6 @@ def validate(ds: Dataset, name: str = "dataset") -> None:
     for key, v in ds.params.items():
         if np.shape(v) != (n,):
             raise DatasetError(f"{name}: 'param_{key}' has shape {np.shape(v)}, expected ({n},)")
-    for key in ("u", "u_hat", "y"):
+    for key in ("u", "u_hat", "y") if meta.get("truth") != TRUTH_ABSENT else ("u_hat", "y"):
         if not np.all(np.isfinite(getattr(ds, key))):
             raise DatasetError(f"{name}: '{key}' contains NaN or Inf")

@@ -200,7 +200,7 @@ def label(rec: Recording, benchmark: str, variant: str = "design", frames: int |
     plant state `u` is the recorded truth where every frame of the instance has one, NaN
     otherwise (meta `truth`)."""
     from sim import __version__, make_benchmark
-    from sim.dataset import FORMAT, Dataset
+    from sim.dataset import FORMAT, TRUTH_ABSENT, Dataset
     from sim.simulate import observe
 
     bench = make_benchmark(benchmark, variant, **(overrides or {}))
@@ -232,6 +232,6 @@ def label(rec: Recording, benchmark: str, variant: str = "design", frames: int |
             "solver": {"scheme": bench.scheme, "internal_dt": bench.dt, "steps_per_frame": bench.steps_per_frame,
                        "cfl_max_observed": None},
             "package_version": __version__, "source": "label",
-            "truth": "recorded" if all(a is not None for a in us) else "absent (NaN) for some instances",
+            "truth": "recorded" if all(a is not None for a in us) else TRUTH_ABSENT,
             "n_segments": len(segs), "segments": [{"plant": p, "first_seq": q} for p, q in sources]}
     return Dataset(bench.x.astype(np.float64), np.arange(k + 1) * bench.h, u, u_hat, y, meta)

@@ -13,7 +13,7 @@ from edge_runtime.protocol import encode_frame
 from edge_runtime.record import Recorder
 from edge_runtime.transport import MemoryBus
 from sim import make_benchmark, recording
-from sim.dataset import load, save
+from sim.dataset import TRUTH_ABSENT, load, save
 from sim.generate import generate
 from sim.simulate import observe
 
@@ -156,3 +156,7 @@ def test_fallback_episodes_are_recorded_for_labelling(tmp_path):
         assert rec.frames("monitor")[plant] and rec.meta["first_fallback_seq"] == str(first_fallback)
         lab = recording.label(rec, "rd-exp", frames=10)
         assert lab.n >= 1 and np.isfinite(lab.u_hat).all()
+        # no truth in an episode: u is NaN, and the file saves and loads all the same
+        assert lab.meta["truth"] == TRUTH_ABSENT and np.isnan(lab.u).all()
+        save(lab, tmp_path / f"{plant}.npz")
+        np.testing.assert_array_equal(load(tmp_path / f"{plant}.npz").u_hat, lab.u_hat)
