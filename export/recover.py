@@ -6,11 +6,13 @@ export's graph) without retraining.
         [--train data/rd-exp-train.npz --test data/rd-exp-test.npz] [--results results]
 
 The model is rebuilt exactly as `observer-train fit` builds it (configuration of the
-model's profile, normaliser fitted on the same training file, whose sha256 must match the
-model's metadata); the weights are read from the ONNX initializers, by name where the
-exporter kept the parameter's name and by (transposed) shape, unique or refused, where it
-folded a transpose into the constant.  The result is accepted only if onnxruntime on the
-shipped file and torch on the rebuilt model agree to the export's parity tolerance.
+model's profile, normaliser fitted on the training file: the model's own, or the same data
+regenerated, whose bytes and sha256 differ with the package version in its metadata; its
+statistics are checked against the file where the export kept them); the weights are read
+from the ONNX initializers, by name where the exporter kept the parameter's name and by
+(transposed) shape, unique or refused, where it folded a transpose into the constant.  The
+result is accepted only if onnxruntime on the shipped file and torch on the rebuilt model
+agree to the export's parity tolerance (another training file fails here).
 Training history (epochs, time, peak memory) is carried over from results/<benchmark>.json.
 """
 from __future__ import annotations
@@ -86,8 +88,11 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
         raise RunError(f"{model_path}: only recurrent models can be rebuilt from their ONNX file (this is {kind})")
     train_path = Path(train_path or f"data/{bench}-train.npz")
     test_path = Path(test_path or f"data/{bench}-test.npz")
-    if file_hash(train_path) != meta["train_data_sha256"]:
-        raise RunError(f"{train_path}: not the model's training data (sha256 differs from its metadata)")
+    # A regenerated training file differs in bytes from the original whenever its metadata does
+    # (the package version is in it), so the hash alone would refuse a faithful copy.  What the
+    # rebuild needs of the file is its normaliser: checked against the file's own statistics
+    # where the export kept them, and by the parity check below in any case.
+    same_file = file_hash(train_path) == meta["train_data_sha256"]
     prof = get_profile(meta["profile"], kind, bench)
     train = ObserverData(train_path, bench)
     test = ObserverData(test_path, bench)
@@ -96,6 +101,8 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
     by_shape = load_weights(model, model_path)
     model.eval()
     run_meta = run_config(bench, kind, meta["profile"], prof, model, train, test) | {"recovered_from": str(model_path)}
+    if not same_file:
+        run_meta["model_train_data_sha256"] = meta["train_data_sha256"]
     rows = parity(model, kind, run_meta, Path(model_path), test)
     worst = max(r["rel_l2"] for r in rows)
     if worst > PARITY_TOLERANCE:
@@ -113,7 +120,7 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
     run.write("config", run_meta)
     run.save_tensors("model", {"model": model.state_dict()})
     run.write("summary", summary)
-    return {"out": str(out), "parity": worst, "matched_by_shape": by_shape}
+    return {"out": str(out), "parity": worst, "matched_by_shape": by_shape, "same_train_file": same_file}
 
 
 def main(argv=None) -> int:
@@ -129,7 +136,9 @@ def main(argv=None) -> int:
     except (RunError, DatasetError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"rebuilt {r['out']} from {args.model}: parity {r['parity']:.1e} (by shape: {', '.join(r['matched_by_shape'])})")
+    print(f"rebuilt {r['out']} from {args.model}: parity {r['parity']:.1e} (by shape: {', '.join(r['matched_by_shape'])})"
+          + ("" if r["same_train_file"] else "; the training file was regenerated (another sha256), its normaliser "
+             "matches"))
     return 0
 
 
