@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--workers", type=int, default=None, help="processes (default: up to 2 for large runs)")
     i = sub.add_parser("info", help="print a dataset's or a recording's metadata and contents")
     i.add_argument("file")
+    mg = sub.add_parser("merge", help="one dataset of several files' instances (a fine-tune's field + synthetic mix)")
+    mg.add_argument("files", nargs="+", metavar="FILE[:N]", help="a dataset, or its first N instances")
+    mg.add_argument("--out", required=True, help="output .npz dataset")
     lb = sub.add_parser("label", help="a dataset from a recording: the PDE observer over its measurements")
     lb.add_argument("recording", help="an edge-observer record file (.mcap; its rotated parts are read too)")
     lb.add_argument("--out", required=True, help="output .npz dataset")
@@ -76,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{time.perf_counter() - start:.2f} s")
         elif args.command == "label":
             _label(args)
+        elif args.command == "merge":
+            _merge(args)
         else:
             from sim import recording
 
@@ -94,6 +99,24 @@ def _save(ds, out) -> None:
         save(ds, out)
     except OSError as e:
         raise ValueError(f"cannot write {out}: {e.strerror or e}") from None
+
+
+def _merge(args) -> None:
+    from sim.dataset import concatenate
+
+    parts = []
+    for item in args.files:
+        path, _, count = item.rpartition(":") if item.rpartition(":")[2].isdigit() else (item, "", "")
+        ds = load(path)
+        if count:
+            n = int(count)
+            if not 1 <= n <= ds.n:
+                raise ValueError(f"{item}: N must be in 1..{ds.n} (the file's instances)")
+            ds = dataclasses.replace(ds, u=ds.u[:n], u_hat=ds.u_hat[:n], y=ds.y[:n], params={k: v[:n] for k, v in ds.params.items()})
+        parts.append((item, ds))
+    ds = concatenate(parts)
+    _save(ds, args.out)
+    print(f"wrote {args.out}: {ds.n} x {ds.benchmark} instances from {len(parts)} files, sha256 {file_hash(args.out)}")
 
 
 def _label(args) -> None:

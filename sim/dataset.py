@@ -64,6 +64,33 @@ def save(ds: Dataset, path) -> None:
             zf.writestr(zipfile.ZipInfo(f"{key}.npy", date_time=_FIXED_TIME), buf.getvalue())
 
 
+def concatenate(parts: list[tuple[str, Dataset]]) -> Dataset:
+    """One dataset of the instances of `parts` ([(name, dataset)], in order): the same
+    benchmark, variant, grid, time grid and per-instance parameters; meta is the first's, with
+    `n` and `merged` (each part's name and instance count).  A fine-tune mixes labelled field
+    data with the synthetic set this way (`observer-sim merge`)."""
+    if not parts:
+        raise DatasetError("nothing to merge")
+    name0, first = parts[0]
+    for name, ds in parts[1:]:
+        for what, a, b in (("benchmark", ds.benchmark, first.benchmark), ("variant", ds.meta["variant"], first.meta["variant"]),
+                           ("h", ds.h, first.h), ("param keys", sorted(ds.params), sorted(first.params))):
+            if a != b:
+                raise DatasetError(f"{name}: {what} {a} does not match {name0}'s {b}")
+        if ds.x.shape != first.x.shape or not np.array_equal(ds.x, first.x) or ds.t.shape != first.t.shape:
+            raise DatasetError(f"{name}: grid ({len(ds.x)} nodes, {len(ds.t)} frames) does not match {name0}'s "
+                               f"({len(first.x)} nodes, {len(first.t)} frames)")
+    cat = [np.concatenate([getattr(ds, key) for _, ds in parts]) for key in ("u", "u_hat", "y")]
+    meta = dict(first.meta, n=sum(ds.n for _, ds in parts), source="merge",
+                merged=[{"name": name, "n": ds.n} for name, ds in parts])
+    if any(ds.meta.get("truth") == TRUTH_ABSENT for _, ds in parts):
+        meta["truth"] = TRUTH_ABSENT
+    params = {k: np.concatenate([ds.params[k] for _, ds in parts]) for k in first.params}
+    out = Dataset(first.x, first.t, *cat, meta, params)
+    validate(out, "merged dataset")
+    return out
+
+
 def file_hash(path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

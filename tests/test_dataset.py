@@ -88,3 +88,32 @@ def test_refuses_truncated_and_foreign_files(small, tmp_path):
         with pytest.raises(DatasetError):
             load(bad)
     assert zipfile.is_zipfile(path)
+
+
+def test_merge_concatenates_instances_and_refuses_mismatches(small, tmp_path):
+    """`observer-sim merge A B:N --out M` (a fine-tune's field + synthetic mix): the instances
+    in order, arz's per-instance parameters along; another benchmark or grid is refused in one
+    line, exit 2."""
+    import subprocess
+    import sys
+
+    for name in ("rd-exp", "arz"):
+        save(small[name], tmp_path / f"{name}.npz")
+    save(generate("arz", 3, seed=12, progress=False), tmp_path / "arz2.npz")
+    sim = [sys.executable, "-m", "sim.cli", "merge"]
+    r = subprocess.run([*sim, str(tmp_path / "arz.npz"), f"{tmp_path / 'arz2.npz'}:2", "--out", str(tmp_path / "m.npz")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "7 x arz instances" in r.stdout, r.stderr
+    m, a, b = load(tmp_path / "m.npz"), small["arz"], load(tmp_path / "arz2.npz")
+    np.testing.assert_array_equal(m.u_hat, np.concatenate([a.u_hat, b.u_hat[:2]]))
+    np.testing.assert_array_equal(m.y, np.concatenate([a.y, b.y[:2]]))
+    np.testing.assert_array_equal(m.params["rho_star"], np.concatenate([a.params["rho_star"], b.params["rho_star"][:2]]))
+    assert m.meta["merged"] == [{"name": str(tmp_path / "arz.npz"), "n": 5}, {"name": f"{tmp_path / 'arz2.npz'}:2", "n": 2}]
+    save(generate("rd-exp", 2, seed=3, overrides={"n_frames": 50, "T": 0.0625}, progress=False), tmp_path / "short.npz")
+    for files, words in (([tmp_path / "rd-exp.npz", tmp_path / "arz.npz"], "benchmark arz does not match"),
+                         ([tmp_path / "rd-exp.npz", tmp_path / "short.npz"], "grid"),
+                         ([f"{tmp_path / 'arz2.npz'}:9"], "N must be in 1..3")):
+        r = subprocess.run([*sim, *map(str, files), "--out", str(tmp_path / "x.npz")], capture_output=True, text=True)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and words in lines[0], r.stderr
+        assert not (tmp_path / "x.npz").exists()
