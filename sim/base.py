@@ -37,6 +37,9 @@ class Benchmark:
     params_class: type  # the parameter dataclass: `--param KEY=VALUE` names its fields
     time_varying: bool = False  # the observer's gains depend on t: neural models get a time input
     derived_channel_names: tuple[str, ...] = ()  # input channels computed from the measurements
+    input_names: tuple[str, ...] = ()  # actuated boundary inputs (the closed loop); () for none
+    control_damping: float = 0.0  # the state feedback's target damping c (w_t = eps w_xx - c w)
+    closed_loop_horizon: float = 0.0  # seconds: the closed-loop simulation's default horizon
 
     @staticmethod
     def derived_channels(y):
@@ -221,3 +224,28 @@ class ParabolicBenchmark(Benchmark):
 
     def observer_step(self, state, n, y_now, y_next):
         return self._observer.step(state, n, self.theta(n), y_now[:, 0], y_next[:, 0])
+
+    # --- actuation (the closed loop, sim/closed_loop.py): U = 0 is the open loop of the datasets
+    def reaction(self) -> np.ndarray:
+        """lam on the grid x [nx]: the coefficient the kernels are designed for."""
+        raise NotImplementedError
+
+    def input_matrix(self) -> np.ndarray:
+        """E [unknowns, P]: how the boundary inputs enter the discretised plant and observer."""
+        raise NotImplementedError
+
+    def input_feedthrough(self) -> np.ndarray:
+        """d [P]: y = c . u + d . U (a Dirichlet input seen by a flux measurement)."""
+        return np.zeros(len(self.input_names))
+
+    def control_row(self, damping: float | None = None) -> np.ndarray:
+        """The backstepping state feedback as a row over a frame's nodes [nx]: U = row . u,
+        for the target w_t = eps w_xx - c w, c = damping or `control_damping`
+        (`sim.kernels.control_gains`)."""
+        raise NotImplementedError
+
+    def frame_with_input(self, state: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """A frame of a state whose boundary input is w [B, P] (a Dirichlet input is a node
+        value; a Neumann one is not)."""
+        return self.to_frame(state)
+

@@ -51,6 +51,19 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--workers", type=int, default=None, help="processes (default: up to 2 for large runs)")
     i = sub.add_parser("info", help="print a dataset's or a recording's metadata and contents")
     i.add_argument("file")
+    cl = sub.add_parser("closed-loop", help="observer-based boundary control of a benchmark, simulated")
+    cl.add_argument("benchmark", choices=[n for n, b in BENCHMARKS.items() if b.input_names])
+    cl.add_argument("--feedback", required=True, choices=("state", "pde", "open"),
+                    help="what the state feedback acts on: the true state, the PDE observer's estimate, nothing")
+    cl.add_argument("--delay", type=int, default=0, help="frames between an estimate and its actuation (default 0)")
+    cl.add_argument("--u-max", type=float, default=None, help="actuator saturation |U| <= U_MAX (default: none)")
+    cl.add_argument("--disturbance", choices=("none", "source", "mismatch"), default="none",
+                    help="unmodelled: an in-domain source, or lam +-20 %% in the plant (default none)")
+    cl.add_argument("--horizon", type=float, default=None, help="seconds (default: the benchmark's closed-loop horizon)")
+    cl.add_argument("--n", type=int, required=True, help="instances")
+    cl.add_argument("--seed", type=int, required=True)
+    cl.add_argument("--ic", choices=IC_FAMILIES, default="paper", help="initial-state family (default: paper)")
+    cl.add_argument("--out", required=True, help="RESULT.json")
     mg = sub.add_parser("merge", help="one dataset of several files' instances (a fine-tune's field + synthetic mix)")
     mg.add_argument("files", nargs="+", metavar="FILE[:N]", help="a dataset, or its first N instances")
     mg.add_argument("--out", required=True, help="output .npz dataset")
@@ -81,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             _label(args)
         elif args.command == "merge":
             _merge(args)
+        elif args.command == "closed-loop":
+            _closed_loop(args)
         else:
             from sim import recording
 
@@ -99,6 +114,40 @@ def _save(ds, out) -> None:
         save(ds, out)
     except OSError as e:
         raise ValueError(f"cannot write {out}: {e.strerror or e}") from None
+
+
+def _closed_loop(args) -> None:
+    import json
+
+    from sim import make_benchmark
+    from sim.closed_loop import simulate_loop
+
+    bench = make_benchmark(args.benchmark, "design")
+    horizon = bench.closed_loop_horizon if args.horizon is None else args.horizon
+    frames = int(round(horizon / bench.h))
+    if args.n < 1 or frames < 1:
+        raise ValueError(f"--n must be >= 1 and --horizon at least one frame ({bench.h:g} s)")
+    if args.delay < 0 or (args.u_max is not None and not args.u_max > 0):
+        raise ValueError("--delay must be >= 0 and --u-max > 0")
+    u0 = bench.sample_initial_state(np.random.default_rng(args.seed), args.n, args.ic)
+    start = time.perf_counter()
+    result = simulate_loop(bench, u0, args.feedback, frames, delay=args.delay, u_max=args.u_max,
+                           disturbance=args.disturbance)
+    rows = result.summary()
+    keys = ("norm_ratio", "decay_rate", "effort")
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
+    out = {"benchmark": args.benchmark, "feedback": args.feedback, "delay": args.delay, "u_max": args.u_max,
+           "disturbance": args.disturbance, "horizon_s": frames * bench.h, "frames": frames, "seed": args.seed,
+           "ic": args.ic, "control_damping": bench.control_damping, "instances": rows, "mean": mean,
+           "diverged": sum(r["diverged_at_s"] is not None for r in rows)}
+    try:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1)
+    except OSError as e:
+        raise ValueError(f"cannot write {args.out}: {e.strerror or e}") from None
+    print(f"wrote {args.out}: {args.n} x {args.benchmark} closed loops ({args.feedback} feedback, {frames} frames), "
+          f"norm ratio {mean['norm_ratio']:.3g}, decay rate {mean['decay_rate']:.3g} /s, "
+          f"{out['diverged']} diverged, {time.perf_counter() - start:.2f} s")
 
 
 def _merge(args) -> None:

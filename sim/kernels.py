@@ -52,6 +52,13 @@ def _cumtrapz(f: np.ndarray, d: float, axis: int) -> np.ndarray:
     return np.moveaxis(out, 0, axis)
 
 
+def trapezoid_weights(x: np.ndarray) -> np.ndarray:
+    """Weights w with sum w f = the trapezoid rule's int_0^1 f on the uniform grid x."""
+    w = np.full(len(x), float(x[1] - x[0]))
+    w[0] = w[-1] = w[0] / 2
+    return w
+
+
 def _lam_on(lam, xs: np.ndarray, x: np.ndarray) -> np.ndarray:
     """lam at xs: a callable is evaluated, values on the grid x are interpolated (linear)."""
     return np.asarray(lam(xs), float) if callable(lam) else np.interp(xs, x, np.asarray(lam, float))

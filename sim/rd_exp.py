@@ -52,6 +52,13 @@ def p10(p: RdExpParams) -> float:
 
 class RdExp(ParabolicBenchmark):
     name = "rd-exp"
+    input_names = ("U",)  # Neumann actuation u_x(1) = U (the observer: u_hat_x(1) = U + p10 (y - u_hat(1)))
+    # the state feedback's target w_t = eps w_xx - c w: closed-loop rate c + eps pi^2 / 4 = 7.47
+    # (with c = 2 the state feedback does not hold the closed-loop study's +20 % lam mismatch)
+    # and the closed loop's default horizon (24 T: the PDE-observer loop settles at the observer's
+    # rate, eps pi^2 / 4 = 2.47)
+    control_damping = 5.0
+    closed_loop_horizon = 3.0
     params_class = RdExpParams
     scheme = "Crank-Nicolson (implicit-Euler start-up), ghost node at x=1"
 
@@ -104,3 +111,23 @@ class RdExp(ParabolicBenchmark):
 
     def sample_initial_estimate(self, rng, n):
         return self._smooth(rng, n, 50.0)[:, :, None]
+
+    def reaction(self) -> np.ndarray:
+        return lam(self.p, self.x)
+
+    def input_matrix(self) -> np.ndarray:
+        e = np.zeros((self.p.nx - 1, 1))
+        e[-1, 0] = 2 * self.p.eps / self.dx  # the ghost node u_{N+1} = u_{N-1} + 2 dx U
+        return e
+
+    def control_row(self, damping: float | None = None) -> np.ndarray:
+        """U = k(1, 1) u(1) + int_0^1 k_x(1, y) u(y) dy (trapezoid rule on the grid)."""
+        from sim.kernels import control_gains, trapezoid_weights
+
+        g = control_gains(lambda s: lam(self.p, s), self.x, eps=self.p.eps,
+                           c=self.control_damping if damping is None else damping)
+        row = trapezoid_weights(self.x) * g.kx1
+        row[-1] += g.k11
+        row[0] = 0.0  # u(0) = 0
+        return row
+

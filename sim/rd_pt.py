@@ -83,6 +83,11 @@ class RdPt(ParabolicBenchmark):
     scheme = "implicit Euler, y = u_x(1) by 2nd-order one-sided difference"
     time_varying = True
     params_class = RdPtParams
+    input_names = ("U",)  # Dirichlet actuation u(1) = U (the observer: u_hat(1) = U)
+    # the exponential state feedback's target w_t = eps w_xx - c w: closed-loop rate c + eps pi^2,
+    # and the closed loop's default horizon (8 T)
+    control_damping = 1.0
+    closed_loop_horizon = 4.8
 
     def __init__(self, variant: str = "design", **overrides):
         params = RdPtParams(**overrides)
@@ -144,3 +149,32 @@ class RdPt(ParabolicBenchmark):
     def sample_initial_estimate(self, rng, n):
         k = np.arange(1, 9)
         return sine_series(rng, n, self.x, k * np.pi, 5.0 / k**2)[:, :, None]
+
+    def reaction(self) -> np.ndarray:
+        return np.full(self.p.nx, self.p.lam)
+
+    def input_matrix(self) -> np.ndarray:
+        e = np.zeros((self.p.nx - 2, 1))
+        e[-1, 0] = self.p.eps / self.dx**2  # u_N = U in the last interior node's stencil
+        return e
+
+    def input_feedthrough(self) -> np.ndarray:
+        return np.array([3 / (2 * self.dx)])  # y = (3 U - 4 u_{N-1} + u_{N-2}) / (2 dx)
+
+    def control_row(self, damping: float | None = None) -> np.ndarray:
+        """U = int_0^1 k(1, y) u(y) dy with u(1) = U itself in the trapezoid rule:
+        U = sum_interior w k u / (1 - w_N k(1, 1)); zero on the boundary nodes."""
+        from sim.kernels import control_gains, trapezoid_weights
+
+        g = control_gains(lambda s: np.full_like(s, self.p.lam), self.x, eps=self.p.eps,
+                           c=self.control_damping if damping is None else damping)
+        w = trapezoid_weights(self.x)
+        row = w * g.k1 / (1 - w[-1] * g.k1[-1])
+        row[0] = row[-1] = 0.0
+        return row
+
+    def frame_with_input(self, state, w):
+        frame = self.to_frame(state)
+        frame[:, -1, 0] = np.asarray(w)[:, 0]  # u(1) = U
+        return frame
+

@@ -1,0 +1,168 @@
+"""Observer-based boundary control of the parabolic benchmarks, simulated (issue 21).
+
+The plant is the benchmark's own discretisation with its boundary input U (`input_matrix`,
+`input_feedthrough`: rd-exp Neumann u_x(1) = U, rd-pt Dirichlet u(1) = U); the controller is
+the backstepping state feedback U = row . u (`control_row`, kernels from `sim.kernels`) applied
+to one of four states:
+
+- `state`: the true plant state (the design's ideal);
+- `pde`: the PDE observer's estimate, which is given the applied U;
+- `neural`: a neural observer's estimate (any object with `reset(n)` and
+  `step(y [B, M], w [B, P]) -> frames [B, nx, S]`; the ONNX runner is the runtime's);
+- `open`: U = 0.
+
+Sampling, as an edge loop does it: frame k is measured at t_k = k h (the input held over the
+previous interval, which a Dirichlet input's flux measurement sees), the estimate at t_k
+gives U_k, saturated at `u_max`, which is applied over [t_{k+d}, t_{k+d+1}) for a delay of d
+frames (zero-order hold; d = 0: at once).  Observers see the frames only (between frames the
+measurement is interpolated linearly and U is held, as the runtime's classical observer does).
+
+Disturbances (unmodelled: the observer and the controller keep the nominal design):
+- `source`: an additive in-domain source f(x, t) = 0.1 |lam|_max max|u0| sin(pi x) sin(2 pi t / T)
+  (T: the benchmark's horizon) in the plant;
+- `mismatch`: the plant's lam is (1 + delta) lam, delta = +0.2 on even instances and -0.2 on odd.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.base import ParabolicBenchmark
+from sim.linear import LinearPropagator
+
+FEEDBACKS = ("state", "pde", "neural", "open")
+DISTURBANCES = ("none", "source", "mismatch")
+MISMATCH = 0.2
+DIVERGED = 1e12  # growth of the state norm over its initial value that counts as divergence
+SOURCE_SCALE = 0.1
+
+
+@dataclass
+class LoopResult:
+    t: np.ndarray  # [K+1] frame times
+    norms: np.ndarray  # [B, K+1] L2 norm of the plant state over x (trapezoid rule)
+    inputs: np.ndarray  # [B, K+1] U applied over [t_k, t_{k+1}) (the last: what would follow)
+    u: np.ndarray  # [B, K+1, nx] plant frames
+    estimates: np.ndarray | None  # [B, K+1, nx] the estimates the feedback used (None: state/open)
+    horizon_T: float  # the benchmark's own horizon: the decay rate is fitted after it
+    diverged_at: np.ndarray  # [B] the frame at which the state had grown DIVERGED-fold (-1: never)
+
+    def summary(self) -> list[dict]:
+        """Per instance: norm_ratio ||u(t_end)|| / ||u(0)||, decay_rate -d/dt log ||u|| fitted
+        (least squares) after the first T, effort int U^2 dt."""
+        h = self.t[1] - self.t[0]
+        out = []
+        for b in range(len(self.norms)):
+            last = len(self.t) - 1 if self.diverged_at[b] < 0 else int(self.diverged_at[b])
+            fit = (self.t >= self.horizon_T) & (np.arange(len(self.t)) <= last)
+            if fit.sum() < 2:  # diverged inside the first T: fit what there is
+                fit = np.arange(len(self.t)) <= last
+            logn = np.log(np.maximum(self.norms[b], 1e-300))
+            slope = np.polyfit(self.t[fit], logn[fit], 1)[0]
+            out.append({"norm_ratio": float(self.norms[b, last] / self.norms[b, 0]), "decay_rate": float(-slope),
+                        "effort": float(np.sum(self.inputs[b, :last] ** 2) * h),
+                        "diverged_at_s": None if self.diverged_at[b] < 0 else float(self.t[last])})
+        return out
+
+
+def _norms(x: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    from sim.kernels import trapezoid_weights
+
+    return np.sqrt(frames**2 @ trapezoid_weights(x))
+
+
+def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, frames: int, delay: int = 0,
+                  u_max: float | None = None, disturbance: str = "none", neural=None,
+                  damping: float | None = None) -> LoopResult:
+    """B closed loops from the initial states u0 [B, nx, 1] for `frames` frames (module docstring)."""
+    if feedback not in FEEDBACKS:
+        raise ValueError(f"unknown feedback {feedback!r} (choose from {', '.join(FEEDBACKS)})")
+    if disturbance not in DISTURBANCES:
+        raise ValueError(f"unknown disturbance {disturbance!r} (choose from {', '.join(DISTURBANCES)})")
+    if not bench.input_names:
+        raise ValueError(f"{bench.name} has no actuated input")
+    if feedback == "neural" and neural is None:
+        raise ValueError("the neural feedback needs a neural observer (a model with the input u)")
+    if delay < 0 or frames < 1 or (u_max is not None and not u_max > 0):
+        raise ValueError("delay must be >= 0, frames >= 1 and u_max > 0")
+    nb = u0.shape[0]
+    spf, dt = bench.steps_per_frame, bench.dt
+    a, c, e, d = bench.plant_operator(), bench.measurement_row(), bench.input_matrix(), bench.input_feedthrough()
+    lam_unknown = bench.reaction()[bench.unknown]
+    plant_ops = {}  # the plant's propagator per mismatch factor (one for every instance without one)
+
+    def plant_for(delta: float) -> LinearPropagator:
+        if delta not in plant_ops:
+            src = np.sin(np.pi * bench.x[bench.unknown])[:, None]
+            plant_ops[delta] = LinearPropagator(a + delta * np.diag(lam_unknown), c, None, dt, False,
+                                                inputs=np.hstack([e, src]))
+        return plant_ops[delta]
+
+    deltas = (np.where(np.arange(nb) % 2 == 0, MISMATCH, -MISMATCH) if disturbance == "mismatch" else np.zeros(nb))
+    groups = {float(v): np.nonzero(deltas == v)[0] for v in np.unique(deltas)}
+    observer = LinearPropagator(a, c, bench.observer_gain, dt, bench.time_varying, bench.gain_step_key,
+                                inputs=e, feedthrough=d)
+    row = bench.control_row(damping)
+    x = bench.from_frame(u0)
+    x_hat = bench.from_frame(bench.default_initial_estimate(nb))
+    src_amp = SOURCE_SCALE * np.abs(bench.reaction()).max() * np.abs(u0).max(axis=(1, 2)) if disturbance == "source" \
+        else np.zeros(nb)
+    if neural is not None:
+        neural.reset(nb)
+    n_in = len(bench.input_names)
+    pending = [np.zeros((nb, n_in)) for _ in range(delay)]  # U computed, not yet applied
+    held = np.zeros((nb, n_in))  # the input applied over the last interval
+    t = np.arange(frames + 1) * bench.h
+    u_frames = np.empty((nb, frames + 1, bench.nx))
+    est = np.empty((nb, frames + 1, bench.nx)) if feedback in ("pde", "neural") else None
+    applied = np.zeros((nb, frames + 1))
+    y_prev, n = None, 0
+    norm0 = _norms(bench.x, u0[:, :, 0])
+    diverged_at = np.full(nb, -1)
+    for k in range(frames + 1):
+        u_frames[:, k] = bench.frame_with_input(x, held)[:, :, 0]
+        # an instance whose state grew DIVERGED-fold has diverged: it stops at this frame
+        # (zeroed from here on, so that the others go on in finite numbers)
+        grown = (_norms(bench.x, u_frames[:, k]) > DIVERGED * norm0) & (diverged_at < 0)
+        diverged_at[grown] = k
+        if grown.any():
+            gone = diverged_at >= 0
+            x[gone], x_hat[gone], held[gone] = 0.0, 0.0, 0.0
+            for p in pending:
+                p[gone] = 0.0
+        y = x @ c + held @ d  # frame k: measured at t_k, with the input of the last interval
+        if feedback == "pde":
+            for j in range(spf if k else 0):  # from t_{k-1} to t_k, the measurement interpolated
+                m = n - spf + j
+                ya, yb = y_prev + (y - y_prev) * (j / spf), y_prev + (y - y_prev) * ((j + 1) / spf)
+                x_hat = observer.step(x_hat, m, bench.theta(m), ya, yb, held)
+            est[:, k] = bench.frame_with_input(x_hat, held)[:, :, 0]
+        elif feedback == "neural":
+            est[:, k] = (bench.frame_with_input(x_hat, held) if k == 0 else neural.step(y[:, None], held))[:, :, 0]
+        source = u_frames[:, k] if feedback == "state" else est[:, k] if est is not None else None
+        u_k = np.zeros((nb, n_in)) if source is None else np.nan_to_num(source @ row, nan=0.0)[:, None]
+        if u_max is not None:
+            u_k = np.clip(u_k, -u_max, u_max)
+        pending.append(u_k)
+        held = pending.pop(0)  # applied over [t_k, t_{k+1})
+        applied[:, k] = held[:, 0]
+        if k == frames:
+            break
+        y_prev = y
+        for _ in range(spf):
+            s = src_amp * np.sin(2 * np.pi * (n + 0.5) * dt / bench_horizon(bench))
+            ww = np.hstack([held, s[:, None]])
+            x = x.copy()
+            for delta, idx in groups.items():
+                x[idx] = plant_for(delta).step(x[idx], n, bench.theta(n), w=ww[idx])
+            n += 1
+    norms = _norms(bench.x, u_frames)
+    for b in np.nonzero(diverged_at >= 0)[0]:
+        norms[b, diverged_at[b] + 1:] = np.nan
+        applied[b, diverged_at[b]:] = np.nan
+    return LoopResult(t, norms, applied, u_frames, est, bench_horizon(bench), diverged_at)
+
+
+def bench_horizon(bench) -> float:
+    return bench.n_frames * bench.h
