@@ -28,6 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     f.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
     f.add_argument("--max-minutes", type=float, default=None, help="override the profile's training-time budget")
+    f.add_argument("--lr", type=float, default=None, help="override the profile's learning rate (a fine-tune wants less)")
+    f.add_argument("--rollout", type=int, default=None,
+                   help="recurrent: the rollout curriculum's first length (a fine-tune: where its source's ended)")
     f.add_argument("--window", type=int, default=None, help="feed-forward: frames per window (default: the horizon)")
     for name, what in (("width", "channels of the Fourier layers"), ("modes", "Fourier modes kept (per axis)"),
                        ("layers", "Fourier layers"), ("head", "width of the projection head")):
@@ -58,7 +61,10 @@ def main(argv: list[str] | None = None) -> int:
 
             prof = profile(args.profile, args.model, args.benchmark)
             changes = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
-                                         ("coarse_epochs", args.coarse_epochs)) if v is not None}
+                                         ("coarse_epochs", args.coarse_epochs), ("lr", args.lr),
+                                         ("rollout", args.rollout)) if v is not None}
+            if (args.lr is not None and not args.lr > 0) or (args.rollout is not None and args.rollout < 1):
+                raise ValueError("--lr must be > 0 and --rollout >= 1")
             if args.coarse_epochs is not None and (args.coarse_epochs < 0 or args.model != "feedforward"):
                 raise ValueError("--coarse-epochs must be >= 0 and applies to feed-forward models only")
             prof = replace(prof, train=replace(prof.train, **changes))
