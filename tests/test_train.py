@@ -202,3 +202,19 @@ def test_a_fine_tune_starts_from_the_source_run(data, tmp_path):
     assert epochs(tmp_path / "tuned")[0] == pytest.approx(epochs(tmp_path / "source")[-1], rel=1e-3)  # where it ended
     with pytest.raises(RunError, match="not rd-pt feedforward"):
         fit("rd-pt", "feedforward", "smoke", train, test, tmp_path / "ff", progress=False, init_from=tmp_path / "source")
+
+
+def test_fit_lr_and_rollout_flags(data, tmp_path):
+    """--lr and --rollout (a fine-tune's knobs) reach the run's recorded profile; bad values
+    exit 2 in one line."""
+    from train.cli import main
+
+    train, test = data["rd-pt"]
+    base = ["fit", "rd-pt", "--model", "recurrent", "--profile", "smoke", "--train", str(train), "--test", str(test)]
+    assert main([*base, "--out", str(tmp_path / "r"), "--lr", "1e-4", "--rollout", "3", "--epochs", "1"]) == 0
+    cfg = json.loads((tmp_path / "r" / "config.json").read_text())["profile"]["train"]
+    assert cfg["lr"] == 1e-4 and cfg["rollout"] == 3
+    assert json.loads((tmp_path / "r" / "metrics.jsonl").read_text().splitlines()[0])["rollout"] == 3
+    for bad in (["--lr", "0"], ["--rollout", "0"]):
+        assert main([*base, "--out", str(tmp_path / "x"), *bad]) == 2
+    assert not (tmp_path / "x").exists()
