@@ -429,7 +429,7 @@ class Daemon:
             self._proposed = None
             from edge_runtime.lifecycle import Canary
 
-            self.canary = Canary(slot, self.config.canary_frames, self.config.canary_margin,
+            self.canary = Canary(slot, self.slot, self.config.canary_frames, self.config.canary_margin,
                                  self.config.canary_plants, source)
             self.canary_deadline = time.monotonic() + max(30.0, 20 * self.config.canary_frames * self.info.h)
         canary = self.canary
@@ -522,8 +522,7 @@ class Daemon:
                 ch.step_failed()
             return
         if canary is not None:
-            canary.step([(ch, m.frame.values, ch.observer, est) for (ch, m), est in zip(ready, results)
-                         if not isinstance(est, Exception)])
+            canary.step([(ch, m.frame.values) for (ch, m), est in zip(ready, results) if not isinstance(est, Exception)])
         for (ch, m), estimates in zip(ready, results):
             if isinstance(estimates, Exception):  # this plant's own step failed: it restarts alone
                 log.warning("plant %r: observer step failed (%s); observer restarted", ch.plant, estimates,

@@ -107,10 +107,14 @@ def gate(path: str | Path, serving: ModelInfo, threads: int = 1):
 
 @dataclass
 class _Judged:
-    """One sampled plant in the canary: the candidate's observer and the judge (a PDE
-    observer), both started at the same frame from the serving estimate."""
+    """One sampled plant in the canary: the candidate's observer, a copy of the serving one and
+    the judge (a PDE observer), all three started at the same frame from the serving estimate.
+    The serving model is judged on its copy, not on the plant's own observer: under --shadow
+    a fallback re-synchronises that one to the PDE estimate every few frames, which would
+    make it look better than the free-running candidate (benchmarks/field_loop.py)."""
 
     candidate: object
+    serving: object
     judge: object
     pde: dict = field(default_factory=dict)  # frame -> the judge's estimate, until both neural ones are judged
     serving_d: list = field(default_factory=list)
@@ -118,14 +122,15 @@ class _Judged:
 
 
 class Canary:
-    """The candidate beside the serving model (worker-owned).  `observe(ch, y, released)`
-    after the serving step of a sampled plant's frame; `decision()` once enough frames were
-    judged: (promote, reason)."""
+    """The candidate beside the serving model (worker-owned).  `step(entries)` after the
+    serving step of the sampled plants' frames; `decision()` once enough frames were judged:
+    (promote, reason).  `slot`: the candidate's; `serving_slot`: the serving model's."""
 
-    def __init__(self, slot, frames: int, margin: float, plants: int, source: str):
+    def __init__(self, slot, serving_slot, frames: int, margin: float, plants: int, source: str):
         from edge_runtime.slot import ModelSlot
 
         self.slot, self.frames, self.margin, self.max_plants, self.source = slot, frames, margin, plants, source
+        self.serving_slot = serving_slot
         self.judge_slot = ModelSlot(slot.info, None, "classical")
         self.plants: dict = {}  # PlantChannel -> _Judged
         self.started = time.time()
@@ -138,25 +143,28 @@ class Canary:
             return
         if ch.observer.from_stream:  # no estimate of its own yet
             return
-        self.plants[ch] = _Judged(self.slot.continue_from(ch.observer), self.judge_slot.continue_from(ch.observer))
+        self.plants[ch] = _Judged(self.slot.continue_from(ch.observer), self.serving_slot.continue_from(ch.observer),
+                                  self.judge_slot.continue_from(ch.observer))
 
     def step(self, entries: list) -> None:
-        """entries: (ch, y, serving_observer, serving_released) of the sampled plants this round."""
+        """entries: (ch, y) of the plants stepped this round (the sampled ones are judged)."""
         for ch in [c for c in self.plants if c.closed]:  # evicted or given up meanwhile: out of the sample
             del self.plants[ch]
         entries = [e for e in entries if e[0] in self.plants]
         if not entries:
             return
-        judged = [self.plants[ch] for ch, *_ in entries]
-        ys = [y for _, y, _, _ in entries]
+        judged = [self.plants[ch] for ch, _ in entries]
+        ys = [y for _, y in entries]
         cand_out = push_many([j.candidate for j in judged], ys)
+        serv_out = push_many([j.serving for j in judged], ys)
         pde_out = push_many([j.judge for j in judged], ys)
-        for (ch, _, serving, released), j, c_rel, p_rel in zip(entries, judged, cand_out, pde_out):
-            if isinstance(c_rel, Exception) or isinstance(p_rel, Exception):
+        for (ch, _), j, c_rel, released, p_rel in zip(entries, judged, cand_out, serv_out, pde_out):
+            if any(isinstance(r, Exception) for r in (c_rel, released, p_rel)):
                 self.plants.pop(ch, None)  # a failing observer leaves the sample (it restarts elsewhere)
                 continue
             for f, est in zip(range(j.judge.frame - len(p_rel) + 1, j.judge.frame + 1), p_rel):
                 j.pde[f] = est
+            serving = j.serving
             s_frames = range(serving.frame - len(released) + 1, serving.frame + 1)
             c_frames = range(j.candidate.frame - len(c_rel) + 1, j.candidate.frame + 1)
             s_by, c_by = dict(zip(s_frames, released)), dict(zip(c_frames, c_rel))

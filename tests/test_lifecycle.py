@@ -120,6 +120,29 @@ def test_a_worse_candidate_is_rolled_back_and_a_better_one_promoted(tmp_path, st
     assert s2["last_swap"]["outcome"] == "promoted" and s2["model"]["name"] == SERVING, s2["last_swap"]
 
 
+def test_the_canary_judges_the_serving_model_on_a_free_copy_during_fallback(tmp_path, streams):
+    """Under --shadow, a plant in fallback has its serving observer re-synchronised to the PDE
+    estimate every few frames; the canary judges the serving model on its own free-running copy,
+    so the same model as candidate, at 10x the training amplitude (fallback on every plant),
+    scores exactly what the serving model scores and is promoted."""
+    from edge_runtime.assurance import AssuranceConfig
+
+    info = read_model(SERVING)
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", stale_after=600.0, canary_frames=40, shadow=True,
+                                           assurance=AssuranceConfig(0.0186)))
+    loud = 10 * streams
+    _feed(d, info, loud, 0, 30)
+    assert all(p["health"] == "fallback" for p in d.status()["plants"].values())
+    cand, runner, err = gate(shutil.copy(info.path, tmp_path / "same.onnx"), info)
+    d.daemon.propose(ModelSlot.build(cand, runner=runner), "test", err)
+    _feed(d, info, loud, 30, 90)
+    s = d.status()
+    assert s["last_swap"]["outcome"] == "promoted", s["last_swap"]
+    reason = s["last_swap"]["reason"]
+    cand_d, serv_d = (float(reason.split(f"{w} ")[1].split(",")[0].split(" ")[0]) for w in ("candidate", "serving"))
+    assert cand_d == pytest.approx(serv_d, rel=1e-5) and cand_d > 0.0186  # out of range, and judged so
+
+
 def test_the_model_folder_is_watched_and_a_bad_file_leaves_the_model_serving(tmp_path, streams):
     info, d = _daemon(canary_frames=10)
     folder = tmp_path / "models"
