@@ -111,7 +111,8 @@ class _Judged:
     the judge (a PDE observer), all three started at the same frame from the serving estimate.
     The serving model is judged on its copy, not on the plant's own observer: under --shadow
     a fallback re-synchronises that one to the PDE estimate every few frames, which would
-    make it look better than the free-running candidate (benchmarks/field_loop.py)."""
+    make it look better than the free-running candidate (benchmarks/field_loop.py, rd-exp at
+    x3-x10: the serving model 0.011 re-synchronised, 0.047 on its free copy)."""
 
     candidate: object
     serving: object
