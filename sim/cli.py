@@ -49,6 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="override a benchmark parameter (repeatable), e.g. series_terms=12")
     g.add_argument("--workers", type=int, default=None, help="processes (default: up to 2 for large runs)")
+    g.add_argument("--control", choices=("pde", "open"), default=None,
+                   help="closed-loop data with the input channel: under the PDE-observer state feedback plus a "
+                   "probing input (pde), or the probing input alone (open); rd-exp and rd-pt")
+    g.add_argument("--excitation", type=float, default=None,
+                   help="--control: the probing input's size relative to the feedback's initial |U| "
+                   "(default 0.3 for pde, 1 for open)")
     i = sub.add_parser("info", help="print a dataset's or a recording's metadata and contents")
     i.add_argument("file")
     cl = sub.add_parser("closed-loop", help="observer-based boundary control of a benchmark, simulated")
@@ -84,9 +90,21 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "generate":
             overrides = _parse_overrides(args.benchmark, args.param)
             start = time.perf_counter()
-            ds = generate(args.benchmark, args.n, args.seed, ic=args.ic, variant=args.variant,
-                          random_initial_estimate=args.random_initial_estimate, overrides=overrides,
-                          workers=args.workers)
+            if args.control is not None:
+                from sim.generate import generate_closed_loop
+
+                if overrides or args.random_initial_estimate:
+                    raise ValueError("--control takes neither --param nor --random-initial-estimate")
+                if args.excitation is not None and not args.excitation >= 0:
+                    raise ValueError(f"--excitation must be >= 0, got {args.excitation:g}")
+                ds = generate_closed_loop(args.benchmark, args.n, args.seed, args.control, ic=args.ic,
+                                          variant=args.variant, excitation=args.excitation)
+            elif args.excitation is not None:
+                raise ValueError("--excitation goes with --control")
+            else:
+                ds = generate(args.benchmark, args.n, args.seed, ic=args.ic, variant=args.variant,
+                              random_initial_estimate=args.random_initial_estimate, overrides=overrides,
+                              workers=args.workers)
             _save(ds, args.out)
             print(f"wrote {args.out}: {ds.n} x {args.benchmark} instances, {len(ds.t)} frames, "
                   f"{time.perf_counter() - start:.2f} s")
@@ -161,7 +179,8 @@ def _merge(args) -> None:
             n = int(count)
             if not 1 <= n <= ds.n:
                 raise ValueError(f"{item}: N must be in 1..{ds.n} (the file's instances)")
-            ds = dataclasses.replace(ds, u=ds.u[:n], u_hat=ds.u_hat[:n], y=ds.y[:n], params={k: v[:n] for k, v in ds.params.items()})
+            ds = dataclasses.replace(ds, u=ds.u[:n], u_hat=ds.u_hat[:n], y=ds.y[:n], params={k: v[:n] for k, v in ds.params.items()},
+                                     inputs=None if ds.inputs is None else ds.inputs[:n])
         parts.append((item, ds))
     ds = concatenate(parts)
     _save(ds, args.out)
@@ -198,7 +217,9 @@ def info_text(ds) -> str:
              f"states      {', '.join(m['state_names'])}   measurements {', '.join(m['measurement_names'])}",
              f"seed        {m.get('seed')}   ic {m.get('ic')}   random initial estimate {m.get('random_initial_estimate')}",
              f"solver      {m.get('solver', {}).get('scheme')} (internal dt {m.get('solver', {}).get('internal_dt')})"]
-    for key in ("u", "u_hat", "y"):
+    if ds.inputs is not None:
+        lines.append(f"inputs      {', '.join(m['input_names'])}   closed loop {m.get('closed_loop', {}).get('feedback')}")
+    for key in ("u", "u_hat", "y") + (("inputs",) if ds.inputs is not None else ()):
         arr = getattr(ds, key)
         finite = arr[np.isfinite(arr)]
         span = f"range [{finite.min():.4g}, {finite.max():.4g}]" if finite.size else "no values (not recorded)"

@@ -47,6 +47,8 @@ class LoopResult:
     estimates: np.ndarray | None  # [B, K+1, nx] the estimates the feedback used (None: state/open)
     horizon_T: float  # the benchmark's own horizon: the decay rate is fitted after it
     diverged_at: np.ndarray  # [B] the frame at which the state had grown DIVERGED-fold (-1: never)
+    pde_estimates: np.ndarray | None = None  # [B, K+1, nx] the PDE observer's (feedback pde, or observe)
+    y: np.ndarray | None = None  # [B, K+1, M] the measurements of the frames
 
     def summary(self) -> list[dict]:
         """Per instance: norm_ratio ||u(t_end)|| / ||u(0)||, decay_rate -d/dt log ||u|| fitted
@@ -74,8 +76,12 @@ def _norms(x: np.ndarray, frames: np.ndarray) -> np.ndarray:
 
 def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, frames: int, delay: int = 0,
                   u_max: float | None = None, disturbance: str = "none", neural=None,
-                  damping: float | None = None) -> LoopResult:
-    """B closed loops from the initial states u0 [B, nx, 1] for `frames` frames (module docstring)."""
+                  damping: float | None = None, excitation: np.ndarray | None = None,
+                  observe: bool = False) -> LoopResult:
+    """B closed loops from the initial states u0 [B, nx, 1] for `frames` frames (module
+    docstring).  `excitation` [B, frames + 1]: added to each U_k before the saturation (the
+    datasets' probing input); `observe`: run the PDE observer (and keep its estimates) whatever
+    the feedback (the datasets' labels)."""
     if feedback not in FEEDBACKS:
         raise ValueError(f"unknown feedback {feedback!r} (choose from {', '.join(FEEDBACKS)})")
     if disturbance not in DISTURBANCES:
@@ -115,8 +121,11 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
     held = np.zeros((nb, n_in))  # the input applied over the last interval
     t = np.arange(frames + 1) * bench.h
     u_frames = np.empty((nb, frames + 1, bench.nx))
+    run_pde = feedback == "pde" or observe
     est = np.empty((nb, frames + 1, bench.nx)) if feedback in ("pde", "neural") else None
+    pde_est = np.empty((nb, frames + 1, bench.nx)) if run_pde else None
     applied = np.zeros((nb, frames + 1))
+    measured = np.empty((nb, frames + 1, len(bench.measurement_names)))
     y_prev, n = None, 0
     norm0 = _norms(bench.x, u0[:, :, 0])
     diverged_at = np.full(nb, -1)
@@ -132,16 +141,21 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
             for p in pending:
                 p[gone] = 0.0
         y = x @ c + held @ d  # frame k: measured at t_k, with the input of the last interval
-        if feedback == "pde":
+        measured[:, k, 0] = y
+        if run_pde:
             for j in range(spf if k else 0):  # from t_{k-1} to t_k, the measurement interpolated
                 m = n - spf + j
                 ya, yb = y_prev + (y - y_prev) * (j / spf), y_prev + (y - y_prev) * ((j + 1) / spf)
                 x_hat = observer.step(x_hat, m, bench.theta(m), ya, yb, held)
-            est[:, k] = bench.frame_with_input(x_hat, held)[:, :, 0]
+            pde_est[:, k] = bench.frame_with_input(x_hat, held)[:, :, 0]
+        if feedback == "pde":
+            est[:, k] = pde_est[:, k]
         elif feedback == "neural":
             est[:, k] = (bench.frame_with_input(x_hat, held) if k == 0 else neural.step(y[:, None], held))[:, :, 0]
         source = u_frames[:, k] if feedback == "state" else est[:, k] if est is not None else None
         u_k = np.zeros((nb, n_in)) if source is None else np.nan_to_num(source @ row, nan=0.0)[:, None]
+        if excitation is not None:
+            u_k = u_k + excitation[:, k:k + 1]
         if u_max is not None:
             u_k = np.clip(u_k, -u_max, u_max)
         pending.append(u_k)
@@ -161,7 +175,7 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
     for b in np.nonzero(diverged_at >= 0)[0]:
         norms[b, diverged_at[b] + 1:] = np.nan
         applied[b, diverged_at[b]:] = np.nan
-    return LoopResult(t, norms, applied, u_frames, est, bench_horizon(bench), diverged_at)
+    return LoopResult(t, norms, applied, u_frames, est, bench_horizon(bench), diverged_at, pde_est, measured)
 
 
 def bench_horizon(bench) -> float:

@@ -35,6 +35,9 @@ class Dataset:
     y: np.ndarray  # [N, K+1, M] float32
     meta: dict
     params: dict[str, np.ndarray] = field(default_factory=dict)  # per-instance, [N] each
+    # [N, K+1, P] float32: the boundary inputs held over the interval before each frame (frame 0:
+    # 0), named by meta "input_names"; None for the open-loop datasets (U = 0)
+    inputs: np.ndarray | None = None
 
     @property
     def benchmark(self) -> str:
@@ -52,6 +55,8 @@ class Dataset:
         out = {"x": self.x, "t": self.t, "u": self.u, "u_hat": self.u_hat, "y": self.y,
                "meta": np.array(json.dumps(self.meta, sort_keys=True))}
         out.update({f"param_{k}": np.asarray(v, dtype=np.float64) for k, v in self.params.items()})
+        if self.inputs is not None:
+            out["inputs"] = self.inputs
         return out
 
 
@@ -80,13 +85,16 @@ def concatenate(parts: list[tuple[str, Dataset]]) -> Dataset:
         if ds.x.shape != first.x.shape or not np.array_equal(ds.x, first.x) or ds.t.shape != first.t.shape:
             raise DatasetError(f"{name}: grid ({len(ds.x)} nodes, {len(ds.t)} frames) does not match {name0}'s "
                                f"({len(first.x)} nodes, {len(first.t)} frames)")
+    if len({tuple(ds.meta.get("input_names") or ()) for _, ds in parts}) > 1:
+        raise DatasetError(f"{name0}: the files' inputs differ ({[ds.meta.get('input_names') for _, ds in parts]})")
     cat = [np.concatenate([getattr(ds, key) for _, ds in parts]) for key in ("u", "u_hat", "y")]
+    inputs = None if first.inputs is None else np.concatenate([ds.inputs for _, ds in parts])
     meta = dict(first.meta, n=sum(ds.n for _, ds in parts), source="merge",
                 merged=[{"name": name, "n": ds.n} for name, ds in parts])
     if any(ds.meta.get("truth") == TRUTH_ABSENT for _, ds in parts):
         meta["truth"] = TRUTH_ABSENT
     params = {k: np.concatenate([ds.params[k] for _, ds in parts]) for k in first.params}
-    out = Dataset(first.x, first.t, *cat, meta, params)
+    out = Dataset(first.x, first.t, *cat, meta, params, inputs)
     validate(out, "merged dataset")
     return out
 
@@ -125,7 +133,7 @@ def load(path) -> Dataset:
     if not isinstance(meta, dict):
         raise DatasetError(f"{name}: 'meta' must be a JSON object")
     params = {k[len("param_"):]: v for k, v in data.items() if k.startswith("param_")}
-    ds = Dataset(data["x"], data["t"], data["u"], data["u_hat"], data["y"], meta, params)
+    ds = Dataset(data["x"], data["t"], data["u"], data["u_hat"], data["y"], meta, params, data.get("inputs"))
     validate(ds, name)
     return ds
 
@@ -169,6 +177,16 @@ def validate(ds: Dataset, name: str = "dataset") -> None:
     for key, v in ds.params.items():
         if np.shape(v) != (n,):
             raise DatasetError(f"{name}: 'param_{key}' has shape {np.shape(v)}, expected ({n},)")
+    names = meta.get("input_names")
+    if (ds.inputs is None) != (names is None):
+        raise DatasetError(f"{name}: 'inputs' and meta 'input_names' come together (one is missing)")
+    if ds.inputs is not None:
+        if not isinstance(ds.inputs, np.ndarray) or ds.inputs.dtype != np.float32:
+            raise DatasetError(f"{name}: 'inputs' must be float32, got {getattr(ds.inputs, 'dtype', type(ds.inputs))}")
+        if ds.inputs.shape != (n, k1, len(names)):
+            raise DatasetError(f"{name}: 'inputs' has shape {ds.inputs.shape}, expected {(n, k1, len(names))}")
+        if not np.all(np.isfinite(ds.inputs)):
+            raise DatasetError(f"{name}: 'inputs' contains NaN or Inf")
     for key in ("u", "u_hat", "y") if meta.get("truth") != TRUTH_ABSENT else ("u_hat", "y"):
         if not np.all(np.isfinite(getattr(ds, key))):
             raise DatasetError(f"{name}: '{key}' contains NaN or Inf")

@@ -87,3 +87,63 @@ def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "de
     json.dumps(meta)  # fail here, not at save time, on anything not serialisable
     return Dataset(bench.x.astype(np.float64), bench.times.astype(np.float64), u, u_hat, y, meta,
                    bench.instance_params() if inst else {})
+
+
+# closed-loop datasets (issue 21): how far the initial states are scaled down (log-uniform over
+# this many decades: a stabilised loop decays through them) and the probing input's size
+# relative to the state feedback's initial |U|
+CLOSED_LOOP_DECADES = 2.5
+CLOSED_LOOP_EXCITATION = {"pde": 0.3, "open": 1.0}
+
+
+def excitation_signal(rng, n: int, t: np.ndarray, horizon: float, scale: np.ndarray) -> np.ndarray:
+    """Smooth random inputs [n, len(t)]: four sines per instance, 0.5 to 8 cycles per horizon,
+    random phases, N(0, 1/4) amplitudes, times `scale` [n]."""
+    f = rng.uniform(0.5, 8.0, (n, 4)) / horizon
+    phase = rng.uniform(0, 2 * np.pi, (n, 4))
+    amp = 0.5 * rng.standard_normal((n, 4))
+    return scale[:, None] * np.einsum("nj,njt->nt", amp, np.sin(2 * np.pi * f[:, :, None] * t[None, None] + phase[:, :, None]))
+
+
+def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic: str = "paper",
+                         variant: str = "design", excitation: float | None = None) -> Dataset:
+    """Training data with the input channel: n instances of the benchmark's horizon under the
+    PDE-observer state feedback plus a probing input (`feedback` "pde"), or under the probing
+    input alone (`open`: inputs the observer did not cause), initial states scaled by
+    10^U(-CLOSED_LOOP_DECADES, 0); labels: the PDE observer given the applied input (at frame
+    rate, as the daemon's); `inputs[:, k]`: the input held over [t_{k-1}, t_k)."""
+    from sim.closed_loop import simulate_loop
+
+    if n < 1:
+        raise ValueError(f"--n must be at least 1, got {n}")
+    if feedback not in CLOSED_LOOP_EXCITATION:
+        raise ValueError(f"--control must be one of {', '.join(CLOSED_LOOP_EXCITATION)}, got {feedback!r}")
+    if ic not in IC_FAMILIES:
+        raise ValueError(f"unknown initial-condition family {ic!r} (choose from {', '.join(IC_FAMILIES)})")
+    bench = make_benchmark(name, variant)
+    if not bench.input_names:
+        raise ValueError(f"{name} has no actuated input (closed-loop data: {', '.join(b for b, c in BENCHMARKS.items() if c.input_names)})")
+    rng = np.random.default_rng(seed)
+    u0 = bench.sample_initial_state(rng, n, ic) * 10 ** rng.uniform(-CLOSED_LOOP_DECADES, 0, n)[:, None, None]
+    a = CLOSED_LOOP_EXCITATION[feedback] if excitation is None else excitation
+    t = bench.times
+    scale = a * np.abs(u0[:, :, 0] @ bench.control_row())
+    probe = excitation_signal(rng, n, t, t[-1], scale)
+    loop = simulate_loop(bench, u0, "pde" if feedback == "pde" else "open", bench.n_frames, excitation=probe,
+                         observe=True)
+    inputs = np.zeros((n, len(t), 1), np.float32)
+    inputs[:, 1:, 0] = loop.inputs[:, :-1]
+    meta = {
+        "format": FORMAT, "benchmark": name, "variant": variant, "params": bench.params_dict(),
+        "h": bench.h, "state_names": list(bench.state_names), "measurement_names": list(bench.measurement_names),
+        "input_names": list(bench.input_names), "seed": seed, "ic": ic, "random_initial_estimate": False, "n": n,
+        "solver": {"scheme": bench.scheme, "internal_dt": bench.dt, "steps_per_frame": bench.steps_per_frame,
+                   "cfl_max_observed": None},
+        "package_version": __version__, "source": "closed-loop",
+        "closed_loop": {"feedback": feedback, "excitation": a, "amplitude_decades": CLOSED_LOOP_DECADES,
+                        "control_damping": bench.control_damping,
+                        "labels": "PDE observer at frame rate, given the applied input"},
+    }
+    return Dataset(bench.x.astype(np.float64), t.astype(np.float64), loop.u[..., None].astype(np.float32),
+                   loop.pde_estimates[..., None].astype(np.float32), loop.y.astype(np.float32), meta, {}, inputs)
+

@@ -1,6 +1,7 @@
 """Datasets as tensors for training and evaluation, read through `sim.dataset`."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from sim import BENCHMARKS
@@ -8,7 +9,9 @@ from sim.dataset import DatasetError, load
 
 
 class ObserverData:
-    """One dataset file: u, u_hat [N, K+1, nx, S], y [N, K+1, M] as float32 tensors."""
+    """One dataset file: u, u_hat [N, K+1, nx, S], y [N, K+1, M (+ P)] as float32 tensors.
+    A dataset with inputs (closed-loop data) has them after the measurements in y, as the
+    measurement frame carries them: the models take them as further measurement channels."""
 
     def __init__(self, path, benchmark: str | None = None, max_instances: int | None = None):
         ds = load(path)
@@ -18,7 +21,8 @@ class ObserverData:
         self.path, self.meta, self.benchmark = str(path), ds.meta, ds.benchmark
         self.u = torch.from_numpy(ds.u[sl])
         self.u_hat = torch.from_numpy(ds.u_hat[sl])
-        self.y = torch.from_numpy(ds.y[sl])
+        self.input_names = list(ds.meta.get("input_names") or [])
+        self.y = torch.from_numpy(ds.y[sl] if ds.inputs is None else np.concatenate([ds.y, ds.inputs], axis=-1)[sl])
         self.x, self.t, self.h = ds.x, ds.t, ds.h
         self.params = {k: v[sl] for k, v in ds.params.items()}
         self.time_varying = BENCHMARKS[ds.benchmark].time_varying
@@ -50,6 +54,9 @@ class ObserverData:
         return self.u_hat.shape[2], self.u_hat.shape[3], self.y.shape[2]
 
     def check_compatible(self, other: "ObserverData") -> None:
+        if other.input_names != self.input_names:
+            raise DatasetError(f"{other.path}: inputs {other.input_names or 'none'} do not match {self.path}'s "
+                               f"{self.input_names or 'none'}")
         if other.benchmark != self.benchmark or other.shape != self.shape or other.frames != self.frames:
             raise DatasetError(f"{other.path}: {other.benchmark} {other.shape} x {other.frames} frames does not match "
                                f"{self.path}: {self.benchmark} {self.shape} x {self.frames} frames")

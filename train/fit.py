@@ -32,7 +32,7 @@ def peak_rss_mb() -> float:
 
 def make_model(benchmark: str, data: ObserverData, model_cfg: ModelConfig):
     nx, s, m = data.shape
-    return build(benchmark, nx, s, m, model_cfg, data.time_varying)
+    return build(benchmark, nx, s, m, model_cfg, data.time_varying, len(data.input_names))
 
 
 def fit_normalizer(model, data: ObserverData):
@@ -45,7 +45,7 @@ def run_config(benchmark: str, kind: str, profile_name: str, prof: Profile, mode
     return {"benchmark": benchmark, "kind": kind, "profile_name": profile_name, "profile": prof.to_dict(),
             "train": train.path, "test": test.path, "train_meta": train.meta,
             "params": count_parameters(model), "n_train": train.n, "n_test": test.n,
-            "shape": list(train.shape), "frames": train.frames, "h": train.h}
+            "shape": list(train.shape), "frames": train.frames, "h": train.h, "input_names": train.input_names}
 
 
 
@@ -336,7 +336,8 @@ def load_run(run_dir):
     state = run.weights()
     cfg = ModelConfig(**meta["profile"]["model"])
     nx, s, m = meta["shape"]
-    model = build(meta["benchmark"], nx, s, m, cfg, BENCHMARKS[meta["benchmark"]].time_varying)
+    model = build(meta["benchmark"], nx, s, m, cfg, BENCHMARKS[meta["benchmark"]].time_varying,
+                  len(meta.get("input_names") or []))
     try:
         model.load_state_dict(state["model"])
     except (KeyError, RuntimeError) as e:

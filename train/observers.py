@@ -3,7 +3,8 @@
 - FeedForwardObserver: (u_hat0 [B, nx, S], y [B, W, M]) -> u_hat [B, W, nx, S]
   as an FNO2d over (x, t) with the inputs tiled into channels.
 - RecurrentObserver: (u_hat [B, nx, S], y [B, M] (, t [B])) -> u_hat_next [B, nx, S]
-  as an FNO1d; time-varying observers (rd-pt) also see t.
+  as an FNO1d; time-varying observers (rd-pt) also see t.  Closed-loop models take the boundary
+  inputs as further channels of y (y [B, M + P]; the ONNX export splits them into `u`).
 - LstmObserver: one LSTM layer over the flattened channel stack, linear head.
 
 Normalisation statistics are buffers of the model: saved with it, applied inside
@@ -49,9 +50,11 @@ class Normalizer(nn.Module):
 
 class _Observer(nn.Module):
     def __init__(self, benchmark: str, nx: int, states: int, measurements: int, config: ModelConfig,
-                 time_varying: bool):
+                 time_varying: bool, inputs: int = 0):
+        """`measurements`: the width of y, the last `inputs` of which are boundary inputs."""
         super().__init__()
         self.benchmark, self.nx, self.states, self.measurements = benchmark, nx, states, measurements
+        self.inputs = inputs
         self.config = config
         self._derive = BENCHMARKS[benchmark].derived_channels  # a fact of the benchmark, from sim
         self.derived = len(BENCHMARKS[benchmark].derived_channel_names)
@@ -61,7 +64,7 @@ class _Observer(nn.Module):
 
     def derive(self, y):
         """Measurement-derived channels (the benchmark's, e.g. arz's outlet density y_out / y_v)."""
-        return self._derive(y)
+        return self._derive(y[..., :self.measurements - self.inputs])
 
     def _measurement_channels(self, y):
         n = self.norm
@@ -72,8 +75,8 @@ class _Observer(nn.Module):
 
 
 class FeedForwardObserver(_Observer):
-    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False):
-        super().__init__(benchmark, nx, states, measurements, config, time_varying)
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs)
         self.net = FNO2d(self.channels, states, config.modes, config.modes, config.width, config.layers,
                          config.head, config.padding)
 
@@ -97,8 +100,8 @@ class FeedForwardObserver(_Observer):
 
 
 class RecurrentObserver(_Observer):
-    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False):
-        super().__init__(benchmark, nx, states, measurements, config, time_varying)
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs)
         self.net = FNO1d(self.channels, states, config.modes, config.width, config.layers, config.head)
 
     def forward(self, u_hat, y, t=None):
@@ -119,8 +122,8 @@ class RecurrentObserver(_Observer):
 class LstmObserver(_Observer):
     """The whole state as a vector: input [u_hat_k, y_{k+1} tiled over x, derived] per step."""
 
-    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False):
-        super().__init__(benchmark, nx, states, measurements, config, time_varying)
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs)
         self.lstm = nn.LSTM(nx * self.channels, config.hidden, batch_first=True)
         self.head = nn.Linear(config.hidden, nx * states)
 
@@ -160,8 +163,9 @@ class LstmObserver(_Observer):
 MODELS = {"feedforward": FeedForwardObserver, "recurrent": RecurrentObserver, "lstm": LstmObserver}
 
 
-def build(benchmark: str, nx: int, states: int, measurements: int, config: ModelConfig, time_varying: bool):
-    return MODELS[config.kind](benchmark, nx, states, measurements, config, time_varying)
+def build(benchmark: str, nx: int, states: int, measurements: int, config: ModelConfig, time_varying: bool,
+          inputs: int = 0):
+    return MODELS[config.kind](benchmark, nx, states, measurements, config, time_varying, inputs)
 
 
 def count_parameters(model: nn.Module) -> int:
