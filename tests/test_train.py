@@ -218,3 +218,31 @@ def test_fit_lr_and_rollout_flags(data, tmp_path):
     for bad in (["--lr", "0"], ["--rollout", "0"]):
         assert main([*base, "--out", str(tmp_path / "x"), *bad]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_a_fine_tune_resumes_from_a_shipped_models_run(tmp_path):
+    """The field loop's path: the shipped rd-exp-recurrent's run rebuilt from its ONNX file and
+    the regenerated training file (reproduce.sh's seeds), then `--resume-from` it: the run
+    records its source, and at a vanishing learning rate it starts at the shipped test error."""
+    from dataclasses import replace
+
+    from edge_runtime.model import read_model
+    from export.recover import recover
+    from sim.dataset import file_hash
+    from train.config import profile
+
+    info = read_model("rd-exp-recurrent")
+    train, test = tmp_path / "train.npz", tmp_path / "test.npz"
+    save(generate("rd-exp", 1000, seed=1, progress=False), train)
+    save(generate("rd-exp", 100, seed=2, progress=False), test)
+    r = recover(info.path, tmp_path / "shipped", train, test, results_dir="results")
+    assert r["parity"] < 1e-5
+    prof = profile("cpu", "recurrent", "rd-exp")
+    prof = replace(prof, train=replace(prof.train, epochs=1, max_batches=2, lr=1e-9, rollout=8))
+    fit("rd-exp", "recurrent", "cpu", train, test, tmp_path / "tuned", progress=False, prof=prof,
+        init_from=tmp_path / "shipped")
+    meta = json.loads((tmp_path / "tuned" / "config.json").read_text())
+    assert meta["fine_tuned_from"]["run"] == str(tmp_path / "shipped")
+    assert meta["fine_tuned_from"]["model_sha256"] == file_hash(tmp_path / "shipped" / "model.pt")
+    first = json.loads((tmp_path / "tuned" / "metrics.jsonl").read_text().splitlines()[0])
+    assert first["test_rel_l2_20"] == pytest.approx(info.test_rel_l2, rel=0.25)  # 20 of its 100 test instances
