@@ -28,6 +28,8 @@ def info_text(m) -> str:
              f"time input   {'yes' if m.time_varying else 'no'}",
              f"test rel. L2 {m.test_rel_l2:.3e} (profile {m.meta.get('profile', '?')})",
              "inputs       " + ", ".join(f"{k} {v}" for k, v in m.inputs.items()),
+             *([f"closed loop  boundary inputs {', '.join(m.input_names)} after the measurements in each frame; "
+                f"control gain on {m.nx} nodes (damping {m.meta.get('control_damping', '?')})"] if m.input_names else []),
              "outputs      " + ", ".join(f"{k} {v}" for k, v in m.outputs.items()),
              f"versions     {m.meta['versions']}",
              f"train data   sha256 {m.meta.get('train_data_sha256', '')[:16]}..., seed {m.meta.get('train_data_seed')}"]
@@ -154,6 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
     ra.add_argument("--record-fallbacks", default=None, metavar="DIR",
                     help="write the frames around each fallback episode to DIR/<plant>-<seq>.mcap (training material "
                     "for observer-sim label; needs --fallback-threshold)")
+    ct = r.add_argument_group("closed loop")
+    ct.add_argument("--control", action="store_true",
+                    help="after each published estimate put U = gain . estimate on <prefix>/<plant>/u (a closed-loop "
+                    "model: its control_gain); with --shadow the certified estimate while the neural one is out of range")
+    ct.add_argument("--u-max", type=POSITIVE, default=None, metavar="U",
+                    help="with --control: saturate |U| at U (default: none)")
     ra.add_argument("--stale-after", type=POSITIVE, default=None, metavar="S",
                     help="seconds without an accepted frame before a plant is stale (default 10 frame intervals, "
                     "at least 2 s)")
@@ -187,6 +195,22 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--seconds", type=POSITIVE, default=None, help="stop after S seconds (default: SIGINT/SIGTERM)")
     rec.add_argument("--queue", type=POSITIVE_INT, default=100_000, help="frames that may wait for the writer")
     _zenoh_flags(rec, default_mode="client")
+    pl = sub.add_parser("plant", help="a real-time plant simulator: publishes y and truth, applies the U it is sent")
+    pl.add_argument("--benchmark", required=True, choices=sorted(n for n, b in BENCHMARKS.items() if b.input_names))
+    pl.add_argument("--plant", required=True, type=_id("--plant"))
+    src = pl.add_mutually_exclusive_group()
+    src.add_argument("--seed", type=_number(int, 0, 2**63), default=None,
+                     help="initial state drawn from the benchmark's family (default seed 0)")
+    src.add_argument("--data", default=None, help="a dataset: the initial state of --instance")
+    pl.add_argument("--instance", type=NONNEG_INT, default=0)
+    pl.add_argument("--rate", type=POSITIVE, default=None, help="frames per second (default 1/h, real time)")
+    pl.add_argument("--horizon", type=POSITIVE, default=None, help="seconds of plant time (default the benchmark's "
+                    "closed-loop horizon)")
+    pl.add_argument("--disturbance", choices=("none", "source", "mismatch"), default="none",
+                    help="unmodelled: an in-domain source, or lam +20 %% in the plant")
+    pl.add_argument("--out", default=None, metavar="TRAJ.json", help="the closed-loop trajectory's summary")
+    pl.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
+    _zenoh_flags(pl, default_mode="client")
     ro = sub.add_parser("router", help="a zenoh router where sensors, consumers and daemons meet (loopback default)")
     ro.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
     ro.add_argument("-l", "--listen", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
@@ -219,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
             return _replay(args)
         if args.command == "record":
             return _record(args)
+        if args.command == "plant":
+            return _plant(args)
         if args.command == "router":
             from edge_runtime.router import run_router
 
@@ -290,6 +316,14 @@ def _run(args, parser) -> int:
         raise ValueError("--record-fallbacks records fallback episodes: it needs --shadow --fallback-threshold")
     if args.record_fallbacks is not None and not Path(args.record_fallbacks).is_dir():
         raise ValueError(f"--record-fallbacks {args.record_fallbacks}: not a folder")
+    if args.u_max is not None and not args.control:
+        raise ValueError("--u-max saturates the control input: it needs --control")
+    if args.control:
+        from edge_runtime.control import control_problem
+
+        problem = control_problem(info)
+        if problem:
+            raise ValueError(f"--control: {problem}")
     if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
         raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
     assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
@@ -319,6 +353,10 @@ def _run(args, parser) -> int:
     # the estimate goes out on zenoh first: visualisation never delays it
     sinks = [EstimatePublisher(transport, keys)]
     try:
+        if args.control:  # after the publisher: U follows the estimate that went out
+            from edge_runtime.control import ControlSink
+
+            sinks.append(ControlSink(transport, keys, info, args.u_max))
         if args.record_fallbacks is not None:
             from edge_runtime.fallback_recorder import FallbackRecorder
 
@@ -361,6 +399,47 @@ def _replay(args) -> int:
         transport.close()
     print(f"replayed instance {args.instance} of {args.file} as plant {args.plant}: {out['sent']} frames sent, "
           f"{out['dropped']} dropped, {out['seconds']:.2f} s")
+    return 0
+
+
+def _plant(args) -> int:
+    import numpy as np
+
+    from edge_runtime.plant_node import PlantNode
+    from sim import make_benchmark
+
+    bench = make_benchmark(args.benchmark, "design")
+    if args.data is not None:
+        from sim.dataset import load
+
+        ds = load(args.data)
+        if ds.benchmark != args.benchmark:
+            raise ValueError(f"--data {args.data}: holds {ds.benchmark} data, not {args.benchmark}")
+        if args.instance >= ds.n:
+            raise ValueError(f"--instance {args.instance} is out of range: the file holds {ds.n} instances")
+        u0 = ds.u[args.instance, 0]
+    else:
+        u0 = bench.sample_initial_state(np.random.default_rng(args.seed or 0), 1, "paper")[0]
+    horizon = args.horizon or bench.closed_loop_horizon
+    frames = max(1, int(round(horizon / bench.h)))
+    rate = args.rate or 1.0 / bench.h
+    if args.out is not None and not Path(args.out).resolve().parent.is_dir():
+        raise ValueError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
+    transport = _transport(args)
+    try:
+        node = PlantNode(transport, bench, u0, args.plant, args.prefix, args.disturbance)
+        if not transport.wait_matched(node.keys.key(args.plant, "y"), args.wait):
+            raise ConnectionError(f"no daemon subscribed to {node.keys.key(args.plant, 'y')} within {args.wait:g} s")
+        traj = node.run(frames, rate)
+        node.close()
+    finally:
+        transport.close()
+    if args.out is not None:
+        Path(args.out).write_text(json.dumps(traj, indent=1))
+    lat = traj["latency_s"]
+    print(f"plant {args.plant}: {traj['frames']} frames in {traj['seconds']:.1f} s, norm ratio {traj['norm_ratio']:.3g}, "
+          f"{traj['u_applied']} inputs applied, {traj['u_refused']} refused"
+          + (f", loop latency p50 {lat['p50'] * 1e3:.2f} ms p99 {lat['p99'] * 1e3:.2f} ms" if lat else ""))
     return 0
 
 

@@ -230,7 +230,7 @@ class Daemon:
     def _new_channel(self, plant: str) -> PlantChannel:
         """(under self.lock)"""
         slot = self.slot
-        ch = self.channels[plant] = PlantChannel(plant, slot.observer(), slot.info.measurements,
+        ch = self.channels[plant] = PlantChannel(plant, slot.observer(), slot.info.frame_width,
                                                  self.config.queue_limit, slot.shadow(), self.stale_after, self.bounds)
         self.unserved.pop(plant, None)
         log.info("new plant %r", plant, extra=fields("plant_new", plant))
@@ -375,7 +375,9 @@ class Daemon:
                 "unknown_keys": self.counters["unknown_key"], "bad_plant_id": self.counters["bad_plant_id"],
                 **(self.member.status(len(plants)) if self.member else {}),
                 "shadow": cfg.shadow, "assurance": {"threshold": cfg.assurance.threshold, "frames": cfg.assurance.frames,
-                                                    "dwell": cfg.assurance.dwell, "warmup": cfg.assurance.warmup}}
+                                                    "dwell": cfg.assurance.dwell, "warmup": cfg.assurance.warmup},
+                # a sink with a status of its own (--control's) shows it under its name
+                **{s.status_key: s.status() for s in self.sinks if getattr(s, "status_key", None)}}
 
     # --- model lifecycle (edge_runtime.lifecycle) -----------------------------------------
     def attach_models(self, models) -> None:

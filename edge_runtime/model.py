@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -43,6 +43,13 @@ class ModelInfo:
     test_rel_l2: float
     inputs: dict  # name -> shape
     outputs: dict
+    input_names: list[str] = field(default_factory=list)  # boundary inputs (closed-loop models); [] for none
+    control_gain: np.ndarray | None = None  # [nx]: U = gain . estimate (the state feedback), closed-loop models
+
+    @property
+    def frame_width(self) -> int:
+        """Values in a measurement frame: the measurements, then the inputs applied (issue 21)."""
+        return len(self.measurement_names) + len(self.input_names)
 
     @property
     def states(self) -> int:
@@ -71,7 +78,7 @@ class ModelInfo:
         return {"name": self.path.stem, "sha256": self.sha256,
                 "benchmark": self.benchmark, "kind": self.kind, "variant": self.meta["variant"], "nx": self.nx,
                 "h": self.h, "state_names": self.state_names, "measurement_names": self.measurement_names,
-                "train_data_sha256": self.meta.get("train_data_sha256", "")}
+                "input_names": self.input_names, "train_data_sha256": self.meta.get("train_data_sha256", "")}
 
     def initial_estimate(self) -> np.ndarray:
         """[nx, S] float32 from the `initial_estimate` metadata ("zeros" or a JSON state)."""
@@ -100,9 +107,10 @@ def resolve(name_or_path: str) -> Path:
 
 
 def contract_io(kind: str, nx: int | None = None, s: int | None = None, m: int | None = None, window=None,
-                time_varying: bool = False) -> tuple[dict, dict]:
+                time_varying: bool = False, n_inputs: int = 0) -> tuple[dict, dict]:
     """The ONNX contract, its one definition: input and output names with their shapes
-    (None: any size; the batch axis always)."""
+    (None: any size; the batch axis always).  A closed-loop model (recurrent) also takes the
+    boundary inputs applied since the last frame, `u` [B, n_inputs], after `t`."""
     if kind == "recurrent":
         inputs = {"u_hat": [None, nx, s], "y": [None, m]}
         outputs = {"u_hat_next": [None, nx, s]}
@@ -111,6 +119,10 @@ def contract_io(kind: str, nx: int | None = None, s: int | None = None, m: int |
         outputs = {"u_hat": [None, window, nx, s]}
     if time_varying:
         inputs["t"] = [None]
+    if n_inputs:
+        if kind != "recurrent":
+            raise ModelError(f"a {kind} model cannot take inputs (closed-loop models are recurrent)")
+        inputs["u"] = [None, n_inputs]
     return inputs, outputs
 
 
@@ -151,6 +163,10 @@ def read_model(name_or_path: str) -> ModelInfo:
         window = None if meta["window"] in ("", "null", "none") else int(meta["window"])
         time_varying = meta["time_varying"] == "true"
         h, test_err = float(meta["h"]), float(meta["test_rel_l2"])
+        input_names = json.loads(meta.get("input_names") or "[]")
+        gain = np.asarray(json.loads(meta["control_gain"]), np.float32) if meta.get("control_gain") else None
+        if not isinstance(input_names, list) or (gain is not None and gain.shape != (nx,)):
+            raise ValueError("input_names must be a list and control_gain nx values")
     except (ValueError, TypeError, json.JSONDecodeError) as e:
         raise ModelError(f"{path}: malformed metadata ({e})") from None
     if x.shape != (nx,):
@@ -159,7 +175,7 @@ def read_model(name_or_path: str) -> ModelInfo:
         raise ModelError(f"{path}: a {kind} model needs a window in its metadata")
     got_in = {i.name: _shape(i) for i in session.get_inputs()}
     got_out = {o.name: _shape(o) for o in session.get_outputs()}
-    want_in, want_out = contract_io(kind, nx, len(states), len(measurements), window, time_varying)
+    want_in, want_out = contract_io(kind, nx, len(states), len(measurements), window, time_varying, len(input_names))
     for label, got, want in (("input", got_in, want_in), ("output", got_out, want_out)):
         if set(got) != set(want):
             raise ModelError(f"{path}: {label}s are {sorted(got)}, the {kind} contract wants {sorted(want)}")
@@ -167,4 +183,4 @@ def read_model(name_or_path: str) -> ModelInfo:
             if len(got[name]) != len(shape) or any(w is not None and g != w for g, w in zip(got[name], shape)):
                 raise ModelError(f"{path}: {label} {name} has shape {got[name]}, the contract wants {shape}")
     return ModelInfo(path, meta, meta["benchmark"], kind, nx, x, h, window, states, measurements, time_varying,
-                     test_err, got_in, got_out)
+                     test_err, got_in, got_out, input_names, gain)

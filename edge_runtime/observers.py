@@ -133,6 +133,8 @@ def value_bounds(info: ModelInfo):
     except Exception:  # noqa: BLE001 - a model of a benchmark this install does not have
         s_lo, s_hi = np.full(info.states, -VALUE_LIMIT), np.full(info.states, VALUE_LIMIT)
         m_lo, m_hi = np.full(info.measurements, -VALUE_LIMIT), np.full(info.measurements, VALUE_LIMIT)
+    p = len(info.input_names)  # a closed-loop frame's inputs: sim's generic limit
+    m_lo, m_hi = np.concatenate([m_lo, np.full(p, -VALUE_LIMIT)]), np.concatenate([m_hi, np.full(p, VALUE_LIMIT)])
     return Bounds(*(np.asarray(a, np.float64) for a in (s_lo, s_hi, m_lo, m_hi)))
 
 
@@ -183,6 +185,12 @@ class Classical(_Base):
         super().reset(u_hat0)
         self.stream = None  # built at the first frame: the observer may depend on the stream (arz's rho*)
 
+    def _split(self, values) -> tuple[np.ndarray, np.ndarray | None]:
+        """A frame's values -> (y [1, M], the inputs applied [1, P] or None)."""
+        v = np.asarray(values, dtype=np.float64).reshape(1, -1)
+        m = self.info.measurements
+        return (v[:, :m], v[:, m:]) if self.info.input_names else (v, None)
+
     def _ensure_stream(self, y: np.ndarray) -> None:
         if self.stream is None:  # after every (re)start: its observer serves this stream's plant
             with np.errstate(all="ignore"):  # a hostile first frame fails below with sim's own message
@@ -191,9 +199,9 @@ class Classical(_Base):
             self.stream = self._make(observer, self.state[None].astype(np.float64))
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
-        y = np.asarray(y, dtype=np.float64)[None]
+        y, w = self._split(y)
         self._ensure_stream(y)
-        self.state = self.stream.step(y)[0].astype(np.float32)
+        self.state = (self.stream.step(y) if w is None else self.stream.step(y, w))[0].astype(np.float32)
         self.frame += 1
         return [self.state]
 
@@ -203,11 +211,13 @@ class Classical(_Base):
         instances that differ only in rho*) and share a step count step as one batch of sim's
         operators (`StreamingObserver.step_together`).  A plant whose step fails gets the
         exception in its place (the daemon restarts that plant alone)."""
-        out: list = [_captured(o._ensure_stream, np.asarray(y, dtype=np.float64)[None]) for o, y in zip(observers, ys)]
+        split = [o._split(y) for o, y in zip(observers, ys)]
+        out: list = [_captured(o._ensure_stream, yw[0]) for o, yw in zip(observers, split)]
         idx = [i for i, e in enumerate(out) if e is None]  # the plants whose stream started
         if not idx:
             return out
-        frames = observers[0]._make.step_together([observers[i].stream for i in idx], [ys[i] for i in idx])
+        inputs = ([split[i][1] for i in idx],) if observers[0].info.input_names else ()
+        frames = observers[0]._make.step_together([observers[i].stream for i in idx], [split[i][0] for i in idx], *inputs)
         for i, frame in zip(idx, frames):
             o = observers[i]
             if isinstance(frame, Exception):

@@ -6,12 +6,14 @@ checks, the benchmarks and the export's parity check all go through it, so the p
 exercises the runtime's real path.  A runner owns its onnxruntime session and its thread
 settings (`edge_runtime.model.make_session`); `ModelInfo` holds none.
 
-    step(u_hat [B, nx, S], y [B, M], t [B] | None)         -> u_hat_next [B, nx, S]   (recurrent)
+    step(u_hat [B, nx, S], y [B, M], t [B] | None)         -> u_hat_next [B, nx, S]   (recurrent;
+                                                            a closed-loop model: y [B, M + P])
     window(u_hat0 [B, nx, S], y [B, W, M], t0 [B] | None)  -> u_hat [B, W, nx, S]     (feed-forward)
     rollout(u_hat0 [B, nx, S], y [B, K, M])                -> [B, K', nx, S]          (frames 1..K)
 
 Time: a time-varying model (rd-pt) sees the time of its INPUT estimate since the plant's
-start: t = k h for the step from frame k to k + 1, t0 = the window's start frame x h.
+start: t = k h for the step from frame k to k + 1, t0 = the window's start frame x h, held at
+the training horizon's last step (horizon_frames - 1) h from there on.
 """
 from __future__ import annotations
 
@@ -34,16 +36,28 @@ class OnnxRunner:
         default the runner opens its own with `threads` intra-op threads."""
         self.info = info
         self.session = session or make_session(info.path, threads)
-        self.names = list(contract_io(info.kind, time_varying=info.time_varying)[0])  # state, y[, t]
+        try:
+            self.t_max = np.float32((info.horizon_frames - 1) * info.h)
+        except Exception:  # noqa: BLE001 - a model without horizon_frames: no clamp
+            self.t_max = np.float32(np.inf)
+        self.names = list(contract_io(info.kind, time_varying=info.time_varying,
+                                      n_inputs=len(info.input_names))[0])  # state, y[, t][, u]
 
     def feed(self, state: np.ndarray, y: np.ndarray, t=None) -> dict:
-        """The input dict of one call; `t` (None: 0) only for time-varying models."""
+        """The input dict of one call; `t` (None: 0) only for time-varying models.  `y` holds a
+        frame's values: a closed-loop model's inputs follow its measurements, fed as `u`."""
         state = np.asarray(state, dtype=np.float32)
-        feed = dict(zip(self.names, (state, np.asarray(y, dtype=np.float32))))
+        y = np.asarray(y, dtype=np.float32)
+        m = self.info.measurements
+        feed = dict(zip(self.names, (state, np.ascontiguousarray(y[..., :m]) if self.info.input_names else y)))
         if self.info.time_varying:
             b = state.shape[0]
-            feed[self.names[2]] = np.zeros(b, np.float32) if t is None else \
-                np.ascontiguousarray(np.broadcast_to(np.asarray(t, np.float32), (b,)))
+            # past its training horizon a time-varying model is held at the horizon's last step:
+            # it never saw later times (rd-pt's gain is frozen from 0.7 T on, so this is exact there)
+            feed["t"] = np.zeros(b, np.float32) if t is None else \
+                np.ascontiguousarray(np.broadcast_to(np.minimum(np.asarray(t, np.float32), self.t_max), (b,)))
+        if self.info.input_names:
+            feed["u"] = np.ascontiguousarray(y[..., m:])
         return feed
 
     def step(self, u_hat, y, t=None) -> np.ndarray:

@@ -44,9 +44,9 @@ class ModelSlot:
         if self.runner is None:
             return 0.0  # the classical backend builds its propagators per plant, on its first frame
         if info.kind == "recurrent":
-            self.runner.step(u0, np.zeros((1, info.measurements), np.float32))
+            self.runner.step(u0, np.zeros((1, info.frame_width), np.float32))
         else:
-            self.runner.window(u0, np.zeros((1, info.window, info.measurements), np.float32))
+            self.runner.window(u0, np.zeros((1, info.window, info.frame_width), np.float32))
         return time.perf_counter() - t0
 
     def observer(self):

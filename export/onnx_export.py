@@ -59,6 +59,22 @@ class _Recurrent(nn.Module):
         return self.model(u_hat, y, t)
 
 
+class _RecurrentWithInputs(nn.Module):
+    """A closed-loop model: the boundary inputs `u` are the network's channels after y."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, u_hat, y, u):
+        return self.model(u_hat, torch.cat([y, u], dim=-1), None)
+
+
+class _TimedRecurrentWithInputs(_RecurrentWithInputs):
+    def forward(self, u_hat, y, t, u):
+        return self.model(u_hat, torch.cat([y, u], dim=-1), t)
+
+
 class _Window(nn.Module):
     def __init__(self, model):
         super().__init__()
@@ -97,6 +113,11 @@ def _metadata(model, meta: dict, run: Path) -> dict:
         "params": str(evaluation.get("params", meta.get("params", ""))), "epochs": str(evaluation.get("epochs", "")),
         # the network's sizes (width, modes, layers, head, ...): what a model is, not what its profile said
         "model_config": json.dumps(dataclasses.asdict(model.config)),
+        # closed-loop models: the inputs after the measurements, and the state feedback the
+        # runtime applies to an estimate (U = gain . u_hat), so that it needs nothing from sim
+        **({"input_names": json.dumps(meta["input_names"]),
+            "control_gain": json.dumps(np.asarray(bench.control_row(), np.float64).tolist()),
+            "control_damping": repr(float(bench.control_damping))} if meta.get("input_names") else {}),
     }
 
 
@@ -158,12 +179,19 @@ def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path,
     for layer in model.modules():
         if isinstance(layer, FNO1d):
             layer.freeze_for_export()
-    wrapper = (_Recurrent if kind == "recurrent" else _Window)(model).eval()
+    n_inputs = len(meta.get("input_names") or [])
+    if n_inputs and kind != "recurrent":
+        raise RunError(f"{run}: a {kind} model with inputs has no ONNX contract (closed-loop models are recurrent)")
+    if n_inputs:
+        wrapper = (_TimedRecurrentWithInputs if model.uses_time else _RecurrentWithInputs)(model).eval()
+    else:
+        wrapper = (_Recurrent if kind == "recurrent" else _Window)(model).eval()
     gen = torch.Generator().manual_seed(0)
     u0, y = _example_inputs(model, kind, meta, 2, None, gen)
     y = y[:, 0] if kind == "recurrent" else y
-    args = (u0, y) + ((torch.zeros(2),) if model.uses_time else ())
-    inputs, outputs = (list(names) for names in contract_io(kind, time_varying=model.uses_time))
+    m = y.shape[-1] - n_inputs
+    args = (u0, y[..., :m]) + ((torch.zeros(2),) if model.uses_time else ()) + ((y[..., m:],) if n_inputs else ())
+    inputs, outputs = (list(names) for names in contract_io(kind, time_varying=model.uses_time, n_inputs=n_inputs))
     batch = torch.export.Dim("batch", min=1)
     dynamic = {name: {0: batch} for name in inputs}  # the wrappers' argument names are the contract's
     tmp = out.with_suffix(".tmp.onnx")

@@ -140,8 +140,9 @@ class Benchmark:
         """Boundary measurements of a plant state, [B, M]."""
         raise NotImplementedError
 
-    def observer_step(self, state, n: int, y_now: np.ndarray, y_next: np.ndarray):
-        """Advance the observer from internal step n to n + 1 given y(t_n), y(t_{n+1})."""
+    def observer_step(self, state, n: int, y_now: np.ndarray, y_next: np.ndarray, w=None):
+        """Advance the observer from internal step n to n + 1 given y(t_n), y(t_{n+1}) (and an
+        actuated benchmark's input w [B, P] held over the step; None: U = 0)."""
         raise NotImplementedError
 
     def check_state(self, state, n: int, which: str) -> float | None:
@@ -185,7 +186,10 @@ class ParabolicBenchmark(Benchmark):
         self._theta = theta_schedule
         a, c = self.plant_operator(), self.measurement_row()
         self._plant = LinearPropagator(a, c, None, self.dt, False)
-        self._observer = LinearPropagator(a, c, self.observer_gain, self.dt, self.time_varying, self.gain_step_key)
+        # an actuated benchmark's observer takes the applied input (w = None: U = 0, the datasets')
+        inputs = (self.input_matrix(), self.input_feedthrough()) if self.input_names else (None, None)
+        self._observer = LinearPropagator(a, c, self.observer_gain, self.dt, self.time_varying, self.gain_step_key,
+                                          *inputs)
 
     def gain_step_key(self, n: int) -> int:
         """The internal step whose observer matrices step n shares: n itself for a gain that
@@ -222,8 +226,9 @@ class ParabolicBenchmark(Benchmark):
     def measure(self, state):
         return (state @ self.measurement_row())[:, None]
 
-    def observer_step(self, state, n, y_now, y_next):
-        return self._observer.step(state, n, self.theta(n), y_now[:, 0], y_next[:, 0])
+    def observer_step(self, state, n, y_now, y_next, w=None):
+        """`w` [B, P]: the boundary input held over the step (None: U = 0)."""
+        return self._observer.step(state, n, self.theta(n), y_now[:, 0], y_next[:, 0], w)
 
     # --- actuation (the closed loop, sim/closed_loop.py): U = 0 is the open loop of the datasets
     def reaction(self) -> np.ndarray:

@@ -74,6 +74,64 @@ def _norms(x: np.ndarray, frames: np.ndarray) -> np.ndarray:
     return np.sqrt(frames**2 @ trapezoid_weights(x))
 
 
+class ActuatedPlant:
+    """B true plants with their boundary input, one frame at a time (the closed-loop simulation
+    and the `edge-observer plant` node share it): `frame(held)` and `measure(held)` at the
+    current frame (`held`: the input applied over the last interval [B, P]), `step(held)` over
+    the next interval with `held` applied (zero-order hold), `zero(mask)` stops instances."""
+
+    def __init__(self, bench: ParabolicBenchmark, u0: np.ndarray, disturbance: str = "none"):
+        if disturbance not in DISTURBANCES:
+            raise ValueError(f"unknown disturbance {disturbance!r} (choose from {', '.join(DISTURBANCES)})")
+        if not bench.input_names:
+            raise ValueError(f"{bench.name} has no actuated input")
+        self.bench, nb = bench, u0.shape[0]
+        a, e = bench.plant_operator(), bench.input_matrix()
+        self.c, self.d = bench.measurement_row(), bench.input_feedthrough()
+        lam_unknown = bench.reaction()[bench.unknown]
+        src = np.sin(np.pi * bench.x[bench.unknown])[:, None]
+        deltas = np.where(np.arange(nb) % 2 == 0, MISMATCH, -MISMATCH) if disturbance == "mismatch" else np.zeros(nb)
+        # one propagator per mismatch factor; the source enters as a second, known input column
+        self.groups = [(np.nonzero(deltas == v)[0], LinearPropagator(a + v * np.diag(lam_unknown), self.c, None,
+                                                                     bench.dt, False, inputs=np.hstack([e, src])))
+                       for v in np.unique(deltas)]
+        self.src_amp = (SOURCE_SCALE * np.abs(bench.reaction()).max() * np.abs(u0).max(axis=(1, 2))
+                        if disturbance == "source" else np.zeros(nb))
+        self.x = bench.from_frame(u0)
+        self.n = 0  # internal steps taken
+
+    def frame(self, held: np.ndarray) -> np.ndarray:
+        """[B, nx] the plant's frame now."""
+        return self.bench.frame_with_input(self.x, held)[:, :, 0]
+
+    def measure(self, held: np.ndarray) -> np.ndarray:
+        """[B] y now (with the input of the last interval: a Dirichlet input's flux sees it)."""
+        return self.x @ self.c + held @ self.d
+
+    def step(self, held: np.ndarray) -> None:
+        """One frame interval with `held` applied throughout."""
+        for _ in range(self.bench.steps_per_frame):
+            self.substep(held)
+
+    def substep(self, held: np.ndarray) -> None:
+        """One internal step (a real-time plant takes the input it has at each)."""
+        b = self.bench
+        s = self.src_amp * np.sin(2 * np.pi * (self.n + 0.5) * b.dt / bench_horizon(b))
+        w = np.hstack([held, s[:, None]])
+        x = self.x.copy()
+        for idx, prop in self.groups:
+            x[idx] = prop.step(self.x[idx], self.n, b.theta(self.n), w=w[idx])
+        self.x = x
+        self.n += 1
+
+    def norm(self, held: np.ndarray) -> np.ndarray:
+        """[B] the L2 norm of the plant state over x now."""
+        return _norms(self.bench.x, self.frame(held))
+
+    def zero(self, mask: np.ndarray) -> None:
+        self.x[mask] = 0.0
+
+
 def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, frames: int, delay: int = 0,
                   u_max: float | None = None, disturbance: str = "none", neural=None,
                   damping: float | None = None, excitation: np.ndarray | None = None,
@@ -84,36 +142,15 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
     the feedback (the datasets' labels)."""
     if feedback not in FEEDBACKS:
         raise ValueError(f"unknown feedback {feedback!r} (choose from {', '.join(FEEDBACKS)})")
-    if disturbance not in DISTURBANCES:
-        raise ValueError(f"unknown disturbance {disturbance!r} (choose from {', '.join(DISTURBANCES)})")
-    if not bench.input_names:
-        raise ValueError(f"{bench.name} has no actuated input")
     if feedback == "neural" and neural is None:
         raise ValueError("the neural feedback needs a neural observer (a model with the input u)")
     if delay < 0 or frames < 1 or (u_max is not None and not u_max > 0):
         raise ValueError("delay must be >= 0, frames >= 1 and u_max > 0")
     nb = u0.shape[0]
-    spf, dt = bench.steps_per_frame, bench.dt
-    a, c, e, d = bench.plant_operator(), bench.measurement_row(), bench.input_matrix(), bench.input_feedthrough()
-    lam_unknown = bench.reaction()[bench.unknown]
-    plant_ops = {}  # the plant's propagator per mismatch factor (one for every instance without one)
-
-    def plant_for(delta: float) -> LinearPropagator:
-        if delta not in plant_ops:
-            src = np.sin(np.pi * bench.x[bench.unknown])[:, None]
-            plant_ops[delta] = LinearPropagator(a + delta * np.diag(lam_unknown), c, None, dt, False,
-                                                inputs=np.hstack([e, src]))
-        return plant_ops[delta]
-
-    deltas = (np.where(np.arange(nb) % 2 == 0, MISMATCH, -MISMATCH) if disturbance == "mismatch" else np.zeros(nb))
-    groups = {float(v): np.nonzero(deltas == v)[0] for v in np.unique(deltas)}
-    observer = LinearPropagator(a, c, bench.observer_gain, dt, bench.time_varying, bench.gain_step_key,
-                                inputs=e, feedthrough=d)
+    spf = bench.steps_per_frame
+    plant = ActuatedPlant(bench, u0, disturbance)
     row = bench.control_row(damping)
-    x = bench.from_frame(u0)
     x_hat = bench.from_frame(bench.default_initial_estimate(nb))
-    src_amp = SOURCE_SCALE * np.abs(bench.reaction()).max() * np.abs(u0).max(axis=(1, 2)) if disturbance == "source" \
-        else np.zeros(nb)
     if neural is not None:
         neural.reset(nb)
     n_in = len(bench.input_names)
@@ -126,27 +163,28 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
     pde_est = np.empty((nb, frames + 1, bench.nx)) if run_pde else None
     applied = np.zeros((nb, frames + 1))
     measured = np.empty((nb, frames + 1, len(bench.measurement_names)))
-    y_prev, n = None, 0
+    y_prev = None
     norm0 = _norms(bench.x, u0[:, :, 0])
     diverged_at = np.full(nb, -1)
     for k in range(frames + 1):
-        u_frames[:, k] = bench.frame_with_input(x, held)[:, :, 0]
+        u_frames[:, k] = plant.frame(held)
         # an instance whose state grew DIVERGED-fold has diverged: it stops at this frame
         # (zeroed from here on, so that the others go on in finite numbers)
         grown = (_norms(bench.x, u_frames[:, k]) > DIVERGED * norm0) & (diverged_at < 0)
         diverged_at[grown] = k
         if grown.any():
             gone = diverged_at >= 0
-            x[gone], x_hat[gone], held[gone] = 0.0, 0.0, 0.0
+            plant.zero(gone)
+            x_hat[gone], held[gone] = 0.0, 0.0
             for p in pending:
                 p[gone] = 0.0
-        y = x @ c + held @ d  # frame k: measured at t_k, with the input of the last interval
+        y = plant.measure(held)  # frame k: measured at t_k, with the input of the last interval
         measured[:, k, 0] = y
         if run_pde:
             for j in range(spf if k else 0):  # from t_{k-1} to t_k, the measurement interpolated
-                m = n - spf + j
+                m = plant.n - spf + j
                 ya, yb = y_prev + (y - y_prev) * (j / spf), y_prev + (y - y_prev) * ((j + 1) / spf)
-                x_hat = observer.step(x_hat, m, bench.theta(m), ya, yb, held)
+                x_hat = bench.observer_step(x_hat, m, ya[:, None], yb[:, None], held)
             pde_est[:, k] = bench.frame_with_input(x_hat, held)[:, :, 0]
         if feedback == "pde":
             est[:, k] = pde_est[:, k]
@@ -164,13 +202,7 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
         if k == frames:
             break
         y_prev = y
-        for _ in range(spf):
-            s = src_amp * np.sin(2 * np.pi * (n + 0.5) * dt / bench_horizon(bench))
-            ww = np.hstack([held, s[:, None]])
-            x = x.copy()
-            for delta, idx in groups.items():
-                x[idx] = plant_for(delta).step(x[idx], n, bench.theta(n), w=ww[idx])
-            n += 1
+        plant.step(held)
     norms = _norms(bench.x, u_frames)
     for b in np.nonzero(diverged_at >= 0)[0]:
         norms[b, diverged_at[b] + 1:] = np.nan

@@ -77,26 +77,29 @@ class StreamingObserver:
     def frame_index(self) -> int:
         return self.n // self.bench.steps_per_frame
 
-    def step(self, y_next: np.ndarray) -> np.ndarray:
+    def step(self, y_next: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+        """`w` [B, P]: an actuated benchmark's input, held since the last frame (None: U = 0)."""
         y_next = np.asarray(y_next, dtype=np.float64)
         y_prev = y_next if self.y_prev is None else self.y_prev
         m = self.bench.steps_per_frame
         for j in range(m):
             y_a = y_prev + (y_next - y_prev) * (j / m)
             y_b = y_prev + (y_next - y_prev) * ((j + 1) / m)
-            self.state = self.bench.observer_step(self.state, self.n, y_a, y_b)
+            extra = () if w is None else (w,)  # only actuated benchmarks take an input
+            self.state = self.bench.observer_step(self.state, self.n, y_a, y_b, *extra)
             self.n += 1
         self.bench.check_state(self.state, self.n, "observer")
         self.y_prev = y_next
         return self.bench.to_frame(self.state)
 
     @classmethod
-    def step_together(cls, streams: list["StreamingObserver"], ys: list) -> list:
+    def step_together(cls, streams: list["StreamingObserver"], ys: list, ws: list | None = None) -> list:
         """`step` for many single-instance streams: those whose benchmarks stack (equal
         `stack_key`) and that share an internal step count run as one batch of the
         benchmark's operators, the others alone.  Returns each stream's next frame [nx, S],
         or the exception its step raised (a batch that fails is re-run stream by stream, so
-        one diverging instance fails alone and the others' states are untouched)."""
+        one diverging instance fails alone and the others' states are untouched).  `ws`: each
+        stream's held input [P] (actuated benchmarks; None: U = 0)."""
         groups: dict = {}
         for i, st in enumerate(streams):
             groups.setdefault((st.bench.stack_key(), st.n, st.y_prev is None), []).append(i)
@@ -105,7 +108,7 @@ class StreamingObserver:
             group = [streams[i] for i in idx]
             if len(idx) > 1:
                 try:
-                    frames = cls._step_stacked(group, [ys[i] for i in idx])
+                    frames = cls._step_stacked(group, [ys[i] for i in idx], None if ws is None else [ws[i] for i in idx])
                     for i, frame in zip(idx, frames):
                         out[i] = frame
                     continue
@@ -113,19 +116,21 @@ class StreamingObserver:
                     pass
             for i, st in zip(idx, group):
                 try:
-                    out[i] = st.step(np.asarray(ys[i], dtype=np.float64).reshape(1, -1))[0]
+                    w = None if ws is None else np.asarray(ws[i], dtype=np.float64).reshape(1, -1)
+                    out[i] = st.step(np.asarray(ys[i], dtype=np.float64).reshape(1, -1), *(() if w is None else (w,)))[0]
                 except (FloatingPointError, ValueError, ArithmeticError) as e:
                     out[i] = e
         return out
 
     @classmethod
-    def _step_stacked(cls, group: list["StreamingObserver"], ys: list) -> np.ndarray:
+    def _step_stacked(cls, group: list["StreamingObserver"], ys: list, ws: list | None = None) -> np.ndarray:
         bench = type(group[0].bench).stacked([st.bench for st in group])
         batch = cls.__new__(cls)  # one stream over the group's instances
         batch.bench, batch.n = bench, group[0].n
         batch.state = bench.stack_states([st.state for st in group])
         batch.y_prev = None if group[0].y_prev is None else np.concatenate([st.y_prev for st in group])
-        frames = batch.step(np.stack([np.asarray(y, dtype=np.float64).reshape(-1) for y in ys]))
+        w = None if ws is None else np.stack([np.asarray(v, dtype=np.float64).reshape(-1) for v in ws])
+        frames = batch.step(np.stack([np.asarray(y, dtype=np.float64).reshape(-1) for y in ys]), *(() if w is None else (w,)))
         for j, st in enumerate(group):
             st.state, st.y_prev, st.n = bench.instance_state(batch.state, j), batch.y_prev[j:j + 1], batch.n
         return frames

@@ -1,0 +1,80 @@
+"""The closed loop at the edge (issue 21): the state feedback as a sink of the daemon, and a
+closed-loop model as the observer of `sim.closed_loop`.
+
+`ControlSink` (`edge-observer run --control`): after each published estimate, U = gain . u_hat
+(the model's `control_gain` metadata: the discretised backstepping kernel row, so nothing
+from sim is needed), saturated at `--u-max`, put on `<prefix>/<plant>/u` with the estimate's
+seq and t.  It follows the publisher in the sink list, so with `--shadow` it acts on the
+published estimate: the PDE observer's while the neural one is out of range.  A non-finite U
+is never sent (counted).  Worker thread only, like every sink.
+
+`LoopObserver`: a closed-loop ONNX model stepped by `sim.closed_loop.simulate_loop` (its
+`neural` feedback): `reset(n)`, `step(y [B, M], w [B, P]) -> [B, nx, S]`.
+"""
+from __future__ import annotations
+
+import collections
+import math
+
+import numpy as np
+
+from edge_runtime.keys import KeySpace
+from edge_runtime.model import ModelInfo
+from edge_runtime.protocol import encode_frame
+from edge_runtime.runner import OnnxRunner
+from edge_runtime.sinks import SinkBase
+
+
+def control_problem(info: ModelInfo) -> str | None:
+    """Why `--control` cannot run with this model, or None."""
+    if not info.input_names or info.control_gain is None:
+        return (f"{info.path.name} is not a closed-loop model (no inputs / control_gain in its metadata): "
+                "--control needs one, e.g. rd-exp-recurrent-control")
+    return None
+
+
+class ControlSink(SinkBase):
+    status_key = "control"  # the daemon's status shows `status()` under this key
+
+    def __init__(self, transport, keys: KeySpace, info: ModelInfo, u_max: float | None = None):
+        problem = control_problem(info)
+        if problem:
+            raise ValueError(problem)
+        self.transport, self.keys, self.u_max = transport, keys, u_max
+        self.gain = np.asarray(info.control_gain, np.float64)
+        self.counters = collections.Counter()
+
+    def estimate(self, plant, seq, t, estimate, latency_s, flags=0):
+        u = float(self.gain @ np.asarray(estimate, np.float64).reshape(len(self.gain), -1)[:, 0])
+        if not math.isfinite(u):
+            self.counters["non_finite"] += 1
+            return
+        if self.u_max is not None and abs(u) > self.u_max:
+            self.counters["saturated"] += 1
+            u = math.copysign(self.u_max, u)
+        self.transport.put(self.keys.key(plant, "u"), encode_frame(seq, t, [u]))
+        self.counters["published"] += 1
+
+    def status(self) -> dict:
+        return {"u_max": self.u_max, **{k: self.counters[k] for k in ("published", "saturated", "non_finite")}}
+
+
+class LoopObserver:
+    """A closed-loop model as `simulate_loop`'s neural observer (one batched runner)."""
+
+    def __init__(self, info: ModelInfo, threads: int = 1):
+        problem = control_problem(info)
+        if problem:
+            raise ValueError(problem)
+        self.info, self.runner = info, OnnxRunner(info, threads=threads)
+        self.state, self.frame = None, 0
+
+    def reset(self, n: int) -> None:
+        self.state = np.repeat(self.info.initial_estimate()[None], n, axis=0)
+        self.frame = 0
+
+    def step(self, y: np.ndarray, w: np.ndarray) -> np.ndarray:
+        values = np.concatenate([np.asarray(y, np.float32), np.asarray(w, np.float32)], axis=-1)
+        self.state = self.runner.step(self.state, values, self.frame * self.info.h)
+        self.frame += 1
+        return self.state.astype(np.float64)

@@ -1,0 +1,114 @@
+"""`edge-observer plant`: a real-time plant simulator node, to try the closed loop without
+hardware (issue 21).
+
+It steps the true plant (`sim.closed_loop.ActuatedPlant`) in wall-clock time at `rate` frames
+per second, each internal step with the input it holds at that moment, so the loop's delay is
+the real latency of daemon and network.  At every frame it publishes `<prefix>/<plant>/y` (the
+measurement followed by the input it held over the last internal step, the closed-loop frame)
+and `<prefix>/<plant>/truth`.  It subscribes to `<prefix>/<plant>/u` and applies the latest U
+(zero-order hold) that answers a measurement it sent: a U whose seq is not one of its own y
+frames, or not newer than the one it holds, is counted (`u_refused`) and dropped; a U that is
+not finite or has the wrong size is counted and the last one held.
+
+Threads: the zenoh callback only takes the newest accepted U under a lock; the loop (the
+caller's thread) owns the plant.
+"""
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+
+import numpy as np
+
+from edge_runtime.keys import KeySpace
+from edge_runtime.protocol import FrameError, decode_frame, encode_frame
+
+SENT_KEPT = 4096  # the y seqs a U may answer (older answers are stale)
+
+
+class PlantNode:
+    def __init__(self, transport, bench, u0: np.ndarray, plant: str, prefix: str = "edge-observer",
+                 disturbance: str = "none"):
+        from sim.closed_loop import ActuatedPlant
+
+        self.transport, self.bench, self.plant_id = transport, bench, plant
+        self.keys = KeySpace(prefix)
+        self.plant = ActuatedPlant(bench, np.asarray(u0, np.float64).reshape(1, bench.nx, 1), disturbance)
+        self.p = len(bench.input_names)
+        self.lock = threading.Lock()
+        self.sent: collections.OrderedDict = collections.OrderedDict()  # seq -> publish time
+        self.latest: tuple[int, np.ndarray] | None = None
+        self.latencies: list[float] = []
+        self.counters = collections.Counter()
+        self._sub = transport.subscribe(self.keys.key(plant, "u"), self._on_u)
+
+    def _on_u(self, key: str, payload: bytes) -> None:
+        now = time.perf_counter()
+        try:
+            f = decode_frame(payload)
+        except (FrameError, ValueError):
+            self.counters["u_bad"] += 1
+            return
+        with self.lock:
+            if f.values.size != self.p:
+                self.counters["u_bad"] += 1
+            elif f.seq not in self.sent or (self.latest is not None and f.seq <= self.latest[0]):
+                self.counters["u_refused"] += 1
+            elif not all(math.isfinite(v) for v in f.values.tolist()):
+                self.counters["u_non_finite"] += 1
+            else:
+                self.latest = (f.seq, f.values.astype(np.float64).reshape(1, self.p))
+                self.latencies.append(now - self.sent[f.seq])
+                self.counters["u_accepted"] += 1
+
+    def _held(self) -> np.ndarray:
+        with self.lock:
+            return np.zeros((1, self.p)) if self.latest is None else self.latest[1]
+
+    def run(self, frames: int, rate: float) -> dict:
+        """Frames 1..frames in real time; the trajectory's summary."""
+        b, spf = self.bench, self.bench.steps_per_frame
+        held = np.zeros((1, self.p))
+        norms = [float(self.plant.norm(held)[0])]
+        applied_seqs = set()
+        start = time.perf_counter()
+        for k in range(1, frames + 1):
+            for j in range(spf):
+                due = start + ((k - 1) * spf + j) / (rate * spf)
+                while (delay := due - time.perf_counter()) > 0:
+                    time.sleep(min(delay, 0.002))
+                held = self._held()
+                with self.lock:
+                    if self.latest is not None:
+                        applied_seqs.add(self.latest[0])
+                self.plant.substep(held)
+            y = self.plant.measure(held)
+            frame = np.concatenate([y.reshape(-1), held.reshape(-1)])
+            with self.lock:
+                self.sent[k] = time.perf_counter()
+                while len(self.sent) > SENT_KEPT:
+                    self.sent.popitem(last=False)
+            self.transport.put(self.keys.key(self.plant_id, "truth"),
+                               encode_frame(k, k * b.h, self.plant.frame(held).reshape(-1)))
+            self.transport.put(self.keys.key(self.plant_id, "y"), encode_frame(k, k * b.h, frame))
+            norms.append(float(self.plant.norm(held)[0]))
+            if not math.isfinite(norms[-1]):
+                break
+        seconds = time.perf_counter() - start
+        time.sleep(0.2)  # the last answers
+        lat = np.asarray(self.latencies)
+        return {"benchmark": b.name, "plant": self.plant_id, "frames": len(norms) - 1, "rate_hz": rate,
+                "horizon_s": (len(norms) - 1) * b.h, "seconds": seconds,
+                "norm_ratio": norms[-1] / norms[0], "norms": norms,
+                "u_applied": len(applied_seqs), **{k: self.counters[k] for k in
+                                                   ("u_accepted", "u_refused", "u_non_finite", "u_bad")},
+                "latency_s": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                               "max": float(lat.max())} if lat.size else None)}
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:  # noqa: BLE001 - a transport stand-in without handles
+            pass
