@@ -121,3 +121,32 @@ def test_closed_loop_cli_writes_the_result_and_refuses_bad_input(tmp_path):
                            capture_output=True, text=True)
         lines = [line for line in r.stderr.strip().splitlines() if "error" in line]
         assert r.returncode == 2 and len(lines) == 1 and words in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("name", ["rd-exp", "rd-pt"])
+def test_the_gymnasium_environment(name):
+    """check_env passes; the state feedback through the environment's own step stabilises
+    it, no input lets it grow, the action is clipped to the actuator's bound."""
+    from gymnasium.utils.env_checker import check_env
+
+    from sim.gym_env import BoundaryControlEnv, register
+
+    env = BoundaryControlEnv(name, horizon=0.3)
+    check_env(env, skip_render_check=True)
+    row = env.bench.control_row()
+    for feedback, check in ((True, lambda r: r < 0.5), (False, lambda r: r > 1.5)):
+        y, info = env.reset(seed=1)
+        n0, done = info["state_norm"], False
+        while not done:
+            u = np.array([info["state"] @ row], np.float32) if feedback else np.zeros(1, np.float32)
+            y, reward, terminated, truncated, info = env.step(u)
+            assert y.shape == (1,) and reward <= 0
+            done = terminated or truncated
+        assert check(info["state_norm"] / n0), (feedback, info["state_norm"] / n0)
+    env.reset(seed=2)
+    env.step(np.array([1e9], np.float32))
+    assert env.held[0, 0] == env.action_space.high[0]
+    register()
+    import gymnasium
+
+    assert isinstance(gymnasium.make(f"edge_observer/{name}").unwrapped, BoundaryControlEnv)

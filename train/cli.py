@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name, what in (("width", "channels of the Fourier layers"), ("modes", "Fourier modes kept (per axis)"),
                        ("layers", "Fourier layers"), ("head", "width of the projection head")):
         f.add_argument(f"--{name}", type=int, default=None, help=f"override the profile's {what}")
+    f.add_argument("--homogeneous", action="store_true",
+                   help="recurrent: a scale-equivariant model (G(a u, a y) = a G(u, y)), for streams over decades of "
+                   "amplitude (closed loops)")
     f.add_argument("--coarse-epochs", type=int, default=None,
                    help="feed-forward: train the first N epochs on every other node and frame (resolution curriculum)")
     f.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
@@ -75,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
             bad = [k for k, v in sizes.items() if v < 1]
             if bad:
                 raise ValueError(f"--{bad[0]} must be a positive integer, got {sizes[bad[0]]}")
+            if args.homogeneous:
+                if args.model != "recurrent":
+                    raise ValueError("--homogeneous applies to recurrent models only")
+                sizes["homogeneous"] = True
             prof = replace(prof, model=replace(prof.model, **sizes))
             summary = fit(args.benchmark, args.model, args.profile, args.train, args.test, args.out,
                           resume=args.resume, stop_after=args.stop_after, threads=args.threads, prof=prof,

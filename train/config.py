@@ -21,6 +21,10 @@ class ModelConfig:
     padding: int = 9  # feedforward FNO2d only
     residual: bool = False  # predict the increment over the input estimate
     time_channel: bool = True  # time-varying observers (rd-pt) see t as a channel
+    # recurrent: scale-equivariant, G(a u, a y) = a G(u, y) for a > 0 (the observers are linear):
+    # the network sees its inputs divided by their RMS, the output is scaled back, so one model
+    # serves every amplitude (a closed loop decays through decades; issue 21)
+    homogeneous: bool = False
     hidden: int = 1000  # lstm
     window: int | None = None  # feedforward: frames per window (None: the whole horizon)
 

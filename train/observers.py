@@ -106,6 +106,8 @@ class RecurrentObserver(_Observer):
 
     def forward(self, u_hat, y, t=None):
         """u_hat [B, nx, S], y [B, M] (the next frame's measurement), t [B] -> [B, nx, S]."""
+        if self.config.homogeneous:
+            return self._forward_homogeneous(u_hat, y, t)
         b = u_hat.shape[0]
         n = self.norm
         u = (u_hat - n.u_mean) / n.u_std
@@ -117,6 +119,27 @@ class RecurrentObserver(_Observer):
         if self.config.residual:
             out = out + u
         return out * n.u_std + n.u_mean
+
+
+    def _forward_homogeneous(self, u_hat, y, t):
+        """Scale-equivariant step: inputs scaled by the normaliser's spreads only (no shift, which
+        would break the equivariance), divided by their RMS r per instance, the network's output
+        times r: G(a u, a y) = a G(u, y) for every a > 0, to float precision."""
+        b = u_hat.shape[0]
+        n = self.norm
+        u = u_hat / n.u_std
+        parts = [y / n.y_std] + ([self.derive(y) / n.d_std] if self.derived else [])
+        m = torch.cat(parts, dim=-1)
+        r = torch.sqrt((u.square().mean(dim=(1, 2)) + m.square().mean(dim=1)) / 2 + 1e-24)  # [B]
+        u, m = u / r[:, None, None], m / r[:, None]
+        parts = [u, m[:, None, :].expand(b, self.nx, -1)]
+        if self.uses_time:
+            t = torch.zeros(b, dtype=y.dtype, device=y.device) if t is None else t
+            parts.append((t / n.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
+        out = self.net(torch.cat(parts, dim=-1))
+        if self.config.residual:
+            out = out + u
+        return out * r[:, None, None] * n.u_std
 
 
 class LstmObserver(_Observer):
