@@ -90,7 +90,8 @@ class StreamingObserver:
             self.n += 1
         self.bench.check_state(self.state, self.n, "observer")
         self.y_prev = y_next
-        return self.bench.to_frame(self.state)
+        # a Dirichlet input is the estimate's boundary value (the closed-loop labels' layout)
+        return self.bench.to_frame(self.state) if w is None else self.bench.frame_with_input(self.state, w)
 
     @classmethod
     def step_together(cls, streams: list["StreamingObserver"], ys: list, ws: list | None = None) -> list:

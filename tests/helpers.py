@@ -46,10 +46,22 @@ class SmokePipelines:
         if (bench, kind) not in self._runs:
             overrides = SHORT_HORIZONS[bench] if kind == "lstm" else {}
             train, test = self.root / f"{bench}-{kind}-train.npz", self.root / f"{bench}-{kind}-test.npz"
-            save(generate(bench, 8, seed=1, overrides=overrides, progress=False), train)
-            save(generate(bench, 3, seed=2, overrides=overrides, progress=False), test)
             run = self.root / f"{bench}-{kind}"
-            fit(bench, kind, "smoke", train, test, run, progress=False)
+            if kind == "recurrent-control":  # a closed-loop model: data with the input, homogeneous
+                from dataclasses import replace
+
+                from sim.generate import generate_closed_loop
+                from train.config import profile
+
+                save(generate_closed_loop(bench, 8, seed=1), train)
+                save(generate_closed_loop(bench, 3, seed=2), test)
+                prof = profile("smoke", "recurrent", bench)
+                fit(bench, "recurrent", "smoke", train, test, run, progress=False,
+                    prof=replace(prof, model=replace(prof.model, homogeneous=True)))
+            else:
+                save(generate(bench, 8, seed=1, overrides=overrides, progress=False), train)
+                save(generate(bench, 3, seed=2, overrides=overrides, progress=False), test)
+                fit(bench, kind, "smoke", train, test, run, progress=False)
             evaluate(run, test)
             self._runs[bench, kind] = (run, test)
         return self._runs[bench, kind]

@@ -1,0 +1,152 @@
+"""The closed loop in the runtime (issue 21): the contract's input `u`, the classical observer
+given the applied input, `run --control`'s sink, the plant node's intake, and the loop over
+loopback (plant node + daemon)."""
+import json
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from edge_runtime.control import ControlSink
+from edge_runtime.daemon import DaemonConfig
+from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.launch import CLI, Process, loopback_endpoint
+from edge_runtime.model import read_model
+from edge_runtime.observers import Classical
+from edge_runtime.protocol import decode_frame, encode_frame
+from sim import make_benchmark
+from sim.closed_loop import simulate_loop
+
+
+@pytest.fixture(scope="module")
+def models(smoke):
+    return {b: read_model(str(smoke.onnx(b, "recurrent-control")[0])) for b in ("rd-exp", "rd-pt")}
+
+
+@pytest.mark.parametrize("name", ["rd-exp", "rd-pt"])
+def test_a_closed_loop_model_takes_u_and_carries_its_controller(models, name):
+    info = models[name]
+    assert list(info.inputs) == ["u_hat", "y", "t", "u"] if info.time_varying else ["u_hat", "y", "u"]
+    assert info.inputs["u"] == [None, 1] and info.input_names == ["U"] and info.frame_width == 2
+    np.testing.assert_allclose(info.control_gain, make_benchmark(name, "design").control_row(), rtol=1e-6)
+    assert float(info.meta["parity_rel_l2"]) < 1e-5  # the export's parity check ran with u
+    out = subprocess.run([*CLI, "info", str(info.path)], capture_output=True, text=True)
+    assert "closed loop  boundary inputs U" in out.stdout
+
+
+@pytest.mark.parametrize("name", ["rd-exp", "rd-pt"])
+def test_the_classical_observer_takes_the_applied_input(models, name):
+    """Fed the closed loop's frames (y, then the input held), the runtime's PDE observer
+    equals sim's streaming observer given the inputs, single and batched; and the closed
+    loop's own PDE estimates (exactly for rd-pt; rd-exp's loop interpolates y from y(0),
+    which a stream starting at frame 1 never sees: 2e-3 apart, decaying)."""
+    from sim.simulate import StreamingObserver
+
+    b = make_benchmark(name, "design")
+    loop = simulate_loop(b, b.sample_initial_state(np.random.default_rng(1), 2, "paper"), "pde", 60)
+    held = np.concatenate([np.zeros((2, 1)), loop.inputs[:, :-1]], axis=1)  # held over the interval before
+    frames = np.stack([loop.y[:, :, 0], held], axis=-1).astype(np.float32)  # [B, K+1, 2]
+    stream = StreamingObserver(b, np.zeros((2, b.nx, 1)))
+    want = np.stack([stream.step(frames[:, k, :1].astype(np.float64), frames[:, k, 1:].astype(np.float64))[:, :, 0]
+                     for k in range(1, 61)], axis=1)
+    assert np.abs(want - loop.pde_estimates[:, 1:]).max() <= (1e-5 if name == "rd-pt" else 5e-3) * np.abs(want).max()
+    for i in range(2):
+        obs = Classical(models[name])
+        obs.reset(np.zeros((b.nx, 1), np.float32))
+        obs.from_stream = False
+        got = np.stack([obs.push(v)[0][:, 0] for v in frames[i, 1:]])
+        assert np.abs(got - want[i]).max() <= 1e-5 * np.abs(want[i]).max()
+    batch = [Classical(models[name]) for _ in range(2)]
+    for o in batch:
+        o.reset(np.zeros((b.nx, 1), np.float32))
+        o.from_stream = False
+    for k in range(1, 61):
+        outs = Classical.push_batch(batch, [frames[i, k] for i in range(2)])
+    for i in range(2):
+        assert np.abs(outs[i][0][:, 0] - want[i, -1]).max() <= 1e-5 * np.abs(want[i]).max()
+
+
+def test_the_control_sink_puts_u_for_each_published_estimate(models):
+    info = models["rd-exp"]
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", backend="classical", stale_after=600.0))
+    sink = ControlSink(d.daemon.transport, d.daemon.keys, info, u_max=50.0)
+    d.daemon.sinks.append(sink)
+    b = make_benchmark("rd-exp", "design")
+    loop = simulate_loop(b, b.sample_initial_state(np.random.default_rng(2), 1, "paper"), "pde", 30)
+    for k in range(1, 31):
+        d.put(d.daemon.keys.key("p", "y"), encode_frame(k, k * info.h, [loop.y[0, k, 0], loop.inputs[0, k - 1]]))
+        d.drain()
+    est = {f.seq: f.values for f in d.frames("p")}
+    us = d.frames("p", "u")
+    assert [f.seq for f in us] == sorted(est) and len(us) == 30
+    for f in us:
+        want = float(np.clip(info.control_gain.astype(np.float64) @ est[f.seq].astype(np.float64), -50, 50))
+        assert f.values[0] == pytest.approx(want, rel=1e-5, abs=1e-4)
+    s = d.status()["control"]
+    assert s["published"] == 30 and s["saturated"] == sum(abs(f.values[0]) == 50 for f in us) > 0
+    with pytest.raises(ValueError, match="not a closed-loop model"):
+        ControlSink(d.daemon.transport, d.daemon.keys, read_model("rd-exp-recurrent"))
+
+
+def test_the_plant_node_applies_only_answers_to_its_own_frames():
+    """Intake rules: the U of a seq it sent and newer than the one it holds; a forged seq, an
+    old one, a wrong size or a non-finite value is counted and the last U held."""
+    from edge_runtime.plant_node import PlantNode
+    from edge_runtime.transport import MemoryBus
+
+    bus = MemoryBus()
+    b = make_benchmark("rd-exp", "design")
+    node = PlantNode(bus.session(), b, b.sample_initial_state(np.random.default_rng(0), 1, "paper")[0], "p")
+    node.sent.update({1: time.perf_counter(), 2: time.perf_counter()})
+    sensor, key = bus.session(), "edge-observer/p/u"
+    for seq, values in ((2, [3.0]), (1, [4.0]), (7, [5.0]), (2, [float("nan")]), (2, [1.0, 2.0])):
+        sensor.put(key, encode_frame(seq, seq * b.h, values))
+    sensor.put(key, b"junk")
+    assert node.latest[0] == 2 and node._held()[0, 0] == 3.0
+    assert (node.counters["u_accepted"], node.counters["u_refused"], node.counters["u_bad"]) == (1, 3, 2)
+    node.sent[3] = time.perf_counter()
+    sensor.put(key, encode_frame(3, 3 * b.h, [float("inf")]))
+    assert node.counters["u_non_finite"] == 1 and node._held()[0, 0] == 3.0
+
+
+def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
+    """`edge-observer plant` + `run --control` (the PDE observer of the closed-loop model's
+    contract): rd-exp, open-loop unstable (x3,000 in 0.5 s), decays; every input the plant
+    applied answered one of its frames; forged inputs from a third party are refused."""
+    info = models["rd-exp"]
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", str(info.path), "--backend", "classical", "--control", "-l", endpoint,
+                     "--id", "loop", "--stale-after", "60", stderr=subprocess.PIPE)
+    try:
+        client = daemon.client(endpoint)
+        try:
+            out = tmp_path / "traj.json"
+            plant = subprocess.Popen([*CLI, "plant", "--benchmark", "rd-exp", "--plant", "p", "--seed", "3",
+                                      "--rate", "100", "--horizon", "0.5", "-e", endpoint, "--out", str(out)],
+                                     stdout=subprocess.PIPE, text=True)
+            time.sleep(2.0)
+            for seq in range(10**6, 10**6 + 20):  # not seqs the plant sent
+                client.put("edge-observer/p/u", encode_frame(seq, 0.0, [1e4]))
+            assert plant.wait(60) == 0
+            status = json.loads(client.get("edge-observer/@status/loop")[0][1])
+        finally:
+            client.close()
+    finally:
+        assert daemon.stop() == 0
+    traj = json.loads(out.read_text())
+    assert traj["frames"] == 400 and traj["norm_ratio"] < 1.0, {k: v for k, v in traj.items() if k != "norms"}
+    assert traj["u_refused"] >= 20 and traj["u_applied"] >= 300 and traj["latency_s"]["p50"] < 0.05
+    assert status["control"]["published"] == status["plants"]["p"]["published"] == 400
+
+
+def test_bad_control_usage_exits_2_in_one_line(models, tmp_path):
+    for argv, words in ((["run", "--model", "rd-exp-recurrent", "--control"], "not a closed-loop model"),
+                        (["run", "--model", str(models["rd-exp"].path), "--u-max", "5"], "--u-max"),
+                        (["plant", "--benchmark", "arz", "--plant", "p"], "invalid choice"),
+                        (["plant", "--benchmark", "rd-exp", "--plant", "a/b"], "--plant"),
+                        (["plant", "--benchmark", "rd-exp", "--plant", "p", "--data", str(tmp_path / "none.npz")],
+                         "no such file")):
+        r = subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=60)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and words in lines[0], (argv, r.stderr[-400:])
