@@ -14,7 +14,7 @@ from edge_runtime.inprocess import InProcessDaemon
 from edge_runtime.launch import CLI, Process, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.observers import Classical
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.protocol import encode_frame
 from sim import make_benchmark
 from sim.closed_loop import simulate_loop
 
