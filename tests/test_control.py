@@ -150,3 +150,36 @@ def test_bad_control_usage_exits_2_in_one_line(models, tmp_path):
         r = subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=60)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and words in lines[0], (argv, r.stderr[-400:])
+
+
+def test_under_access_control_only_the_daemon_puts_u(models, tmp_path):
+    """daemon-acl.json5: the plant node (a sensor) gets the daemon's U; a second sensor's U
+    with the plant's own seqs (accepted without access control) never reaches it."""
+    from test_access_control import CONFIGS, _password, client
+
+    (tmp_path / "credentials.txt").write_text(f"sensor:{_password('sensor.json5')}\n")
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", str(models["rd-exp"].path), "--backend", "classical", "--control",
+                     "-c", str(CONFIGS / "daemon-acl.json5"), "-l", endpoint, "--id", "acl", "--stale-after", "60",
+                     cwd=tmp_path, stderr=subprocess.PIPE)
+    try:
+        forger = daemon.client(endpoint, open_one=lambda ep: client("sensor.json5", ep))
+        try:
+            out = tmp_path / "traj.json"
+            plant = subprocess.Popen([*CLI, "plant", "--benchmark", "rd-exp", "--plant", "p", "--rate", "100",
+                                      "--horizon", "0.4", "-c", str(CONFIGS / "sensor.json5"), "-e", endpoint,
+                                      "--out", str(out)], stdout=subprocess.PIPE, text=True)
+            deadline = time.time() + 30
+            while plant.poll() is None and time.time() < deadline:  # the plant's own seqs, ahead of the daemon
+                for seq in range(1, 321, 4):
+                    forger.put("edge-observer/p/u", encode_frame(seq, seq * 1.25e-3, [1e4]))
+                time.sleep(0.05)
+            assert plant.wait(60) == 0
+        finally:
+            forger.close()
+    finally:
+        assert daemon.stop() == 0
+    traj = json.loads(out.read_text())
+    # (open loop: x600 in 0.4 s; forged inputs of 1e4 would blow it up)
+    assert traj["u_applied"] >= 250 and traj["u_refused"] == 0 and traj["norm_ratio"] < 5.0, \
+        {k: v for k, v in traj.items() if k != "norms"}
