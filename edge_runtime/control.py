@@ -29,7 +29,7 @@ def control_problem(info: ModelInfo) -> str | None:
     """Why `--control` cannot run with this model, or None."""
     if not info.input_names or info.control_gain is None:
         return (f"{info.path.name} is not a closed-loop model (no inputs / control_gain in its metadata): "
-                "--control needs one, e.g. rd-exp-recurrent-control")
+                "the closed loop needs one, e.g. rd-exp-recurrent-control")
     return None
 
 

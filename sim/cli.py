@@ -59,8 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("file")
     cl = sub.add_parser("closed-loop", help="observer-based boundary control of a benchmark, simulated")
     cl.add_argument("benchmark", choices=[n for n, b in BENCHMARKS.items() if b.input_names])
-    cl.add_argument("--feedback", required=True, choices=("state", "pde", "open"),
-                    help="what the state feedback acts on: the true state, the PDE observer's estimate, nothing")
+    cl.add_argument("--feedback", required=True, choices=("state", "pde", "neural", "open"),
+                    help="what the state feedback acts on: the true state, the PDE observer's estimate, a neural "
+                    "observer's (--model), nothing")
+    cl.add_argument("--model", default=None, help="--feedback neural: a closed-loop model's name or path, as run takes")
     cl.add_argument("--delay", type=int, default=0, help="frames between an estimate and its actuation (default 0)")
     cl.add_argument("--u-max", type=float, default=None, help="actuator saturation |U| <= U_MAX (default: none)")
     cl.add_argument("--disturbance", choices=("none", "source", "mismatch"), default="none",
@@ -147,14 +149,28 @@ def _closed_loop(args) -> None:
         raise ValueError(f"--n must be >= 1 and --horizon at least one frame ({bench.h:g} s)")
     if args.delay < 0 or (args.u_max is not None and not args.u_max > 0):
         raise ValueError("--delay must be >= 0 and --u-max > 0")
+    neural = None
+    if (args.feedback == "neural") != (args.model is not None):
+        raise ValueError("--model goes with --feedback neural, and --feedback neural needs --model")
+    if args.model is not None:
+        # the one place sim reaches into the runtime: the ONNX model's runner (the runtime's own,
+        # so the loop runs the file as the daemon does); the sim library takes any observer object
+        from edge_runtime.control import LoopObserver
+        from edge_runtime.model import read_model
+
+        info = read_model(args.model)
+        if info.benchmark != args.benchmark:
+            raise ValueError(f"--model {args.model}: a {info.benchmark} model, not {args.benchmark}")
+        neural = LoopObserver(info)
     u0 = bench.sample_initial_state(np.random.default_rng(args.seed), args.n, args.ic)
     start = time.perf_counter()
     result = simulate_loop(bench, u0, args.feedback, frames, delay=args.delay, u_max=args.u_max,
-                           disturbance=args.disturbance)
+                           disturbance=args.disturbance, neural=neural)
     rows = result.summary()
     keys = ("norm_ratio", "decay_rate", "effort")
     mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
-    out = {"benchmark": args.benchmark, "feedback": args.feedback, "delay": args.delay, "u_max": args.u_max,
+    out = {"benchmark": args.benchmark, "feedback": args.feedback, "model": args.model, "delay": args.delay,
+           "u_max": args.u_max,
            "disturbance": args.disturbance, "horizon_s": frames * bench.h, "frames": frames, "seed": args.seed,
            "ic": args.ic, "control_damping": bench.control_damping, "instances": rows, "mean": mean,
            "diverged": sum(r["diverged_at_s"] is not None for r in rows)}

@@ -1,0 +1,235 @@
+"""The closed-loop study (issue 21): observer-based boundary control of rd-exp and rd-pt with
+the state, the PDE observer, the neural observer (the shipped closed-loop model, through
+onnxruntime) and no feedback, on fresh instances.
+
+    python benchmarks/closed_loop.py [--n 20] [--benches rd-exp,rd-pt] [--skip-zenoh]
+
+1. the four feedbacks: final state norm ratio, fitted decay rate, effort (`sim.closed_loop`);
+2. the largest delay (frames) each feedback tolerates: every instance's norm ratio < 1 at the
+   closed-loop horizon;
+3. disturbances: the in-domain source and the +-20 % lam mismatch;
+4. a 10x sensor fault from frame 50 on, through the daemon's own path in process
+   (`edge_runtime.inprocess`, the control sink, the plant stepped frame by frame with the U
+   the daemon put): the bare neural loop against `--shadow --fallback-threshold D`;
+5. the loop over Zenoh at the benchmark's native rate: `edge-observer run --control` and
+   `edge-observer plant` as processes on loopback, measured loop latency and norm ratio.
+Writes results/closed-loop.md and results/closed-loop.json, and the figure
+results/closed-loop.png (state norm over time for the four feedbacks, and U).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edge_runtime.assurance import AssuranceConfig
+from edge_runtime.control import ControlSink, LoopObserver
+from edge_runtime.daemon import DaemonConfig
+from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.launch import CLI, Process, loopback_endpoint
+from edge_runtime.model import read_model
+from edge_runtime.protocol import encode_frame
+from sim import make_benchmark
+from sim.closed_loop import ActuatedPlant, simulate_loop
+
+SEED = 2101  # fresh instances (the training data used seeds 31-33 and 41-43)
+DELAYS = (0, 1, 2, 3, 4, 6, 8, 12, 16, 24)
+FAULT_FRAME, FAULT_GAIN = 50, 10.0
+THRESHOLD = 0.02  # the fallback threshold of the fault study
+
+
+MODELS = {"dir": None}  # --model-dir: another folder than the shipped models
+
+
+def model_name(bench: str) -> str:
+    name = f"{bench}-recurrent-control"
+    return name if MODELS["dir"] is None else str(Path(MODELS["dir"]) / f"{name}.onnx")
+
+
+def loop(bench, u0, feedback, info, **kw):
+    neural = LoopObserver(info) if feedback == "neural" else None
+    return simulate_loop(bench, u0, feedback, int(round(bench.closed_loop_horizon / bench.h)), neural=neural, **kw)
+
+
+def summary(res) -> dict:
+    rows = res.summary()
+    ratios = np.array([r["norm_ratio"] for r in rows])
+    return {"norm_ratio_median": float(np.median(ratios)), "norm_ratio_max": float(ratios.max()),
+            "stable": int(np.sum(ratios < 1)), "diverged": int(sum(r["diverged_at_s"] is not None for r in rows)),
+            "decay_rate_median": float(np.median([r["decay_rate"] for r in rows])),
+            "effort_median": float(np.median([r["effort"] for r in rows])), "n": len(rows)}
+
+
+def largest_delay(bench, u0, feedback, info) -> int | None:
+    best = None
+    for d in DELAYS:
+        if summary(loop(bench, u0, feedback, info, delay=d))["stable"] < len(u0):
+            break
+        best = d
+    return best
+
+
+def inprocess_fault_loop(bench, info, u0, shadow: bool) -> dict:
+    """The daemon's own path (intake, observers, assurance, control sink) closing the loop on
+    in-process plants, a 10x sensor gain from FAULT_FRAME on; U applied the frame it comes."""
+    frames = int(round(bench.closed_loop_horizon / bench.h))
+    cfg = DaemonConfig(daemon_id="study", shadow=shadow, stale_after=600.0, max_plants=len(u0),
+                       assurance=AssuranceConfig(THRESHOLD if shadow else None))
+    d = InProcessDaemon(info, cfg)
+    d.daemon.sinks.append(ControlSink(d.daemon.transport, d.daemon.keys, info))
+    plant = ActuatedPlant(bench, u0)
+    held = np.zeros((len(u0), 1))
+    norms = [plant.norm(held)]
+    names = [f"p{i}" for i in range(len(u0))]
+    seen = {p: 0 for p in names}
+    for k in range(1, frames + 1):
+        plant.step(held)
+        y = plant.measure(held) * (FAULT_GAIN if k >= FAULT_FRAME else 1.0)
+        for i, p in enumerate(names):
+            d.put(d.daemon.keys.key(p, "y"), encode_frame(k, k * bench.h, [y[i], held[i, 0]]))
+        d.drain()
+        for i, p in enumerate(names):
+            us = d.frames(p, "u")
+            if len(us) > seen[p]:
+                held[i, 0], seen[p] = us[-1].values[0], len(us)
+        norms.append(plant.norm(held))
+        if np.all(norms[-1] > 1e12 * norms[0]):
+            break
+    ratio = norms[-1] / norms[0]
+    fallback = sum(s["monitor"]["fallback_frames"] for s in d.status()["plants"].values()) if shadow else 0
+    return {"norm_ratio_median": float(np.median(ratio)), "norm_ratio_max": float(np.max(ratio)),
+            "stable": int(np.sum(ratio < 1)), "n": len(u0), "fallback_frames": int(fallback),
+            "frames": len(norms) - 1}
+
+
+def zenoh_loop(bench_name: str, info, seed: int) -> dict:
+    """Daemon and plant node as processes on loopback, at the benchmark's native rate."""
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", str(info.path), "--control", "-l", endpoint, "--id", "loop",
+                     "--stale-after", "60")
+    try:
+        daemon.client(endpoint).close()
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "traj.json"
+            r = subprocess.run([*CLI, "plant", "--benchmark", bench_name, "--plant", "p", "--seed", str(seed),
+                                "-e", endpoint, "--out", str(out)], capture_output=True, text=True, timeout=600)
+            if r.returncode:
+                raise SystemExit(f"plant node failed: {r.stderr[-400:]}")
+            traj = json.loads(out.read_text())
+    finally:
+        daemon.stop()
+    return {k: traj[k] for k in ("frames", "rate_hz", "seconds", "norm_ratio", "u_applied", "u_refused",
+                                 "latency_s")}, traj["norms"]
+
+
+def figure(path: Path, curves: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(curves), figsize=(5 * len(curves), 6), squeeze=False)
+    for col, (name, (t, norms, inputs)) in enumerate(curves.items()):
+        for fb, n in norms.items():
+            axes[0, col].semilogy(t[:len(n)], n, label=fb)
+        axes[0, col].set_title(f"{name}: state norm (instance 0)")
+        axes[0, col].legend(fontsize=8)
+        for fb, u in inputs.items():
+            axes[1, col].plot(t[:len(u)], u, label=fb)
+        axes[1, col].set_title(f"{name}: U(t)")
+        axes[1, col].set_xlabel("t (s)")
+        axes[1, col].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def study(name: str, n: int, zenoh: bool) -> tuple[dict, tuple]:
+    bench = make_benchmark(name, "design")
+    info = read_model(model_name(name))
+    u0 = bench.sample_initial_state(np.random.default_rng(SEED), n, "paper")
+    out = {"model": info.path.name, "test_rel_l2": info.test_rel_l2, "feedback": {}, "delay": {}, "disturbance": {}}
+    curves_n, curves_u = {}, {}
+    for fb in ("state", "pde", "neural", "open"):
+        res = loop(bench, u0, fb, info)
+        out["feedback"][fb] = summary(res)
+        curves_n[fb], curves_u[fb] = res.norms[0][np.isfinite(res.norms[0])], res.inputs[0][np.isfinite(res.inputs[0])]
+        print(name, fb, out["feedback"][fb], flush=True)
+    pde_final = np.array([r["norm_ratio"] for r in loop(bench, u0, "pde", info).summary()])
+    nn_final = np.array([r["norm_ratio"] for r in loop(bench, u0, "neural", info).summary()])
+    out["neural_over_pde_final_norm"] = {"median": float(np.median(nn_final / pde_final)),
+                                         "max": float(np.max(nn_final / pde_final))}
+    for fb in ("state", "pde", "neural"):
+        out["delay"][fb] = largest_delay(bench, u0, fb, info)
+        for dist in ("source", "mismatch"):
+            out["disturbance"][f"{fb} {dist}"] = summary(loop(bench, u0, fb, info, disturbance=dist))
+    print(name, "delay", out["delay"], flush=True)
+    out["fault"] = {"bare neural": inprocess_fault_loop(bench, info, u0, shadow=False),
+                    "neural + shadow": inprocess_fault_loop(bench, info, u0, shadow=True)}
+    print(name, "fault", out["fault"], flush=True)
+    if zenoh:
+        out["zenoh"], zn = zenoh_loop(name, info, SEED)
+        curves_n["neural over zenoh"] = np.asarray(zn)
+        print(name, "zenoh", out["zenoh"], flush=True)
+    return out, (np.arange(len(curves_n["state"])) * bench.h, curves_n, curves_u)
+
+
+def table(res: dict) -> str:
+    lines = [f"Closed-loop study (`benchmarks/closed_loop.py`): {res['n']} fresh instances per benchmark (seed {SEED}, "
+             "the paper's initial states), horizon = the benchmark's closed-loop horizon (rd-exp 3 s, rd-pt 4.8 s).", ""]
+    for name, r in res["benches"].items():
+        lines += [f"### {name} ({r['model']}, test rel. L2 {r['test_rel_l2']:.2e} on closed-loop data)", "",
+                  "| feedback | stable | final norm ratio (median / max) | decay rate (median, 1/s) | effort (median) | "
+                  "largest delay tolerated (frames) |", "|---|---|---|---|---|---|"]
+        for fb, s in r["feedback"].items():
+            d = r["delay"].get(fb, "-")
+            lines.append(f"| {fb} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / {s['norm_ratio_max']:.3g} | "
+                         f"{s['decay_rate_median']:.3g} | {s['effort_median']:.3g} | {'-' if d is None else d} |")
+        q = r["neural_over_pde_final_norm"]
+        lines += ["", f"Neural over PDE-observer final norm: median {q['median']:.3g}, max {q['max']:.3g}.", "",
+                  "| disturbance | stable | final norm ratio (median / max) |", "|---|---|---|"]
+        for k, s in r["disturbance"].items():
+            lines.append(f"| {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / {s['norm_ratio_max']:.3g} |")
+        lines += ["", f"10x sensor fault from frame {FAULT_FRAME} (daemon path in process, fallback threshold "
+                  f"{THRESHOLD:g}):", "", "| loop | stable | final norm ratio (median / max) | fallback frames |",
+                  "|---|---|---|---|"]
+        for k, s in r["fault"].items():
+            lines.append(f"| {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / {s['norm_ratio_max']:.3g} | "
+                         f"{s['fallback_frames']} |")
+        if "zenoh" in r:
+            z = r["zenoh"]
+            lat = z["latency_s"] or {}
+            lines += ["", f"Over Zenoh (daemon `run --control` + `edge-observer plant`, loopback, {z['rate_hz']:.0f} Hz): "
+                      f"{z['frames']} frames in {z['seconds']:.1f} s, norm ratio {z['norm_ratio']:.3g}, "
+                      f"{z['u_applied']} inputs applied, loop latency p50 {lat.get('p50', float('nan')) * 1e3:.2f} ms, "
+                      f"p99 {lat.get('p99', float('nan')) * 1e3:.2f} ms."]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--benches", default="rd-exp,rd-pt")
+    ap.add_argument("--skip-zenoh", action="store_true")
+    ap.add_argument("--out", default="results/closed-loop")
+    ap.add_argument("--model-dir", default=None, help="the <bench>-recurrent-control.onnx models (default: shipped)")
+    args = ap.parse_args()
+    MODELS["dir"] = args.model_dir
+    res, curves = {"n": args.n, "benches": {}}, {}
+    for name in args.benches.split(","):
+        res["benches"][name], curves[name] = study(name, args.n, not args.skip_zenoh)
+    Path(args.out + ".json").write_text(json.dumps(res, indent=1))
+    Path(args.out + ".md").write_text(table(res))
+    figure(Path(args.out + ".png"), curves)
+    print(table(res))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
