@@ -227,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--shadow", action="store_true", help="run the PDE observer as the shadow (run-time assurance)")
     dm.add_argument("--fallback-threshold", type=POSITIVE, default=None, metavar="D", help="with --shadow")
     dm.add_argument("--scale", type=_number(float), default=1.0, help="fault: measurements times S")
+    dm.add_argument("--control", action="store_true",
+                    help="the closed loop: a plant node and the daemon with --control (model <benchmark>-recurrent-control); "
+                    "writes control-demo.png and control-demo.rrd")
     ap.run_parser = r  # the one definition of the run flags and the config file's keys
     return ap
 
@@ -255,6 +258,15 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.fallback_threshold is not None and not args.shadow:
                 raise ValueError("--fallback-threshold needs --shadow")
+            if args.control:
+                from edge_runtime import control_demo
+
+                if args.benchmark not in ("rd-exp", "rd-pt") or args.scale != 1.0 or args.hop or args.backend != "onnx":
+                    raise ValueError("demo --control: rd-exp or rd-pt, a closed-loop model, no --scale/--hop/--backend")
+                print(control_demo.summary_text(control_demo.control_demo(
+                    args.model or f"{args.benchmark}-recurrent-control", args.seed, args.out, args.rate, args.shadow,
+                    args.fallback_threshold)))
+                return 0
             print(summary_text(demo(args.model or f"{args.benchmark}-{args.kind}", args.seed, args.out, args.backend,
                                     args.hop, args.rate, args.shadow, args.fallback_threshold, args.scale)))
             return 0

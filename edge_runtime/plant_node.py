@@ -71,7 +71,7 @@ class PlantNode:
         """Frames 1..frames in real time; the trajectory's summary."""
         b, spf = self.bench, self.bench.steps_per_frame
         held = np.zeros((1, self.p))
-        norms = [float(self.plant.norm(held)[0])]
+        norms, inputs = [float(self.plant.norm(held)[0])], [0.0]
         applied_seqs = set()
         start = time.perf_counter()
         for k in range(1, frames + 1):
@@ -94,6 +94,7 @@ class PlantNode:
                                encode_frame(k, k * b.h, self.plant.frame(held).reshape(-1)))
             self.transport.put(self.keys.key(self.plant_id, "y"), encode_frame(k, k * b.h, frame))
             norms.append(float(self.plant.norm(held)[0]))
+            inputs.append(float(held[0, 0]))
             if not math.isfinite(norms[-1]):
                 break
         seconds = time.perf_counter() - start
@@ -101,7 +102,7 @@ class PlantNode:
         lat = np.asarray(self.latencies)
         return {"benchmark": b.name, "plant": self.plant_id, "frames": len(norms) - 1, "rate_hz": rate,
                 "horizon_s": (len(norms) - 1) * b.h, "seconds": seconds,
-                "norm_ratio": norms[-1] / norms[0], "norms": norms,
+                "norm_ratio": norms[-1] / norms[0], "norms": norms, "inputs": inputs,
                 "u_applied": len(applied_seqs), **{k: self.counters[k] for k in
                                                    ("u_accepted", "u_refused", "u_non_finite", "u_bad")},
                 "latency_s": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),

@@ -73,7 +73,7 @@ class RerunSink:
     def _blueprint(self):
         """The layout first: per plant (the first 8; then one view over all), the profiles of
         truth, published estimate, neural and PDE observer, and over time the divergence,
-        the health (0 neural, 1 classical) and the errors."""
+        the health (0 neural, 1 classical) and the errors; for a closed-loop model, U."""
         import rerun.blueprint as rrb
 
         def plant_views(origin, name):
@@ -82,7 +82,10 @@ class RerunSink:
                                                             "$origin/neural/**", "$origin/pde/**"]),
                                 rrb.TimeSeriesView(origin=origin, name=f"{name}: divergence, health, errors",
                                                    contents=["$origin/divergence", "$origin/health",
-                                                             "$origin/error_vs_truth"]), name=name)
+                                                             "$origin/error_vs_truth"]),
+                                *([rrb.TimeSeriesView(origin=origin, name=f"{name}: boundary input U",
+                                                      contents=["$origin/input/**"])] if self.info.input_names else []),
+                                name=name)
 
         tabs = [plant_views(f"/plants/{p}", p) for p in self.plants[:8]] or [plant_views("/plants", "plants")]
         return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=True)
@@ -99,6 +102,9 @@ class RerunSink:
         self._time(seq, t)
         for name, v in zip(self.info.measurement_names, values):
             self.rec.log(f"plants/{plant}/y/{name}", self.rr.Scalars(float(v)))
+        m = len(self.info.measurement_names)  # a closed-loop frame: the inputs applied follow
+        for name, v in zip(self.info.input_names, values[m:]):
+            self.rec.log(f"plants/{plant}/input/{name}", self.rr.Scalars(float(v)))
 
     def _estimate(self, plant: str, seq: int, t: float, state: np.ndarray, latency_s: float, flags: int = 0):
         if plant not in self.plants:

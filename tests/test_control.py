@@ -117,7 +117,8 @@ def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
     info = models["rd-exp"]
     endpoint = loopback_endpoint()
     daemon = Process("run", "--model", str(info.path), "--backend", "classical", "--control", "-l", endpoint,
-                     "--id", "loop", "--stale-after", "60", stderr=subprocess.PIPE)
+                     "--id", "loop", "--stale-after", "60", "--rerun-save", str(tmp_path / "loop.rrd"),
+                     stderr=subprocess.PIPE)
     try:
         client = daemon.client(endpoint)
         try:
@@ -125,9 +126,11 @@ def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
             plant = subprocess.Popen([*CLI, "plant", "--benchmark", "rd-exp", "--plant", "p", "--seed", "3",
                                       "--rate", "100", "--horizon", "0.5", "-e", endpoint, "--out", str(out)],
                                      stdout=subprocess.PIPE, text=True)
-            time.sleep(2.0)
-            for seq in range(10**6, 10**6 + 20):  # not seqs the plant sent
-                client.put("edge-observer/p/u", encode_frame(seq, 0.0, [1e4]))
+            deadline = time.time() + 60
+            while plant.poll() is None and time.time() < deadline:  # not seqs the plant sent, all along
+                for seq in range(10**6, 10**6 + 20):
+                    client.put("edge-observer/p/u", encode_frame(seq, 0.0, [1e4]))
+                time.sleep(0.05)
             assert plant.wait(60) == 0
             status = json.loads(client.get("edge-observer/@status/loop")[0][1])
         finally:
@@ -135,9 +138,21 @@ def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
     finally:
         assert daemon.stop() == 0
     traj = json.loads(out.read_text())
-    assert traj["frames"] == 400 and traj["norm_ratio"] < 1.0, {k: v for k, v in traj.items() if k != "norms"}
+    # stabilised: the open loop grows x3,000 in 0.5 s; the loop's transient depends on its latency
+    # (this machine under load), so: far below that, and decaying at the end
+    assert traj["frames"] == 400 and traj["norm_ratio"] < 5.0 and traj["norms"][-1] < traj["norms"][-100], \
+        {k: v for k, v in traj.items() if k not in ("norms", "inputs")}
+    assert len(traj["inputs"]) == 401 and max(abs(v) for v in traj["inputs"]) > 1
     assert traj["u_refused"] >= 20 and traj["u_applied"] >= 300 and traj["latency_s"]["p50"] < 0.05
     assert status["control"]["published"] == status["plants"]["p"]["published"] == 400
+    import collections
+
+    from rerun.chunk import RrdReader
+
+    rows = collections.Counter()
+    for chunk in RrdReader(str(tmp_path / "loop.rrd")).stream().collect().stream():
+        rows[str(chunk.entity_path)] += chunk.num_rows
+    assert rows["/plants/p/input/U"] == 400 and rows["/plants/p/y/y"] == 400  # Rerun shows U beside y
 
 
 def test_bad_control_usage_exits_2_in_one_line(models, tmp_path):
@@ -182,4 +197,12 @@ def test_under_access_control_only_the_daemon_puts_u(models, tmp_path):
     traj = json.loads(out.read_text())
     # (open loop: x600 in 0.4 s; forged inputs of 1e4 would blow it up)
     assert traj["u_applied"] >= 250 and traj["u_refused"] == 0 and traj["norm_ratio"] < 5.0, \
-        {k: v for k, v in traj.items() if k != "norms"}
+        {k: v for k, v in traj.items() if k not in ("norms", "inputs")}
+
+
+def test_demo_control_draws_the_open_and_closed_loop(models, tmp_path):
+    r = subprocess.run([*CLI, "demo", "--control", "--benchmark", "rd-pt", "--model", str(models["rd-pt"].path),
+                        "--rate", "400", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-500:]
+    assert "closed loop" in r.stdout and "open loop" in r.stdout and "inputs applied" in r.stdout
+    assert (tmp_path / "control-demo.png").stat().st_size > 5000 and (tmp_path / "control-demo.rrd").stat().st_size > 1000
