@@ -47,26 +47,30 @@ class CandidateRefused(ValueError):
 def _contract(info: ModelInfo) -> dict:
     return {"benchmark": info.benchmark, "kind": info.kind, "nx": info.nx, "h": info.h,
             "state_names": list(info.state_names), "measurement_names": list(info.measurement_names),
-            "inputs": list(contract_io(info.kind, time_varying=info.time_varying)[0]),
-            "time input": info.time_varying}
+            "inputs": list(contract_io(info.kind, time_varying=info.time_varying, n_inputs=len(info.input_names))[0]),
+            "input names": list(info.input_names), "time input": info.time_varying}
 
 
 @functools.lru_cache(maxsize=8)
-def probe_set(benchmark: str, variant: str):
-    """(u_hat [N, K+1, nx, S], y [N, K+1, M]) of the benchmark's probe instances, or None
-    when the benchmark is not installed here."""
+def probe_set(benchmark: str, variant: str, closed_loop: bool = False):
+    """(u_hat [N, K+1, nx, S], frames [N, K+1, M (+ P)]) of the benchmark's probe instances
+    (closed-loop ones, with the inputs after the measurements, for a closed-loop model), or
+    None when the benchmark is not installed here."""
     from sim import BENCHMARKS
-    from sim.generate import generate
+    from sim.generate import generate, generate_closed_loop
 
     if benchmark not in BENCHMARKS:
         return None
+    if closed_loop:
+        ds = generate_closed_loop(benchmark, PROBE_INSTANCES, seed=PROBE_SEED, variant=variant)
+        return ds.u_hat.astype(np.float32), np.concatenate([ds.y, ds.inputs], axis=-1).astype(np.float32)
     ds = generate(benchmark, PROBE_INSTANCES, seed=PROBE_SEED, variant=variant, progress=False)
     return ds.u_hat.astype(np.float32), ds.y.astype(np.float32)
 
 
 def probe_error(info: ModelInfo, runner) -> float | None:
     """Relative L2 of the model's rollout on the probe set against the PDE observer."""
-    probe = probe_set(info.benchmark, info.meta["variant"])
+    probe = probe_set(info.benchmark, info.meta["variant"], bool(info.input_names))
     if probe is None:
         return None
     u_hat, y = probe

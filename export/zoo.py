@@ -25,17 +25,23 @@ def main(argv=None) -> int:
     ap.add_argument("--kinds", default="feedforward,recurrent")
     ap.add_argument("--fast", action="append", default=[], metavar="BENCH=RUN_DIR",
                     help="export RUN_DIR (a smaller recurrent run of the Pareto study) as <BENCH>-recurrent-fast.onnx")
+    ap.add_argument("--control", action="append", default=[], metavar="BENCH=RUN_DIR",
+                    help="export RUN_DIR (a closed-loop recurrent run) as <BENCH>-recurrent-control.onnx, verified on "
+                    "DATA/<BENCH>-control-test.npz")
     args = ap.parse_args(argv)
-    jobs = [(bench, RunDir(Path(args.runs) / f"{bench}-{kind}"), f"{bench}-{kind}")
-            for bench in args.benchmarks.split(",") for kind in args.kinds.split(",")]
+    jobs = [(bench, RunDir(Path(args.runs) / f"{bench}-{kind}"), f"{bench}-{kind}", f"{bench}-test.npz")
+            for bench in args.benchmarks.split(",") for kind in args.kinds.split(",") if kind]  # "": none
     for spec in args.fast:
         bench, _, run_dir = spec.partition("=")
-        jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-fast"))
-    for bench, run, name in jobs:
+        jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-fast", f"{bench}-test.npz"))
+    for spec in args.control:
+        bench, _, run_dir = spec.partition("=")
+        jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-control", f"{bench}-control-test.npz"))
+    for bench, run, name, test_file in jobs:
         if not run.has("eval"):
             print(f"skip {run}: not evaluated", file=sys.stderr)
             continue
-        verify = Path(args.data) / f"{bench}-test.npz"
+        verify = Path(args.data) / test_file
         path, parity = export(run.path, MODELS_DIR / f"{name}.onnx", verify=verify if verify.exists() else None)
         worst = max(r["rel_l2"] for r in parity)
         if worst > PARITY_TOLERANCE:
@@ -57,7 +63,10 @@ def render(models_dir: Path) -> str:
              "100 test instances (recurrent: rollout over the whole horizon).  This table is rendered from the",
              "files' metadata (`params`, `epochs`, `test_rel_l2`, `parity_rel_l2`, ...).",
              "`<benchmark>-recurrent-fast.onnx`: the smaller recurrent model of the Pareto study chosen by the",
-             "rule in docs/speed.md (`python -m export.zoo --fast BENCH=RUN_DIR`).", "",
+             "rule in docs/speed.md (`python -m export.zoo --fast BENCH=RUN_DIR`).",
+             "`<benchmark>-recurrent-control.onnx`: the closed-loop observers (input `u`, the controller's gain in",
+             "the metadata; docs/closed-loop.md), trained with `--homogeneous` on `observer-sim generate --control`",
+             "data and tested on 100 closed-loop instances (`python -m export.zoo --control BENCH=RUN_DIR`).", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):

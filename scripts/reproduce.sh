@@ -57,3 +57,22 @@ $BIN/python benchmarks/pareto.py
 # assurance study's thresholds and fault scenarios (results/monitor.json)
 $BIN/python benchmarks/quantize.py
 $BIN/python benchmarks/monitor.py
+# The closed-loop observers (docs/closed-loop.md): data under the PDE-observer feedback plus a
+# probing input and under the probing input alone, scale-equivariant recurrent models, the
+# epochs and budgets of the shipped runs (two fits at a time on this machine).
+declare -A SEED=([rd-exp]=31 [rd-pt]=41) CEPOCHS=([rd-exp]=18 [rd-pt]=20) CMIN=([rd-exp]=50 [rd-pt]=55)
+for b in rd-exp rd-pt; do
+  s=${SEED[$b]} run=runs/$b-recurrent-control
+  [ -f data/$b-control-train.npz ] || { $BIN/observer-sim generate $b --n 700 --seed $s --control pde --out data/$b-control-pde.npz
+    $BIN/observer-sim generate $b --n 300 --seed $((s + 1)) --control open --out data/$b-control-open.npz
+    $BIN/observer-sim merge data/$b-control-pde.npz data/$b-control-open.npz --out data/$b-control-train.npz; }
+  [ -f data/$b-control-test.npz ] || $BIN/observer-sim generate $b --n 100 --seed $((s + 2)) --control pde --out data/$b-control-test.npz
+  state=$($BIN/python -m train.run state $run)
+  [ $state = done ] || $BIN/observer-train fit $b --model recurrent --profile cpu --homogeneous --epochs ${CEPOCHS[$b]} \
+    --max-minutes ${CMIN[$b]} --train data/$b-control-train.npz --test data/$b-control-test.npz --out $run \
+    $([ $state = resume ] && echo --resume) > $run.log 2>&1
+  $BIN/observer-train evaluate $run --test data/$b-control-test.npz
+done
+$BIN/python -m export.zoo --kinds "" --control rd-exp=runs/rd-exp-recurrent-control \
+  --control rd-pt=runs/rd-pt-recurrent-control
+$BIN/python benchmarks/closed_loop.py

@@ -23,9 +23,17 @@ def test_shipped_model(path):
     onnx.checker.check_model(str(path), full_check=True)
     info = read_model(str(path))
     assert set(REQUIRED_KEYS) <= set(info.meta)
-    assert path.stem in (f"{info.benchmark}-{info.kind}", f"{info.benchmark}-recurrent-fast")
-    ds = generate(info.benchmark, 20, seed=9001, variant=info.meta["variant"], progress=False)
-    pred = OnnxRunner(info).rollout(ds.u_hat[:, 0], ds.y[:, 1:])
+    assert path.stem in (f"{info.benchmark}-{info.kind}", f"{info.benchmark}-recurrent-fast",
+                         f"{info.benchmark}-recurrent-control")
+    if info.input_names:  # a closed-loop model: closed-loop data, the inputs after the measurements
+        from sim.generate import generate_closed_loop
+
+        ds = generate_closed_loop(info.benchmark, 20, seed=9001, variant=info.meta["variant"])
+        frames = np.concatenate([ds.y, ds.inputs], axis=-1)
+    else:
+        ds = generate(info.benchmark, 20, seed=9001, variant=info.meta["variant"], progress=False)
+        frames = ds.y
+    pred = OnnxRunner(info).rollout(ds.u_hat[:, 0], frames[:, 1:])
     err = rel_l2_paper(pred, ds.u_hat[:, 1:pred.shape[1] + 1])
     assert np.isfinite(err) and err <= 1.5 * info.test_rel_l2, (err, info.test_rel_l2)
 
