@@ -347,7 +347,9 @@ def test_shadow_over_zenoh_clean_return_and_stale(tmp_path):
     returns (hysteresis); a plant gone silent is reported stale with its monitor state kept."""
     info = read_model("rd-exp-recurrent")
     ds = generate("rd-exp", 2, seed=21, progress=False)
-    d = Daemon(info.path, tmp_path, "--shadow", "--fallback-threshold", "0.015", "--stale-after", "1.0")
+    # --queue: no frame dropped for overload when this machine is busy (the test counts estimates)
+    d = Daemon(info.path, tmp_path, "--shadow", "--fallback-threshold", "0.015", "--stale-after", "1.0",
+               "--queue", "1024")
     try:
         clean, stuck = ds.y[0, 1:], ds.y[1, 1:].copy()
         stuck[25:45] = stuck[24]
