@@ -31,6 +31,7 @@ nav:
   - Run-time assurance: assurance.md
   - Fleets and clusters: fleets.md
   - Model lifecycle: lifecycle.md
+  - The closed loop: closed-loop.md
   - Training and export: training.md
   - Adding a benchmark: plugins.md
   - Architecture: architecture.md
