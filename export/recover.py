@@ -94,6 +94,12 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
     # where the export kept them, and by the parity check below in any case.
     same_file = file_hash(train_path) == meta["train_data_sha256"]
     prof = get_profile(meta["profile"], kind, bench)
+    if meta.get("model_config"):  # the network's own sizes and options (a -fast or --homogeneous model)
+        from dataclasses import replace
+
+        from train.config import ModelConfig
+
+        prof = replace(prof, model=ModelConfig(**json.loads(meta["model_config"])))
     train = ObserverData(train_path, bench)
     test = ObserverData(test_path, bench)
     model = make_model(bench, train, prof.model)

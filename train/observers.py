@@ -108,38 +108,28 @@ class RecurrentObserver(_Observer):
         """u_hat [B, nx, S], y [B, M] (the next frame's measurement), t [B] -> [B, nx, S]."""
         if self.config.homogeneous:
             return self._forward_homogeneous(u_hat, y, t)
-        b = u_hat.shape[0]
         n = self.norm
-        u = (u_hat - n.u_mean) / n.u_std
-        parts = [u, self._measurement_channels(y)[:, None, :].expand(b, self.nx, -1)]
-        if self.uses_time:
-            t = torch.zeros(b, dtype=y.dtype, device=y.device) if t is None else t
-            parts.append((t / n.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
-        out = self.net(torch.cat(parts, dim=-1))
-        if self.config.residual:
-            out = out + u
-        return out * n.u_std + n.u_mean
-
+        return self._step((u_hat - n.u_mean) / n.u_std, self._measurement_channels(y), t) * n.u_std + n.u_mean
 
     def _forward_homogeneous(self, u_hat, y, t):
         """Scale-equivariant step: inputs scaled by the normaliser's spreads only (no shift, which
         would break the equivariance), divided by their RMS r per instance, the network's output
         times r: G(a u, a y) = a G(u, y) for every a > 0, to float precision."""
-        b = u_hat.shape[0]
         n = self.norm
         u = u_hat / n.u_std
-        parts = [y / n.y_std] + ([self.derive(y) / n.d_std] if self.derived else [])
-        m = torch.cat(parts, dim=-1)
+        m = torch.cat([y / n.y_std] + ([self.derive(y) / n.d_std] if self.derived else []), dim=-1)
         r = torch.sqrt((u.square().mean(dim=(1, 2)) + m.square().mean(dim=1)) / 2 + 1e-24)  # [B]
-        u, m = u / r[:, None, None], m / r[:, None]
+        return self._step(u / r[:, None, None], m / r[:, None], t) * r[:, None, None] * n.u_std
+
+    def _step(self, u, m, t):
+        """The network on normalised states u [B, nx, S] and measurement channels m [B, C]."""
+        b = u.shape[0]
         parts = [u, m[:, None, :].expand(b, self.nx, -1)]
         if self.uses_time:
-            t = torch.zeros(b, dtype=y.dtype, device=y.device) if t is None else t
-            parts.append((t / n.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
+            t = torch.zeros(b, dtype=m.dtype, device=m.device) if t is None else t
+            parts.append((t / self.norm.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
         out = self.net(torch.cat(parts, dim=-1))
-        if self.config.residual:
-            out = out + u
-        return out * r[:, None, None] * n.u_std
+        return out + u if self.config.residual else out
 
 
 class LstmObserver(_Observer):
