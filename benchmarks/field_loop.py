@@ -48,8 +48,8 @@ from edge_runtime.inprocess import InProcessDaemon
 from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.metrics import rel_l2_paper
 from edge_runtime.model import read_model
-from edge_runtime.observers import Classical
 from edge_runtime.replay import Faults, replay
+from monitor import pde_reference  # a sibling module: the PDE observer fed the same streams
 from sim.dataset import load
 from sim.generate import generate
 
@@ -244,11 +244,6 @@ def swap_stage(work: Path, candidate: Path, n: int, d_threshold: float, canary_f
               "fallback_rate_first_pass": fallback_rate("a"), "fallback_rate_second_pass": fallback_rate("b")}
     out.write_text(json.dumps(result, indent=1))
     return result
-
-
-def pde_reference(info, ys):
-    obs = [Classical(info) for _ in ys]
-    return np.stack([np.stack([o.push(v)[0] for v in y]) for o, y in zip(obs, ys)])
 
 
 def measure(info, ys, d_threshold: float) -> dict:

@@ -189,7 +189,8 @@ def _merge(args) -> None:
 
     parts = []
     for item in args.files:
-        path, _, count = item.rpartition(":") if item.rpartition(":")[2].isdigit() else (item, "", "")
+        head, _, tail = item.rpartition(":")
+        path, count = (head, tail) if head and tail.isdigit() else (item, "")
         ds = load(path)
         if count:
             n = int(count)

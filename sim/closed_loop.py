@@ -29,7 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.base import ParabolicBenchmark
+from sim.kernels import trapezoid_weights
 from sim.linear import LinearPropagator
+from sim.simulate import StreamingObserver
 
 FEEDBACKS = ("state", "pde", "neural", "open")
 DISTURBANCES = ("none", "source", "mismatch")
@@ -69,8 +71,6 @@ class LoopResult:
 
 
 def _norms(x: np.ndarray, frames: np.ndarray) -> np.ndarray:
-    from sim.kernels import trapezoid_weights
-
     return np.sqrt(frames**2 @ trapezoid_weights(x))
 
 
@@ -147,10 +147,9 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
     if delay < 0 or frames < 1 or (u_max is not None and not u_max > 0):
         raise ValueError("delay must be >= 0, frames >= 1 and u_max > 0")
     nb = u0.shape[0]
-    spf = bench.steps_per_frame
     plant = ActuatedPlant(bench, u0, disturbance)
     row = bench.control_row(damping)
-    x_hat = bench.from_frame(bench.default_initial_estimate(nb))
+    initial = bench.default_initial_estimate(nb)
     if neural is not None:
         neural.reset(nb)
     n_in = len(bench.input_names)
@@ -162,34 +161,38 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
     est = np.empty((nb, frames + 1, bench.nx)) if feedback in ("pde", "neural") else None
     pde_est = np.empty((nb, frames + 1, bench.nx)) if run_pde else None
     applied = np.zeros((nb, frames + 1))
+    norms = np.empty((nb, frames + 1))
     measured = np.empty((nb, frames + 1, len(bench.measurement_names)))
-    y_prev = None
+    stream = None  # the PDE observer (sim's streaming form: frames only, y interpolated, U held)
     norm0 = _norms(bench.x, u0[:, :, 0])
     diverged_at = np.full(nb, -1)
     for k in range(frames + 1):
         u_frames[:, k] = plant.frame(held)
+        norms[:, k] = _norms(bench.x, u_frames[:, k])
         # an instance whose state grew DIVERGED-fold has diverged: it stops at this frame
         # (zeroed from here on, so that the others go on in finite numbers)
-        grown = (_norms(bench.x, u_frames[:, k]) > DIVERGED * norm0) & (diverged_at < 0)
+        grown = (norms[:, k] > DIVERGED * norm0) & (diverged_at < 0)
         diverged_at[grown] = k
         if grown.any():
             gone = diverged_at >= 0
             plant.zero(gone)
-            x_hat[gone], held[gone] = 0.0, 0.0
+            held[gone] = 0.0
+            if stream is not None:
+                stream.state[gone] = 0.0
             for p in pending:
                 p[gone] = 0.0
         y = plant.measure(held)  # frame k: measured at t_k, with the input of the last interval
         measured[:, k, 0] = y
         if run_pde:
-            for j in range(spf if k else 0):  # from t_{k-1} to t_k, the measurement interpolated
-                m = plant.n - spf + j
-                ya, yb = y_prev + (y - y_prev) * (j / spf), y_prev + (y - y_prev) * ((j + 1) / spf)
-                x_hat = bench.observer_step(x_hat, m, ya[:, None], yb[:, None], held)
-            pde_est[:, k] = bench.frame_with_input(x_hat, held)[:, :, 0]
+            if k == 0:
+                stream = StreamingObserver(bench, initial, y0=y[:, None])
+                pde_est[:, 0] = bench.frame_with_input(stream.state, held)[:, :, 0]
+            else:  # from t_{k-1} to t_k
+                pde_est[:, k] = stream.step(y[:, None], held)[:, :, 0]
         if feedback == "pde":
             est[:, k] = pde_est[:, k]
         elif feedback == "neural":
-            est[:, k] = (bench.frame_with_input(x_hat, held) if k == 0 else neural.step(y[:, None], held))[:, :, 0]
+            est[:, k] = (initial if k == 0 else neural.step(y[:, None], held))[:, :, 0]
         source = u_frames[:, k] if feedback == "state" else est[:, k] if est is not None else None
         u_k = np.zeros((nb, n_in)) if source is None else np.nan_to_num(source @ row, nan=0.0)[:, None]
         if excitation is not None:
@@ -201,9 +204,7 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
         applied[:, k] = held[:, 0]
         if k == frames:
             break
-        y_prev = y
         plant.step(held)
-    norms = _norms(bench.x, u_frames)
     for b in np.nonzero(diverged_at >= 0)[0]:
         norms[b, diverged_at[b] + 1:] = np.nan
         applied[b, diverged_at[b]:] = np.nan

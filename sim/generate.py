@@ -32,6 +32,19 @@ def _solve_chunk(name, variant, overrides, instance_params, u0, u_hat0):
     return traj.u.astype(np.float32), traj.u_hat.astype(np.float32), traj.y.astype(np.float32), traj.cfl_max
 
 
+def _meta(bench, name: str, variant: str, seed: int, ic: str, n: int, random_initial_estimate: bool,
+          cfl_max: float | None) -> dict:
+    """A generated dataset's metadata (the one spelling of its keys)."""
+    return {
+        "format": FORMAT, "benchmark": name, "variant": variant, "params": bench.params_dict(),
+        "h": bench.h, "state_names": list(bench.state_names), "measurement_names": list(bench.measurement_names),
+        "seed": seed, "ic": ic, "random_initial_estimate": random_initial_estimate, "n": n,
+        "solver": {"scheme": bench.scheme, "internal_dt": bench.dt, "steps_per_frame": bench.steps_per_frame,
+                   "cfl_max_observed": cfl_max},
+        "package_version": __version__,
+    }
+
+
 def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "design",
              random_initial_estimate: bool = False, overrides: dict | None = None,
              workers: int | None = None, chunk: int = 128, progress: bool | None = None) -> Dataset:
@@ -76,14 +89,7 @@ def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "de
     bar.close()
     u, u_hat, y = (np.concatenate([r[i] for r in results]) for i in range(3))
     cfls = [r[3] for r in results if r[3] is not None]
-    meta = {
-        "format": FORMAT, "benchmark": name, "variant": variant, "params": bench.params_dict(),
-        "h": bench.h, "state_names": list(bench.state_names), "measurement_names": list(bench.measurement_names),
-        "seed": seed, "ic": ic, "random_initial_estimate": random_initial_estimate, "n": n,
-        "solver": {"scheme": bench.scheme, "internal_dt": bench.dt, "steps_per_frame": bench.steps_per_frame,
-                   "cfl_max_observed": max(cfls) if cfls else None},
-        "package_version": __version__,
-    }
+    meta = _meta(bench, name, variant, seed, ic, n, random_initial_estimate, max(cfls) if cfls else None)
     json.dumps(meta)  # fail here, not at save time, on anything not serialisable
     return Dataset(bench.x.astype(np.float64), bench.times.astype(np.float64), u, u_hat, y, meta,
                    bench.instance_params() if inst else {})
@@ -134,12 +140,8 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     inputs = np.zeros((n, len(t), 1), np.float32)
     inputs[:, 1:, 0] = loop.inputs[:, :-1]
     meta = {
-        "format": FORMAT, "benchmark": name, "variant": variant, "params": bench.params_dict(),
-        "h": bench.h, "state_names": list(bench.state_names), "measurement_names": list(bench.measurement_names),
-        "input_names": list(bench.input_names), "seed": seed, "ic": ic, "random_initial_estimate": False, "n": n,
-        "solver": {"scheme": bench.scheme, "internal_dt": bench.dt, "steps_per_frame": bench.steps_per_frame,
-                   "cfl_max_observed": None},
-        "package_version": __version__, "source": "closed-loop",
+        **_meta(bench, name, variant, seed, ic, n, False, None),
+        "input_names": list(bench.input_names), "source": "closed-loop",
         "closed_loop": {"feedback": feedback, "excitation": a, "amplitude_decades": CLOSED_LOOP_DECADES,
                         "control_damping": bench.control_damping,
                         "labels": "PDE observer at frame rate, given the applied input"},
