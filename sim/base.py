@@ -38,6 +38,9 @@ class Benchmark:
     time_varying: bool = False  # the observer's gains depend on t: neural models get a time input
     derived_channel_names: tuple[str, ...] = ()  # input channels computed from the measurements
     input_names: tuple[str, ...] = ()  # actuated boundary inputs (the closed loop); () for none
+    # functional coefficients per instance (rd-var's lam(x)): a dataset's `coeffs` [N, nx, P]
+    # ([N, K+1, nx, P] when they drift), `instance_coeffs()`; () for none
+    coeff_names: tuple[str, ...] = ()
     control_damping: float = 0.0  # the state feedback's target damping c (w_t = eps w_xx - c w)
     closed_loop_horizon: float = 0.0  # seconds: the closed-loop simulation's default horizon
 
@@ -65,6 +68,11 @@ class Benchmark:
     def instance_params(self) -> dict[str, np.ndarray]:
         """Per-instance parameters stored as `param_<name>` keys (empty for most)."""
         return {}
+
+    def instance_coeffs(self) -> np.ndarray | None:
+        """The functional coefficients of the instances, [B, nx, P] or [B, K+1, nx, P]
+        (`coeff_names`); None for a benchmark without them."""
+        return None
 
     @classmethod
     def sample_instance_params(cls, rng: np.random.Generator, n: int, **overrides) -> dict[str, np.ndarray]:

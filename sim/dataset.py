@@ -38,6 +38,9 @@ class Dataset:
     # [N, K+1, P] float32: the boundary inputs held over the interval before each frame (frame 0:
     # 0), named by meta "input_names"; None for the open-loop datasets (U = 0)
     inputs: np.ndarray | None = None
+    # [N, nx, P] (or [N, K+1, nx, P] when they drift) float64: functional coefficients per instance
+    # (rd-var's lam(x) on the grid), named by meta "coeff_names"; None for the other benchmarks
+    coeffs: np.ndarray | None = None
 
     @property
     def benchmark(self) -> str:
@@ -57,6 +60,8 @@ class Dataset:
         out.update({f"param_{k}": np.asarray(v, dtype=np.float64) for k, v in self.params.items()})
         if self.inputs is not None:
             out["inputs"] = self.inputs
+        if self.coeffs is not None:
+            out["coeffs"] = self.coeffs
         return out
 
 
@@ -85,6 +90,8 @@ def concatenate(parts: list[tuple[str, Dataset]]) -> Dataset:
         if ds.x.shape != first.x.shape or not np.array_equal(ds.x, first.x) or ds.t.shape != first.t.shape:
             raise DatasetError(f"{name}: grid ({len(ds.x)} nodes, {len(ds.t)} frames) does not match {name0}'s "
                                f"({len(first.x)} nodes, {len(first.t)} frames)")
+    if len({np.shape(ds.coeffs)[1:] for _, ds in parts}) > 1:
+        raise DatasetError(f"{name0}: the files' coefficients differ in shape ({[np.shape(ds.coeffs) for _, ds in parts]})")
     if len({tuple(ds.meta.get("input_names") or ()) for _, ds in parts}) > 1:
         raise DatasetError(f"{name0}: the files' inputs differ ({[ds.meta.get('input_names') for _, ds in parts]})")
     cat = [np.concatenate([getattr(ds, key) for _, ds in parts]) for key in ("u", "u_hat", "y")]
@@ -94,7 +101,8 @@ def concatenate(parts: list[tuple[str, Dataset]]) -> Dataset:
     if any(ds.meta.get("truth") == TRUTH_ABSENT for _, ds in parts):
         meta["truth"] = TRUTH_ABSENT
     params = {k: np.concatenate([ds.params[k] for _, ds in parts]) for k in first.params}
-    out = Dataset(first.x, first.t, *cat, meta, params, inputs)
+    coeffs = None if first.coeffs is None else np.concatenate([ds.coeffs for _, ds in parts])
+    out = Dataset(first.x, first.t, *cat, meta, params, inputs, coeffs)
     validate(out, "merged dataset")
     return out
 
@@ -133,7 +141,8 @@ def load(path) -> Dataset:
     if not isinstance(meta, dict):
         raise DatasetError(f"{name}: 'meta' must be a JSON object")
     params = {k[len("param_"):]: v for k, v in data.items() if k.startswith("param_")}
-    ds = Dataset(data["x"], data["t"], data["u"], data["u_hat"], data["y"], meta, params, data.get("inputs"))
+    ds = Dataset(data["x"], data["t"], data["u"], data["u_hat"], data["y"], meta, params, data.get("inputs"),
+                 data.get("coeffs"))
     validate(ds, name)
     return ds
 
@@ -187,6 +196,23 @@ def validate(ds: Dataset, name: str = "dataset") -> None:
             raise DatasetError(f"{name}: 'inputs' has shape {ds.inputs.shape}, expected {(n, k1, len(names))}")
         if not np.all(np.isfinite(ds.inputs)):
             raise DatasetError(f"{name}: 'inputs' contains NaN or Inf")
+    _validate_coeffs(ds, name, n, k1, nx)
     for key in ("u", "u_hat", "y") if meta.get("truth") != TRUTH_ABSENT else ("u_hat", "y"):
         if not np.all(np.isfinite(getattr(ds, key))):
             raise DatasetError(f"{name}: '{key}' contains NaN or Inf")
+
+
+def _validate_coeffs(ds: Dataset, name: str, n: int, k1: int, nx: int) -> None:
+    names = ds.meta.get("coeff_names")
+    if (ds.coeffs is None) != (names is None):
+        raise DatasetError(f"{name}: 'coeffs' and meta 'coeff_names' come together (one is missing)")
+    if ds.coeffs is None:
+        return
+    c = ds.coeffs
+    if not isinstance(c, np.ndarray) or c.dtype != np.float64:
+        raise DatasetError(f"{name}: 'coeffs' must be float64, got {getattr(c, 'dtype', type(c))}")
+    if c.shape not in ((n, nx, len(names)), (n, k1, nx, len(names))):
+        raise DatasetError(f"{name}: 'coeffs' has shape {c.shape}, expected {(n, nx, len(names))} or "
+                           f"{(n, k1, nx, len(names))} (drifting)")
+    if not np.all(np.isfinite(c)):
+        raise DatasetError(f"{name}: 'coeffs' contains NaN or Inf")

@@ -90,9 +90,12 @@ def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "de
     u, u_hat, y = (np.concatenate([r[i] for r in results]) for i in range(3))
     cfls = [r[3] for r in results if r[3] is not None]
     meta = _meta(bench, name, variant, seed, ic, n, random_initial_estimate, max(cfls) if cfls else None)
+    coeffs = bench.instance_coeffs()
+    if coeffs is not None:
+        meta["coeff_names"] = list(bench.coeff_names)
     json.dumps(meta)  # fail here, not at save time, on anything not serialisable
     return Dataset(bench.x.astype(np.float64), bench.times.astype(np.float64), u, u_hat, y, meta,
-                   bench.instance_params() if inst else {})
+                   bench.instance_params() if inst else {}, None, coeffs)
 
 
 # closed-loop datasets (issue 21): how far the initial states are scaled down (log-uniform over

@@ -41,6 +41,17 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--coarse-epochs", type=int, default=None,
                    help="feed-forward: train the first N epochs on every other node and frame (resolution curriculum)")
     f.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
+    g = sub.add_parser("gains", help="train rd-var's neural gains: lam(x) -> the observer's gains (p1, p10)")
+    g.add_argument("--out", required=True, help="run directory")
+    g.add_argument("--n-train", type=int, default=4000, help="lam drawn from the rd-var family (kernel solves)")
+    g.add_argument("--n-test", type=int, default=400)
+    g.add_argument("--seed", type=int, default=0, help="training lam; the test lam use seed + 1")
+    g.add_argument("--epochs", type=int, default=250)
+    g.add_argument("--batch", type=int, default=32)
+    g.add_argument("--lr", type=float, default=2e-3)
+    g.add_argument("--max-minutes", type=float, default=None)
+    g.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    g.add_argument("--threads", type=int, default=1)
     e = sub.add_parser("evaluate", help="evaluate a run on a test set; writes RUN_DIR/eval.json")
     e.add_argument("run_dir")
     e.add_argument("--test", required=True)
@@ -87,6 +98,15 @@ def main(argv: list[str] | None = None) -> int:
                           resume=args.resume, stop_after=args.stop_after, threads=args.threads, prof=prof,
                           init_from=args.resume_from)
             print(f"{args.out}: {summary['status']} after {summary['epochs']} epochs")
+        elif args.command == "gains":
+            from train.gains import fit_gains
+
+            if min(args.n_train, args.n_test, args.epochs, args.batch) < 1 or not args.lr > 0:
+                raise ValueError("--n-train, --n-test, --epochs and --batch must be >= 1 and --lr > 0")
+            s = fit_gains(args.out, args.n_train, args.n_test, args.seed, args.epochs, args.batch, args.lr,
+                          args.max_minutes, args.resume, args.threads)
+            print(f"{args.out}: {s['status']} after {s['epochs']} epochs; p1 relative L2 on {args.n_test} fresh lam: "
+                  f"mean {s['p1_mean']:.2e}, 95th percentile {s['p1_p95']:.2e}, max {s['p1_max']:.2e}")
         elif args.command == "evaluate":
             from train.evaluate import evaluate, format_table
 

@@ -25,6 +25,13 @@ class ObserverData:
         self.y = torch.from_numpy(ds.y[sl] if ds.inputs is None else np.concatenate([ds.y, ds.inputs], axis=-1)[sl])
         self.x, self.t, self.h = ds.x, ds.t, ds.h
         self.params = {k: v[sl] for k, v in ds.params.items()}
+        # functional coefficients (rd-var's lam): [N, K+1, nx, P] per frame (a constant one is
+        # repeated over the frames as a view), the conditioned model's extra channels
+        self.coeff_names = list(ds.meta.get("coeff_names") or [])
+        self.coeffs = None
+        if ds.coeffs is not None:
+            c = torch.from_numpy(ds.coeffs[sl].astype(np.float32))
+            self.coeffs = c if c.ndim == 4 else c[:, None].expand(-1, len(ds.t), -1, -1)
         self.time_varying = BENCHMARKS[ds.benchmark].time_varying
         self.global_n, self.rank, self.world = self.u_hat.shape[0], 0, 1
 
@@ -35,6 +42,8 @@ class ObserverData:
         self.rank, self.world = rank, world
         self.u, self.u_hat, self.y = self.u[rank::world], self.u_hat[rank::world], self.y[rank::world]
         self.params = {k: v[rank::world] for k, v in self.params.items()}
+        if self.coeffs is not None:
+            self.coeffs = self.coeffs[rank::world]
 
     def local(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(mask over the entries of global indices `idx` this rank holds, their local rows)."""
@@ -53,7 +62,16 @@ class ObserverData:
     def shape(self) -> tuple[int, int, int]:  # nx, S, M
         return self.u_hat.shape[2], self.u_hat.shape[3], self.y.shape[2]
 
+    def coeffs_of(self, rows, frames=None):
+        """Coefficients of instances `rows` at frames `frames` (None: all), or None."""
+        if self.coeffs is None:
+            return None
+        return self.coeffs[rows] if frames is None else self.coeffs[rows, frames]
+
     def check_compatible(self, other: "ObserverData") -> None:
+        if other.coeff_names != self.coeff_names:
+            raise DatasetError(f"{other.path}: coefficients {other.coeff_names or 'none'} do not match {self.path}'s "
+                               f"{self.coeff_names or 'none'}")
         if other.input_names != self.input_names:
             raise DatasetError(f"{other.path}: inputs {other.input_names or 'none'} do not match {self.path}'s "
                                f"{self.input_names or 'none'}")

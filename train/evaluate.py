@@ -27,8 +27,9 @@ def _per_field(err: torch.Tensor, names) -> dict:
 @torch.no_grad()
 def _predict(model, kind, data: ObserverData, sl=slice(None), batch: int = 50):
     n = data.u_hat[sl].shape[0]
-    outs = [predict_horizon(model, kind, data.u_hat[sl][b:b + batch, 0], data.y[sl][b:b + batch], data.h)
-            for b in range(0, n, batch)]
+    c = data.coeffs_of(sl)
+    outs = [predict_horizon(model, kind, data.u_hat[sl][b:b + batch, 0], data.y[sl][b:b + batch], data.h,
+                            None if c is None else c[b:b + batch]) for b in range(0, n, batch)]
     return torch.cat(outs)
 
 
@@ -41,7 +42,10 @@ def one_step_error(model, kind, data: ObserverData, limit: int = 100) -> dict:
         u = data.u_hat[:n, :-1].reshape(n * k, *data.u_hat.shape[2:])
         y = data.y[:n, 1:].reshape(n * k, -1)
         t = (torch.arange(k, dtype=torch.float32) * data.h).repeat(n)
-        pred = torch.cat([model(u[b:b + 500], y[b:b + 500], t[b:b + 500]) for b in range(0, n * k, 500)])
+        c = data.coeffs_of(slice(n))
+        c = None if c is None else c[:, 1:].reshape(n * k, *c.shape[2:])
+        pred = torch.cat([model(u[b:b + 500], y[b:b + 500], t[b:b + 500], *(() if c is None else (c[b:b + 500],)))
+                          for b in range(0, n * k, 500)])
         pred = pred.reshape(n, k, *pred.shape[1:])
     else:  # lstm
         pred = model(data.u_hat[:n, 0], data.y[:n, 1:], teacher=data.u_hat[:n, 1:])
@@ -54,12 +58,12 @@ def seconds_per_instance(model, kind, data: ObserverData, repeats: int = 5) -> f
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        u0, y = data.u_hat[:1, 0], data.y[:1]
-        predict_horizon(model, kind, u0, y, data.h)
+        u0, y, c = data.u_hat[:1, 0], data.y[:1], data.coeffs_of(slice(1))
+        predict_horizon(model, kind, u0, y, data.h, c)
         best = float("inf")
         for _ in range(repeats):
             start = time.perf_counter()
-            predict_horizon(model, kind, u0, y, data.h)
+            predict_horizon(model, kind, u0, y, data.h, c)
             best = min(best, time.perf_counter() - start)
         return best
     finally:

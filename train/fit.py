@@ -32,11 +32,12 @@ def peak_rss_mb() -> float:
 
 def make_model(benchmark: str, data: ObserverData, model_cfg: ModelConfig):
     nx, s, m = data.shape
-    return build(benchmark, nx, s, m, model_cfg, data.time_varying, len(data.input_names))
+    return build(benchmark, nx, s, m, model_cfg, data.time_varying, len(data.input_names), len(data.coeff_names))
 
 
 def fit_normalizer(model, data: ObserverData):
-    model.norm.fit(data.u_hat, data.y, model.derive(data.y), horizon=data.frames * data.h, h=data.h)
+    model.norm.fit(data.u_hat, data.y, model.derive(data.y), horizon=data.frames * data.h, h=data.h,
+                   coeffs=data.coeffs)
 
 
 def run_config(benchmark: str, kind: str, profile_name: str, prof: Profile, model, train: ObserverData,
@@ -45,7 +46,8 @@ def run_config(benchmark: str, kind: str, profile_name: str, prof: Profile, mode
     return {"benchmark": benchmark, "kind": kind, "profile_name": profile_name, "profile": prof.to_dict(),
             "train": train.path, "test": test.path, "train_meta": train.meta,
             "params": count_parameters(model), "n_train": train.n, "n_test": test.n,
-            "shape": list(train.shape), "frames": train.frames, "h": train.h, "input_names": train.input_names}
+            "shape": list(train.shape), "frames": train.frames, "h": train.h, "input_names": train.input_names,
+            "coeff_names": train.coeff_names}
 
 
 
@@ -63,9 +65,9 @@ class _Predict(torch.nn.Module):
         super().__init__()
         self.model, self.kind, self.h = model, kind, h
 
-    def forward(self, u0, y, t0, teacher=None):
+    def forward(self, u0, y, t0, teacher=None, coeffs=None):
         if self.kind == "recurrent":
-            return recurrent_rollout(self.model, u0, y, t0, self.h)
+            return recurrent_rollout(self.model, u0, y, t0, self.h, coeffs)
         if self.kind == "lstm":
             return self.model(u0, y, teacher=teacher)
         return self.model(u0, y, t0)
@@ -126,7 +128,8 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
             st = st[mask]
             ar = st[:, None] + torch.arange(1, length + 1)[None]
             u0, y, target = data.u_hat[rows, st], data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
-            yield (lambda u0=u0, y=y, st=st: net(u0, y, st.float() * data.h)), target, len(idx)
+            c = data.coeffs_of(rows[:, None], ar)
+            yield (lambda u0=u0, y=y, st=st, c=c: net(u0, y, st.float() * data.h, None, c)), target, len(idx)
     else:  # lstm: whole sequences from frame 0, teacher-forced (the paper) unless rollout > 1
         teacher = cfg.rollout <= 1
         for b in range(0, n, cfg.batch):
@@ -144,7 +147,7 @@ def horizon_error(model, kind, data: ObserverData, limit: int | None = None, bat
     errs = []
     for b in range(0, n, batch):
         sl = slice(b, min(n, b + batch))
-        pred = predict_horizon(model, kind, data.u_hat[sl, 0], data.y[sl], data.h)
+        pred = predict_horizon(model, kind, data.u_hat[sl, 0], data.y[sl], data.h, data.coeffs_of(sl))
         errs.append(rel_l2_per_field(pred, data.u_hat[sl, 1:1 + pred.shape[1]]))
     model.train()
     return float(torch.cat(errs).mean())
@@ -337,7 +340,7 @@ def load_run(run_dir):
     cfg = ModelConfig(**meta["profile"]["model"])
     nx, s, m = meta["shape"]
     model = build(meta["benchmark"], nx, s, m, cfg, BENCHMARKS[meta["benchmark"]].time_varying,
-                  len(meta.get("input_names") or []))
+                  len(meta.get("input_names") or []), len(meta.get("coeff_names") or []))
     try:
         model.load_state_dict(state["model"])
     except (KeyError, RuntimeError) as e:

@@ -2,8 +2,9 @@
 
 - FeedForwardObserver: (u_hat0 [B, nx, S], y [B, W, M]) -> u_hat [B, W, nx, S]
   as an FNO2d over (x, t) with the inputs tiled into channels.
-- RecurrentObserver: (u_hat [B, nx, S], y [B, M] (, t [B])) -> u_hat_next [B, nx, S]
-  as an FNO1d; time-varying observers (rd-pt) also see t.  Closed-loop models take the boundary
+- RecurrentObserver: (u_hat [B, nx, S], y [B, M] (, t [B]) (, coeffs [B, nx, P])) -> u_hat_next
+  [B, nx, S] as an FNO1d; time-varying observers (rd-pt) also see t; a coefficient-conditioned
+  model (rd-var) sees the plant's functional coefficients lam(x) as further node channels.  Closed-loop models take the boundary
   inputs as further channels of y (y [B, M + P]; the ONNX export splits them into `u`).
 - LstmObserver: one LSTM layer over the flattened channel stack, linear head.
 
@@ -24,8 +25,11 @@ from train.fno import FNO1d, FNO2d
 class Normalizer(nn.Module):
     """Per-channel affine normalisation of states and measurements (buffers)."""
 
-    def __init__(self, states: int, measurements: int, derived: int):
+    def __init__(self, states: int, measurements: int, derived: int, coeffs: int = 0):
         super().__init__()
+        if coeffs:  # only then: the state dicts of models without coefficients stay as they were
+            self.register_buffer("c_mean", torch.zeros(coeffs))
+            self.register_buffer("c_std", torch.ones(coeffs))
         self.register_buffer("u_mean", torch.zeros(states))
         self.register_buffer("u_std", torch.ones(states))
         self.register_buffer("y_mean", torch.zeros(measurements))
@@ -35,8 +39,8 @@ class Normalizer(nn.Module):
         self.register_buffer("t_scale", torch.ones(()))  # the horizon T: time channels are t / T
         self.register_buffer("h", torch.ones(()))  # the frame interval
 
-    def fit(self, u_hat, y, derived, horizon: float, h: float):
-        """u_hat [..., S], y [..., M], derived [..., D] (float tensors)."""
+    def fit(self, u_hat, y, derived, horizon: float, h: float, coeffs=None):
+        """u_hat [..., S], y [..., M], derived [..., D], coeffs [..., P] or None (float tensors)."""
         def stats(a):
             a = a.reshape(-1, a.shape[-1]).double()
             return a.mean(0).float(), a.std(0).clamp_min(1e-6).float()
@@ -44,23 +48,28 @@ class Normalizer(nn.Module):
         self.y_mean.copy_(stats(y)[0]), self.y_std.copy_(stats(y)[1])
         if derived.shape[-1]:
             self.d_mean.copy_(stats(derived)[0]), self.d_std.copy_(stats(derived)[1])
+        if coeffs is not None:
+            self.c_mean.copy_(stats(coeffs)[0]), self.c_std.copy_(stats(coeffs)[1])
         self.t_scale.fill_(horizon)
         self.h.fill_(h)
 
 
 class _Observer(nn.Module):
     def __init__(self, benchmark: str, nx: int, states: int, measurements: int, config: ModelConfig,
-                 time_varying: bool, inputs: int = 0):
-        """`measurements`: the width of y, the last `inputs` of which are boundary inputs."""
+                 time_varying: bool, inputs: int = 0, coeffs: int = 0):
+        """`measurements`: the width of y, the last `inputs` of which are boundary inputs;
+        `coeffs`: functional coefficients per node (recurrent models only)."""
         super().__init__()
+        if coeffs and not isinstance(self, RecurrentObserver):
+            raise ValueError(f"{benchmark}: a coefficient-conditioned model must be recurrent, not {config.kind}")
         self.benchmark, self.nx, self.states, self.measurements = benchmark, nx, states, measurements
-        self.inputs = inputs
+        self.inputs, self.coeffs = inputs, coeffs
         self.config = config
         self._derive = BENCHMARKS[benchmark].derived_channels  # a fact of the benchmark, from sim
         self.derived = len(BENCHMARKS[benchmark].derived_channel_names)
         self.uses_time = bool(time_varying and config.time_channel)
-        self.norm = Normalizer(states, measurements, self.derived)
-        self.channels = states + measurements + self.derived + (1 if self.uses_time else 0)
+        self.norm = Normalizer(states, measurements, self.derived, coeffs)
+        self.channels = states + measurements + self.derived + (1 if self.uses_time else 0) + coeffs
 
     def derive(self, y):
         """Measurement-derived channels (the benchmark's, e.g. arz's outlet density y_out / y_v)."""
@@ -75,8 +84,8 @@ class _Observer(nn.Module):
 
 
 class FeedForwardObserver(_Observer):
-    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0):
-        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs)
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0, coeffs=0):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs, coeffs)
         self.net = FNO2d(self.channels, states, config.modes, config.modes, config.width, config.layers,
                          config.head, config.padding)
 
@@ -100,18 +109,22 @@ class FeedForwardObserver(_Observer):
 
 
 class RecurrentObserver(_Observer):
-    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0):
-        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs)
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0, coeffs=0):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs, coeffs)
         self.net = FNO1d(self.channels, states, config.modes, config.width, config.layers, config.head)
 
-    def forward(self, u_hat, y, t=None):
-        """u_hat [B, nx, S], y [B, M] (the next frame's measurement), t [B] -> [B, nx, S]."""
+    def forward(self, u_hat, y, t=None, coeffs=None):
+        """u_hat [B, nx, S], y [B, M] (the next frame's measurement), t [B], coeffs [B, nx, P]
+        (the plant's coefficients over the step; conditioned models only) -> [B, nx, S]."""
+        if self.coeffs and coeffs is None:
+            raise ValueError(f"{self.benchmark}: this model is conditioned on {self.coeffs} coefficient(s); none given")
+        c = (coeffs - self.norm.c_mean) / self.norm.c_std if self.coeffs else None
         if self.config.homogeneous:
-            return self._forward_homogeneous(u_hat, y, t)
+            return self._forward_homogeneous(u_hat, y, t, c)
         n = self.norm
-        return self._step((u_hat - n.u_mean) / n.u_std, self._measurement_channels(y), t) * n.u_std + n.u_mean
+        return self._step((u_hat - n.u_mean) / n.u_std, self._measurement_channels(y), t, c) * n.u_std + n.u_mean
 
-    def _forward_homogeneous(self, u_hat, y, t):
+    def _forward_homogeneous(self, u_hat, y, t, c=None):
         """Scale-equivariant step: inputs scaled by the normaliser's spreads only (no shift, which
         would break the equivariance), divided by their RMS r per instance, the network's output
         times r: G(a u, a y) = a G(u, y) for every a > 0, to float precision."""
@@ -119,12 +132,14 @@ class RecurrentObserver(_Observer):
         u = u_hat / n.u_std
         m = torch.cat([y / n.y_std] + ([self.derive(y) / n.d_std] if self.derived else []), dim=-1)
         r = torch.sqrt((u.square().mean(dim=(1, 2)) + m.square().mean(dim=1)) / 2 + 1e-24)  # [B]
-        return self._step(u / r[:, None, None], m / r[:, None], t) * r[:, None, None] * n.u_std
+        # the coefficients are the plant's, not the signal's: they are not scaled by r
+        return self._step(u / r[:, None, None], m / r[:, None], t, c) * r[:, None, None] * n.u_std
 
-    def _step(self, u, m, t):
-        """The network on normalised states u [B, nx, S] and measurement channels m [B, C]."""
+    def _step(self, u, m, t, c=None):
+        """The network on normalised states u [B, nx, S], measurement channels m [B, C] and
+        normalised coefficients c [B, nx, P] (or None)."""
         b = u.shape[0]
-        parts = [u, m[:, None, :].expand(b, self.nx, -1)]
+        parts = [u, m[:, None, :].expand(b, self.nx, -1)] + ([c] if c is not None else [])
         if self.uses_time:
             t = torch.zeros(b, dtype=m.dtype, device=m.device) if t is None else t
             parts.append((t / self.norm.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
@@ -135,8 +150,8 @@ class RecurrentObserver(_Observer):
 class LstmObserver(_Observer):
     """The whole state as a vector: input [u_hat_k, y_{k+1} tiled over x, derived] per step."""
 
-    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0):
-        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs)
+    def __init__(self, benchmark, nx, states, measurements, config, time_varying=False, inputs=0, coeffs=0):
+        super().__init__(benchmark, nx, states, measurements, config, time_varying, inputs, coeffs)
         self.lstm = nn.LSTM(nx * self.channels, config.hidden, batch_first=True)
         self.head = nn.Linear(config.hidden, nx * states)
 
@@ -177,8 +192,8 @@ MODELS = {"feedforward": FeedForwardObserver, "recurrent": RecurrentObserver, "l
 
 
 def build(benchmark: str, nx: int, states: int, measurements: int, config: ModelConfig, time_varying: bool,
-          inputs: int = 0):
-    return MODELS[config.kind](benchmark, nx, states, measurements, config, time_varying, inputs)
+          inputs: int = 0, coeffs: int = 0):
+    return MODELS[config.kind](benchmark, nx, states, measurements, config, time_varying, inputs, coeffs)
 
 
 def count_parameters(model: nn.Module) -> int:

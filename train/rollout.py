@@ -4,22 +4,26 @@ from __future__ import annotations
 import torch
 
 
-def recurrent_rollout(model, u_hat0, y, t0, h):
-    """u_hat0 [B, nx, S], y [B, L, M] (frames s+1..s+L), t0 [B] -> [B, L, nx, S]."""
+def recurrent_rollout(model, u_hat0, y, t0, h, coeffs=None):
+    """u_hat0 [B, nx, S], y [B, L, M] (frames s+1..s+L), t0 [B], coeffs [B, L, nx, P] (the
+    plant's coefficients at those frames; conditioned models) -> [B, L, nx, S]."""
     state, outs = u_hat0, []
     for k in range(y.shape[1]):
-        state = model(state, y[:, k], t0 + k * h)
+        if coeffs is None:
+            state = model(state, y[:, k], t0 + k * h)
+        else:
+            state = model(state, y[:, k], t0 + k * h, coeffs[:, k])
         outs.append(state)
     return torch.stack(outs, dim=1)
 
 
-def predict_horizon(model, kind, u_hat0, y, h):
-    """From frame 0: y [B, K+1, M] -> estimates [B, L, nx, S] of frames 1..L, L = K (recurrent) or
-    the frames the whole windows cover (feed-forward)."""
+def predict_horizon(model, kind, u_hat0, y, h, coeffs=None):
+    """From frame 0: y [B, K+1, M] (coeffs [B, K+1, nx, P] or None) -> estimates [B, L, nx, S] of
+    frames 1..L, L = K (recurrent) or the frames the whole windows cover (feed-forward)."""
     b = u_hat0.shape[0]
     t0 = torch.zeros(b)
     if kind == "recurrent":
-        return recurrent_rollout(model, u_hat0, y[:, 1:], t0, h)
+        return recurrent_rollout(model, u_hat0, y[:, 1:], t0, h, None if coeffs is None else coeffs[:, 1:])
     window = model.config.window or (y.shape[1] - 1)
     return torch.cat(chain_windows(model, u_hat0, y, h, (y.shape[1] - 1) // window), dim=1)
 

@@ -8,6 +8,7 @@
     eval.json        the evaluation (`observer-train evaluate`)
     parity.json      the export's parity rows (the zoo)
     curve.png, figure.png
+    gains-data.npz   a neural-gains run's training and test lam with their exact gains (train.gains)
 
 `python -m train.run state RUN` prints done / resume / new (for scripts), and
 `python -m train.run path RUN NAME` the path of one file (NAME: eval, curve, ...).
@@ -21,7 +22,7 @@ from pathlib import Path
 
 FILES = {"config": "config.json", "checkpoint": "checkpoint.pt", "model": "model.pt", "metrics": "metrics.jsonl",
          "summary": "summary.json", "eval": "eval.json", "parity": "parity.json", "curve": "curve.png",
-         "figure": "figure.png"}
+         "figure": "figure.png", "gains_data": "gains-data.npz"}
 
 
 class RunError(ValueError):

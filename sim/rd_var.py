@@ -1,0 +1,221 @@
+"""rd-var: the rd-exp plant, boundary conditions and measurement with a per-instance reaction
+coefficient lam(x) (issue 22); its observer's gains come from the numerical kernel solver.
+
+    u_t = eps u_xx + lam(x) u,  u(0) = 0,  u_x(1) = 0,  y = u(1)
+    u_hat_t = eps u_hat_xx + lam u_hat + p1(x) (y - u_hat(1)),  u_hat_x(1) = p10 (y - u_hat(1))
+
+with (p1, p10) = `sim.kernels.observer_gains(lam on the grid)`: the error system decays like
+the target w_t = eps w_xx (rate eps pi^2 / 4) for every lam.  The grid, time scheme and initial
+conditions are rd-exp's (`sim.rd_exp`).
+
+The family (`RdVarParams`, every range a `--param`): a share `sech2_fraction` of the instances
+is rd-exp's lam = 2 eps alpha^2 sech^2(alpha x - beta) with alpha ~ U(alpha_low, alpha_high),
+beta ~ U(beta_low, beta_high); the rest are cosine series
+
+    lam(x) = m (1 + sum_{k=1..K} a_k cos(k pi x)),  m ~ U(mean_low, mean_high),
+    a_k = amp z_k / (k H_K),  z_k ~ U(-1, 1),  H_K = sum 1/k
+
+so that lam >= (1 - amp) m > 0 and int_0^1 lam = m.  With the defaults (mean in [8, 20],
+amp 0.5) lam >= 4 > eps pi^2 / 4: every instance is open-loop unstable.
+
+Drift (`drift` > 0): lam(x, t) moves slowly, one value per frame, held over the frame's
+interval: the series' mean and coefficients (the sech^2 instances' alpha and beta) take a
+random walk whose relative step per frame is N(0, drift^2 h) (drift: relative change per
+sqrt(second)), reflected into the family's ranges.  The plant and the exact-gain observer
+both follow it; the observer's gains are re-solved every frame.
+
+Data: `instance_coeffs()` is the array `coeffs` of a dataset, [N, nx, 1] (with drift
+[N, K+1, nx, 1]), named by `coeff_names`.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from sim.kernels import observer_gains
+from sim.linear import LinearPropagator
+from sim.rd_exp import RdExp, RdExpParams, lam as sech2_lam
+
+
+@dataclass(frozen=True)
+class RdVarParams:
+    eps: float = 1.0
+    T: float = 0.125
+    nx: int = 101
+    n_frames: int = 100
+    steps_per_frame: int = 4
+    damping_steps: int = 1
+    mean_low: float = 8.0  # the cosine family's mean of lam
+    mean_high: float = 20.0
+    modes: int = 4  # cosine terms K
+    amp: float = 0.5  # sum |a_k| <= amp < 1: lam stays positive
+    sech2_fraction: float = 0.25  # share of instances from rd-exp's sech^2 family
+    alpha_low: float = 3.0
+    alpha_high: float = 5.0
+    beta_low: float = 1.5
+    beta_high: float = 2.5
+    drift: float = 0.0  # relative random-walk rate per sqrt(second); 0: constant lam
+    refine: int = 2  # the kernel solver's grid is dx / refine (1e-5 relative on p1 at nx = 101)
+
+
+def _cosine_lam(x, m, a):
+    """m [n] (1 + a [n, K] . cos(k pi x)) on x [nx] -> [n, nx]."""
+    k = np.arange(1, a.shape[-1] + 1)
+    return m[:, None] * (1 + a @ np.cos(np.pi * np.outer(k, x)))
+
+
+def _reflect(v, low, high):
+    """Values reflected into [low, high] (a random walk that stays in the family)."""
+    span = high - low
+    r = np.mod(v - low, 2 * span)
+    return low + np.where(r > span, 2 * span - r, r)
+
+
+def sample_family(p: RdVarParams, rng: np.random.Generator, n: int, x: np.ndarray) -> np.ndarray:
+    """lam [n, nx] (drift 0) or [n, K+1, nx] on the grid x, drawn from the family."""
+    if p.mean_low <= 0 or p.mean_high < p.mean_low or not 0 <= p.amp < 1 or p.modes < 1:
+        raise ValueError(f"rd-var: the family needs 0 < mean_low <= mean_high, 0 <= amp < 1, modes >= 1 "
+                         f"(got mean {p.mean_low}..{p.mean_high}, amp {p.amp}, modes {p.modes})")
+    if not 0 <= p.sech2_fraction <= 1 or p.drift < 0:
+        raise ValueError(f"rd-var: sech2_fraction must be in [0, 1] and drift >= 0 "
+                         f"(got {p.sech2_fraction}, {p.drift})")
+    sech2 = rng.uniform(size=n) < p.sech2_fraction
+    alpha = rng.uniform(p.alpha_low, p.alpha_high, n)
+    beta = rng.uniform(p.beta_low, p.beta_high, n)
+    m = rng.uniform(p.mean_low, p.mean_high, n)
+    harmonic = np.sum(1.0 / np.arange(1, p.modes + 1))
+    z = rng.uniform(-1, 1, (n, p.modes))
+    steps = p.n_frames if p.drift > 0 else 0
+    step = p.drift * np.sqrt(p.T / p.n_frames)
+    out = np.empty((n, steps + 1, len(x)))
+    for k in range(steps + 1):
+        if k:  # one random-walk step of every parameter, relative to its own range
+            alpha = _reflect(alpha + step * (p.alpha_high - p.alpha_low) * rng.standard_normal(n), p.alpha_low, p.alpha_high)
+            beta = _reflect(beta + step * (p.beta_high - p.beta_low) * rng.standard_normal(n), p.beta_low, p.beta_high)
+            m = _reflect(m * (1 + step * rng.standard_normal(n)), p.mean_low, p.mean_high)
+            z = _reflect(z + 2 * step * rng.standard_normal(z.shape), -1.0, 1.0)
+        cos = _cosine_lam(x, m, p.amp * z / (np.arange(1, p.modes + 1) * harmonic))
+        bell = 2 * p.eps * alpha[:, None] ** 2 / np.cosh(alpha[:, None] * x[None] - beta[:, None]) ** 2
+        out[:, k] = np.where(sech2[:, None], bell, cos)
+    return out if steps else out[:, 0]
+
+
+class RdVar(RdExp):
+    name = "rd-var"
+    input_names = ()  # not actuated (the closed loop is rd-exp's and rd-pt's)
+    coeff_names = ("lam",)
+    params_class = RdVarParams
+    scheme = RdExp.scheme + "; per-instance gains from sim.kernels"
+    chunks_in_processes = True  # the kernel solves are per instance: one core per process
+
+    def __init__(self, variant: str = "design", lam=None, **overrides):
+        """`lam`: values on the grid, [nx] or [B, nx] (constant) or [B, K+1, nx] (one per frame,
+        held over the frame's interval); None: rd-exp's sech^2 lam (alpha 4, beta 2)."""
+        params = RdVarParams(**overrides)
+        self._setup(variant, ("design",), params, unknown=slice(1, params.nx))
+        if lam is None:
+            lam = sech2_lam(RdExpParams(eps=params.eps), self.x)
+        lam = np.asarray(lam, dtype=np.float64)
+        lam = lam[None] if lam.ndim == 1 else lam
+        lam = lam[:, None] if lam.ndim == 2 else lam
+        if lam.ndim != 3 or lam.shape[-1] != params.nx or lam.shape[1] not in (1, params.n_frames + 1):
+            raise ValueError(f"rd-var: lam must be [nx], [B, nx] or [B, K+1, nx] with nx = {params.nx}, "
+                             f"K = {params.n_frames}; got {lam.shape}")
+        if not np.all(np.isfinite(lam)):
+            raise ValueError("rd-var: lam is not finite")
+        self.lam = lam  # [B, 1 or K+1, nx]
+        self._theta = lambda n: 1.0 if n < self.p.damping_steps else 0.5
+        self._segment = None  # (frame, matrices): the stepping matrices of one lam, built lazily
+
+    def params_dict(self) -> dict:
+        return asdict(self.p)
+
+    def instance_coeffs(self) -> np.ndarray:
+        """`coeffs` of a dataset: [B, nx, 1], or [B, K+1, nx, 1] when lam drifts."""
+        return (self.lam[:, 0] if self.lam.shape[1] == 1 else self.lam)[..., None]
+
+    @classmethod
+    def sample_instance_params(cls, rng, n, **overrides):
+        p = RdVarParams(**overrides)
+        return {"lam": sample_family(p, rng, n, np.linspace(0, 1, p.nx))}
+
+    # --- one lam per frame: the stepping matrices of its segment ----------------------
+    def gains(self, frame: int = 0) -> list:
+        """The observer's gains (`sim.kernels.ObserverGains`) of every instance at a frame."""
+        lam = self.lam[:, min(frame, self.lam.shape[1] - 1)]
+        return [observer_gains(row, self.x, eps=self.p.eps, refine=self.p.refine) for row in lam]
+
+    def _matrices(self, n: int):
+        frame = 0 if self.lam.shape[1] == 1 else min(n // self.steps_per_frame, self.lam.shape[1] - 1)
+        if self._segment is None or self._segment[0] != frame:
+            plant, observer = [], []
+            for row, g in zip(self.lam[:, frame], self.gains(frame)):
+                a, c, b = self._operator(row), self.measurement_row(), self._gain(g)
+                plant.append(LinearPropagator(a, c, None, self.dt, False))
+                observer.append(LinearPropagator(a, c, lambda t, b=b: b, self.dt, False))
+            mats = {}
+            for theta in {self._theta(0), self._theta(self.p.damping_steps)}:
+                p = [q._matrices(0, theta) for q in plant]
+                o = [q._matrices(0, theta) for q in observer]
+                mats[theta] = (np.stack([m[0] for m in p]), np.stack([m[0] for m in o]),
+                               np.stack([m[1] for m in o]), np.stack([m[2] for m in o]))
+            self._segment = (frame, mats)
+        return self._segment[1][self._theta(n)]
+
+    def _operator(self, lam_row: np.ndarray) -> np.ndarray:
+        xs = self.x[1:]
+        m = len(xs)
+        c = self.p.eps / self.dx**2
+        a = np.diag(-2 * c + lam_row[1:]) + np.diag(np.full(m - 1, c), 1) + np.diag(np.full(m - 1, c), -1)
+        a[-1, -2] = 2 * c  # ghost node u_{N+1} = u_{N-1} + 2 dx u_x(1)
+        return a
+
+    def _gain(self, g) -> np.ndarray:
+        b = g.p1[1:].copy()
+        b[-1] += 2 * self.p.eps * g.p10 / self.dx
+        return b
+
+    def plant_operator(self, i: int = 0) -> np.ndarray:
+        return self._operator(self.lam[i, 0])
+
+    def observer_gain(self, t: float = 0.0, i: int = 0) -> np.ndarray:
+        frame = min(int(round(t / self.h)), self.lam.shape[1] - 1)
+        return self._gain(observer_gains(self.lam[i, frame], self.x, eps=self.p.eps, refine=self.p.refine))
+
+    def error_operator(self, t: float = 0.0, i: int = 0) -> np.ndarray:
+        return self.plant_operator(i) - np.outer(self.observer_gain(t, i), self.measurement_row())
+
+    def plant_step(self, state, n):
+        s_plant = self._matrices(n)[0]
+        return np.matmul(state[:, None, :], s_plant)[:, 0]
+
+    def observer_step(self, state, n, y_now, y_next, w=None):
+        _, s_obs, g0, g1 = self._matrices(n)
+        out = np.matmul(state[:, None, :], s_obs)[:, 0] + y_next[:, :1] * g1
+        if self._theta(n) != 1.0:
+            out += y_now[:, :1] * g0
+        return out
+
+    def reaction(self) -> np.ndarray:
+        return self.lam[0, 0]
+
+    # --- many plants as one batch (a fleet): instances with the same parameters stack ----
+    def stack_key(self):
+        return ("rd-var", self.variant, tuple(sorted(asdict(self.p).items())), self.lam.shape[1])
+
+    @classmethod
+    def stacked(cls, benches):
+        first = benches[0]
+        return cls(first.variant, lam=np.concatenate([b.lam for b in benches]), **asdict(first.p))
+
+
+def gain_samples(n: int, seed: int, **overrides) -> dict[str, np.ndarray]:
+    """The operator-learning data of the neural gains (issue 22): n lam drawn from the family
+    (drift ignored: one lam each) and their exact gains, {"lam" [n, nx], "p1" [n, nx],
+    "p10" [n]}; seeded, so the same call gives the same arrays."""
+    p = RdVarParams(**{**overrides, "drift": 0.0})
+    x = np.linspace(0, 1, p.nx)
+    lam = sample_family(p, np.random.default_rng(seed), n, x)
+    gains = [observer_gains(row, x, eps=p.eps, refine=p.refine) for row in lam]
+    return {"lam": lam, "p1": np.stack([g.p1 for g in gains]), "p10": np.array([g.p10 for g in gains])}
