@@ -105,7 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "here or in the config file, unless --model-dir gives it)")
     r.add_argument("--plant", action="append", default=[], type=_id("--plant"),
                    help="serve only these plants (repeatable)")
-    r.add_argument("--backend", choices=("onnx", "classical"), default="onnx")
+    r.add_argument("--backend", choices=("onnx", "classical", "neural-gains"), default="onnx",
+                   help="onnx: the neural observer; classical: the PDE observer (a parameter-varying plant's kernel "
+                   "re-solved at every coefficient update); neural-gains: the PDE observer with gains from --gains")
+    r.add_argument("--gains", default=None, metavar="MODEL", help="--backend neural-gains: the gains model, shipped "
+                   "name or .onnx path (default <benchmark>-gains)")
     r.add_argument("--hop", type=POSITIVE_INT, default=None, help="feed-forward: frames a window advances (default W)")
     r.add_argument("--threads", type=_number(int, 1, 256), default=1, help="onnxruntime intra-op threads")
     r.add_argument("--rerun-save", default=None, metavar="FILE.rrd")
@@ -184,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stuck-after", type=POSITIVE_INT, default=None, metavar="K",
                    help="fault: the sensor repeats frame K's measurement from then on")
     p.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
+    p.add_argument("--coeffs-every", type=POSITIVE_INT, default=None, metavar="M",
+                   help="a dataset with drifting coefficients: send them every M frames (default every frame); "
+                   "constant ones go once, before frame 1")
     _zenoh_flags(p, default_mode="client")
     rec = sub.add_parser("record", help="a plain consumer writing measurements, estimates, monitor frames, resets "
                          "and true states to an MCAP recording (observer-sim info / label read it)")
@@ -313,8 +320,8 @@ def _run(args, parser) -> int:
     models_dir = None
     if args.model_dir is not None:
         models_dir = ModelDir.check_folder(args.model_dir)
-        if args.backend == "classical":
-            raise ValueError("--model-dir swaps neural models: not with --backend classical")
+        if args.backend != "onnx":
+            raise ValueError(f"--model-dir swaps neural models: not with --backend {args.backend}")
         newest = newest_model(models_dir, *((info.benchmark, info.kind) if info else (None, None)))
         if newest is None and info is None:
             raise ValueError(f"--model-dir {args.model_dir}: no valid .onnx model there (and no --model)")
@@ -347,7 +354,7 @@ def _run(args, parser) -> int:
                              f"--cluster): not -m {args.mode}")
         args.mode = "client"
     conf = build_config(args.zenoh_config, args.listen, args.connect, args.mode)
-    config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, hop=args.hop,
+    config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, gains=args.gains, hop=args.hop,
                           threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
                           max_batch=args.max_batch,
                           daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
@@ -355,6 +362,7 @@ def _run(args, parser) -> int:
                           cluster_warmup=args.cluster_warmup, lease_s=lease_seconds(conf),
                           canary_frames=args.canary_frames, canary_margin=args.canary_margin,
                           canary_plants=args.canary_plants)
+    config.check_model(info)
     if args.print_config:  # checked as far as it goes without opening a socket
         print(run_config.to_toml(parser, args), end="")
         return 0
@@ -406,11 +414,12 @@ def _replay(args) -> int:
     transport = _transport(args)
     try:
         out = replay(transport, ds, args.instance, args.plant, args.prefix, args.rate, args.truth, args.noise,
-                     args.drop, args.seed, args.wait, faults=faults)
+                     args.drop, args.seed, args.wait, faults=faults, coeffs_every=args.coeffs_every)
     finally:
         transport.close()
+    extra = f", {out['coeff_frames']} coefficient frames" if "coeff_frames" in out else ""
     print(f"replayed instance {args.instance} of {args.file} as plant {args.plant}: {out['sent']} frames sent, "
-          f"{out['dropped']} dropped, {out['seconds']:.2f} s")
+          f"{out['dropped']} dropped{extra}, {out['seconds']:.2f} s")
     return 0
 
 

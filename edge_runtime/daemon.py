@@ -28,13 +28,13 @@ from edge_runtime.keys import KeySpace, check_id, check_prefix
 from edge_runtime.logs import fields
 from edge_runtime.model import ModelInfo
 from edge_runtime.observers import benchmark_problem, push_many, value_bounds
-from edge_runtime.plant import PlantChannel, WarmStart, counter_totals
+from edge_runtime.plant import CoeffRange, PlantChannel, WarmStart, counter_totals
 from edge_runtime.protocol import decode_frame
 from edge_runtime.sinks import EstimatePublisher, Sink
 from edge_runtime.slot import ModelSlot
 from edge_runtime.supervision import Notifier
 
-BACKENDS = ("onnx", "classical")
+BACKENDS = ("onnx", "classical", "neural-gains")
 UNSERVED_IDS_KEPT = 1024  # plant ids refused at the plant limit that the status lists (the count is exact)
 TICK_S = 0.5  # how often the worker lets time pass (stale states, eviction)
 
@@ -51,7 +51,8 @@ class DaemonConfig:
 
     prefix: str = "edge-observer"
     plants: list[str] = field(default_factory=list)  # serve only these (default: any valid id)
-    backend: str = "onnx"  # or "classical"
+    backend: str = "onnx"  # or "classical", "neural-gains" (parameter-varying plants)
+    gains: str | None = None  # neural-gains: the gains model (default: <benchmark>-gains)
     hop: int | None = None  # feed-forward release step (default: the window)
     threads: int = 1  # onnxruntime intra-op threads
     max_plants: int = 64
@@ -127,8 +128,22 @@ class DaemonConfig:
             raise ValueError("--cluster-warmup needs --cluster")
         if self.cluster and self.plants:
             raise ValueError("--cluster shares every plant of the prefix: not with --plant")
+        if self.gains is not None and self.backend != "neural-gains":
+            raise ValueError("--gains names the gains model of --backend neural-gains")
         if self.shadow and self.backend == "classical":
             raise ValueError("--shadow runs the classical observer beside a neural one: not with --backend classical")
+
+    def check_model(self, info: ModelInfo) -> None:
+        """What this configuration cannot do with this model (ValueError, one line): checked by
+        the daemon and by `run --print-config`, before any socket."""
+        if info.coeff_names and self.cluster:
+            # a takeover would need the plant's coefficients, which standbys do not keep yet
+            raise ValueError(f"--cluster does not serve parameter-varying plants yet ({info.path.name} takes "
+                             f"{', '.join(info.coeff_names)})")
+        if self.backend == "neural-gains":
+            from edge_runtime.slot import ModelSlot
+
+            ModelSlot.check_gains(info, self.gains)
 
 
 class Daemon:
@@ -145,18 +160,19 @@ class Daemon:
         self.keys = KeySpace(config.prefix)
         self.id = check_id(config.daemon_id or f"{os.uname().nodename}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
                            "daemon id")
-        if config.backend == "classical" or config.shadow:  # refuse at start, not at every frame
+        if config.backend in ("classical", "neural-gains") or config.shadow:  # refuse at start, not at every frame
             problem = benchmark_problem(info)
             if problem:
                 raise ValueError(f"{'--backend classical' if config.backend == 'classical' else '--shadow'} needs "
                                  f"the PDE observer, and {problem}")
+        config.check_model(info)
         if info.kind == "recurrent" and config.hop is not None:
             raise ValueError("--hop applies to feed-forward models only")
         if info.window is not None and config.hop is not None and config.hop > info.window:
             raise ValueError(f"--hop must be in 1..{info.window} for this model, got {config.hop}")
         # one runner (one onnxruntime session) for every plant: their frames are stepped together
         self.slot = ModelSlot.build(info, config.backend, config.hop, config.threads,
-                                    config.assurance if config.shadow else None, runner)
+                                    config.assurance if config.shadow else None, runner, config.gains)
         self._next_slot: ModelSlot | None = None
         self.generation = 1
         self.bounds = value_bounds(info)
@@ -230,8 +246,10 @@ class Daemon:
     def _new_channel(self, plant: str) -> PlantChannel:
         """(under self.lock)"""
         slot = self.slot
+        coeffs = CoeffRange(slot.info.nx, slot.info.coeff_names, slot.coeff_ranges()) if slot.info.coeff_names else None
         ch = self.channels[plant] = PlantChannel(plant, slot.observer(), slot.info.frame_width,
-                                                 self.config.queue_limit, slot.shadow(), self.stale_after, self.bounds)
+                                                 self.config.queue_limit, slot.shadow(), self.stale_after, self.bounds,
+                                                 coeffs)
         self.unserved.pop(plant, None)
         log.info("new plant %r", plant, extra=fields("plant_new", plant))
         return ch
@@ -332,6 +350,14 @@ class Daemon:
             return
         ch = self.channel(plant) if plant else None
         if ch is not None and ch.offer_reset(payload):
+            self.schedule(ch)
+
+    def _on_coeffs(self, key: str, payload: bytes) -> None:
+        """A parameter-varying plant's coefficients (sensor role): into its queue, in order with
+        its measurements (a plant may announce them before its first frame)."""
+        plant = self._plant(key, "coeffs")
+        ch = self.channel(plant) if plant else None
+        if ch is not None and ch.offer_coeffs(payload):
             self.schedule(ch)
 
     def _on_truth(self, key: str, payload: bytes) -> None:
@@ -615,8 +641,9 @@ class Daemon:
     def subscriptions(self) -> list[tuple[str, object]]:
         """(key expression, handler) of everything the daemon listens to (`start` declares
         them; an in-memory test may too)."""
-        wanted = ["y", "reset"] + (["truth"] if any(s.wants_truth for s in self.sinks) else [])
-        handlers = {"y": self._on_y, "reset": self._on_reset, "truth": self._on_truth}
+        wanted = ["y", "reset"] + (["truth"] if any(s.wants_truth for s in self.sinks) else []) + \
+            (["coeffs"] if self.info.coeff_names else [])
+        handlers = {"y": self._on_y, "reset": self._on_reset, "truth": self._on_truth, "coeffs": self._on_coeffs}
         subs = [(self.keys.subscription(plant, suffix), handlers[suffix])
                 for plant in self.config.plants or [None] for suffix in wanted]
         if self.models is not None:

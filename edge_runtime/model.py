@@ -45,6 +45,10 @@ class ModelInfo:
     outputs: dict
     input_names: list[str] = field(default_factory=list)  # boundary inputs (closed-loop models); [] for none
     control_gain: np.ndarray | None = None  # [nx]: U = gain . estimate (the state feedback), closed-loop models
+    # coefficient-conditioned models (rd-var, issue 22): the plant's functional coefficients fed as
+    # `coeffs` [B, nx, P], and the range of values each had in training ({name: [low, high]})
+    coeff_names: list[str] = field(default_factory=list)
+    coeff_range: dict = field(default_factory=dict)
 
     @property
     def frame_width(self) -> int:
@@ -78,7 +82,7 @@ class ModelInfo:
         return {"name": self.path.stem, "sha256": self.sha256,
                 "benchmark": self.benchmark, "kind": self.kind, "variant": self.meta["variant"], "nx": self.nx,
                 "h": self.h, "state_names": self.state_names, "measurement_names": self.measurement_names,
-                "input_names": self.input_names, "train_data_sha256": self.meta.get("train_data_sha256", "")}
+                "input_names": self.input_names, "coeff_names": self.coeff_names, "train_data_sha256": self.meta.get("train_data_sha256", "")}
 
     def initial_estimate(self) -> np.ndarray:
         """[nx, S] float32 from the `initial_estimate` metadata ("zeros" or a JSON state)."""
@@ -93,24 +97,27 @@ def shipped_models() -> list[Path]:
     return sorted(MODELS_DIR.glob("*.onnx"))
 
 
-def resolve(name_or_path: str) -> Path:
+def resolve(name_or_path: str, folder: Path = MODELS_DIR, what: str = "model") -> Path:
+    """A path as given, or the shipped `<name>.onnx` in `folder` (the observers', or
+    `models/gains` for the gains models)."""
     p = Path(name_or_path)
     if p.suffix == ".onnx" or p.exists():
         if not p.is_file():
-            raise ModelError(f"{name_or_path}: no such model file")
+            raise ModelError(f"{name_or_path}: no such {what} file")
         return p
-    shipped = MODELS_DIR / f"{name_or_path}.onnx"
+    shipped = folder / f"{name_or_path}.onnx"
     if shipped.is_file():
         return shipped
-    names = ", ".join(m.stem for m in shipped_models()) or "none shipped"
-    raise ModelError(f"{name_or_path}: neither a file nor a shipped model ({names})")
+    names = ", ".join(m.stem for m in sorted(folder.glob("*.onnx"))) or "none shipped"
+    raise ModelError(f"{name_or_path}: neither a file nor a shipped {what} ({names})")
 
 
 def contract_io(kind: str, nx: int | None = None, s: int | None = None, m: int | None = None, window=None,
-                time_varying: bool = False, n_inputs: int = 0) -> tuple[dict, dict]:
+                time_varying: bool = False, n_inputs: int = 0, n_coeffs: int = 0) -> tuple[dict, dict]:
     """The ONNX contract, its one definition: input and output names with their shapes
     (None: any size; the batch axis always).  A closed-loop model (recurrent) also takes the
-    boundary inputs applied since the last frame, `u` [B, n_inputs], after `t`."""
+    boundary inputs applied since the last frame, `u` [B, n_inputs], after `t`; a
+    coefficient-conditioned one (recurrent) the plant's coefficients `coeffs` [B, nx, n_coeffs]."""
     if kind == "recurrent":
         inputs = {"u_hat": [None, nx, s], "y": [None, m]}
         outputs = {"u_hat_next": [None, nx, s]}
@@ -123,6 +130,10 @@ def contract_io(kind: str, nx: int | None = None, s: int | None = None, m: int |
         if kind != "recurrent":
             raise ModelError(f"a {kind} model cannot take inputs (closed-loop models are recurrent)")
         inputs["u"] = [None, n_inputs]
+    if n_coeffs:
+        if kind != "recurrent":
+            raise ModelError(f"a {kind} model cannot take coefficients (conditioned models are recurrent)")
+        inputs["coeffs"] = [None, nx, n_coeffs]
     return inputs, outputs
 
 
@@ -148,6 +159,8 @@ def read_model(name_or_path: str) -> ModelInfo:
     except Exception as e:  # noqa: BLE001 - onnxruntime raises several types for a bad file
         raise ModelError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})") from None
     meta = dict(session.get_modelmeta().custom_metadata_map)
+    if meta.get("kind") == "gains":
+        raise ModelError(f"{path}: a gains model (kind gains), not an observer: --backend neural-gains --gains takes it")
     missing = [k for k in REQUIRED_KEYS if k not in meta]
     if missing:
         raise ModelError(f"{path}: metadata lacks {', '.join(missing)}")
@@ -167,6 +180,11 @@ def read_model(name_or_path: str) -> ModelInfo:
         gain = np.asarray(json.loads(meta["control_gain"]), np.float32) if meta.get("control_gain") else None
         if not isinstance(input_names, list) or (gain is not None and gain.shape != (nx,)):
             raise ValueError("input_names must be a list and control_gain nx values")
+        coeff_names = json.loads(meta.get("coeff_names") or "[]")
+        coeff_range = json.loads(meta.get("coeff_range") or "{}")
+        if not isinstance(coeff_names, list) or sorted(coeff_range) != sorted(coeff_names) or any(
+                len(v) != 2 or not float(v[0]) <= float(v[1]) for v in coeff_range.values()):
+            raise ValueError("coeff_names must be a list and coeff_range a [low, high] for each")
     except (ValueError, TypeError, json.JSONDecodeError) as e:
         raise ModelError(f"{path}: malformed metadata ({e})") from None
     if x.shape != (nx,):
@@ -175,7 +193,8 @@ def read_model(name_or_path: str) -> ModelInfo:
         raise ModelError(f"{path}: a {kind} model needs a window in its metadata")
     got_in = {i.name: _shape(i) for i in session.get_inputs()}
     got_out = {o.name: _shape(o) for o in session.get_outputs()}
-    want_in, want_out = contract_io(kind, nx, len(states), len(measurements), window, time_varying, len(input_names))
+    want_in, want_out = contract_io(kind, nx, len(states), len(measurements), window, time_varying, len(input_names),
+                                    len(coeff_names))
     for label, got, want in (("input", got_in, want_in), ("output", got_out, want_out)):
         if set(got) != set(want):
             raise ModelError(f"{path}: {label}s are {sorted(got)}, the {kind} contract wants {sorted(want)}")
@@ -183,4 +202,5 @@ def read_model(name_or_path: str) -> ModelInfo:
             if len(got[name]) != len(shape) or any(w is not None and g != w for g, w in zip(got[name], shape)):
                 raise ModelError(f"{path}: {label} {name} has shape {got[name]}, the contract wants {shape}")
     return ModelInfo(path, meta, meta["benchmark"], kind, nx, x, h, window, states, measurements, time_varying,
-                     test_err, got_in, got_out, input_names, gain)
+                     test_err, got_in, got_out, input_names, gain, coeff_names,
+                     {k: [float(v[0]), float(v[1])] for k, v in coeff_range.items()})

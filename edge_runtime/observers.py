@@ -5,12 +5,21 @@
 
 `RecurrentOnnx` advances one frame per measurement; `WindowOnnx` collects W measurements,
 runs the feed-forward model from the estimate at the window's start and releases `hop`
-frames; `Classical` runs `sim`'s streaming PDE observer.  Time-varying models get the
-time of their input frame since the plant's start (or its last reset).
+frames; `Classical` runs `sim`'s streaming PDE observer; `NeuralGains` runs it with gains
+from a gains model.  Time-varying models get the time of their input frame since the plant's
+start (or its last reset).
+
+Parameter-varying plants (rd-var, issue 22): `set_coeffs(values [nx, P])` gives a plant its
+coefficients; it takes effect at the next frame and keeps the estimate.  The conditioned model
+takes them as an input; `Classical` re-solves the kernel (sim) and rebuilds its propagator;
+`NeuralGains` predicts the gains and rebuilds it.  Each returns what the update cost, in ms
+(`solve_ms` / `predict_ms`, `build_ms`).  Until a plant's first coefficients arrive its
+observer `needs_coeffs`.
 """
 from __future__ import annotations
 
 import functools
+import time
 
 import numpy as np
 
@@ -24,6 +33,17 @@ class _Base:
         self.frame = 0  # index of the newest estimate released
         self.state = info.initial_estimate()
         self.from_stream = True  # the initial estimate is still to be taken from the stream's first frame
+        self.coeffs: np.ndarray | None = None  # [nx, P]: the plant's coefficients (conditioned plants)
+
+    @property
+    def needs_coeffs(self) -> bool:
+        """A plant of a coefficient-conditioned model whose coefficients have not arrived."""
+        return bool(self.info.coeff_names) and self.coeffs is None
+
+    def set_coeffs(self, values: np.ndarray) -> dict:
+        """The plant's coefficients from the next frame on; what the update cost (ms)."""
+        self.coeffs = np.asarray(values, np.float32).reshape(self.info.nx, len(self.info.coeff_names)).copy()
+        return {}
 
     def reset(self, u_hat0: np.ndarray | None = None) -> None:
         state = self.info.initial_estimate() if u_hat0 is None else np.asarray(u_hat0, dtype=np.float32)
@@ -60,7 +80,8 @@ class RecurrentOnnx(_Base):
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
         self._start(y)
-        self.state = self.runner.step(self.state[None], np.asarray(y)[None], self.frame * self.info.h)[0]
+        self.state = self.runner.step(self.state[None], np.asarray(y)[None], self.frame * self.info.h,
+                                      None if self.coeffs is None else self.coeffs[None])[0]
         self.frame += 1
         return [self.state]
 
@@ -79,8 +100,9 @@ class RecurrentOnnx(_Base):
                 continue
             group = [observers[i] for i in idx]
             runner, h = group[0].runner, group[0].info.h
+            coeffs = np.stack([o.coeffs for o in group]) if group[0].info.coeff_names else None
             states = runner.step(np.stack([o.state for o in group]), np.stack([ys[i] for i in idx]),
-                                 np.array([o.frame * h for o in group]))
+                                 np.array([o.frame * h for o in group]), coeffs)
             for i, o, state in zip(idx, group, states):
                 o.state, o.frame = state, o.frame + 1
                 out[i] = [state]
@@ -177,9 +199,33 @@ class Classical(_Base):
         from sim.simulate import StreamingObserver
 
         super().__init__(info)
-        self.bench = _shared_benchmark(info.benchmark, info.meta["variant"])
+        # a parameter-varying plant gets its own benchmark with its first coefficients (set_coeffs)
+        self.bench = None if info.coeff_names else _shared_benchmark(info.benchmark, info.meta["variant"])
         self._make = StreamingObserver
         self.reset()
+
+    def set_coeffs(self, values: np.ndarray) -> dict:
+        """Re-solve the plant's gains for its new coefficients and rebuild its propagator; the
+        stream keeps its state, measurement and clock."""
+        super().set_coeffs(values)
+        from sim import make_benchmark
+
+        kw = {name: self.coeffs[:, i].astype(np.float64) for i, name in enumerate(self.info.coeff_names)}
+        t0 = time.perf_counter()
+        gains = make_benchmark(self.info.benchmark, self.info.meta["variant"], **kw).gains()
+        t1 = time.perf_counter()
+        cost = self._rebuild(kw, (np.stack([g.p1 for g in gains]), np.array([g.p10 for g in gains])))
+        return {"solve_ms": (t1 - t0) * 1e3, **cost}
+
+    def _rebuild(self, kw: dict, gains) -> dict:
+        from sim import make_benchmark
+
+        t0 = time.perf_counter()
+        self.bench = make_benchmark(self.info.benchmark, self.info.meta["variant"], gains=gains, **kw)
+        self.bench.prepare()
+        if self.stream is not None:
+            self.stream.bench = self.bench  # the next frame steps with the new operators
+        return {"build_ms": (time.perf_counter() - t0) * 1e3}
 
     def reset(self, u_hat0=None) -> None:
         super().reset(u_hat0)
@@ -229,6 +275,23 @@ class Classical(_Base):
         return out
 
 
+class NeuralGains(Classical):
+    """The PDE observer with gains predicted by a gains model (`edge_runtime.gains`): the
+    observer's structure, the gains approximated."""
+
+    def __init__(self, info: ModelInfo, gains_runner):
+        super().__init__(info)
+        self.gains_runner = gains_runner
+
+    def set_coeffs(self, values: np.ndarray) -> dict:
+        _Base.set_coeffs(self, values)
+        kw = {name: self.coeffs[:, i].astype(np.float64) for i, name in enumerate(self.info.coeff_names)}
+        t0 = time.perf_counter()
+        p1, p10 = self.gains_runner.predict(self.coeffs[None])
+        t1 = time.perf_counter()
+        return {"predict_ms": (t1 - t0) * 1e3, **self._rebuild(kw, (p1, p10))}
+
+
 def _captured(fn, *args):
     """fn(*args), or the exception it raised: one plant's failure stays that plant's."""
     try:
@@ -238,10 +301,12 @@ def _captured(fn, *args):
 
 
 def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, runner: OnnxRunner | None = None,
-                  threads: int = 1):
+                  threads: int = 1, gains_runner=None):
     """One plant's observer; plants that share `runner` are stepped together."""
     if backend == "classical":
         return Classical(info)
+    if backend == "neural-gains":
+        return NeuralGains(info, gains_runner)
     runner = runner or OnnxRunner(info, threads=threads)
     if info.kind == "recurrent":
         return RecurrentOnnx(info, runner)

@@ -45,7 +45,7 @@ from edge_runtime.protocol import Frame, FrameError, decode_frame
 
 REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non_finite", "out_of_range",
                   "reserved_flags", "duplicate", "out_of_order", "time_backwards", "reset_shape", "reset_non_finite",
-                  "reset_out_of_range")
+                  "reset_out_of_range", "no_coeffs", "coeffs_shape", "coeffs_non_finite", "coeffs_out_of_range", "coeffs_failed")
 # an accepted frame whose estimate is not published (the observer restarts, or assurance withholds it)
 ESTIMATE_FAILURES = ("non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded")
 HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale")
@@ -86,6 +86,37 @@ class Reset(NamedTuple):
 
     def apply(self, ch: "PlantChannel") -> None:
         ch._requested_reset(self.state)
+
+
+class Coefficients(NamedTuple):
+    """A parameter-varying plant's coefficients [nx, P] (validated at intake): the observer
+    (and the shadow) use them from the next measurement on."""
+    values: np.ndarray
+    frames = 1
+    droppable = True
+
+    def apply(self, ch: "PlantChannel") -> None:
+        ch._set_coeffs(self.values)
+
+
+class CoeffRange:
+    """What a plant's coefficient frame must be: nx * P finite values (node-major, then
+    coefficient), each coefficient inside the range the model was trained on."""
+
+    def __init__(self, nx: int, names: list[str], ranges: dict):
+        self.nx, self.names = nx, list(names)
+        self.low = np.array([ranges[n][0] for n in self.names], np.float64)
+        self.high = np.array([ranges[n][1] for n in self.names], np.float64)
+
+    def problem(self, values: np.ndarray) -> str | None:
+        if values.size != self.nx * len(self.names):
+            return "coeffs_shape"
+        if not np.all(np.isfinite(values)):
+            return "coeffs_non_finite"
+        v = values.reshape(self.nx, len(self.names))
+        if np.any(v < self.low) or np.any(v > self.high):
+            return "coeffs_out_of_range"
+        return None
 
 
 class WarmStart(NamedTuple):
@@ -135,9 +166,12 @@ class Bounds:
 
 class PlantChannel:
     def __init__(self, plant: str, observer, measurements: int, queue_limit: int = 64, shadow=None,
-                 stale_after: float | None = None, bounds: Bounds | None = None):
+                 stale_after: float | None = None, bounds: Bounds | None = None, coeff_range: CoeffRange | None = None):
         self.plant, self.observer, self.measurements = plant, observer, measurements
         self.bounds = bounds
+        self.coeff_range = coeff_range  # None: the model takes no coefficients (a coeffs frame is refused)
+        self.coeff_updates: list = []  # [(what the update cost, {ms}), ...] the last few (the worker's)
+        self.coeff_count = 0
         self.shadow = shadow  # edge_runtime.assurance.Shadow, or None
         self.stale_after = stale_after  # seconds without an accepted frame before the plant is `stale`
         self.last_accepted: float | None = None  # time.monotonic()
@@ -191,6 +225,34 @@ class PlantChannel:
         else:
             return self._enqueue(Reset(frame.values.reshape(self.state_shape)))
         return False
+
+    def offer_coeffs(self, payload: bytes) -> bool:
+        """A coefficient frame: validated here (shape, finite, the model's training range), then
+        queued in order with the measurements."""
+        frame = self._decode(payload)
+        if frame is None:
+            return False
+        problem = "coeffs_shape" if self.coeff_range is None else self.coeff_range.problem(frame.values)
+        if problem is None and frame.flags:
+            problem = "reserved_flags"
+        if problem:
+            self.rejected_intake[problem] += 1
+            return False
+        return self._enqueue(Coefficients(frame.values.reshape(self.coeff_range.nx, -1).astype(np.float64)))
+
+    def _set_coeffs(self, values: np.ndarray) -> None:
+        """Worker: the observer (and the shadow's PDE observer) take the new coefficients."""
+        self.counters["accepted"] += 1
+        try:
+            cost = self.observer.set_coeffs(values)
+            if self.shadow is not None:
+                self.shadow.pde.set_coeffs(values)
+        except (ValueError, ArithmeticError, RuntimeError):  # e.g. a kernel that does not converge
+            self.rejected["coeffs_failed"] += 1  # the plant keeps its previous coefficients
+            self.counters["accepted"] -= 1
+            return
+        self.coeff_count += 1
+        self.coeff_updates = (self.coeff_updates + [{k: round(v, 3) for k, v in cost.items()}])[-8:]
 
     def _decode(self, payload: bytes) -> Frame | None:
         self.counters["received"] += 1
@@ -278,6 +340,8 @@ class PlantChannel:
     def validate(self, frame: Frame) -> str | None:
         if frame.values.size != self.measurements:
             return "count"
+        if self.coeff_range is not None and self.observer.needs_coeffs:
+            return "no_coeffs"
         if frame.flags:
             return "reserved_flags"
         values = frame.values.tolist()  # a few floats: plain comparisons beat numpy's per-call cost
@@ -365,6 +429,12 @@ class PlantChannel:
             self.counters["stale"] += 1
         self.was_stale = stale
 
+    def _coeff_status(self) -> dict:
+        """updates applied, and the last update's cost (ms): the kernel solve (classical), the
+        gains prediction (neural-gains), the propagator build."""
+        return {"updates": self.coeff_count, "last_ms": self.coeff_updates[-1] if self.coeff_updates else None,
+                "waiting": bool(self.observer.needs_coeffs)}
+
     def silent_for(self, now: float) -> float:
         """Seconds since the last accepted frame (since the channel began, if none yet)."""
         return now - (self.last_accepted if self.last_accepted is not None else self.created)
@@ -401,6 +471,7 @@ class PlantChannel:
             "stale": self.counters["stale"],
             "takeovers_warm": self.counters["takeovers_warm"], "takeovers_cold": self.counters["takeovers_cold"],
             **({"monitor": self.shadow.status()} if self.shadow is not None else {}),
+            **({"coeffs": self._coeff_status()} if self.coeff_range is not None else {}),
             "latency_us": None if lat is None else {"p50": float(np.percentile(lat, 50) * 1e6),
                                                     "p99": float(np.percentile(lat, 99) * 1e6), "n": int(lat.size)},
         }

@@ -52,10 +52,16 @@ def check_replay(dataset, instance: int, rate: float | None, noise: float, drop:
 
 def replay(transport, dataset, instance: int, plant: str, prefix: str = "edge-observer", rate: float | None = None,
            truth: bool = False, noise: float = 0.0, drop: float = 0.0, seed: int = 0, wait: float = 10.0,
-           start_seq: int = 1, faults: Faults = Faults()) -> dict:
+           start_seq: int = 1, faults: Faults = Faults(), coeffs_every: int | None = None) -> dict:
     """Frames 1..K of one instance: y on <prefix>/<plant>/y (seq = start_seq + k - 1, t = k h),
     optionally the true state on <prefix>/<plant>/truth, at `rate` Hz (default 1/h), with
-    `faults` applied (the truth is scaled too: it is the plant at that operating point)."""
+    `faults` applied (the truth is scaled too: it is the plant at that operating point).
+
+    A dataset with coefficients (rd-var) also sends them on <prefix>/<plant>/coeffs, before the
+    frame whose step they govern: the coefficients of frame k - 1 before y_k (the plant held
+    them over that interval).  Constant ones go once, before frame 1; drifting ones
+    ([N, K+1, nx, P]) before every frame, or every `coeffs_every` frames (a slower parameter
+    feed: the observer keeps the last ones in between)."""
     check_replay(dataset, instance, rate, noise, drop, faults, truth)
     rng = np.random.default_rng(seed)
     rate = rate or 1.0 / dataset.h
@@ -65,13 +71,22 @@ def replay(transport, dataset, instance: int, plant: str, prefix: str = "edge-ob
         raise ConnectionError(f"no daemon subscribed to {key_y} within {wait:g} s")
     if truth:
         transport.wait_matched(key_truth, 1.0)
-    sent = dropped = 0
+    coeffs = getattr(dataset, "coeffs", None)
+    if coeffs is not None:
+        coeffs = coeffs[instance] if coeffs.ndim == 4 else coeffs[instance][None]  # [K+1 or 1, nx, P]
+        key_coeffs = keys.key(plant, "coeffs")
+        transport.wait_matched(key_coeffs, 1.0)
+    every = coeffs_every or 1
+    sent = dropped = coeff_frames = 0
     start = time.perf_counter()
     for k in range(1, len(dataset.t)):
         due = start + (k - 1) / rate
         while (delay := due - time.perf_counter()) > 0:
             time.sleep(min(delay, 0.002) if delay > 0.002 else 0)
         seq, t = start_seq + k - 1, float(dataset.t[k])
+        if coeffs is not None and (k == 1 or (len(coeffs) > 1 and (k - 1) % every == 0)):
+            transport.put(key_coeffs, encode_frame(seq, float(dataset.t[k - 1]), coeffs[min(k - 1, len(coeffs) - 1)]))
+            coeff_frames += 1
         if truth:
             transport.put(key_truth, encode_frame(seq, t, faults.scale * dataset.u[instance, k]))
         if drop and rng.random() < drop:
@@ -82,4 +97,5 @@ def replay(transport, dataset, instance: int, plant: str, prefix: str = "edge-ob
             y = y + noise * rng.standard_normal(y.shape)
         transport.put(key_y, encode_frame(seq, t, y))
         sent += 1
-    return {"sent": sent, "dropped": dropped, "seconds": time.perf_counter() - start}
+    return {"sent": sent, "dropped": dropped, "seconds": time.perf_counter() - start,
+            **({"coeff_frames": coeff_frames} if coeffs is not None else {})}

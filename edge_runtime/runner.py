@@ -6,10 +6,13 @@ checks, the benchmarks and the export's parity check all go through it, so the p
 exercises the runtime's real path.  A runner owns its onnxruntime session and its thread
 settings (`edge_runtime.model.make_session`); `ModelInfo` holds none.
 
-    step(u_hat [B, nx, S], y [B, M], t [B] | None)         -> u_hat_next [B, nx, S]   (recurrent;
-                                                            a closed-loop model: y [B, M + P])
+    step(u_hat [B, nx, S], y [B, M], t [B] | None, coeffs [B, nx, P] | None)
+                                                         -> u_hat_next [B, nx, S]   (recurrent;
+                                                            a closed-loop model: y [B, M + P];
+                                                            a conditioned one: coeffs)
     window(u_hat0 [B, nx, S], y [B, W, M], t0 [B] | None)  -> u_hat [B, W, nx, S]     (feed-forward)
-    rollout(u_hat0 [B, nx, S], y [B, K, M])                -> [B, K', nx, S]          (frames 1..K)
+    rollout(u_hat0 [B, nx, S], y [B, K, M], coeffs [B, K, nx, P] | None)
+                                                         -> [B, K', nx, S]          (frames 1..K)
 
 Time: a time-varying model (rd-pt) sees the time of its INPUT estimate since the plant's
 start: t = k h for the step from frame k to k + 1, t0 = the window's start frame x h, held at
@@ -40,12 +43,13 @@ class OnnxRunner:
             self.t_max = np.float32((info.horizon_frames - 1) * info.h)
         except Exception:  # noqa: BLE001 - a model without horizon_frames: no clamp
             self.t_max = np.float32(np.inf)
-        self.names = list(contract_io(info.kind, time_varying=info.time_varying,
-                                      n_inputs=len(info.input_names))[0])  # state, y[, t][, u]
+        self.names = list(contract_io(info.kind, time_varying=info.time_varying, n_inputs=len(info.input_names),
+                                      n_coeffs=len(info.coeff_names))[0])  # state, y[, t][, u][, coeffs]
 
-    def feed(self, state: np.ndarray, y: np.ndarray, t=None) -> dict:
+    def feed(self, state: np.ndarray, y: np.ndarray, t=None, coeffs=None) -> dict:
         """The input dict of one call; `t` (None: 0) only for time-varying models.  `y` holds a
-        frame's values: a closed-loop model's inputs follow its measurements, fed as `u`."""
+        frame's values: a closed-loop model's inputs follow its measurements, fed as `u`.
+        `coeffs` [B, nx, P]: a conditioned model's plant coefficients (required there)."""
         state = np.asarray(state, dtype=np.float32)
         y = np.asarray(y, dtype=np.float32)
         m = self.info.measurements
@@ -58,22 +62,29 @@ class OnnxRunner:
                 np.ascontiguousarray(np.broadcast_to(np.minimum(np.asarray(t, np.float32), self.t_max), (b,)))
         if self.info.input_names:
             feed["u"] = np.ascontiguousarray(y[..., m:])
+        if self.info.coeff_names:
+            if coeffs is None:
+                raise ValueError(f"{self.info.path.name} is conditioned on {', '.join(self.info.coeff_names)}: "
+                                 "no coefficients given")
+            feed["coeffs"] = np.ascontiguousarray(np.broadcast_to(np.asarray(coeffs, np.float32), state.shape[:2] + (
+                len(self.info.coeff_names),)))
         return feed
 
-    def step(self, u_hat, y, t=None) -> np.ndarray:
-        return self.session.run(None, self.feed(u_hat, y, t))[0]
+    def step(self, u_hat, y, t=None, coeffs=None) -> np.ndarray:
+        return self.session.run(None, self.feed(u_hat, y, t, coeffs))[0]
 
     def window(self, u_hat0, y, t0=None) -> np.ndarray:
         return self.session.run(None, self.feed(u_hat0, y, t0))[0]
 
-    def rollout(self, u_hat0, y) -> np.ndarray:
-        """Estimates of frames 1..K from u_hat0 and the measurements of frames 1..K;
-        feed-forward: consecutive whole windows, each from the previous window's last estimate."""
+    def rollout(self, u_hat0, y, coeffs=None) -> np.ndarray:
+        """Estimates of frames 1..K from u_hat0 and the measurements of frames 1..K (and a
+        conditioned model's coefficients at those frames); feed-forward: consecutive whole
+        windows, each from the previous window's last estimate."""
         h, k_total = self.info.h, y.shape[1]
         if self.info.kind == "recurrent":
             state, outs = np.asarray(u_hat0, np.float32), []
             for k in range(k_total):
-                state = self.step(state, y[:, k], k * h)
+                state = self.step(state, y[:, k], k * h, None if coeffs is None else coeffs[:, k])
                 outs.append(state)
             return np.stack(outs, axis=1)
         w, start, outs = self.info.window, np.asarray(u_hat0, np.float32), []

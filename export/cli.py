@@ -1,5 +1,7 @@
 """`export-onnx RUN_DIR --out FILE.onnx [--verify DATASET.npz] [--opset N]`: export an evaluated
-run to the ONNX contract and check torch-vs-onnxruntime parity (exit 1 when it fails)."""
+run to the ONNX contract and check torch-vs-onnxruntime parity (exit 1 when it fails).  A
+neural-gains run (`observer-train gains`) exports to the gains contract, checked on its own
+held-out lam."""
 from __future__ import annotations
 
 import argparse
@@ -21,7 +23,14 @@ def main(argv: list[str] | None = None) -> int:
     from train.run import RunError
 
     try:
-        path, rows = export(args.run_dir, args.out, args.verify, args.opset or DEFAULT_OPSET)
+        from train.gains import is_gains_run
+
+        if is_gains_run(args.run_dir):
+            from export.gains import export_gains
+
+            path, rows = export_gains(args.run_dir, args.out, args.opset or DEFAULT_OPSET)
+        else:
+            path, rows = export(args.run_dir, args.out, args.verify, args.opset or DEFAULT_OPSET)
     except (RunError, DatasetError, ModelError, ValueError, OSError) as e:
         print(f"{PROG}: error: {e}".splitlines()[0], file=sys.stderr)
         return 2

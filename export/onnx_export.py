@@ -75,6 +75,13 @@ class _TimedRecurrentWithInputs(_RecurrentWithInputs):
         return self.model(u_hat, torch.cat([y, u], dim=-1), t)
 
 
+class _RecurrentWithCoeffs(_Recurrent):
+    """A coefficient-conditioned model (rd-var): the plant's coefficients `coeffs` [B, nx, P]."""
+
+    def forward(self, u_hat, y, coeffs):
+        return self.model(u_hat, y, None, coeffs)
+
+
 class _Window(nn.Module):
     def __init__(self, model):
         super().__init__()
@@ -118,31 +125,40 @@ def _metadata(model, meta: dict, run: Path) -> dict:
         **({"input_names": json.dumps(meta["input_names"]),
             "control_gain": json.dumps(np.asarray(bench.control_row(), np.float64).tolist()),
             "control_damping": repr(float(bench.control_damping))} if meta.get("input_names") else {}),
+        # conditioned models: the coefficients fed as `coeffs`, and the range they had in training
+        **({"coeff_names": json.dumps(meta["coeff_names"]), "coeff_range": json.dumps(meta["coeff_range"])}
+           if meta.get("coeff_names") else {}),
     }
 
 
 def _example_inputs(model, kind, meta, batch: int, data: ObserverData | None, gen: torch.Generator):
     nx, s, m = meta["shape"]
     w = model.config.window or meta["frames"]
+    n = model.norm
     if data is not None:
         idx = torch.arange(min(batch, data.n))
         u0 = data.u_hat[idx, 0]
         y = data.y[idx, 1:] if kind == "recurrent" else data.y[idx, 1:w + 1]
+        c = None if data.coeffs is None else data.coeffs[idx, 1:]
     else:  # drawn from the training statistics
-        n = model.norm
         u0 = n.u_mean + n.u_std * torch.randn(batch, nx, s, generator=gen)
         steps = meta["frames"] if kind == "recurrent" else w
         y = n.y_mean + n.y_std * torch.randn(batch, steps, m, generator=gen)
-    return u0, y
+        c = None
+        if model.coeffs:  # one smooth coefficient profile per instance, held over the horizon
+            c = n.c_mean + n.c_std * torch.rand(batch, 1, 1, model.coeffs, generator=gen) * \
+                torch.cos(torch.pi * torch.linspace(0, 1, nx))[None, None, :, None]
+            c = c.expand(batch, steps, nx, model.coeffs)
+    return u0, y, c
 
 
 @torch.no_grad()
-def _run_torch(model, kind, u0, y, h):
+def _run_torch(model, kind, u0, y, h, coeffs=None):
     """The torch reference of the parity check: the training side's own rollout (recurrent)
     or one window from t = 0 (feed-forward; y holds its W frames)."""
     t0 = torch.zeros(u0.shape[0])
     if kind == "recurrent":
-        return recurrent_rollout(model, u0, y, t0, h).numpy()
+        return recurrent_rollout(model, u0, y, t0, h, coeffs).numpy()
     return model(u0, y, t0).numpy()
 
 
@@ -152,9 +168,10 @@ def parity(model, kind, meta, path: Path, data: ObserverData | None, batch: int 
     gen = torch.Generator().manual_seed(0)
     rows = []
     for b in (batch, 1):
-        u0, y = _example_inputs(model, kind, meta, b, data, gen)
-        ref = _run_torch(model, kind, u0, y, meta["h"])
-        got = runner.rollout(u0.numpy(), y.numpy()) if kind == "recurrent" else runner.window(u0.numpy(), y.numpy(), 0.0)
+        u0, y, c = _example_inputs(model, kind, meta, b, data, gen)
+        ref = _run_torch(model, kind, u0, y, meta["h"], c)
+        got = runner.rollout(u0.numpy(), y.numpy(), None if c is None else c.numpy()) if kind == "recurrent" else \
+            runner.window(u0.numpy(), y.numpy(), 0.0)
         diff = np.abs(got - ref)
         per = np.sqrt((diff**2).reshape(len(ref), -1).sum(1)) / np.sqrt((ref**2).reshape(len(ref), -1).sum(1)).clip(1e-12)
         rows.append({"batch": int(u0.shape[0]), "what": "rollout over the horizon" if kind == "recurrent" else "window",
@@ -179,19 +196,25 @@ def export(run_dir, out, verify=None, opset: int = DEFAULT_OPSET) -> tuple[Path,
     for layer in model.modules():
         if isinstance(layer, FNO1d):
             layer.freeze_for_export()
-    n_inputs = len(meta.get("input_names") or [])
-    if n_inputs and kind != "recurrent":
-        raise RunError(f"{run}: a {kind} model with inputs has no ONNX contract (closed-loop models are recurrent)")
-    if n_inputs:
+    n_inputs, n_coeffs = len(meta.get("input_names") or []), len(meta.get("coeff_names") or [])
+    if (n_inputs or n_coeffs) and kind != "recurrent":
+        raise RunError(f"{run}: a {kind} model with inputs or coefficients has no ONNX contract (they are recurrent)")
+    if n_coeffs and (n_inputs or model.uses_time):
+        raise RunError(f"{run}: a conditioned model with inputs or a time channel has no ONNX contract yet")
+    if n_coeffs:
+        wrapper = _RecurrentWithCoeffs(model).eval()
+    elif n_inputs:
         wrapper = (_TimedRecurrentWithInputs if model.uses_time else _RecurrentWithInputs)(model).eval()
     else:
         wrapper = (_Recurrent if kind == "recurrent" else _Window)(model).eval()
     gen = torch.Generator().manual_seed(0)
-    u0, y = _example_inputs(model, kind, meta, 2, None, gen)
+    u0, y, c = _example_inputs(model, kind, meta, 2, None, gen)
     y = y[:, 0] if kind == "recurrent" else y
     m = y.shape[-1] - n_inputs
-    args = (u0, y[..., :m]) + ((torch.zeros(2),) if model.uses_time else ()) + ((y[..., m:],) if n_inputs else ())
-    inputs, outputs = (list(names) for names in contract_io(kind, time_varying=model.uses_time, n_inputs=n_inputs))
+    args = (u0, y[..., :m]) + ((torch.zeros(2),) if model.uses_time else ()) + ((y[..., m:],) if n_inputs else ()) + \
+        ((c[:, 0].contiguous(),) if n_coeffs else ())
+    inputs, outputs = (list(names) for names in contract_io(kind, time_varying=model.uses_time, n_inputs=n_inputs,
+                                                              n_coeffs=n_coeffs))
     batch = torch.export.Dim("batch", min=1)
     dynamic = {name: {0: batch} for name in inputs}  # the wrappers' argument names are the contract's
     tmp = out.with_suffix(".tmp.onnx")

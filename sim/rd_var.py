@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from sim.kernels import observer_gains
+from sim.kernels import ObserverGains, observer_gains
 from sim.linear import LinearPropagator
 from sim.rd_exp import RdExp, RdExpParams, lam as sech2_lam
 
@@ -109,9 +109,11 @@ class RdVar(RdExp):
     scheme = RdExp.scheme + "; per-instance gains from sim.kernels"
     chunks_in_processes = True  # the kernel solves are per instance: one core per process
 
-    def __init__(self, variant: str = "design", lam=None, **overrides):
+    def __init__(self, variant: str = "design", lam=None, gains=None, **overrides):
         """`lam`: values on the grid, [nx] or [B, nx] (constant) or [B, K+1, nx] (one per frame,
-        held over the frame's interval); None: rd-exp's sech^2 lam (alpha 4, beta 2)."""
+        held over the frame's interval); None: rd-exp's sech^2 lam (alpha 4, beta 2).
+        `gains`: (p1 [B, nx], p10 [B]) to run the observer with instead of the kernel solver's
+        (the neural-gains backend; constant lam only)."""
         params = RdVarParams(**overrides)
         self._setup(variant, ("design",), params, unknown=slice(1, params.nx))
         if lam is None:
@@ -125,8 +127,17 @@ class RdVar(RdExp):
         if not np.all(np.isfinite(lam)):
             raise ValueError("rd-var: lam is not finite")
         self.lam = lam  # [B, 1 or K+1, nx]
+        self._given = None
+        if gains is not None:
+            p1, p10 = (np.asarray(a, np.float64) for a in gains)
+            p1, p10 = p1.reshape(-1, params.nx), p10.reshape(-1)
+            if lam.shape[1] != 1 or len(p1) != len(lam) or len(p10) != len(lam) or not (
+                    np.all(np.isfinite(p1)) and np.all(np.isfinite(p10))):
+                raise ValueError(f"rd-var: gains must be finite (p1 [B, nx], p10 [B]) for the {len(lam)} instance(s) "
+                                 "of a constant lam")
+            self._given = [ObserverGains(a, float(b), 0) for a, b in zip(p1, p10)]
         self._theta = lambda n: 1.0 if n < self.p.damping_steps else 0.5
-        self._segment = None  # (frame, matrices): the stepping matrices of one lam, built lazily
+        self._segments: dict = {}  # "plant" / "observer" -> (frame, matrices of that frame's lam), built lazily
 
     def params_dict(self) -> dict:
         return asdict(self.p)
@@ -143,25 +154,30 @@ class RdVar(RdExp):
     # --- one lam per frame: the stepping matrices of its segment ----------------------
     def gains(self, frame: int = 0) -> list:
         """The observer's gains (`sim.kernels.ObserverGains`) of every instance at a frame."""
+        if self._given is not None:
+            return self._given
         lam = self.lam[:, min(frame, self.lam.shape[1] - 1)]
         return [observer_gains(row, self.x, eps=self.p.eps, refine=self.p.refine) for row in lam]
 
-    def _matrices(self, n: int):
+    def _matrices(self, n: int, which: str):
+        """The stepping matrices of step n for "plant" (S [B, n, n]) or "observer" (S, g0, g1),
+        built at the first step of each lam's frame segment (one segment for a constant lam)."""
         frame = 0 if self.lam.shape[1] == 1 else min(n // self.steps_per_frame, self.lam.shape[1] - 1)
-        if self._segment is None or self._segment[0] != frame:
-            plant, observer = [], []
-            for row, g in zip(self.lam[:, frame], self.gains(frame)):
-                a, c, b = self._operator(row), self.measurement_row(), self._gain(g)
-                plant.append(LinearPropagator(a, c, None, self.dt, False))
-                observer.append(LinearPropagator(a, c, lambda t, b=b: b, self.dt, False))
+        segment = self._segments.get(which)
+        if segment is None or segment[0] != frame:
+            c = self.measurement_row()
+            rows = self.lam[:, frame]
+            if which == "plant":
+                props = [LinearPropagator(self._operator(row), c, None, self.dt, False) for row in rows]
+            else:
+                props = [LinearPropagator(self._operator(row), c, lambda t, b=self._gain(g): b, self.dt, False)
+                         for row, g in zip(rows, self.gains(frame))]
             mats = {}
             for theta in {self._theta(0), self._theta(self.p.damping_steps)}:
-                p = [q._matrices(0, theta) for q in plant]
-                o = [q._matrices(0, theta) for q in observer]
-                mats[theta] = (np.stack([m[0] for m in p]), np.stack([m[0] for m in o]),
-                               np.stack([m[1] for m in o]), np.stack([m[2] for m in o]))
-            self._segment = (frame, mats)
-        return self._segment[1][self._theta(n)]
+                m = [q._matrices(0, theta) for q in props]
+                mats[theta] = tuple(np.stack([x[j] for x in m]) if m[0][j] is not None else None for j in range(3))
+            segment = self._segments[which] = (frame, mats)
+        return segment[1][self._theta(n)]
 
     def _operator(self, lam_row: np.ndarray) -> np.ndarray:
         xs = self.x[1:]
@@ -181,17 +197,19 @@ class RdVar(RdExp):
 
     def observer_gain(self, t: float = 0.0, i: int = 0) -> np.ndarray:
         frame = min(int(round(t / self.h)), self.lam.shape[1] - 1)
+        if self._given is not None:
+            return self._gain(self._given[i])
         return self._gain(observer_gains(self.lam[i, frame], self.x, eps=self.p.eps, refine=self.p.refine))
 
     def error_operator(self, t: float = 0.0, i: int = 0) -> np.ndarray:
         return self.plant_operator(i) - np.outer(self.observer_gain(t, i), self.measurement_row())
 
     def plant_step(self, state, n):
-        s_plant = self._matrices(n)[0]
+        s_plant = self._matrices(n, "plant")[0]
         return np.matmul(state[:, None, :], s_plant)[:, 0]
 
     def observer_step(self, state, n, y_now, y_next, w=None):
-        _, s_obs, g0, g1 = self._matrices(n)
+        s_obs, g0, g1 = self._matrices(n, "observer")
         out = np.matmul(state[:, None, :], s_obs)[:, 0] + y_next[:, :1] * g1
         if self._theta(n) != 1.0:
             out += y_now[:, :1] * g0
@@ -200,14 +218,14 @@ class RdVar(RdExp):
     def reaction(self) -> np.ndarray:
         return self.lam[0, 0]
 
-    # --- many plants as one batch (a fleet): instances with the same parameters stack ----
-    def stack_key(self):
-        return ("rd-var", self.variant, tuple(sorted(asdict(self.p).items())), self.lam.shape[1])
+    def prepare(self) -> None:
+        """Build the stepping matrices now (the first step would): the runtime times the
+        propagator build apart from the gains."""
+        self._matrices(0, "observer")
 
-    @classmethod
-    def stacked(cls, benches):
-        first = benches[0]
-        return cls(first.variant, lam=np.concatenate([b.lam for b in benches]), **asdict(first.p))
+    # a fleet's streaming observers do not stack (`Benchmark.stack_key` is per object): every
+    # plant has its own operators, and stacking them anew at every frame would cost more than
+    # the products it batches
 
 
 def gain_samples(n: int, seed: int, **overrides) -> dict[str, np.ndarray]:

@@ -66,6 +66,17 @@ class SmokePipelines:
             self._runs[bench, kind] = (run, test)
         return self._runs[bench, kind]
 
+    def gains(self):
+        """(exported neural-gains model path, its run directory): rd-var's, smoke-sized."""
+        if "gains" not in self._onnx:
+            from export.gains import export_gains
+            from train.gains import fit_gains
+
+            run = self.root / "rd-var-gains"
+            fit_gains(run, n_train=48, n_test=12, seed=5, epochs=3, batch=16, width=8, modes=6, layers=2, head=16)
+            self._onnx["gains"] = (export_gains(run, self.root / "rd-var-gains.onnx")[0], run)
+        return self._onnx["gains"]
+
     def onnx(self, bench: str, kind: str):
         """(exported model path, test dataset path)."""
         from export.onnx_export import export

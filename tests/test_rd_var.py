@@ -79,8 +79,13 @@ def test_a_batch_steps_each_instance_as_it_steps_alone():
     for i in range(3):
         alone = simulate(make_benchmark("rd-var", lam=lam[i]), u0[i:i + 1], batch.default_initial_estimate(1))
         assert np.allclose(alone.u_hat[0], together.u_hat[i], rtol=0, atol=1e-9 * np.abs(alone.u_hat).max())
-    stacked = type(batch).stacked([make_benchmark("rd-var", lam=row) for row in lam])
-    assert np.array_equal(stacked.lam, batch.lam)
+    # given gains (the neural-gains backend) run the same observer as the solver's
+    (g,) = make_benchmark("rd-var", lam=lam[0]).gains()
+    given = make_benchmark("rd-var", lam=lam[0], gains=(g.p1, [g.p10]))
+    alone = simulate(make_benchmark("rd-var", lam=lam[0]), u0[:1], batch.default_initial_estimate(1))
+    assert np.array_equal(simulate(given, u0[:1], batch.default_initial_estimate(1)).u_hat, alone.u_hat)
+    with pytest.raises(ValueError, match="gains must be finite"):
+        make_benchmark("rd-var", lam=lam[0], gains=(g.p1 * np.nan, [g.p10]))
 
 
 def test_drift_moves_lam_at_the_stated_rate_and_the_observer_follows():

@@ -47,7 +47,10 @@ def run_config(benchmark: str, kind: str, profile_name: str, prof: Profile, mode
             "train": train.path, "test": test.path, "train_meta": train.meta,
             "params": count_parameters(model), "n_train": train.n, "n_test": test.n,
             "shape": list(train.shape), "frames": train.frames, "h": train.h, "input_names": train.input_names,
-            "coeff_names": train.coeff_names}
+            "coeff_names": train.coeff_names,
+            # the values each coefficient took in training: the runtime refuses a plant outside them
+            "coeff_range": {name: [float(train.coeffs[..., i].min()), float(train.coeffs[..., i].max())]
+                            for i, name in enumerate(train.coeff_names)}}
 
 
 

@@ -1,0 +1,147 @@
+"""Parameter-varying plants in the runtime (issue 22): the conditioned model's `coeffs` input,
+the gains contract, the three backends (onnx, classical, neural-gains), the `coeffs` key's
+intake and a coefficient update mid-stream."""
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from edge_runtime.daemon import DaemonConfig
+from edge_runtime.gains import GainsRunner, read_gains
+from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.launch import CLI
+from edge_runtime.model import ModelError, read_model
+from edge_runtime.observers import make_observer, push_many
+from edge_runtime.protocol import encode_frame
+from edge_runtime.runner import OnnxRunner
+from sim.dataset import load
+from sim.kernels import observer_gains
+
+BACKENDS = ("onnx", "classical", "neural-gains")
+
+
+@pytest.fixture(scope="module")
+def rdvar(smoke):
+    path, test = smoke.onnx("rd-var", "recurrent")
+    gains_path, gains_run = smoke.gains()
+    run, _ = smoke.run("rd-var", "recurrent")
+    train = load(json.loads((run / "config.json").read_text())["train"])  # lam inside the training range
+    return read_model(str(path)), read_gains(str(gains_path)), train, load(test)
+
+
+def _observer(info, backend, gains):
+    runner = OnnxRunner(info) if backend == "onnx" else None
+    return make_observer(info, backend, runner=runner, gains_runner=GainsRunner(gains) if backend == "neural-gains" else None)
+
+
+def test_the_conditioned_model_takes_coeffs_and_states_its_range(rdvar):
+    info, gains, train, _ = rdvar
+    assert list(info.inputs) == ["u_hat", "y", "coeffs"] and info.inputs["coeffs"] == [None, 101, 1]
+    assert info.coeff_names == ["lam"]
+    low, high = info.coeff_range["lam"]
+    assert low == pytest.approx(train.coeffs.min(), rel=1e-6) and high == pytest.approx(train.coeffs.max(), rel=1e-6)
+    assert float(info.meta["parity_rel_l2"]) < 1e-5  # the export's parity ran with coeffs
+    with pytest.raises(ValueError, match="no coefficients given"):
+        OnnxRunner(info).step(np.zeros((1, 101, 1)), np.zeros((1, 1)))
+
+
+def test_the_gains_contract_is_its_own(rdvar):
+    info, gains, train, _ = rdvar
+    assert gains.coeff_names == ["lam"] and gains.nx == 101 and float(gains.meta["parity_rel_l2"]) < 1e-5
+    with pytest.raises(ModelError, match="not a gains model"):
+        read_gains(str(info.path))
+    with pytest.raises(ModelError, match="kind"):
+        read_model(str(gains.path))
+    lam = train.coeffs[:3, :, 0]
+    p1, p10 = GainsRunner(gains).predict(lam[..., None])
+    exact = [observer_gains(row, train.x) for row in lam]
+    # p10 is the kernel's diagonal, computed in the graph: exact whatever the training did
+    np.testing.assert_allclose(p10, [g.p10 for g in exact], rtol=1e-5)
+    assert p1.shape == (3, 101) and np.all(np.isfinite(p1))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_each_backend_steps_a_plant_alike_in_a_batch_and_alone(rdvar, backend):
+    info, gains, train, _ = rdvar
+    plants = range(3)
+    batch = [_observer(info, backend, gains) for _ in plants]
+    alone = [_observer(info, backend, gains) for _ in plants]
+    for i in plants:
+        batch[i].set_coeffs(train.coeffs[i]), alone[i].set_coeffs(train.coeffs[i])
+    for k in range(1, 21):
+        ys = [train.y[i, k] for i in plants]
+        together = push_many(batch, ys)
+        for i in plants:
+            single = alone[i].push(ys[i])[0]
+            scale = np.abs(single).max() + 1e-12
+            assert np.abs(together[i][0] - single).max() <= (1e-5 if backend == "onnx" else 1e-9) * scale, (backend, k)
+
+
+def _stream(d, plant, ys, start, h):
+    for k, y in enumerate(ys, start):
+        d.put(d.keys.key(plant, "y"), encode_frame(k, k * h, y))
+        d.drain()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_coeffs_update_mid_stream_changes_the_estimate_without_a_gap(rdvar, backend):
+    info, gains, train, _ = rdvar
+    extra = {"gains": str(gains.path)} if backend == "neural-gains" else {}
+    runs = {}
+    for name, second in (("kept", 0), ("updated", 1)):
+        d = InProcessDaemon(info, DaemonConfig(daemon_id="t", backend=backend, **extra))
+        d.put(d.keys.key("p", "coeffs"), encode_frame(0, 0.0, train.coeffs[0].reshape(-1)))
+        _stream(d, "p", train.y[0, 1:31], 1, info.h)
+        d.put(d.keys.key("p", "coeffs"), encode_frame(31, 30 * info.h, train.coeffs[second].reshape(-1)))
+        _stream(d, "p", train.y[0, 31:61], 31, info.h)
+        st = d.status()["plants"]["p"]
+        assert st["published"] == 60 and st["gaps"] == 0 and st["resets"] == 0 and st["rejected_total"] == 0
+        assert st["coeffs"]["updates"] == 2 and not st["coeffs"]["waiting"]
+        if backend == "classical":
+            assert st["coeffs"]["last_ms"]["solve_ms"] > 0 and st["coeffs"]["last_ms"]["build_ms"] > 0
+        if backend == "neural-gains":
+            assert st["coeffs"]["last_ms"]["predict_ms"] > 0
+        runs[name] = np.stack([f.values for f in d.frames("p")])
+    assert np.array_equal(runs["kept"][:30], runs["updated"][:30])  # nothing changes before the update
+    after = np.abs(runs["kept"][30:] - runs["updated"][30:]).max()
+    assert after > 1e-3 * np.abs(runs["kept"][30:]).max()  # the new coefficients act from the next frame
+
+
+def test_bad_coeffs_frames_are_refused_and_counted(rdvar):
+    info, _, train, _ = rdvar
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t"))
+    key = d.keys.key("p", "coeffs")
+    d.put(d.keys.key("p", "y"), encode_frame(1, info.h, train.y[0, 1]))  # before any coefficients
+    d.put(key, encode_frame(0, 0.0, train.coeffs[0, :50].reshape(-1)))  # wrong shape
+    bad = train.coeffs[0].reshape(-1).copy()
+    bad[7] = np.nan
+    d.put(key, encode_frame(0, 0.0, bad))
+    d.put(key, encode_frame(0, 0.0, np.full(101, info.coeff_range["lam"][1] * 1.5)))  # outside the training range
+    d.put(key, encode_frame(0, 0.0, train.coeffs[0].reshape(-1), flags=0x80))
+    d.put(d.keys.prefix + "/*/coeffs", encode_frame(0, 0.0, train.coeffs[0].reshape(-1)))  # a wildcard plant
+    d.drain()
+    st = d.status()
+    p = st["plants"]["p"]
+    assert p["rejected"] == {"no_coeffs": 1, "coeffs_shape": 1, "coeffs_non_finite": 1, "coeffs_out_of_range": 1,
+                             "reserved_flags": 1}
+    assert p["published"] == 0 and p["coeffs"]["waiting"] and p["received"] == p["accepted"] + p["rejected_total"]
+    assert st["bad_plant_id"] == 1 and set(st["plants"]) == {"p"}
+    assert not [k for k, _ in d.puts if k.endswith("/estimate")]
+
+
+def test_a_model_without_coefficients_refuses_a_coeffs_frame_and_runs_unchanged(smoke):
+    info = read_model(str(smoke.onnx("rd-exp", "recurrent")[0]))
+    assert info.coeff_names == [] and "coeffs" not in info.inputs
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t"))
+    assert not [k for k, _ in d.daemon.subscriptions() if k.endswith("/coeffs")]  # not even subscribed
+
+
+def test_the_cli_refuses_what_the_backends_cannot_do(rdvar, smoke):
+    info, gains, _, _ = rdvar
+    rd_exp = str(smoke.onnx("rd-exp", "recurrent")[0])
+    for args, msg in ((["--model", rd_exp, "--backend", "neural-gains", "--gains", str(gains.path)], "takes no coefficients"),
+                      (["--model", str(info.path), "--gains", str(gains.path)], "--gains names the gains model"),
+                      (["--model", str(info.path), "--cluster"], "parameter-varying")):
+        r = subprocess.run([*CLI, "run", *args, "--print-config"], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
