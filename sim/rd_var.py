@@ -18,8 +18,8 @@ beta ~ U(beta_low, beta_high); the rest are cosine series
 so that lam >= (1 - amp) m > 0 and int_0^1 lam = m.  With the defaults (mean in [8, 20],
 amp 0.5) lam >= 4 > eps pi^2 / 4: every instance is open-loop unstable.
 
-Drift (`drift` > 0): lam(x, t) moves slowly, one value per frame, held over the frame's
-interval: the series' mean and coefficients (the sech^2 instances' alpha and beta) take a
+Drift (`drift` > 0): lam(x, t) moves slowly, one value per frame (or every `drift_every`
+frames), held over the frame's interval: the series' mean and coefficients (the sech^2 instances' alpha and beta) take a
 random walk whose relative step per frame is N(0, drift^2 h) (drift: relative change per
 sqrt(second)), reflected into the family's ranges.  The plant and the exact-gain observer
 both follow it; the observer's gains are re-solved every frame.
@@ -56,6 +56,7 @@ class RdVarParams:
     beta_low: float = 1.5
     beta_high: float = 2.5
     drift: float = 0.0  # relative random-walk rate per sqrt(second); 0: constant lam
+    drift_every: int = 1  # frames between the values a drifting lam takes (a plant whose parameters are re-sent every M frames)
     refine: int = 2  # the kernel solver's grid is dx / refine (1e-5 relative on p1 at nx = 101)
 
 
@@ -77,9 +78,9 @@ def sample_family(p: RdVarParams, rng: np.random.Generator, n: int, x: np.ndarra
     if p.mean_low <= 0 or p.mean_high < p.mean_low or not 0 <= p.amp < 1 or p.modes < 1:
         raise ValueError(f"rd-var: the family needs 0 < mean_low <= mean_high, 0 <= amp < 1, modes >= 1 "
                          f"(got mean {p.mean_low}..{p.mean_high}, amp {p.amp}, modes {p.modes})")
-    if not 0 <= p.sech2_fraction <= 1 or p.drift < 0:
-        raise ValueError(f"rd-var: sech2_fraction must be in [0, 1] and drift >= 0 "
-                         f"(got {p.sech2_fraction}, {p.drift})")
+    if not 0 <= p.sech2_fraction <= 1 or p.drift < 0 or p.drift_every < 1:
+        raise ValueError(f"rd-var: sech2_fraction must be in [0, 1], drift >= 0 and drift_every >= 1 "
+                         f"(got {p.sech2_fraction}, {p.drift}, {p.drift_every})")
     sech2 = rng.uniform(size=n) < p.sech2_fraction
     alpha = rng.uniform(p.alpha_low, p.alpha_high, n)
     beta = rng.uniform(p.beta_low, p.beta_high, n)
@@ -98,6 +99,8 @@ def sample_family(p: RdVarParams, rng: np.random.Generator, n: int, x: np.ndarra
         cos = _cosine_lam(x, m, p.amp * z / (np.arange(1, p.modes + 1) * harmonic))
         bell = 2 * p.eps * alpha[:, None] ** 2 / np.cosh(alpha[:, None] * x[None] - beta[:, None]) ** 2
         out[:, k] = np.where(sech2[:, None], bell, cos)
+    if steps and p.drift_every > 1:  # held between updates: frame k takes the value of frame k - k % M
+        out = out[:, np.arange(steps + 1) - np.arange(steps + 1) % p.drift_every]
     return out if steps else out[:, 0]
 
 
@@ -164,6 +167,8 @@ class RdVar(RdExp):
         built at the first step of each lam's frame segment (one segment for a constant lam)."""
         frame = 0 if self.lam.shape[1] == 1 else min(n // self.steps_per_frame, self.lam.shape[1] - 1)
         segment = self._segments.get(which)
+        if segment is not None and segment[0] != frame and np.array_equal(self.lam[:, frame], self.lam[:, segment[0]]):
+            frame = segment[0]  # lam held since that frame: the same matrices
         if segment is None or segment[0] != frame:
             c = self.measurement_row()
             rows = self.lam[:, frame]

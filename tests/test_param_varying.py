@@ -13,7 +13,7 @@ from edge_runtime.inprocess import InProcessDaemon
 from edge_runtime.launch import CLI
 from edge_runtime.model import ModelError, read_model
 from edge_runtime.observers import make_observer, push_many
-from edge_runtime.protocol import encode_frame
+from edge_runtime.protocol import decode_frame, encode_frame
 from edge_runtime.runner import OnnxRunner
 from sim.dataset import load
 from sim.kernels import observer_gains
@@ -145,3 +145,59 @@ def test_the_cli_refuses_what_the_backends_cannot_do(rdvar, smoke):
                       (["--model", str(info.path), "--cluster"], "parameter-varying")):
         r = subprocess.run([*CLI, "run", *args, "--print-config"], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
+
+
+def test_over_loopback_a_coeffs_update_mid_stream_changes_the_estimate_without_a_gap(rdvar, tmp_path):
+    """`edge-observer replay` of a plant whose lam steps from one training plant's to another's at
+    frame 50 (coefficients sent at frames 0 and 50: `--coeffs-every 50`), a classical daemon on
+    loopback: every frame answered, no gap, two updates applied, and the estimates follow the
+    exact-gain observer of that plant, which the plant with the first lam alone leaves."""
+    import dataclasses
+    import time
+
+    from edge_runtime.launch import Process, loopback_endpoint
+    from sim import make_benchmark
+    from sim.dataset import save
+    from sim.simulate import simulate
+
+    info, _, train, _ = rdvar
+    lam = np.repeat(train.coeffs[:1, None, :, 0], 101, axis=1)
+    lam[0, 50:] = train.coeffs[1, :, 0]
+    bench = make_benchmark("rd-var", lam=lam)
+    traj = simulate(bench, train.u[:1, 0].astype(np.float64), bench.default_initial_estimate(1))
+    ds = dataclasses.replace(train, u=traj.u.astype(np.float32), u_hat=traj.u_hat.astype(np.float32),
+                             y=traj.y.astype(np.float32), coeffs=lam[..., None], meta=dict(train.meta, n=1))
+    save(ds, tmp_path / "step.npz")
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", str(info.path), "--backend", "classical", "-l", endpoint, "--id", "pv",
+                     "--stale-after", "60", stderr=subprocess.PIPE)
+    try:
+        client = daemon.client(endpoint)
+        got = {}
+        try:
+            def on_estimate(key, payload):
+                frame = decode_frame(payload)
+                got[frame.seq] = frame.values
+
+            sub = client.subscribe("edge-observer/p/estimate", on_estimate)
+            r = subprocess.run([*CLI, "replay", str(tmp_path / "step.npz"), "--instance", "0", "--plant", "p",
+                                "--rate", "200", "--coeffs-every", "50", "-e", endpoint],
+                               capture_output=True, text=True, timeout=120)
+            assert r.returncode == 0 and "2 coefficient frames" in r.stdout, r.stderr
+            deadline = time.time() + 30
+            while len(got) < 100 and time.time() < deadline:
+                time.sleep(0.05)
+            status = json.loads(client.get("edge-observer/@status/pv")[0][1])["plants"]["p"]
+            del sub
+        finally:
+            client.close()
+    finally:
+        assert daemon.stop() == 0
+    assert status["published"] == 100 and status["gaps"] == 0 and status["resets"] == 0, status
+    assert status["coeffs"]["updates"] == 2 and status["rejected_total"] == 0
+    est = np.stack([got[k] for k in range(1, 101)]).reshape(100, 101)
+    ref = ds.u_hat[0, 1:, :, 0]
+    assert np.linalg.norm(est - ref) <= 2e-3 * np.linalg.norm(ref)  # the exact-gain observer, streamed
+    kept = simulate(make_benchmark("rd-var", lam=lam[:, 0]), train.u[:1, 0].astype(np.float64),
+                    bench.default_initial_estimate(1)).u_hat[0, 51:, :, 0]
+    assert np.linalg.norm(est[50:] - ref[50:]) < 0.1 * np.linalg.norm(est[50:] - kept)

@@ -94,6 +94,9 @@ def test_drift_moves_lam_at_the_stated_rate_and_the_observer_follows():
     step = np.abs(np.diff(lam, axis=1)).max(axis=2) / lam[:, :-1].max(axis=2)
     # relative step per frame ~ drift sqrt(h) = 0.079: far below 1, never zero
     assert 0 < step.mean() < 0.3 and step.max() < 1.0
+    _, held = _lams(3, drift=1.0, n_frames=20, drift_every=5)  # re-sent every 5 frames: held in between
+    changes = np.flatnonzero(np.abs(np.diff(held, axis=1)).max(axis=(0, 2)) > 0) + 1
+    assert list(changes) == [5, 10, 15, 20]
     ds = generate("rd-var", 4, seed=2, overrides={"drift": 1.0, "n_frames": 20})
     assert ds.coeffs.shape == (4, 21, 101, 1)
     e = np.linalg.norm(ds.u - ds.u_hat, axis=(2, 3))
