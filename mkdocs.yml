@@ -32,6 +32,7 @@ nav:
   - Fleets and clusters: fleets.md
   - Model lifecycle: lifecycle.md
   - The closed loop: closed-loop.md
+  - Parameter-varying plants: parameter-varying.md
   - Training and export: training.md
   - Adding a benchmark: plugins.md
   - Architecture: architecture.md

@@ -43,7 +43,7 @@ RESULTS = Path("results")
 
 def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, drift: bool) -> dict:
     cfg = DaemonConfig(daemon_id="fleet", backend=backend, gains=gains if backend == "neural-gains" else None,
-                       max_plants=plants + 1, queue_limit=8, max_batch=1024, stale_after=1e6)
+                       max_plants=plants + 1, queue_limit=8, max_batch=1024, frame_interval=1 / RATE)
     d = InProcessDaemon(info, cfg)
     names = [f"p{i}" for i in range(plants)]
     src = np.arange(plants) % ds.n
@@ -52,8 +52,12 @@ def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, d
     keys_c = [d.keys.key(p, "coeffs") for p in names]
 
     def send_coeffs(frame):
-        for i in range(plants):
-            d.put(keys_c[i], encode_frame(frame + 1, frame * info.h, coeffs[src[i], min(frame, coeffs.shape[1] - 1)]))
+        payloads = [encode_frame(frame + 1, frame * info.h, coeffs[src[i], min(frame, coeffs.shape[1] - 1)])
+                    for i in range(plants)]
+        c0 = time.process_time()  # the sensors' encoding is not the daemon's time
+        for key, payload in zip(keys_c, payloads):
+            d.put(key, payload)
+        return time.process_time() - c0
 
     c0, w0 = time.process_time(), time.perf_counter()
     send_coeffs(0)
@@ -61,22 +65,24 @@ def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, d
     setup = {"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - w0}
     rounds = []
     for k in range(1, frames + 1):
-        c0 = time.process_time()
         update = drift and k > 1 and (k - 1) % EVERY == 0
-        if update:  # the coefficients of frame k - 1 govern the step to frame k (as replay sends them)
-            send_coeffs(k - 1)
-        for i in range(plants):
-            d.put(keys_y[i], encode_frame(k, k * info.h, ds.y[src[i], k]))
+        # the coefficients of frame k - 1 govern the step to frame k (as replay sends them)
+        spent = send_coeffs(k - 1) if update else 0.0
+        payloads = [encode_frame(k, k * info.h, ds.y[src[i], k]) for i in range(plants)]
+        c0 = time.process_time()
+        for key, payload in zip(keys_y, payloads):
+            d.put(key, payload)
         d.drain()
-        rounds.append((time.process_time() - c0, update))
+        rounds.append((spent + time.process_time() - c0, update))
         if k % 10 == 0 and k < frames:
             d.clear()  # the recorder keeps only the last rounds' estimates
     st = d.status()
     published = sum(p["published"] for p in st["plants"].values())
-    est = np.stack([np.stack([f.values for f in d.frames(p)]) for p in names])  # [P, frames since the clear, nx]
     k_last = frames - (frames - 1) % 10  # the first frame after the last clear
-    ref = ds.u_hat[src, k_last:frames + 1, :, 0]
-    err = np.linalg.norm(est[:, :ref.shape[1]] - ref, axis=(1, 2)) / np.linalg.norm(ref, axis=(1, 2))
+    served = [i for i, p in enumerate(names) if len(d.frames(p)) == frames + 1 - k_last]
+    est = np.stack([np.stack([f.values for f in d.frames(names[i])]) for i in served])  # [P, frames since the clear, nx]
+    ref = ds.u_hat[src[served], k_last:frames + 1, :, 0]
+    err = np.linalg.norm(est - ref, axis=(1, 2)) / np.linalg.norm(ref, axis=(1, 2))
     steady = [c for c, u in rounds if not u][1:]  # the first round allocates
     with_update = [c for c, u in rounds if u]
     costs = [p["coeffs"]["last_ms"] for p in st["plants"].values() if p["coeffs"]["last_ms"]]
@@ -84,11 +90,11 @@ def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, d
     step_s = float(np.median(steady))
     update_round = float(np.median(with_update)) if with_update else None
     cpu_per_s = step_s * RATE + ((update_round - step_s) * RATE / EVERY if update_round is not None else 0.0)
-    return {"plants": plants, "frames": frames, "published": published, "expected": plants * frames,
+    return {"plants": plants, "served": len(served), "frames": frames, "published": published, "expected": plants * frames,
             "rejected": sum(p["rejected_total"] for p in st["plants"].values()), "setup": setup,
             "round_cpu_s": step_s, "update_round_cpu_s": update_round, "cpu_s_per_s": cpu_per_s,
             "real_time_plants": int(plants / cpu_per_s) if cpu_per_s > 0 else None,
-            "update_cost_ms_per_plant": update_ms, "update_cost_parts_ms": costs[0] if costs else {},
+            "update_cost_ms_per_plant": update_ms, "update_cost_parts_ms": {k: float(np.median([c[k] for c in costs])) for k in costs[0]} if costs else {},
             "update_to_estimate_ms_alone": update_ms + 1e3 * step_s / plants,
             "update_to_estimate_ms_all_at_once": None if update_round is None else update_round * 1e3,
             "rel_l2_vs_exact_gain_pde": {"mean": float(err.mean()), "max": float(err.max()),

@@ -52,9 +52,10 @@ def speed(gains_info, lam: np.ndarray, repeats: int) -> dict:
     x = np.linspace(0, 1, lam.shape[1])
     runner = GainsRunner(gains_info)
     solve = median_time(lambda: observer_gains(lam[0], x, refine=2), max(5, repeats // 3))
+    solve1 = median_time(lambda: observer_gains(lam[0], x, refine=1), max(5, repeats // 3))
     predict1 = median_time(lambda: runner.predict(lam[:1, :, None]), 10 * repeats)
-    out = {"kernel_solve_ms": solve * 1e3, "neural_per_plant_ms": predict1 * 1e3,
-           "ratio_per_plant": solve / predict1, "batched": {}}
+    out = {"kernel_solve_ms": solve * 1e3, "kernel_solve_refine1_ms": solve1 * 1e3, "neural_per_plant_ms": predict1 * 1e3,
+           "ratio_per_plant": solve / predict1, "ratio_per_plant_refine1": solve1 / predict1, "batched": {}}
     for b in (100, 1000):
         batch = np.resize(lam, (b, lam.shape[1]))[..., None]
         t = median_time(lambda: runner.predict(batch), max(3, repeats // 10))
@@ -77,6 +78,8 @@ def accuracy(gains_info, lam: np.ndarray) -> dict:
     e10 = np.array([abs(a - g.p10) / g.p10 for a, g in zip(p10, exact)])
     fine = [observer_gains(row, x, refine=8) for row in lam[:10]]
     solver = np.array([np.linalg.norm(g.p1 - f.p1) / np.linalg.norm(f.p1) for g, f in zip(exact, fine)])
+    coarse = np.array([np.linalg.norm(observer_gains(row, x, refine=1).p1 - f.p1) / np.linalg.norm(f.p1)
+                       for row, f in zip(lam[:10], fine)])
     rates = []
     for row, a, b, g in zip(lam[:20], p1, p10, exact):
         neural = slowest(make_benchmark("rd-var", lam=row, gains=(a, [b])))
@@ -84,6 +87,7 @@ def accuracy(gains_info, lam: np.ndarray) -> dict:
     rates = np.abs(rates)
     return {"p1_rel_l2": {"mean": float(e1.mean()), "p95": float(np.percentile(e1, 95)), "max": float(e1.max())},
             "p10_rel_max": float(e10.max()), "solver_refine2_vs_8_max": float(solver.max()),
+            "solver_refine1_vs_8_max": float(coarse.max()),
             "decay_rate_rel_diff": {"mean": float(rates.mean()), "max": float(rates.max()), "n": len(rates)}}
 
 
@@ -117,19 +121,23 @@ def table(r: dict) -> str:
     s, a = r["speed"], r["accuracy"]
     lines = ["### Gains: kernel solve against the neural-gains operator (one run, one thread)", "",
              "| what | time per plant | ratio to the kernel solve |", "|---|---|---|",
-             f"| kernel solve (sim.kernels, refine 2, accuracy below) | {s['kernel_solve_ms']:.1f} ms | 1 |",
-             f"| neural gains, one plant per call | {s['neural_per_plant_ms'] * 1e3:.0f} us | {s['ratio_per_plant']:.0f}x |"]
+             f"| kernel solve (sim.kernels, refine 2: the classical backend's) | {s['kernel_solve_ms']:.1f} ms | 1 |",
+             f"| kernel solve, refine 1 (4x coarser error, accuracy below) | {s['kernel_solve_refine1_ms']:.1f} ms | "
+             f"{s['kernel_solve_ms'] / s['kernel_solve_refine1_ms']:.1f}x faster |",
+             f"| neural gains, one plant per call | {s['neural_per_plant_ms'] * 1e3:.0f} us | {s['ratio_per_plant']:.0f}x "
+             f"({s['ratio_per_plant_refine1']:.0f}x against refine 1) |"]
     for b, v in s["batched"].items():
         lines.append(f"| neural gains, {b} plants per call | {v['neural_ms_per_plant'] * 1e3:.1f} us | {v['ratio']:.0f}x |")
-    lines += [f"| propagator build (both need it before stepping) | {s['build_ms']:.2f} ms | |", "",
+    lines += [f"| propagator build for the next step (both need it) | {s['build_ms']:.2f} ms | |", "",
               "| lam | p1 rel. L2 mean / 95th pct / max | p10 max rel. | decay-rate diff. mean / max |",
               "|---|---|---|---|"]
     for name, v in a.items():
         p = v["p1_rel_l2"]
         lines.append(f"| {name} | {p['mean']:.2e} / {p['p95']:.2e} / {p['max']:.2e} | {v['p10_rel_max']:.1e} | "
                      f"{v['decay_rate_rel_diff']['mean']:.2%} / {v['decay_rate_rel_diff']['max']:.2%} |")
-    lines += ["", f"Solver accuracy (refine 2 against refine 8, p1 rel. L2, max over 10 lam): "
-              f"{a['in range']['solver_refine2_vs_8_max']:.1e}.  Decay rate: the error system's slowest "
+    lines += ["", f"Solver accuracy (against refine 8, p1 rel. L2, max over 10 lam): refine 2 "
+              f"{a['in range']['solver_refine2_vs_8_max']:.1e}, refine 1 {a['in range']['solver_refine1_vs_8_max']:.1e}.  "
+              "Decay rate: the error system's slowest "
               "eigenvalue with the neural gains against the exact gains' (20 lam)."]
     if "backends" in r:
         lines += ["", "### The three backends on fresh plants (relative L2 against the exact-gain PDE observer)", "",

@@ -117,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-plants", type=POSITIVE_INT, default=64)
     r.add_argument("--queue", type=POSITIVE_INT, default=64, help="frames that may wait per plant")
     r.add_argument("--max-batch", type=POSITIVE_INT, default=256, help="plants per batched observer step (default 256)")
+    r.add_argument("--frame-interval", type=POSITIVE, default=None, metavar="S",
+                   help="seconds between a plant's frames on the wire (default: the model's h); plants that send less "
+                   "often (a slower plant on a field bus) let the worker batch more of them per call")
     r.add_argument("--id", default=None, type=_id("--id"), help="daemon id (default host-pid-random)")
     r.add_argument("--log-every", type=POSITIVE, default=5.0, help="seconds between counter log lines")
     r.add_argument("--log-format", choices=FORMATS, default="text", help="text (default) or json: one JSON object "
@@ -356,7 +359,7 @@ def _run(args, parser) -> int:
     conf = build_config(args.zenoh_config, args.listen, args.connect, args.mode)
     config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, gains=args.gains, hop=args.hop,
                           threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
-                          max_batch=args.max_batch,
+                          max_batch=args.max_batch, frame_interval=args.frame_interval,
                           daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
                           stale_after=args.stale_after, evict_after=args.evict_after, cluster=args.cluster,
                           cluster_warmup=args.cluster_warmup, lease_s=lease_seconds(conf),

@@ -58,6 +58,10 @@ class DaemonConfig:
     max_plants: int = 64
     queue_limit: int = 64  # items that may wait per plant
     max_batch: int = 256  # plants per onnxruntime call: bounds how long one call holds the worker
+    # seconds between a plant's frames on the wire (default: the model's h, real time); a plant
+    # whose dimensionless dynamics run slower (a fleet on a 10 Hz field bus) sends less often,
+    # and the worker may then batch more plants into one call (it keeps a call under half of it)
+    frame_interval: float | None = None
     daemon_id: str | None = None
     log_every: float = 5.0  # seconds between counter log lines
     shadow: bool = False  # run the PDE observer beside the neural one (run-time assurance)
@@ -108,6 +112,7 @@ class DaemonConfig:
         whole("max_batch", "--max-batch", 1)
         positive("log_every", "--log-every", optional=False)
         positive("stale_after", "--stale-after")
+        positive("frame_interval", "--frame-interval")
         positive("evict_after", "--evict-after")
         positive("cluster_warmup", "--cluster-warmup", zero=True)
         positive("lease_s", "-c transport/link/tx/lease", optional=False)
@@ -176,7 +181,9 @@ class Daemon:
         self._next_slot: ModelSlot | None = None
         self.generation = 1
         self.bounds = value_bounds(info)
-        self.stale_after = config.stale_after if config.stale_after is not None else max(10 * info.h, STALE_MIN_S)
+        self.frame_interval = config.frame_interval or info.h
+        self.stale_after = config.stale_after if config.stale_after is not None else \
+            max(10 * self.frame_interval, STALE_MIN_S)
         self.sinks: list[Sink] = list(sinks) if sinks is not None else [EstimatePublisher(transport, self.keys)]
         self.channels: dict[str, PlantChannel] = {}
         # channels with queued work, each once (PlantChannel.scheduled): the worker visits
@@ -523,11 +530,12 @@ class Daemon:
 
     def batch_cap(self) -> int:
         """Plants per observer call: at most --max-batch, and no more than the last calls'
-        cost per plant lets finish within half a frame interval (the worker is never held
+        cost per plant lets finish within half a frame interval (`frame_interval`: the model's h
+        unless the plants send less often; the worker is never held
         longer than that by one call, whatever the fleet's size)."""
         if self.step_us_per_plant is None:
             return self.config.max_batch
-        return max(1, min(self.config.max_batch, int(0.5 * self.info.h * 1e6 / self.step_us_per_plant)))
+        return max(1, min(self.config.max_batch, int(0.5 * self.frame_interval * 1e6 / self.step_us_per_plant)))
 
     def _step_batch(self, ready):
         canary = self.canary

@@ -222,7 +222,7 @@ class Classical(_Base):
 
         t0 = time.perf_counter()
         self.bench = make_benchmark(self.info.benchmark, self.info.meta["variant"], gains=gains, **kw)
-        self.bench.prepare()
+        self.bench.prepare(0 if self.stream is None else self.stream.n)  # the matrices of the next step
         if self.stream is not None:
             self.stream.bench = self.bench  # the next frame steps with the new operators
         return {"build_ms": (time.perf_counter() - t0) * 1e3}

@@ -126,9 +126,18 @@ def _metadata(model, meta: dict, run: Path) -> dict:
             "control_gain": json.dumps(np.asarray(bench.control_row(), np.float64).tolist()),
             "control_damping": repr(float(bench.control_damping))} if meta.get("input_names") else {}),
         # conditioned models: the coefficients fed as `coeffs`, and the range they had in training
-        **({"coeff_names": json.dumps(meta["coeff_names"]), "coeff_range": json.dumps(meta["coeff_range"])}
+        **({"coeff_names": json.dumps(meta["coeff_names"]), "coeff_range": json.dumps(coeff_range(meta))}
            if meta.get("coeff_names") else {}),
     }
+
+
+def coeff_range(meta: dict) -> dict:
+    """{name: [low, high]} of the coefficients in training: the run's record, or (a run from
+    before it kept one) its training file's."""
+    if "coeff_range" in meta:
+        return meta["coeff_range"]
+    c = ObserverData(meta["train"], meta["benchmark"]).coeffs
+    return {name: [float(c[..., i].min()), float(c[..., i].max())] for i, name in enumerate(meta["coeff_names"])}
 
 
 def _example_inputs(model, kind, meta, batch: int, data: ObserverData | None, gen: torch.Generator):

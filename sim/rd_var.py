@@ -164,8 +164,17 @@ class RdVar(RdExp):
 
     def _matrices(self, n: int, which: str):
         """The stepping matrices of step n for "plant" (S [B, n, n]) or "observer" (S, g0, g1),
-        built at the first step of each lam's frame segment (one segment for a constant lam)."""
+        built at the first step of each lam's frame segment (one segment for a constant lam),
+        for the theta that step uses only (a plant whose lam changes mid-stream never needs the
+        start-up step's)."""
+        theta = self._theta(n)
         frame = 0 if self.lam.shape[1] == 1 else min(n // self.steps_per_frame, self.lam.shape[1] - 1)
+        members = getattr(self, "_members", None)
+        if members is not None and which == "observer":  # a stack: the members' own matrices, stacked
+            if theta not in self._segments:
+                parts = [m._matrices(n, which) for m in members]
+                self._segments[theta] = tuple(np.concatenate([p[j] for p in parts]) for j in range(3))
+            return self._segments[theta]
         segment = self._segments.get(which)
         if segment is not None and segment[0] != frame and np.array_equal(self.lam[:, frame], self.lam[:, segment[0]]):
             frame = segment[0]  # lam held since that frame: the same matrices
@@ -177,12 +186,12 @@ class RdVar(RdExp):
             else:
                 props = [LinearPropagator(self._operator(row), c, lambda t, b=self._gain(g): b, self.dt, False)
                          for row, g in zip(rows, self.gains(frame))]
-            mats = {}
-            for theta in {self._theta(0), self._theta(self.p.damping_steps)}:
-                m = [q._matrices(0, theta) for q in props]
-                mats[theta] = tuple(np.stack([x[j] for x in m]) if m[0][j] is not None else None for j in range(3))
-            segment = self._segments[which] = (frame, mats)
-        return segment[1][self._theta(n)]
+            segment = self._segments[which] = (frame, props, {})
+        _, props, mats = segment
+        if theta not in mats:
+            m = [q._matrices(0, theta) for q in props]
+            mats[theta] = tuple(np.stack([x[j] for x in m]) if m[0][j] is not None else None for j in range(3))
+        return mats[theta]
 
     def _operator(self, lam_row: np.ndarray) -> np.ndarray:
         xs = self.x[1:]
@@ -223,14 +232,40 @@ class RdVar(RdExp):
     def reaction(self) -> np.ndarray:
         return self.lam[0, 0]
 
-    def prepare(self) -> None:
-        """Build the stepping matrices now (the first step would): the runtime times the
-        propagator build apart from the gains."""
-        self._matrices(0, "observer")
+    def prepare(self, n: int = 0) -> None:
+        """Build the observer's matrices for internal step n now (that step would): the runtime
+        times the propagator build apart from the gains."""
+        self._matrices(n, "observer")
 
-    # a fleet's streaming observers do not stack (`Benchmark.stack_key` is per object): every
-    # plant has its own operators, and stacking them anew at every frame would cost more than
-    # the products it batches
+    # --- many plants as one batch (a fleet's streaming observers) ---------------------------
+    # Plants with a constant lam stack: their observer matrices, built per plant, are stacked
+    # once into [B, n, n] arrays and kept while the members and their benchmarks stay the same
+    # (a coefficient update gives a plant a new benchmark: the next round stacks anew), so a
+    # round is one batched product per internal step instead of one per plant.
+    _stacks: dict = {}  # (member ids) -> (members, stacked benchmark); the latest few only
+    STACKS_KEPT = 2
+
+    def stack_key(self):
+        if self.lam.shape[1] != 1:
+            return id(self)  # a drifting lam steps alone
+        if not hasattr(self, "_stack_key"):  # on every plant's path at every frame: computed once
+            self._stack_key = ("rd-var", self.variant, tuple(sorted(asdict(self.p).items())))
+        return self._stack_key
+
+    @classmethod
+    def stacked(cls, benches):
+        key = tuple(id(b) for b in benches)
+        hit = cls._stacks.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], benches)):
+            return hit[1]
+        first = benches[0]
+        out = cls(first.variant, lam=np.concatenate([b.lam for b in benches]), **asdict(first.p))
+        out._given = [g for b in benches for g in b.gains()]  # the members' own gains: nothing re-solved
+        out._members = list(benches)
+        if len(cls._stacks) >= cls.STACKS_KEPT:
+            cls._stacks.pop(next(iter(cls._stacks)))
+        cls._stacks[key] = (list(benches), out)
+        return out
 
 
 def gain_samples(n: int, seed: int, **overrides) -> dict[str, np.ndarray]:

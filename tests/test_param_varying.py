@@ -30,6 +30,15 @@ def rdvar(smoke):
     return read_model(str(path)), read_gains(str(gains_path)), train, load(test)
 
 
+def _inside(info, gains, train, n: int) -> list[int]:
+    """n training instances whose lam lies inside both models' ranges (what neural-gains admits)."""
+    low = max(info.coeff_range["lam"][0], gains.coeff_range["lam"][0])
+    high = min(info.coeff_range["lam"][1], gains.coeff_range["lam"][1])
+    ok = [i for i in range(train.n) if low <= train.coeffs[i].min() and train.coeffs[i].max() <= high]
+    assert len(ok) >= n, "the smoke models' ranges share too few training plants"
+    return ok[:n]
+
+
 def _observer(info, backend, gains):
     runner = OnnxRunner(info) if backend == "onnx" else None
     return make_observer(info, backend, runner=runner, gains_runner=GainsRunner(gains) if backend == "neural-gains" else None)
@@ -64,13 +73,14 @@ def test_the_gains_contract_is_its_own(rdvar):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_each_backend_steps_a_plant_alike_in_a_batch_and_alone(rdvar, backend):
     info, gains, train, _ = rdvar
+    rows = _inside(info, gains, train, 3)
     plants = range(3)
     batch = [_observer(info, backend, gains) for _ in plants]
     alone = [_observer(info, backend, gains) for _ in plants]
     for i in plants:
-        batch[i].set_coeffs(train.coeffs[i]), alone[i].set_coeffs(train.coeffs[i])
+        batch[i].set_coeffs(train.coeffs[rows[i]]), alone[i].set_coeffs(train.coeffs[rows[i]])
     for k in range(1, 21):
-        ys = [train.y[i, k] for i in plants]
+        ys = [train.y[rows[i], k] for i in plants]
         together = push_many(batch, ys)
         for i in plants:
             single = alone[i].push(ys[i])[0]
@@ -88,13 +98,14 @@ def _stream(d, plant, ys, start, h):
 def test_a_coeffs_update_mid_stream_changes_the_estimate_without_a_gap(rdvar, backend):
     info, gains, train, _ = rdvar
     extra = {"gains": str(gains.path)} if backend == "neural-gains" else {}
+    a, b = _inside(info, gains, train, 2)
     runs = {}
-    for name, second in (("kept", 0), ("updated", 1)):
+    for name, second in (("kept", a), ("updated", b)):
         d = InProcessDaemon(info, DaemonConfig(daemon_id="t", backend=backend, **extra))
-        d.put(d.keys.key("p", "coeffs"), encode_frame(0, 0.0, train.coeffs[0].reshape(-1)))
-        _stream(d, "p", train.y[0, 1:31], 1, info.h)
+        d.put(d.keys.key("p", "coeffs"), encode_frame(0, 0.0, train.coeffs[a].reshape(-1)))
+        _stream(d, "p", train.y[a, 1:31], 1, info.h)
         d.put(d.keys.key("p", "coeffs"), encode_frame(31, 30 * info.h, train.coeffs[second].reshape(-1)))
-        _stream(d, "p", train.y[0, 31:61], 31, info.h)
+        _stream(d, "p", train.y[a, 31:61], 31, info.h)
         st = d.status()["plants"]["p"]
         assert st["published"] == 60 and st["gaps"] == 0 and st["resets"] == 0 and st["rejected_total"] == 0
         assert st["coeffs"]["updates"] == 2 and not st["coeffs"]["waiting"]
@@ -201,3 +212,21 @@ def test_over_loopback_a_coeffs_update_mid_stream_changes_the_estimate_without_a
     kept = simulate(make_benchmark("rd-var", lam=lam[:, 0]), train.u[:1, 0].astype(np.float64),
                     bench.default_initial_estimate(1)).u_hat[0, 51:, :, 0]
     assert np.linalg.norm(est[50:] - ref[50:]) < 0.1 * np.linalg.norm(est[50:] - kept)
+
+
+@pytest.mark.parametrize("backend", ["onnx", "neural-gains"])
+def test_the_shadow_is_the_exact_gain_observer_of_each_plant(rdvar, backend):
+    """--shadow beside a parameter-varying plant: the certified PDE observer gets the plant's
+    coefficients too (its kernel solved for them), and judges every estimate."""
+    info, gains, train, _ = rdvar
+    extra = {"gains": str(gains.path)} if backend == "neural-gains" else {}
+    (i,) = _inside(info, gains, train, 1)
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", backend=backend, shadow=True, **extra))
+    d.put(d.keys.key("p", "coeffs"), encode_frame(0, 0.0, train.coeffs[i].reshape(-1)))
+    _stream(d, "p", train.y[i, 1:41], 1, info.h)
+    st = d.status()["plants"]["p"]
+    assert st["published"] == 40 and st["monitor"]["shadow_failed"] == 0, st
+    assert len(d.frames("p", "monitor")) == 40
+    shadow = d.channels["p"].shadow.pde
+    assert np.array_equal(shadow.coeffs, train.coeffs[i].astype(np.float32))
+    assert all(np.isfinite(f.values).all() for f in d.frames("p", "monitor"))  # (a smoke model's quality: the study's)

@@ -4,16 +4,18 @@ with onnxruntime only."""
 import numpy as np
 import pytest
 
+from edge_runtime.gains import GAINS_DIR, GainsRunner, read_gains
 from edge_runtime.model import REQUIRED_KEYS, read_model, shipped_models
 from edge_runtime.metrics import rel_l2_paper
 from edge_runtime.runner import OnnxRunner
 from sim.generate import generate
 
 MODELS = shipped_models()
+GAINS = sorted(GAINS_DIR.glob("*.onnx"))
 
 
 def test_the_zoo_is_small():
-    assert sum(p.stat().st_size for p in MODELS) < 25e6
+    assert sum(p.stat().st_size for p in [*MODELS, *GAINS]) < 28e6
 
 
 @pytest.mark.skipif(not MODELS, reason="no models shipped in this build")
@@ -33,9 +35,29 @@ def test_shipped_model(path):
     else:
         ds = generate(info.benchmark, 20, seed=9001, variant=info.meta["variant"], progress=False)
         frames = ds.y
-    pred = OnnxRunner(info).rollout(ds.u_hat[:, 0], frames[:, 1:])
+    coeffs = None
+    if info.coeff_names:  # a conditioned model: its plants' coefficients at every frame
+        coeffs = ds.coeffs[:, None].repeat(frames.shape[1] - 1, axis=1) if ds.coeffs.ndim == 3 else ds.coeffs[:, 1:]
+    pred = OnnxRunner(info).rollout(ds.u_hat[:, 0], frames[:, 1:], coeffs)
     err = rel_l2_paper(pred, ds.u_hat[:, 1:pred.shape[1] + 1])
     assert np.isfinite(err) and err <= 1.5 * info.test_rel_l2, (err, info.test_rel_l2)
+
+
+@pytest.mark.parametrize("path", GAINS, ids=[p.stem for p in GAINS])
+def test_shipped_gains_model(path):
+    """A gains model on fresh lam of its family: p1 within 1.5x of its recorded test error, p10
+    exact (the kernel's diagonal, in the graph)."""
+    import json
+
+    from sim.rd_var import gain_samples
+
+    info = read_gains(str(path))
+    recorded = json.loads(info.meta["test_p1_rel_l2"])
+    fresh = gain_samples(40, seed=9001)
+    p1, p10 = GainsRunner(info).predict(fresh["lam"][..., None])
+    err = np.linalg.norm(p1 - fresh["p1"], axis=1) / np.linalg.norm(fresh["p1"], axis=1)
+    assert err.mean() <= 1.5 * recorded["p1_mean"], (err.mean(), recorded)
+    np.testing.assert_allclose(p10, fresh["p10"], rtol=1e-5)
 
 
 def test_zoo_exports_what_it_is_asked_and_renders_every_row_from_metadata(tmp_path, monkeypatch):
