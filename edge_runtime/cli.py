@@ -194,6 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coeffs-every", type=POSITIVE_INT, default=None, metavar="M",
                    help="a dataset with drifting coefficients: send them every M frames (default every frame); "
                    "constant ones go once, before frame 1")
+    p.add_argument("--drift", type=POSITIVE, default=None, metavar="RATE",
+                   help="a parameter-varying dataset: its coefficients drift from the instance's own at RATE (relative "
+                   "change per sqrt(second)); plant and measurements are re-simulated (sim), coefficients sent as "
+                   "--coeffs-every says")
     _zenoh_flags(p, default_mode="client")
     rec = sub.add_parser("record", help="a plain consumer writing measurements, estimates, monitor frames, resets "
                          "and true states to an MCAP recording (observer-sim info / label read it)")
@@ -414,6 +418,11 @@ def _replay(args) -> int:
     ds = load(args.file)
     faults = Faults(args.scale, args.bias, args.stuck_after)
     check_replay(ds, args.instance, args.rate, args.noise, args.drop, faults, args.truth)  # before any socket
+    if args.drift is not None:
+        from edge_runtime.replay import drifted
+
+        ds = drifted(ds, args.instance, args.drift, args.seed, args.coeffs_every or 1)
+        args.instance = 0
     transport = _transport(args)
     try:
         out = replay(transport, ds, args.instance, args.plant, args.prefix, args.rate, args.truth, args.noise,

@@ -50,6 +50,31 @@ def check_replay(dataset, instance: int, rate: float | None, noise: float, drop:
                          f"{max(peak, truth_peak):.3g}, beyond what a float32 frame holds ({F32_MAX:.3g})")
 
 
+def drifted(dataset, instance: int, rate: float, seed: int = 0, every: int = 1):
+    """The instance again with its coefficients drifting from their own values at `rate`
+    (relative change per sqrt(second), `sim.rd_var.drift_from`), plant and exact-gain observer
+    re-simulated from the same initial states: a dataset of one instance whose `coeffs` are
+    [1, K+1, nx, P]."""
+    import dataclasses
+
+    from sim import make_benchmark
+    from sim.rd_var import drift_from
+    from sim.simulate import simulate
+
+    if getattr(dataset, "coeffs", None) is None:
+        raise ValueError(f"--drift: {dataset.benchmark} data have no coefficients to drift")
+    if not 0 < rate < 100:
+        raise ValueError(f"--drift {rate:g} must be in (0, 100) (relative change per sqrt(second))")
+    lam0 = dataset.coeffs[instance] if dataset.coeffs.ndim == 3 else dataset.coeffs[instance, 0]
+    path = drift_from(lam0[:, 0], np.random.default_rng(seed), rate, len(dataset.t) - 1, dataset.h, every)
+    bench = make_benchmark(dataset.benchmark, dataset.meta["variant"], lam=path[None])
+    traj = simulate(bench, dataset.u[instance:instance + 1, 0].astype(np.float64),
+                    dataset.u_hat[instance:instance + 1, 0].astype(np.float64))
+    return dataclasses.replace(dataset, u=traj.u.astype(np.float32), u_hat=traj.u_hat.astype(np.float32),
+                               y=traj.y.astype(np.float32), coeffs=path[None, :, :, None],
+                               params={}, meta=dict(dataset.meta, n=1, drift=rate))
+
+
 def replay(transport, dataset, instance: int, plant: str, prefix: str = "edge-observer", rate: float | None = None,
            truth: bool = False, noise: float = 0.0, drop: float = 0.0, seed: int = 0, wait: float = 10.0,
            start_seq: int = 1, faults: Faults = Faults(), coeffs_every: int | None = None) -> dict:

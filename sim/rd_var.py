@@ -268,6 +268,20 @@ class RdVar(RdExp):
         return out
 
 
+def drift_from(lam0: np.ndarray, rng: np.random.Generator, rate: float, frames: int, h: float,
+               every: int = 1) -> np.ndarray:
+    """A drift path [frames + 1, nx] that starts at a given lam0 [nx] (any profile, not only the
+    family's): lam0 (1 + w(x, t)), w a smooth random field (four cosine modes of the grid) whose
+    coefficients take a random walk of relative step N(0, rate^2 h) per frame (held over `every`
+    frames), so that the relative change per sqrt(second) is `rate`, as the family's drift."""
+    x = np.linspace(0, 1, len(lam0))
+    basis = np.cos(np.pi * np.outer(np.arange(4), x)) / 2  # [4, nx]: a change of at most ~2 sum |c|
+    steps = rate * np.sqrt(h) * rng.standard_normal((frames, 4))
+    coeffs = np.concatenate([np.zeros((1, 4)), np.cumsum(steps, axis=0)])
+    coeffs = coeffs[np.arange(frames + 1) - np.arange(frames + 1) % every]
+    return np.asarray(lam0, np.float64)[None] * np.clip(1 + coeffs @ basis, 0.5, 1.5)
+
+
 def gain_samples(n: int, seed: int, **overrides) -> dict[str, np.ndarray]:
     """The operator-learning data of the neural gains (issue 22): n lam drawn from the family
     (drift ignored: one lam each) and their exact gains, {"lam" [n, nx], "p1" [n, nx],

@@ -230,3 +230,20 @@ def test_the_shadow_is_the_exact_gain_observer_of_each_plant(rdvar, backend):
     shadow = d.channels["p"].shadow.pde
     assert np.array_equal(shadow.coeffs, train.coeffs[i].astype(np.float32))
     assert all(np.isfinite(f.values).all() for f in d.frames("p", "monitor"))  # (a smoke model's quality: the study's)
+
+
+def test_replay_drift_resimulates_the_plant_from_the_instances_own_lam(rdvar):
+    from edge_runtime.replay import drifted
+
+    _, _, _, test = rdvar
+    d = drifted(test, 1, 1.0, seed=4, every=10)
+    c = d.coeffs[0, :, :, 0]
+    assert d.coeffs.shape == (1, 101, 101, 1) and np.array_equal(c[0], test.coeffs[1, :, 0])
+    assert (np.abs(np.diff(c, axis=0)).max(axis=1) > 0).sum() == 10  # held between updates every 10 frames
+    assert np.array_equal(d.u[0, 0], test.u[1, 0]) and not np.allclose(d.y[0, 50:], test.y[1, 50:])
+    e = np.linalg.norm(d.u[0] - d.u_hat[0], axis=(1, 2))
+    assert e[-1] < e[0]  # the exact-gain observer follows the drift
+    import dataclasses
+
+    with pytest.raises(ValueError, match="no coefficients"):
+        drifted(dataclasses.replace(test, coeffs=None, meta=dict(test.meta, benchmark="rd-exp")), 0, 1.0)
