@@ -9,6 +9,7 @@ of every shipped file, so their rows stay as they were.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -66,7 +67,10 @@ def render(models_dir: Path) -> str:
              "rule in docs/speed.md (`python -m export.zoo --fast BENCH=RUN_DIR`).",
              "`<benchmark>-recurrent-control.onnx`: the closed-loop observers (input `u`, the controller's gain in",
              "the metadata; docs/closed-loop.md), trained with `--homogeneous` on `observer-sim generate --control`",
-             "data and tested on 100 closed-loop instances (`python -m export.zoo --control BENCH=RUN_DIR`).", "",
+             "data and tested on 100 closed-loop instances (`python -m export.zoo --control BENCH=RUN_DIR`).",
+             "`rd-var-recurrent.onnx`: the observer conditioned on each plant's lam(x) (input `coeffs`;",
+             "docs/parameter-varying.md), trained on `observer-sim generate rd-var --n 1500 --seed 51`, tested on",
+             "`--n 200 --seed 52`.", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):
@@ -76,6 +80,19 @@ def render(models_dir: Path) -> str:
         lines.append(f"| {path.name} | {params} | {m.get('epochs') or '?'} | {float(m['test_rel_l2']):.3e} | {parity} | "
                      f"{path.stat().st_size / 1e6:.1f} MB | {m.get('train_data_sha256', '')[:12]} | "
                      f"{m.get('source_commit', '')[:10]} |")
+    gains = sorted((models_dir / "gains").glob("*.onnx"))
+    if gains:
+        from edge_runtime.gains import read_gains
+
+        lines += ["", "Gains models (`gains/`, the gains contract: lam(x) -> p1, p10; `observer-train gains`, then",
+                  "`export-onnx RUN_DIR --out edge_runtime/models/gains/rd-var-gains.onnx`; test error: p1's relative",
+                  "L2 on the run's held-out lam):", "",
+                  "| file | params | p1 test rel. L2 (mean / max) | parity (rel. L2) | size |", "|---|---|---|---|---|"]
+        for path in gains:
+            m = read_gains(str(path)).meta
+            err = json.loads(m["test_p1_rel_l2"])
+            lines.append(f"| gains/{path.name} | {int(m['params']):,} | {err['p1_mean']:.2e} / {err['p1_max']:.2e} | "
+                         f"{float(m['parity_rel_l2']):.1e} | {path.stat().st_size / 1e6:.1f} MB |")
     return "\n".join(lines) + "\n"
 
 
