@@ -23,6 +23,11 @@ Writes results/param-fleet.md and results/param-fleet.json (merged per backend).
 """
 from __future__ import annotations
 
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # as `edge-observer run` sets them (edge_runtime/cli.py), before numpy
+
 import argparse
 import json
 import time
@@ -105,8 +110,9 @@ def table(r: dict) -> str:
     lines = [f"One worker thread, in process; every plant sends {RATE:g} frames/s; drift: lam re-sent every {EVERY} "
              "frames.", "",
              "| backend | case | plants | CPU s per round (steady / with updates) | CPU s per s | plants in real time "
-             "| update per plant | update -> estimate (alone / all at once) | error vs exact-gain PDE (mean / max) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| these plants at up to | update per plant | update -> estimate (alone / all at once) "
+             "| error vs exact-gain PDE (mean / max) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for key, v in sorted(r.items()):
         backend, case = key.split(":")
         upd = "" if v["update_round_cpu_s"] is None else f" / {v['update_round_cpu_s']:.3f}"
@@ -114,9 +120,16 @@ def table(r: dict) -> str:
             f" / {v['update_to_estimate_ms_all_at_once'] / 1e3:.2f} s"
         parts = ", ".join(f"{k.replace('_ms', '')} {x:.2f}" for k, x in v["update_cost_parts_ms"].items())
         lines.append(f"| {backend} | {case} | {v['plants']} | {v['round_cpu_s']:.3f}{upd} | {v['cpu_s_per_s']:.2f} | "
-                     f"{v['real_time_plants']} | {v['update_cost_ms_per_plant']:.2f} ms ({parts}) | "
+                     f"{v['real_time_plants']} | {RATE / v['cpu_s_per_s']:.2g} Hz | "
+                     f"{v['update_cost_ms_per_plant']:.2f} ms ({parts}) | "
                      f"{v['update_to_estimate_ms_alone']:.2f} ms{all_at_once} | "
                      f"{v['rel_l2_vs_exact_gain_pde']['mean']:.2e} / {v['rel_l2_vs_exact_gain_pde']['max']:.2e} |")
+    lines += ["", "Plants in real time: one worker thread (one core) at the stated rate, from the measured costs "
+              "(linear in the plants); \"these plants at up to\": the rate at which this fleet still fits one core.  "
+              "4 of the 1,000 constant plants have a lam outside the conditioned model's training range: refused "
+              "(`coeffs_out_of_range`) and not served, by every backend (the range is the model's).  The error "
+              "of the PDE backends is the streamed observer's against the dataset's (frame-rate measurements, "
+              "started at frame 1): their floor, the same for exact and neural gains."]
     return "\n".join(lines) + "\n"
 
 
@@ -128,10 +141,16 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default="rd-var-recurrent")
     ap.add_argument("--gains", default="rd-var-gains")
     ap.add_argument("--cases", default="constant,drift")
+    ap.add_argument("--render", action="store_true", help="only render results/param-fleet.md from the JSON")
     args = ap.parse_args(argv)
+    path = RESULTS / "param-fleet.json"
+    if args.render:
+        text = table(json.loads(path.read_text()))
+        (RESULTS / "param-fleet.md").write_text(text)
+        print(text)
+        return 0
     info = read_model(args.model)
     data = {"constant": load("data/rd-var-fleet.npz"), "drift": load("data/rd-var-fleet-drift.npz")}
-    path = RESULTS / "param-fleet.json"
     results = json.loads(path.read_text()) if path.exists() else {}
     for backend in args.backends.split(","):
         for case in args.cases.split(","):

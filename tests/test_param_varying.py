@@ -53,6 +53,8 @@ def test_the_conditioned_model_takes_coeffs_and_states_its_range(rdvar):
     assert float(info.meta["parity_rel_l2"]) < 1e-5  # the export's parity ran with coeffs
     with pytest.raises(ValueError, match="no coefficients given"):
         OnnxRunner(info).step(np.zeros((1, 101, 1)), np.zeros((1, 1)))
+    out = subprocess.run([*CLI, "info", str(info.path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "coefficients lam in [" in out.stdout
 
 
 def test_the_gains_contract_is_its_own(rdvar):

@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-minutes", type=float, default=None)
     g.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     g.add_argument("--threads", type=int, default=1)
+    for name in ("modes", "width", "layers", "head", "padding"):
+        g.add_argument(f"--{name}", type=int, default=None, help=f"the operator's FNO1d {name} (default: train.gains.DEFAULTS)")
     e = sub.add_parser("evaluate", help="evaluate a run on a test set; writes RUN_DIR/eval.json")
     e.add_argument("run_dir")
     e.add_argument("--test", required=True)
@@ -103,8 +105,11 @@ def main(argv: list[str] | None = None) -> int:
 
             if min(args.n_train, args.n_test, args.epochs, args.batch) < 1 or not args.lr > 0:
                 raise ValueError("--n-train, --n-test, --epochs and --batch must be >= 1 and --lr > 0")
+            sizes = {k: getattr(args, k) for k in ("modes", "width", "layers", "head", "padding") if getattr(args, k) is not None}
+            if any(v < (0 if k == "padding" else 1) for k, v in sizes.items()):
+                raise ValueError("--modes, --width, --layers and --head must be >= 1 and --padding >= 0")
             s = fit_gains(args.out, args.n_train, args.n_test, args.seed, args.epochs, args.batch, args.lr,
-                          args.max_minutes, args.resume, args.threads)
+                          args.max_minutes, args.resume, args.threads, **sizes)
             print(f"{args.out}: {s['status']} after {s['epochs']} epochs; p1 relative L2 on {args.n_test} fresh lam: "
                   f"mean {s['p1_mean']:.2e}, 95th percentile {s['p1_p95']:.2e}, max {s['p1_max']:.2e}")
         elif args.command == "evaluate":
