@@ -3,9 +3,10 @@ neural-gains operator, and the three backends' estimates on fresh plants.
 
     python benchmarks/param_varying.py [--n 100] [--repeats 30] [--skip-backends]
 
-1. speed, one run: the kernel solve (sim.kernels, refine 2) per plant against the gains
-   model's prediction (onnxruntime, one thread) per plant and batched, and the propagator
-   build both need before the first step; medians over `--repeats`;
+1. speed, one run: the kernel solve (sim.kernels, refine 2 and 1) per plant (the median over
+   20 plants of the family) against the gains model's prediction (onnxruntime, one thread) per
+   plant and batched, and the propagator build both need before the first step; medians over
+   `--repeats`;
 2. accuracy on `--n` fresh lam in the training family and 20 % outside it (the cosine family
    with its mean in [20, 24], above the family's 8-20): p1's relative L2, p10's error, the
    solver's own error (refine 2 against refine 8), and the error system's slowest eigenvalue
@@ -16,6 +17,11 @@ neural-gains operator, and the three backends' estimates on fresh plants.
 Writes results/param-varying.md and results/param-varying.json.
 """
 from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # as `edge-observer run` sets them (edge_runtime/cli.py), before numpy
 
 import argparse
 import json
@@ -51,8 +57,9 @@ def median_time(fn, repeats: int) -> float:
 def speed(gains_info, lam: np.ndarray, repeats: int) -> dict:
     x = np.linspace(0, 1, lam.shape[1])
     runner = GainsRunner(gains_info)
-    solve = median_time(lambda: observer_gains(lam[0], x, refine=2), max(5, repeats // 3))
-    solve1 = median_time(lambda: observer_gains(lam[0], x, refine=1), max(5, repeats // 3))
+    # the solve's cost depends on lam (its iterations): the median over 20 plants of the family
+    solve = float(np.median([median_time(lambda row=row: observer_gains(row, x, refine=2), 2) for row in lam[:20]]))
+    solve1 = float(np.median([median_time(lambda row=row: observer_gains(row, x, refine=1), 2) for row in lam[:20]]))
     predict1 = median_time(lambda: runner.predict(lam[:1, :, None]), 10 * repeats)
     out = {"kernel_solve_ms": solve * 1e3, "kernel_solve_refine1_ms": solve1 * 1e3, "neural_per_plant_ms": predict1 * 1e3,
            "ratio_per_plant": solve / predict1, "ratio_per_plant_refine1": solve1 / predict1, "batched": {}}

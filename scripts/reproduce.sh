@@ -76,12 +76,12 @@ done
 $BIN/python -m export.zoo --kinds "" --control rd-exp=runs/rd-exp-recurrent-control \
   --control rd-pt=runs/rd-pt-recurrent-control
 $BIN/python benchmarks/closed_loop.py
-# Parameter-varying plants (docs/parameter-varying.md): the neural gains (4,000 kernel solves,
+# Parameter-varying plants (docs/parameter-varying.md): the neural gains (4,000 kernel solves, the
 # 250 epochs), the observer conditioned on lam (36 epochs, 100 minutes), the studies.
 [ -f data/rd-var-train.npz ] || $BIN/observer-sim generate rd-var --n 1500 --seed 51 --out data/rd-var-train.npz
 [ -f data/rd-var-test.npz ] || $BIN/observer-sim generate rd-var --n 200 --seed 52 --out data/rd-var-test.npz
 state=$($BIN/python -m train.run state runs/rd-var-gains)
-[ $state = done ] || $BIN/observer-train gains --out runs/rd-var-gains --epochs 250 --max-minutes 45 \
+[ $state = done ] || $BIN/observer-train gains --out runs/rd-var-gains --epochs 250 --max-minutes 30 \
   $([ $state = resume ] && echo --resume) > runs/rd-var-gains.log 2>&1
 $BIN/export-onnx runs/rd-var-gains --out edge_runtime/models/gains/rd-var-gains.onnx
 state=$($BIN/python -m train.run state runs/rd-var-recurrent)

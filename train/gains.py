@@ -30,7 +30,9 @@ from train.fno import FNO1d
 from train.run import RunDir, RunError
 
 KIND = "gains"
-DEFAULTS = {"modes": 16, "width": 32, "layers": 4, "head": 64, "padding": 24}
+# the shipped recipe: measured against 16 modes, width 32, 4 layers, head 64, padding 24 (p1 3.2e-4
+# mean, 220 us per plant) this one is 1.5x faster per call (150 us) at 5.0e-4 (docs/parameter-varying.md)
+DEFAULTS = {"modes": 12, "width": 24, "layers": 3, "head": 32, "padding": 12}
 
 
 class GainOperator(nn.Module):
@@ -48,8 +50,8 @@ class GainOperator(nn.Module):
         Zero nodes appended to lam before the Fourier layers (cropped from the output).
     """
 
-    def __init__(self, nx: int, eps: float = 1.0, modes: int = 16, width: int = 32, layers: int = 4,
-                 head: int = 64, padding: int = 24):
+    def __init__(self, nx: int, eps: float = 1.0, modes: int = 12, width: int = 24, layers: int = 3,
+                 head: int = 32, padding: int = 12):
         super().__init__()
         self.nx, self.eps, self.padding = nx, eps, padding
         self.sizes = {"modes": modes, "width": width, "layers": layers, "head": head, "padding": padding}
