@@ -47,15 +47,18 @@ class CandidateRefused(ValueError):
 def _contract(info: ModelInfo) -> dict:
     return {"benchmark": info.benchmark, "kind": info.kind, "nx": info.nx, "h": info.h,
             "state_names": list(info.state_names), "measurement_names": list(info.measurement_names),
-            "inputs": list(contract_io(info.kind, time_varying=info.time_varying, n_inputs=len(info.input_names))[0]),
-            "input names": list(info.input_names), "time input": info.time_varying}
+            "inputs": list(contract_io(info.kind, time_varying=info.time_varying, n_inputs=len(info.input_names),
+                                       n_coeffs=len(info.coeff_names))[0]),
+            "input names": list(info.input_names), "time input": info.time_varying,
+            "coefficients": list(info.coeff_names)}
 
 
 @functools.lru_cache(maxsize=8)
 def probe_set(benchmark: str, variant: str, closed_loop: bool = False):
-    """(u_hat [N, K+1, nx, S], frames [N, K+1, M (+ P)]) of the benchmark's probe instances
-    (closed-loop ones, with the inputs after the measurements, for a closed-loop model), or
-    None when the benchmark is not installed here."""
+    """(u_hat [N, K+1, nx, S], frames [N, K+1, M (+ P)], coeffs [N, K, nx, P] or None) of the
+    benchmark's probe instances (closed-loop ones, with the inputs after the measurements, for a
+    closed-loop model; a parameter-varying benchmark's coefficients at frames 1..K), or None
+    when the benchmark is not installed here."""
     from sim import BENCHMARKS
     from sim.generate import generate, generate_closed_loop
 
@@ -63,9 +66,13 @@ def probe_set(benchmark: str, variant: str, closed_loop: bool = False):
         return None
     if closed_loop:
         ds = generate_closed_loop(benchmark, PROBE_INSTANCES, seed=PROBE_SEED, variant=variant)
-        return ds.u_hat.astype(np.float32), np.concatenate([ds.y, ds.inputs], axis=-1).astype(np.float32)
+        return ds.u_hat.astype(np.float32), np.concatenate([ds.y, ds.inputs], axis=-1).astype(np.float32), None
     ds = generate(benchmark, PROBE_INSTANCES, seed=PROBE_SEED, variant=variant, progress=False)
-    return ds.u_hat.astype(np.float32), ds.y.astype(np.float32)
+    coeffs = None
+    if ds.coeffs is not None:
+        c = ds.coeffs.astype(np.float32)
+        coeffs = np.repeat(c[:, None], ds.u.shape[1] - 1, axis=1) if c.ndim == 3 else c[:, 1:]
+    return ds.u_hat.astype(np.float32), ds.y.astype(np.float32), coeffs
 
 
 def probe_error(info: ModelInfo, runner) -> float | None:
@@ -73,8 +80,8 @@ def probe_error(info: ModelInfo, runner) -> float | None:
     probe = probe_set(info.benchmark, info.meta["variant"], bool(info.input_names))
     if probe is None:
         return None
-    u_hat, y = probe
-    pred = runner.rollout(u_hat[:, 0], y[:, 1:])
+    u_hat, y, coeffs = probe
+    pred = runner.rollout(u_hat[:, 0], y[:, 1:], coeffs if info.coeff_names else None)
     k = pred.shape[1]
     return rel_l2_whole_state(np.concatenate([u_hat[:, :1], pred], 1), u_hat[:, :k + 1])
 

@@ -249,3 +249,13 @@ def test_replay_drift_resimulates_the_plant_from_the_instances_own_lam(rdvar):
 
     with pytest.raises(ValueError, match="no coefficients"):
         drifted(dataclasses.replace(test, coeffs=None, meta=dict(test.meta, benchmark="rd-exp")), 0, 1.0)
+
+
+def test_the_swap_gate_probes_a_conditioned_model_with_its_coefficients(rdvar):
+    from edge_runtime.lifecycle import CandidateRefused, gate
+
+    info, _, _, _ = rdvar
+    _, _, err = gate(info.path, info)
+    assert err is not None and np.isfinite(err)
+    with pytest.raises(CandidateRefused, match="benchmark"):
+        gate("rd-exp-recurrent", info)
