@@ -20,6 +20,9 @@ Policies (documented in docs/daemon.md):
   outside the benchmark's value bounds (`sim`'s `state_bounds` / `measurement_bounds`:
   finite but absurd, e.g. 3e38) is rejected like a malformed one; an estimate outside the
   state bounds is withheld like a non-finite one (`out_of_range_estimate`).
+- A parameter-varying plant's coefficients (`Coefficients`, validated at intake against the
+  model's training range) are queued in order with its measurements and apply from the next
+  frame without a restart; a measurement before the first is rejected (`no_coeffs`).
 - A cluster takeover is a `WarmStart` item: the worker applies it, then replays the frames
   the old owner did not answer, before anything queued after it.
 
