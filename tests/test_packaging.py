@@ -33,6 +33,10 @@ def test_the_wheel_holds_the_shipped_models_and_configs(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     for model in shipped_models():
         assert f"edge_runtime/models/{model.name}" in names
+    from edge_runtime.gains import GAINS_DIR
+
+    gains = sorted(GAINS_DIR.glob("*.onnx"))
+    assert gains and all(f"edge_runtime/models/gains/{g.name}" in names for g in gains)  # the gains contract's models
     for conf in (ROOT / "edge_runtime" / "configs").iterdir():
         assert f"edge_runtime/configs/{conf.name}" in names
     assert not any(n.startswith(("tests/", "benchmarks/", "results/")) for n in names)
