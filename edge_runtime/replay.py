@@ -11,6 +11,11 @@ from edge_runtime.keys import KeySpace
 from edge_runtime.protocol import encode_frame
 
 MIN_RATE, MAX_RATE = 1e-3, 1e6  # frames per second: one frame per 1000 s at the slowest
+# zenoh keeps the order of samples on one key, not across keys (the daemon's y and coeffs
+# subscribers may run on different threads): the first coefficients get this head start over
+# frame 1, which the daemon would otherwise refuse as `no_coeffs`; a later update may take
+# effect one frame late when it races its frame
+COEFF_HEAD_START_S = 0.2
 F32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -112,6 +117,9 @@ def replay(transport, dataset, instance: int, plant: str, prefix: str = "edge-ob
         if coeffs is not None and (k == 1 or (len(coeffs) > 1 and (k - 1) % every == 0)):
             transport.put(key_coeffs, encode_frame(seq, float(dataset.t[k - 1]), coeffs[min(k - 1, len(coeffs) - 1)]))
             coeff_frames += 1
+            if k == 1:
+                time.sleep(COEFF_HEAD_START_S)
+                start += COEFF_HEAD_START_S
         if truth:
             transport.put(key_truth, encode_frame(seq, t, faults.scale * dataset.u[instance, k]))
         if drop and rng.random() < drop:
