@@ -23,11 +23,7 @@ Writes results/param-fleet.md and results/param-fleet.json (merged per backend).
 """
 from __future__ import annotations
 
-import os
-
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")  # as `edge-observer run` sets them (edge_runtime/cli.py), before numpy
-
+import edge_runtime.one_blas_thread  # noqa: F401 - as `edge-observer run` (before numpy)
 import argparse
 import json
 import time

@@ -1,30 +1,23 @@
 """`edge-observer`: the runtime's command line (numpy + onnxruntime; never torch)."""
 from __future__ import annotations
 
-import os
+import edge_runtime.one_blas_thread  # noqa: F401 - before numpy loads
 
-# one BLAS thread unless the operator says otherwise, set before numpy loads: the daemon's
-# worker is one thread, its matrices are ~100 x 100, and BLAS threads only contend with the
-# other work on the box (measured: a parameter-varying plant's propagator build 7.5 ms with
-# OpenBLAS's default threads on a loaded 2-core machine, 1.7 ms with one)
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
 
-import argparse  # noqa: E402 - after the thread settings
-import json  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from edge_runtime import logs, run_config  # noqa: E402
-from edge_runtime.keys import check_id, check_prefix  # noqa: E402
-from edge_runtime.logs import FORMATS  # noqa: E402
-from edge_runtime.model import ModelError, read_model, shipped_models  # noqa: E402
-from edge_runtime.prometheus import PLANT_LIMIT, MetricsServer, parse_address  # noqa: E402
-from edge_runtime.zenoh_transport import ConfigError, build_config, lease_seconds, open_transport  # noqa: E402
-from sim import BENCHMARKS  # noqa: E402
-from sim.dataset import DatasetError  # noqa: E402
+from edge_runtime import logs, run_config
+from edge_runtime.keys import check_id, check_prefix
+from edge_runtime.logs import FORMATS
+from edge_runtime.model import ModelError, read_model, shipped_models
+from edge_runtime.prometheus import PLANT_LIMIT, MetricsServer, parse_address
+from edge_runtime.zenoh_transport import ConfigError, build_config, lease_seconds, open_transport
+from sim import BENCHMARKS
+from sim.dataset import DatasetError
 
 PROG = "edge-observer"
 

@@ -205,27 +205,27 @@ class Classical(_Base):
         self.reset()
 
     def set_coeffs(self, values: np.ndarray) -> dict:
-        """Re-solve the plant's gains for its new coefficients and rebuild its propagator; the
-        stream keeps its state, measurement and clock."""
+        """New gains for the plant's new coefficients (`_gains`), then its propagator for the
+        next step; the stream keeps its state, measurement and clock."""
         super().set_coeffs(values)
         from sim import make_benchmark
 
         kw = {name: self.coeffs[:, i].astype(np.float64) for i, name in enumerate(self.info.coeff_names)}
         t0 = time.perf_counter()
-        gains = make_benchmark(self.info.benchmark, self.info.meta["variant"], **kw).gains()
+        what, gains = self._gains(kw)
         t1 = time.perf_counter()
-        cost = self._rebuild(kw, (np.stack([g.p1 for g in gains]), np.array([g.p10 for g in gains])))
-        return {"solve_ms": (t1 - t0) * 1e3, **cost}
-
-    def _rebuild(self, kw: dict, gains) -> dict:
-        from sim import make_benchmark
-
-        t0 = time.perf_counter()
         self.bench = make_benchmark(self.info.benchmark, self.info.meta["variant"], gains=gains, **kw)
         self.bench.prepare(0 if self.stream is None else self.stream.n)  # the matrices of the next step
         if self.stream is not None:
             self.stream.bench = self.bench  # the next frame steps with the new operators
-        return {"build_ms": (time.perf_counter() - t0) * 1e3}
+        return {what: (t1 - t0) * 1e3, "build_ms": (time.perf_counter() - t1) * 1e3}
+
+    def _gains(self, kw: dict):
+        """(what the cost is called, (p1 [1, nx], p10 [1])): the kernel solve (sim)."""
+        from sim import make_benchmark
+
+        (g,) = make_benchmark(self.info.benchmark, self.info.meta["variant"], **kw).gains()
+        return "solve_ms", (g.p1[None], np.array([g.p10]))
 
     def reset(self, u_hat0=None) -> None:
         super().reset(u_hat0)
@@ -283,13 +283,8 @@ class NeuralGains(Classical):
         super().__init__(info)
         self.gains_runner = gains_runner
 
-    def set_coeffs(self, values: np.ndarray) -> dict:
-        _Base.set_coeffs(self, values)
-        kw = {name: self.coeffs[:, i].astype(np.float64) for i, name in enumerate(self.info.coeff_names)}
-        t0 = time.perf_counter()
-        p1, p10 = self.gains_runner.predict(self.coeffs[None])
-        t1 = time.perf_counter()
-        return {"predict_ms": (t1 - t0) * 1e3, **self._rebuild(kw, (p1, p10))}
+    def _gains(self, kw: dict):
+        return "predict_ms", self.gains_runner.predict(self.coeffs[None])
 
 
 def _captured(fn, *args):

@@ -173,7 +173,7 @@ class PlantChannel:
         self.plant, self.observer, self.measurements = plant, observer, measurements
         self.bounds = bounds
         self.coeff_range = coeff_range  # None: the model takes no coefficients (a coeffs frame is refused)
-        self.coeff_updates: list = []  # [(what the update cost, {ms}), ...] the last few (the worker's)
+        self.coeff_last_ms: dict | None = None  # what the last update cost (the worker's)
         self.coeff_count = 0
         self.shadow = shadow  # edge_runtime.assurance.Shadow, or None
         self.stale_after = stale_after  # seconds without an accepted frame before the plant is `stale`
@@ -245,17 +245,16 @@ class PlantChannel:
 
     def _set_coeffs(self, values: np.ndarray) -> None:
         """Worker: the observer (and the shadow's PDE observer) take the new coefficients."""
-        self.counters["accepted"] += 1
         try:
             cost = self.observer.set_coeffs(values)
             if self.shadow is not None:
                 self.shadow.pde.set_coeffs(values)
         except (ValueError, ArithmeticError, RuntimeError):  # e.g. a kernel that does not converge
             self.rejected["coeffs_failed"] += 1  # the plant keeps its previous coefficients
-            self.counters["accepted"] -= 1
             return
+        self.counters["accepted"] += 1
         self.coeff_count += 1
-        self.coeff_updates = (self.coeff_updates + [{k: round(v, 3) for k, v in cost.items()}])[-8:]
+        self.coeff_last_ms = {k: round(v, 3) for k, v in cost.items()}
 
     def _decode(self, payload: bytes) -> Frame | None:
         self.counters["received"] += 1
@@ -435,7 +434,7 @@ class PlantChannel:
     def _coeff_status(self) -> dict:
         """updates applied, and the last update's cost (ms): the kernel solve (classical), the
         gains prediction (neural-gains), the propagator build."""
-        return {"updates": self.coeff_count, "last_ms": self.coeff_updates[-1] if self.coeff_updates else None,
+        return {"updates": self.coeff_count, "last_ms": self.coeff_last_ms,
                 "waiting": bool(self.observer.needs_coeffs)}
 
     def silent_for(self, now: float) -> float:

@@ -97,7 +97,7 @@ def sample_family(p: RdVarParams, rng: np.random.Generator, n: int, x: np.ndarra
             m = _reflect(m * (1 + step * rng.standard_normal(n)), p.mean_low, p.mean_high)
             z = _reflect(z + 2 * step * rng.standard_normal(z.shape), -1.0, 1.0)
         cos = _cosine_lam(x, m, p.amp * z / (np.arange(1, p.modes + 1) * harmonic))
-        bell = 2 * p.eps * alpha[:, None] ** 2 / np.cosh(alpha[:, None] * x[None] - beta[:, None]) ** 2
+        bell = sech2_lam(RdExpParams(eps=p.eps, alpha=alpha[:, None], beta=beta[:, None]), x[None])
         out[:, k] = np.where(sech2[:, None], bell, cos)
     if steps and p.drift_every > 1:  # held between updates: frame k takes the value of frame k - k % M
         out = out[:, np.arange(steps + 1) - np.arange(steps + 1) % p.drift_every]
