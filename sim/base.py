@@ -153,6 +153,12 @@ class Benchmark:
         actuated benchmark's input w [B, P] held over the step; None: U = 0)."""
         raise NotImplementedError
 
+    def observer_frame(self, state, n: int, y_prev: np.ndarray, y_next: np.ndarray):
+        """The observer over the whole frame from internal step n (a frame's first step), y
+        interpolated linearly from y_prev to y_next as `StreamingObserver.step` does, where the
+        benchmark composes its steps into one; None: step by step."""
+        return None
+
     def check_state(self, state, n: int, which: str) -> float | None:
         """Raise a clear error when a state is no longer valid (non-finite, CFL);
         returns the CFL number where the scheme has one."""

@@ -141,6 +141,7 @@ class RdVar(RdExp):
             self._given = [ObserverGains(a, float(b), 0) for a, b in zip(p1, p10)]
         self._theta = lambda n: 1.0 if n < self.p.damping_steps else 0.5
         self._segments: dict = {}  # "plant" / "observer" -> (frame, matrices of that frame's lam), built lazily
+        self._frame = None  # (the observer segment, its whole-frame matrices): the last used
 
     def params_dict(self) -> dict:
         return asdict(self.p)
@@ -169,12 +170,6 @@ class RdVar(RdExp):
         start-up step's)."""
         theta = self._theta(n)
         frame = 0 if self.lam.shape[1] == 1 else min(n // self.steps_per_frame, self.lam.shape[1] - 1)
-        members = getattr(self, "_members", None)
-        if members is not None and which == "observer":  # a stack: the members' own matrices, stacked
-            if theta not in self._segments:
-                parts = [m._matrices(n, which) for m in members]
-                self._segments[theta] = tuple(np.concatenate([p[j] for p in parts]) for j in range(3))
-            return self._segments[theta]
         segment = self._segments.get(which)
         if segment is not None and segment[0] != frame and np.array_equal(self.lam[:, frame], self.lam[:, segment[0]]):
             frame = segment[0]  # lam held since that frame: the same matrices
@@ -222,11 +217,68 @@ class RdVar(RdExp):
         s_plant = self._matrices(n, "plant")[0]
         return np.matmul(state[:, None, :], s_plant)[:, 0]
 
+    def _frame_matrices(self, n: int):
+        """(F, a, b) [B, n, n], [B, n], [B, n] of the frame from step n (its first step, past the
+        damped start): x_{n+m} = x_n F + y_prev a + y_next b, the frame's m steps composed, y
+        interpolated linearly within the frame.  A fleet steps a frame with one product a plant
+        instead of m (each plant's matrices are its own: memory traffic is the cost)."""
+        if self._frame is not None and self.lam.shape[1] == 1:  # a constant lam: one segment
+            return self._frame[1]
+        segment_matrices = self._matrices(n, "observer")  # builds (or finds) the frame's lam segment
+        segment = self._segments["observer"]
+        if self._frame is not None and self._frame[0] is segment:
+            return self._frame[1]
+        mats = segment[2]
+        if "frame" not in mats:
+            s, g0, g1 = segment_matrices
+            m = self.steps_per_frame
+            f, a, b = s, np.zeros_like(g1), np.zeros_like(g1)
+            for j in range(m):  # x_{j+1} = x_j S + y_a g0 + y_b g1, y_a, y_b at j / m, (j + 1) / m
+                f = f if j == 0 else f @ s
+                a = np.matmul(a[:, None], s)[:, 0] + (1 - j / m) * g0 + (1 - (j + 1) / m) * g1
+                b = np.matmul(b[:, None], s)[:, 0] + (j / m) * g0 + ((j + 1) / m) * g1
+            mats["frame"] = (f, a, b)
+        self._frame = (segment, mats["frame"])
+        return mats["frame"]
+
+    def observer_frame(self, state, n, y_prev, y_next):
+        if n % self.steps_per_frame or any(self._theta(n + j) != 0.5 for j in range(self.steps_per_frame)):
+            return None  # the damped start steps alone
+        members = getattr(self, "_members", None)
+        if members is None:
+            f, a, b = self._frame_matrices(n)
+            return np.matmul(state[:, None, :], f)[:, 0] + y_prev[:, :1] * a + y_next[:, :1] * b
+        # a stack (a fleet's batch): each member with its own matrices.  A stacked array of them
+        # would copy every plant's (n x n) whenever a batch's members change, which the daemon's
+        # latency-capped batches do from round to round: a product a member costs less.
+        out = np.empty_like(state)
+        for j, mem in enumerate(members):
+            f, a, b = mem._frame_matrices(n)
+            out[j] = state[j] @ f[0] + y_prev[j, 0] * a[0] + y_next[j, 0] * b[0]
+        return out
+
     def observer_step(self, state, n, y_now, y_next, w=None):
+        members = getattr(self, "_members", None)
+        if members is not None:
+            return self._members_step(members, state, n, y_now, y_next)
         s_obs, g0, g1 = self._matrices(n, "observer")
         out = np.matmul(state[:, None, :], s_obs)[:, 0] + y_next[:, :1] * g1
         if self._theta(n) != 1.0:
             out += y_now[:, :1] * g0
+        return out
+
+    def _members_step(self, members, state, n, y_now, y_next):
+        """A stack's step: each member with its own matrices.  Every member has its own (n x n)
+        propagator, so a stacked array of them would copy 80 KB a plant whenever a batch's
+        members change, which the daemon's latency-capped batches do from round to round: a
+        product per member costs less than that copy."""
+        out = np.empty_like(state)
+        damped = self._theta(n) != 1.0
+        for j, m in enumerate(members):
+            s_obs, g0, g1 = m._matrices(n, "observer")
+            out[j] = state[j] @ s_obs[0] + y_next[j, 0] * g1[0]
+            if damped:
+                out[j] += y_now[j, 0] * g0[0]
         return out
 
     def reaction(self) -> np.ndarray:
@@ -236,6 +288,8 @@ class RdVar(RdExp):
         """Build the observer's matrices for internal step n now (that step would): the runtime
         times the propagator build apart from the gains."""
         self._matrices(n, "observer")
+        if n % self.steps_per_frame == 0 and self._theta(n) == 0.5:
+            self._frame_matrices(n)
 
     # --- many plants as one batch (a fleet's streaming observers) ---------------------------
     # Plants with a constant lam stack: their observer matrices, built per plant, are stacked

@@ -82,7 +82,10 @@ class StreamingObserver:
         y_next = np.asarray(y_next, dtype=np.float64)
         y_prev = y_next if self.y_prev is None else self.y_prev
         m = self.bench.steps_per_frame
-        for j in range(m):
+        whole = None if w is not None else self.bench.observer_frame(self.state, self.n, y_prev, y_next)
+        if whole is not None:
+            self.state, self.n = whole, self.n + m
+        for j in range(m if whole is None else 0):
             y_a = y_prev + (y_next - y_prev) * (j / m)
             y_b = y_prev + (y_next - y_prev) * ((j + 1) / m)
             extra = () if w is None else (w,)  # only actuated benchmarks take an input

@@ -10,7 +10,7 @@ from sim.dataset import DatasetError, concatenate, load, save
 from sim.generate import generate
 from sim.rd_exp import RdExpParams, p1 as rd_exp_p1
 from sim.rd_var import RdVarParams, gain_samples, sample_family
-from sim.simulate import simulate
+from sim.simulate import StreamingObserver, simulate
 
 
 def _lams(n=12, seed=3, **overrides):
@@ -86,6 +86,29 @@ def test_a_batch_steps_each_instance_as_it_steps_alone():
     assert np.array_equal(simulate(given, u0[:1], batch.default_initial_estimate(1)).u_hat, alone.u_hat)
     with pytest.raises(ValueError, match="gains must be finite"):
         make_benchmark("rd-var", lam=lam[0], gains=(g.p1 * np.nan, [g.p10]))
+
+
+@pytest.mark.parametrize("drift", [0.0, 1.0])
+def test_a_whole_frame_at_once_equals_its_steps_alone_and_in_a_stack(drift):
+    """`observer_frame` composes a frame's internal steps (y interpolated in between): the same
+    estimates as stepping, for one plant, a batch, and a fleet's stack of single plants."""
+    p, lam = _lams(3, drift=drift, n_frames=12)
+    rng = np.random.default_rng(1)
+    batch = make_benchmark("rd-var", lam=lam, n_frames=12)
+    traj = simulate(batch, batch.sample_initial_state(rng, 3, "paper"), batch.default_initial_estimate(3))
+    stepped = make_benchmark("rd-var", lam=lam, n_frames=12)
+    stepped.observer_frame = lambda *a: None  # the reference: internal step by internal step
+    ref, whole = (StreamingObserver(b, traj.u_hat[:, 0], y0=traj.y[:, 0]) for b in (stepped, batch))
+    singles = [StreamingObserver(make_benchmark("rd-var", lam=lam[i:i + 1], n_frames=12), traj.u_hat[i:i + 1, 0],
+                                 y0=traj.y[i:i + 1, 0]) for i in range(3)]
+    for k in range(1, 13):
+        a, b = ref.step(traj.y[:, k]), whole.step(traj.y[:, k])
+        c = np.stack(StreamingObserver.step_together(singles, [traj.y[i:i + 1, k] for i in range(3)]))
+        scale = np.abs(a).max()
+        assert np.abs(b - a).max() < 1e-12 * scale and np.abs(c - a).max() < 1e-12 * scale
+    # and the observer it composes is the datasets' (measured 1.4e-3 off after 12 frames: the
+    # streaming floor, y interpolated between frames)
+    assert np.linalg.norm(b - traj.u_hat[:, -1]) < 1e-2 * np.linalg.norm(traj.u_hat[:, -1])
 
 
 def test_drift_moves_lam_at_the_stated_rate_and_the_observer_follows():
