@@ -69,8 +69,8 @@ def render(models_dir: Path) -> str:
              "the metadata; docs/closed-loop.md), trained with `--homogeneous` on `observer-sim generate --control`",
              "data and tested on 100 closed-loop instances (`python -m export.zoo --control BENCH=RUN_DIR`).",
              "`rd-var-recurrent.onnx`: the observer conditioned on each plant's lam(x) (input `coeffs`;",
-             "docs/parameter-varying.md), trained on `observer-sim generate rd-var --n 1500 --seed 51`, tested on",
-             "`--n 200 --seed 52`.", "",
+             "docs/parameter-varying.md), `--homogeneous --width 12 --modes 8 --layers 3 --head 32`, trained on",
+             "`observer-sim generate rd-var --n 1500 --seed 51`, tested on `--n 200 --seed 52`.", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):

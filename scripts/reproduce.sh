@@ -77,7 +77,7 @@ $BIN/python -m export.zoo --kinds "" --control rd-exp=runs/rd-exp-recurrent-cont
   --control rd-pt=runs/rd-pt-recurrent-control
 $BIN/python benchmarks/closed_loop.py
 # Parameter-varying plants (docs/parameter-varying.md): the neural gains (4,000 kernel solves, the
-# 250 epochs), the observer conditioned on lam (36 epochs, 100 minutes), the studies.
+# 250 epochs), the observer conditioned on lam (40 epochs, 40 minutes), the studies.
 [ -f data/rd-var-train.npz ] || $BIN/observer-sim generate rd-var --n 1500 --seed 51 --out data/rd-var-train.npz
 [ -f data/rd-var-test.npz ] || $BIN/observer-sim generate rd-var --n 200 --seed 52 --out data/rd-var-test.npz
 state=$($BIN/python -m train.run state runs/rd-var-gains)
@@ -85,8 +85,8 @@ state=$($BIN/python -m train.run state runs/rd-var-gains)
   $([ $state = resume ] && echo --resume) > runs/rd-var-gains.log 2>&1
 $BIN/export-onnx runs/rd-var-gains --out edge_runtime/models/gains/rd-var-gains.onnx
 state=$($BIN/python -m train.run state runs/rd-var-recurrent)
-[ $state = done ] || $BIN/observer-train fit rd-var --model recurrent --profile cpu --epochs 36 --max-minutes 100 \
-  --train data/rd-var-train.npz --test data/rd-var-test.npz --out runs/rd-var-recurrent \
+[ $state = done ] || $BIN/observer-train fit rd-var --model recurrent --profile cpu --homogeneous --width 12 --modes 8 \
+  --layers 3 --head 32 --epochs 40 --max-minutes 45 --train data/rd-var-train.npz --test data/rd-var-test.npz --out runs/rd-var-recurrent \
   $([ $state = resume ] && echo --resume) > runs/rd-var-recurrent.log 2>&1
 $BIN/observer-train evaluate runs/rd-var-recurrent --test data/rd-var-test.npz
 $BIN/python -m export.zoo --benchmarks rd-var --kinds recurrent
