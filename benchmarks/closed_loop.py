@@ -2,19 +2,23 @@
 the state, the PDE observer, the neural observer (the shipped closed-loop model, through
 onnxruntime) and no feedback, on fresh instances.
 
-    python benchmarks/closed_loop.py [--n 20] [--benches rd-exp,rd-pt] [--skip-zenoh]
+    python benchmarks/closed_loop.py [--n 20] [--benches rd-exp,rd-pt] [--parts feedback,delay,disturbance,fault,fault_pde,zenoh]
 
 1. the four feedbacks: final state norm ratio, fitted decay rate, effort (`sim.closed_loop`);
 2. the largest delay (frames) each feedback tolerates: every instance's norm ratio < 1 at the
    closed-loop horizon;
 3. disturbances: the in-domain source and the +-20 % lam mismatch;
-4. a 10x sensor fault from frame 50 on, through the daemon's own path in process
+4. a 10x sensor fault from frame 50, through the daemon's own path in process
    (`edge_runtime.inprocess`, the control sink, the plant stepped frame by frame with the U
-   the daemon put): the bare neural loop against `--shadow --fallback-threshold D`;
+   the daemon put): the bare neural loop against `--shadow --fallback-threshold D`, for a
+   permanent fault and for bursts of 3 and 10 frames (a glitch, after which the sensor reads
+   right again); `fault_pde`: the PDE observer alone under the same faults (the fallback);
 5. the loop over Zenoh at the benchmark's native rate: `edge-observer run --control` and
-   `edge-observer plant` as processes on loopback, measured loop latency and norm ratio.
+   `edge-observer plant` as processes on loopback, measured loop latency and norm ratio, with
+   the neural observer and with the PDE observer (`--backend classical`).
 Writes results/closed-loop.md and results/closed-loop.json, and the figure
-results/closed-loop.png (state norm over time for the four feedbacks, and U).
+results/closed-loop.png (state norm over time for the four feedbacks, and U).  `--parts`
+reruns some parts only (merged into the JSON; the figure needs `feedback`).
 """
 from __future__ import annotations
 
@@ -40,6 +44,8 @@ from sim.closed_loop import ActuatedPlant, simulate_loop
 SEED = 2101  # fresh instances (the training data used seeds 31-33 and 41-43)
 DELAYS = (0, 1, 2, 3, 4, 6, 8, 12, 16, 24)
 FAULT_FRAME, FAULT_GAIN = 50, 10.0
+FAULTS = {"permanent": None, "3-frame burst": 3, "10-frame burst": 10}  # frames at 10x (None: to the end)
+PARTS = ("feedback", "delay", "disturbance", "fault", "fault_pde", "zenoh")
 THRESHOLD = 0.02  # the fallback threshold of the fault study
 
 
@@ -74,11 +80,13 @@ def largest_delay(bench, u0, feedback, info) -> int | None:
     return best
 
 
-def inprocess_fault_loop(bench, info, u0, shadow: bool) -> dict:
+def inprocess_fault_loop(bench, info, u0, shadow: bool, length: int | None = None, backend: str = "onnx") -> dict:
     """The daemon's own path (intake, observers, assurance, control sink) closing the loop on
-    in-process plants, a 10x sensor gain from FAULT_FRAME on; U applied the frame it comes."""
+    in-process plants, a 10x sensor gain from FAULT_FRAME for `length` frames (None: to the
+    end); U applied the frame it comes.  `backend` "classical": the PDE observer alone (what the
+    shadow falls back to)."""
     frames = int(round(bench.closed_loop_horizon / bench.h))
-    cfg = DaemonConfig(daemon_id="study", shadow=shadow, stale_after=600.0, max_plants=len(u0),
+    cfg = DaemonConfig(daemon_id="study", backend=backend, shadow=shadow, stale_after=600.0, max_plants=len(u0),
                        assurance=AssuranceConfig(THRESHOLD if shadow else None))
     d = InProcessDaemon(info, cfg)
     d.daemon.sinks.append(ControlSink(d.daemon.transport, d.daemon.keys, info))
@@ -86,17 +94,18 @@ def inprocess_fault_loop(bench, info, u0, shadow: bool) -> dict:
     held = np.zeros((len(u0), 1))
     norms = [plant.norm(held)]
     names = [f"p{i}" for i in range(len(u0))]
-    seen = {p: 0 for p in names}
     for k in range(1, frames + 1):
         plant.step(held)
-        y = plant.measure(held) * (FAULT_GAIN if k >= FAULT_FRAME else 1.0)
+        faulty = k >= FAULT_FRAME and (length is None or k < FAULT_FRAME + length)
+        y = plant.measure(held) * (FAULT_GAIN if faulty else 1.0)
         for i, p in enumerate(names):
             d.put(d.daemon.keys.key(p, "y"), encode_frame(k, k * bench.h, [y[i], held[i, 0]]))
         d.drain()
         for i, p in enumerate(names):
             us = d.frames(p, "u")
-            if len(us) > seen[p]:
-                held[i, 0], seen[p] = us[-1].values[0], len(us)
+            if us:
+                held[i, 0] = us[-1].values[0]
+        d.clear()  # what this frame put is read: a growing recorder would make every frame cost all before it
         norms.append(plant.norm(held))
         if np.all(norms[-1] > 1e12 * norms[0]):
             break
@@ -107,11 +116,11 @@ def inprocess_fault_loop(bench, info, u0, shadow: bool) -> dict:
             "frames": len(norms) - 1}
 
 
-def zenoh_loop(bench_name: str, info, seed: int) -> dict:
+def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx") -> dict:
     """Daemon and plant node as processes on loopback, at the benchmark's native rate."""
     endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", str(info.path), "--control", "-l", endpoint, "--id", "loop",
-                     "--stale-after", "60")
+    daemon = Process("run", "--model", str(info.path), "--control", "--backend", backend, "-l", endpoint,
+                     "--id", "loop", "--stale-after", "60")
     try:
         daemon.client(endpoint).close()
         with tempfile.TemporaryDirectory() as tmp:
@@ -149,34 +158,47 @@ def figure(path: Path, curves: dict) -> None:
     plt.close(fig)
 
 
-def study(name: str, n: int, zenoh: bool) -> tuple[dict, tuple]:
+def study(name: str, n: int, parts: tuple) -> tuple[dict, tuple | None]:
     bench = make_benchmark(name, "design")
     info = read_model(model_name(name))
     u0 = bench.sample_initial_state(np.random.default_rng(SEED), n, "paper")
-    out = {"model": info.path.name, "test_rel_l2": info.test_rel_l2, "feedback": {}, "delay": {}, "disturbance": {}}
-    curves_n, curves_u = {}, {}
-    for fb in ("state", "pde", "neural", "open"):
-        res = loop(bench, u0, fb, info)
-        out["feedback"][fb] = summary(res)
-        curves_n[fb], curves_u[fb] = res.norms[0][np.isfinite(res.norms[0])], res.inputs[0][np.isfinite(res.inputs[0])]
-        print(name, fb, out["feedback"][fb], flush=True)
-    pde_final = np.array([r["norm_ratio"] for r in loop(bench, u0, "pde", info).summary()])
-    nn_final = np.array([r["norm_ratio"] for r in loop(bench, u0, "neural", info).summary()])
-    out["neural_over_pde_final_norm"] = {"median": float(np.median(nn_final / pde_final)),
-                                         "max": float(np.max(nn_final / pde_final))}
-    for fb in ("state", "pde", "neural"):
-        out["delay"][fb] = largest_delay(bench, u0, fb, info)
-        for dist in ("source", "mismatch"):
-            out["disturbance"][f"{fb} {dist}"] = summary(loop(bench, u0, fb, info, disturbance=dist))
-    print(name, "delay", out["delay"], flush=True)
-    out["fault"] = {"bare neural": inprocess_fault_loop(bench, info, u0, shadow=False),
-                    "neural + shadow": inprocess_fault_loop(bench, info, u0, shadow=True)}
-    print(name, "fault", out["fault"], flush=True)
-    if zenoh:
-        out["zenoh"], zn = zenoh_loop(name, info, SEED)
-        curves_n["neural over zenoh"] = np.asarray(zn)
-        print(name, "zenoh", out["zenoh"], flush=True)
-    return out, (np.arange(len(curves_n["state"])) * bench.h, curves_n, curves_u)
+    out = {"model": info.path.name, "test_rel_l2": info.test_rel_l2}
+    curves = None
+    if "feedback" in parts:
+        out["feedback"], curves_n, curves_u = {}, {}, {}
+        for fb in ("state", "pde", "neural", "open"):
+            res = loop(bench, u0, fb, info)
+            out["feedback"][fb] = summary(res)
+            curves_n[fb], curves_u[fb] = res.norms[0][np.isfinite(res.norms[0])], res.inputs[0][np.isfinite(res.inputs[0])]
+            print(name, fb, out["feedback"][fb], flush=True)
+        pde_final = np.array([r["norm_ratio"] for r in loop(bench, u0, "pde", info).summary()])
+        nn_final = np.array([r["norm_ratio"] for r in loop(bench, u0, "neural", info).summary()])
+        out["neural_over_pde_final_norm"] = {"median": float(np.median(nn_final / pde_final)),
+                                             "max": float(np.max(nn_final / pde_final))}
+        curves = (np.arange(len(curves_n["state"])) * bench.h, curves_n, curves_u)
+    if "delay" in parts:
+        out["delay"] = {fb: largest_delay(bench, u0, fb, info) for fb in ("state", "pde", "neural")}
+        print(name, "delay", out["delay"], flush=True)
+    if "disturbance" in parts:
+        out["disturbance"] = {f"{fb} {dist}": summary(loop(bench, u0, fb, info, disturbance=dist))
+                              for fb in ("state", "pde", "neural") for dist in ("source", "mismatch")}
+    if "fault" in parts:
+        out["fault"] = {kind: {"bare neural": inprocess_fault_loop(bench, info, u0, False, length),
+                               "neural + shadow": inprocess_fault_loop(bench, info, u0, True, length)}
+                        for kind, length in FAULTS.items()}
+        print(name, "fault", out["fault"], flush=True)
+    if "fault_pde" in parts:  # the certified fallback alone under the same faults
+        out["fault_pde"] = {kind: inprocess_fault_loop(bench, info, u0, False, length, backend="classical")
+                            for kind, length in FAULTS.items()}
+        print(name, "fault_pde", out["fault_pde"], flush=True)
+    if "zenoh" in parts:
+        out["zenoh"] = {}
+        for label, backend in (("neural", "onnx"), ("pde", "classical")):
+            out["zenoh"][label], zn = zenoh_loop(name, info, SEED, backend)
+            if curves is not None and label == "neural":
+                curves[1]["neural over zenoh"] = np.asarray(zn)
+            print(name, "zenoh", label, out["zenoh"][label], flush=True)
+    return out, curves
 
 
 def table(res: dict) -> str:
@@ -196,18 +218,25 @@ def table(res: dict) -> str:
         for k, s in r["disturbance"].items():
             lines.append(f"| {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / {s['norm_ratio_max']:.3g} |")
         lines += ["", f"10x sensor fault from frame {FAULT_FRAME} (daemon path in process, fallback threshold "
-                  f"{THRESHOLD:g}):", "", "| loop | stable | final norm ratio (median / max) | fallback frames |",
-                  "|---|---|---|---|"]
-        for k, s in r["fault"].items():
-            lines.append(f"| {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / {s['norm_ratio_max']:.3g} | "
-                         f"{s['fallback_frames']} |")
+                  f"{THRESHOLD:g}):", "", "| fault | loop | stable | final norm ratio (median / max) | fallback frames |",
+                  "|---|---|---|---|---|"]
+        for kind, loops in r["fault"].items():
+            for k, s in loops.items():
+                lines.append(f"| {kind} | {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / "
+                             f"{s['norm_ratio_max']:.3g} | {s['fallback_frames']} |")
+            s = r.get("fault_pde", {}).get(kind)
+            if s is not None:
+                lines.append(f"| {kind} | PDE observer alone | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / "
+                             f"{s['norm_ratio_max']:.3g} | - |")
         if "zenoh" in r:
-            z = r["zenoh"]
-            lat = z["latency_s"] or {}
-            lines += ["", f"Over Zenoh (daemon `run --control` + `edge-observer plant`, loopback, {z['rate_hz']:.0f} Hz): "
-                      f"{z['frames']} frames in {z['seconds']:.1f} s, norm ratio {z['norm_ratio']:.3g}, "
-                      f"{z['u_applied']} inputs applied, loop latency p50 {lat.get('p50', float('nan')) * 1e3:.2f} ms, "
-                      f"p99 {lat.get('p99', float('nan')) * 1e3:.2f} ms."]
+            lines += ["", "Over Zenoh (daemon `run --control` + `edge-observer plant`, loopback, the instance of seed "
+                      f"{SEED}):", "", "| observer | rate | frames | norm ratio | inputs applied | loop latency p50 / p99 "
+                      "(ms) |", "|---|---|---|---|---|---|"]
+            for label, z in r["zenoh"].items():
+                lat = z["latency_s"] or {}
+                lines.append(f"| {label} | {z['rate_hz']:.0f} Hz | {z['frames']} in {z['seconds']:.1f} s | "
+                             f"{z['norm_ratio']:.3g} | {z['u_applied']} | {lat.get('p50', float('nan')) * 1e3:.2f} / "
+                             f"{lat.get('p99', float('nan')) * 1e3:.2f} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -216,17 +245,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--benches", default="rd-exp,rd-pt")
-    ap.add_argument("--skip-zenoh", action="store_true")
+    ap.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated, of {', '.join(PARTS)}")
     ap.add_argument("--out", default="results/closed-loop")
     ap.add_argument("--model-dir", default=None, help="the <bench>-recurrent-control.onnx models (default: shipped)")
     args = ap.parse_args()
+    parts = tuple(args.parts.split(","))
+    if not set(parts) <= set(PARTS):
+        raise SystemExit(f"--parts: unknown {sorted(set(parts) - set(PARTS))} (choose from {', '.join(PARTS)})")
     MODELS["dir"] = args.model_dir
-    res, curves = {"n": args.n, "benches": {}}, {}
+    path = Path(args.out + ".json")
+    res = json.loads(path.read_text()) if set(parts) != set(PARTS) and path.exists() else {"n": args.n, "benches": {}}
+    if res["n"] != args.n:
+        raise SystemExit(f"--n {args.n}: {path} holds a study of {res['n']} instances; rerun every part")
+    curves = {}
     for name in args.benches.split(","):
-        res["benches"][name], curves[name] = study(name, args.n, not args.skip_zenoh)
-    Path(args.out + ".json").write_text(json.dumps(res, indent=1))
+        out, curves[name] = study(name, args.n, parts)
+        res["benches"].setdefault(name, {}).update(out)
+    path.write_text(json.dumps(res, indent=1))
     Path(args.out + ".md").write_text(table(res))
-    figure(Path(args.out + ".png"), curves)
+    if "feedback" in parts:
+        figure(Path(args.out + ".png"), curves)
     print(table(res))
 
 
