@@ -134,7 +134,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plants", type=int, default=1000)
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--backends", default="onnx,neural-gains,classical")
-    ap.add_argument("--model", default="rd-var-recurrent")
+    ap.add_argument("--model", default="rd-var-recurrent", help="the conditioned model (another than the default: "
+                    "its onnx rows are labelled with its name)")
     ap.add_argument("--gains", default="rd-var-gains")
     ap.add_argument("--cases", default="constant,drift")
     ap.add_argument("--render", action="store_true", help="only render results/param-fleet.md from the JSON")
@@ -151,7 +152,8 @@ def main(argv=None) -> int:
     for backend in args.backends.split(","):
         for case in args.cases.split(","):
             r = fleet(info, backend, args.gains, data[case], args.plants, args.frames, case == "drift")
-            results[f"{backend}:{case}"] = r
+            label = backend if args.model == "rd-var-recurrent" or backend != "onnx" else f"{backend} ({args.model})"
+            results[f"{label}:{case}"] = r
             print(backend, case, json.dumps({k: v for k, v in r.items() if k != "setup"}), flush=True)
             path.write_text(json.dumps(results, indent=1))
     text = table(results)
