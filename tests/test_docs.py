@@ -59,3 +59,12 @@ def test_the_readme_is_short_and_links_the_manual():
     for page in re.findall(r"\]\((docs/[a-z]+\.md)", readme):
         assert (ROOT / page).exists(), page
     assert "make test" in readme and "edge-observer run" in readme
+
+
+def test_the_manuals_home_page_is_the_readme():
+    """docs/index.md is the README as the manual shows it (links relative to docs/), down to
+    the README's list of pages, which the manual's navigation replaces: it drifted once."""
+    readme = (ROOT / "README.md").read_text().replace("](docs/", "](")
+    home = (ROOT / "docs" / "index.md").read_text()
+    cut = "\n## The "  # the README's "## The manual", the home page's "## The pages"
+    assert home[:home.rindex(cut)] == readme[:readme.rindex(cut)]
