@@ -18,7 +18,8 @@ onnxruntime) and no feedback, on fresh instances.
    the neural observer and with the PDE observer (`--backend classical`).
 Writes results/closed-loop.md and results/closed-loop.json, and the figure
 results/closed-loop.png (state norm over time for the four feedbacks, and U).  `--parts`
-reruns some parts only (merged into the JSON; the figure needs `feedback`).
+reruns some parts only, `--benches` some benchmarks (merged into the JSON; the figure is redrawn
+by a run of `feedback` for every benchmark).
 """
 from __future__ import annotations
 
@@ -254,16 +255,19 @@ def main() -> None:
         raise SystemExit(f"--parts: unknown {sorted(set(parts) - set(PARTS))} (choose from {', '.join(PARTS)})")
     MODELS["dir"] = args.model_dir
     path = Path(args.out + ".json")
-    res = json.loads(path.read_text()) if set(parts) != set(PARTS) and path.exists() else {"n": args.n, "benches": {}}
+    every = set(parts) == set(PARTS)
+    res = json.loads(path.read_text()) if path.exists() else {"n": args.n, "benches": {}}
     if res["n"] != args.n:
-        raise SystemExit(f"--n {args.n}: {path} holds a study of {res['n']} instances; rerun every part")
+        if not every:
+            raise SystemExit(f"--n {args.n}: {path} holds a study of {res['n']} instances; rerun every part")
+        res = {"n": args.n, "benches": {}}
     curves = {}
-    for name in args.benches.split(","):
+    for name in args.benches.split(","):  # other benchmarks keep their rows
         out, curves[name] = study(name, args.n, parts)
-        res["benches"].setdefault(name, {}).update(out)
+        res["benches"][name] = out if every else {**res["benches"].get(name, {}), **out}
     path.write_text(json.dumps(res, indent=1))
     Path(args.out + ".md").write_text(table(res))
-    if "feedback" in parts:
+    if "feedback" in parts and set(curves) == set(res["benches"]):  # a figure of every benchmark
         figure(Path(args.out + ".png"), curves)
     print(table(res))
 
