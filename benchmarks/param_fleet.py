@@ -120,9 +120,10 @@ def table(r: dict) -> str:
                      f"{v['update_cost_ms_per_plant']:.2f} ms ({parts}) | "
                      f"{v['update_to_estimate_ms_alone']:.2f} ms{all_at_once} | "
                      f"{v['rel_l2_vs_exact_gain_pde']['mean']:.2e} / {v['rel_l2_vs_exact_gain_pde']['max']:.2e} |")
+    refused = max((v["plants"] - v["served"] for k, v in r.items() if k.endswith(":constant")), default=0)
     lines += ["", "Plants in real time: one worker thread (one core) at the stated rate, from the measured costs "
               "(linear in the plants); \"these plants at up to\": the rate at which this fleet still fits one core.  "
-              "4 of the 1,000 constant plants have a lam outside the conditioned model's training range: refused "
+              f"{refused} of the constant plants have a lam outside the conditioned model's training range: refused "
               "(`coeffs_out_of_range`) and not served, by every backend (the range is the model's).  The error "
               "of the PDE backends is the streamed observer's against the dataset's (frame-rate measurements, "
               "started at frame 1): their floor, the same for exact and neural gains."]
@@ -152,7 +153,7 @@ def main(argv=None) -> int:
     for backend in args.backends.split(","):
         for case in args.cases.split(","):
             r = fleet(info, backend, args.gains, data[case], args.plants, args.frames, case == "drift")
-            label = backend if args.model == "rd-var-recurrent" or backend != "onnx" else f"{backend} ({args.model})"
+            label = backend if args.model == ap.get_default("model") or backend != "onnx" else f"{backend} ({args.model})"
             results[f"{label}:{case}"] = r
             print(backend, case, json.dumps({k: v for k, v in r.items() if k != "setup"}), flush=True)
             path.write_text(json.dumps(results, indent=1))

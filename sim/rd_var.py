@@ -141,7 +141,8 @@ class RdVar(RdExp):
             self._given = [ObserverGains(a, float(b), 0) for a, b in zip(p1, p10)]
         self._theta = lambda n: 1.0 if n < self.p.damping_steps else 0.5
         self._segments: dict = {}  # "plant" / "observer" -> (frame, matrices of that frame's lam), built lazily
-        self._frame = None  # (the observer segment, its whole-frame matrices): the last used
+        self._frame = None  # the last whole-frame matrices used (a constant lam's only ones)
+        self._members = None  # a stack's member benchmarks (`stacked`), each stepped with its own matrices
 
     def params_dict(self) -> dict:
         return asdict(self.p)
@@ -217,20 +218,20 @@ class RdVar(RdExp):
         s_plant = self._matrices(n, "plant")[0]
         return np.matmul(state[:, None, :], s_plant)[:, 0]
 
+    def _whole_frame(self, n: int) -> bool:
+        """Step n starts a frame past the damped start: the frame's steps compose into one."""
+        return n % self.steps_per_frame == 0 and self._theta(n) == 0.5  # (theta stays 0.5 from there)
+
     def _frame_matrices(self, n: int):
-        """(F, a, b) [B, n, n], [B, n], [B, n] of the frame from step n (its first step, past the
-        damped start): x_{n+m} = x_n F + y_prev a + y_next b, the frame's m steps composed, y
-        interpolated linearly within the frame.  A fleet steps a frame with one product a plant
-        instead of m (each plant's matrices are its own: memory traffic is the cost)."""
+        """(F, a, b) [B, n, n], [B, n], [B, n] of the frame from step n (`_whole_frame`):
+        x_{n+m} = x_n F + y_prev a + y_next b, the frame's m steps composed, y interpolated
+        linearly within the frame.  A fleet steps a frame with one product a plant instead of m
+        (each plant's matrices are its own: memory traffic is the cost)."""
         if self._frame is not None and self.lam.shape[1] == 1:  # a constant lam: one segment
-            return self._frame[1]
-        segment_matrices = self._matrices(n, "observer")  # builds (or finds) the frame's lam segment
-        segment = self._segments["observer"]
-        if self._frame is not None and self._frame[0] is segment:
-            return self._frame[1]
-        mats = segment[2]
+            return self._frame
+        s, g0, g1 = self._matrices(n, "observer")  # builds (or finds) the frame's lam segment
+        mats = self._segments["observer"][2]
         if "frame" not in mats:
-            s, g0, g1 = segment_matrices
             m = self.steps_per_frame
             f, a, b = s, np.zeros_like(g1), np.zeros_like(g1)
             for j in range(m):  # x_{j+1} = x_j S + y_a g0 + y_b g1, y_a, y_b at j / m, (j + 1) / m
@@ -238,47 +239,42 @@ class RdVar(RdExp):
                 a = np.matmul(a[:, None], s)[:, 0] + (1 - j / m) * g0 + (1 - (j + 1) / m) * g1
                 b = np.matmul(b[:, None], s)[:, 0] + (j / m) * g0 + ((j + 1) / m) * g1
             mats["frame"] = (f, a, b)
-        self._frame = (segment, mats["frame"])
-        return mats["frame"]
+        self._frame = mats["frame"]
+        return self._frame
 
     def observer_frame(self, state, n, y_prev, y_next):
-        if n % self.steps_per_frame or any(self._theta(n + j) != 0.5 for j in range(self.steps_per_frame)):
+        if not self._whole_frame(n):
             return None  # the damped start steps alone
-        members = getattr(self, "_members", None)
-        if members is None:
-            f, a, b = self._frame_matrices(n)
-            return np.matmul(state[:, None, :], f)[:, 0] + y_prev[:, :1] * a + y_next[:, :1] * b
-        # a stack (a fleet's batch): each member with its own matrices.  A stacked array of them
-        # would copy every plant's (n x n) whenever a batch's members change, which the daemon's
-        # latency-capped batches do from round to round: a product a member costs less.
-        out = np.empty_like(state)
-        for j, mem in enumerate(members):
-            f, a, b = mem._frame_matrices(n)
-            out[j] = state[j] @ f[0] + y_prev[j, 0] * a[0] + y_next[j, 0] * b[0]
-        return out
+        if self._members is not None:
+            def row(mem, j):
+                f, a, b = mem._frame_matrices(n)
+                return state[j] @ f[0] + y_prev[j, 0] * a[0] + y_next[j, 0] * b[0]
+            return self._each_member(state, row)
+        f, a, b = self._frame_matrices(n)
+        return np.matmul(state[:, None, :], f)[:, 0] + y_prev[:, :1] * a + y_next[:, :1] * b
 
     def observer_step(self, state, n, y_now, y_next, w=None):
-        members = getattr(self, "_members", None)
-        if members is not None:
-            return self._members_step(members, state, n, y_now, y_next)
+        damped = self._theta(n) != 1.0
+        if self._members is not None:
+            def row(mem, j):
+                s_obs, g0, g1 = mem._matrices(n, "observer")
+                out = state[j] @ s_obs[0] + y_next[j, 0] * g1[0]
+                return out + y_now[j, 0] * g0[0] if damped else out
+            return self._each_member(state, row)
         s_obs, g0, g1 = self._matrices(n, "observer")
         out = np.matmul(state[:, None, :], s_obs)[:, 0] + y_next[:, :1] * g1
-        if self._theta(n) != 1.0:
+        if damped:
             out += y_now[:, :1] * g0
         return out
 
-    def _members_step(self, members, state, n, y_now, y_next):
-        """A stack's step: each member with its own matrices.  Every member has its own (n x n)
-        propagator, so a stacked array of them would copy 80 KB a plant whenever a batch's
-        members change, which the daemon's latency-capped batches do from round to round: a
-        product per member costs less than that copy."""
+    def _each_member(self, state, row):
+        """A stack's (a fleet batch's) step, member by member with each one's own matrices: a
+        stacked array of them would copy every plant's (n x n), 80 KB, whenever a batch's members
+        change, which the daemon's latency-capped batches do from round to round; a product a
+        member costs less than that copy."""
         out = np.empty_like(state)
-        damped = self._theta(n) != 1.0
-        for j, m in enumerate(members):
-            s_obs, g0, g1 = m._matrices(n, "observer")
-            out[j] = state[j] @ s_obs[0] + y_next[j, 0] * g1[0]
-            if damped:
-                out[j] += y_now[j, 0] * g0[0]
+        for j, mem in enumerate(self._members):
+            out[j] = row(mem, j)
         return out
 
     def reaction(self) -> np.ndarray:
@@ -288,14 +284,14 @@ class RdVar(RdExp):
         """Build the observer's matrices for internal step n now (that step would): the runtime
         times the propagator build apart from the gains."""
         self._matrices(n, "observer")
-        if n % self.steps_per_frame == 0 and self._theta(n) == 0.5:
+        if self._whole_frame(n):
             self._frame_matrices(n)
 
     # --- many plants as one batch (a fleet's streaming observers) ---------------------------
-    # Plants with a constant lam stack: their observer matrices, built per plant, are stacked
-    # once into [B, n, n] arrays and kept while the members and their benchmarks stay the same
-    # (a coefficient update gives a plant a new benchmark: the next round stacks anew), so a
-    # round is one batched product per internal step instead of one per plant.
+    # Plants with a constant lam stack: one stream over the batch, whose step runs each member
+    # with its own matrices (`_each_member`; none are copied).  The stack is kept while the
+    # members and their benchmarks stay the same (a coefficient update gives a plant a new
+    # benchmark: the next round stacks anew).
     _stacks: dict = {}  # (member ids) -> (members, stacked benchmark); the latest few only
     STACKS_KEPT = 2
 

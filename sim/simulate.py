@@ -83,14 +83,15 @@ class StreamingObserver:
         y_prev = y_next if self.y_prev is None else self.y_prev
         m = self.bench.steps_per_frame
         whole = None if w is not None else self.bench.observer_frame(self.state, self.n, y_prev, y_next)
-        if whole is not None:
+        if whole is not None:  # the benchmark composed the frame's steps into one
             self.state, self.n = whole, self.n + m
-        for j in range(m if whole is None else 0):
-            y_a = y_prev + (y_next - y_prev) * (j / m)
-            y_b = y_prev + (y_next - y_prev) * ((j + 1) / m)
-            extra = () if w is None else (w,)  # only actuated benchmarks take an input
-            self.state = self.bench.observer_step(self.state, self.n, y_a, y_b, *extra)
-            self.n += 1
+        else:
+            for j in range(m):
+                y_a = y_prev + (y_next - y_prev) * (j / m)
+                y_b = y_prev + (y_next - y_prev) * ((j + 1) / m)
+                extra = () if w is None else (w,)  # only actuated benchmarks take an input
+                self.state = self.bench.observer_step(self.state, self.n, y_a, y_b, *extra)
+                self.n += 1
         self.bench.check_state(self.state, self.n, "observer")
         self.y_prev = y_next
         # a Dirichlet input is the estimate's boundary value (the closed-loop labels' layout)
