@@ -68,6 +68,7 @@ class LoopObserver:
             raise ValueError(problem)
         self.info, self.runner = info, OnnxRunner(info, threads=threads)
         self.state, self.frame = None, 0
+        self.name = info.path.name
 
     def reset(self, n: int) -> None:
         self.state = np.repeat(self.info.initial_estimate()[None], n, axis=0)

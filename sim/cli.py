@@ -49,9 +49,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="override a benchmark parameter (repeatable), e.g. series_terms=12")
     g.add_argument("--workers", type=int, default=None, help="processes (default: up to 2 for large runs)")
-    g.add_argument("--control", choices=("pde", "open"), default=None,
+    g.add_argument("--control", choices=("pde", "neural", "open"), default=None,
                    help="closed-loop data with the input channel: under the PDE-observer state feedback plus a "
-                   "probing input (pde), or the probing input alone (open); rd-exp and rd-pt")
+                   "probing input (pde), under a neural observer's feedback (neural, --model: the states its own "
+                   "loop visits, labelled by the PDE observer), or the probing input alone (open); rd-exp and rd-pt")
+    g.add_argument("--model", default=None, help="--control neural: a closed-loop model's name or path, as run takes")
     g.add_argument("--excitation", type=float, default=None,
                    help="--control: the probing input's size relative to the feedback's initial |U| "
                    "(default 0.3 for pde, 1 for open)")
@@ -86,6 +88,23 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _loop_observer(benchmark: str, feedback: str | None, model: str | None, flag: str):
+    """The neural observer of a loop (`flag` neural needs --model, and only it takes one).  The one
+    place sim reaches into the runtime: the ONNX model's runner (the runtime's own, so the loop
+    runs the file as the daemon does); the sim library takes any observer object."""
+    if (feedback == "neural") != (model is not None):
+        raise ValueError(f"--model goes with {flag} neural, and {flag} neural needs --model")
+    if model is None:
+        return None
+    from edge_runtime.control import LoopObserver
+    from edge_runtime.model import read_model
+
+    info = read_model(model)
+    if info.benchmark != benchmark:
+        raise ValueError(f"--model {model}: a {info.benchmark} model, not {benchmark}")
+    return LoopObserver(info)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -99,10 +118,11 @@ def main(argv: list[str] | None = None) -> int:
                     raise ValueError("--control takes neither --param nor --random-initial-estimate")
                 if args.excitation is not None and not args.excitation >= 0:
                     raise ValueError(f"--excitation must be >= 0, got {args.excitation:g}")
+                neural = _loop_observer(args.benchmark, args.control, args.model, "--control")
                 ds = generate_closed_loop(args.benchmark, args.n, args.seed, args.control, ic=args.ic,
-                                          variant=args.variant, excitation=args.excitation)
-            elif args.excitation is not None:
-                raise ValueError("--excitation goes with --control")
+                                          variant=args.variant, excitation=args.excitation, neural=neural)
+            elif args.excitation is not None or args.model is not None:
+                raise ValueError("--excitation and --model go with --control")
             else:
                 ds = generate(args.benchmark, args.n, args.seed, ic=args.ic, variant=args.variant,
                               random_initial_estimate=args.random_initial_estimate, overrides=overrides,
@@ -149,19 +169,7 @@ def _closed_loop(args) -> None:
         raise ValueError(f"--n must be >= 1 and --horizon at least one frame ({bench.h:g} s)")
     if args.delay < 0 or (args.u_max is not None and not args.u_max > 0):
         raise ValueError("--delay must be >= 0 and --u-max > 0")
-    neural = None
-    if (args.feedback == "neural") != (args.model is not None):
-        raise ValueError("--model goes with --feedback neural, and --feedback neural needs --model")
-    if args.model is not None:
-        # the one place sim reaches into the runtime: the ONNX model's runner (the runtime's own,
-        # so the loop runs the file as the daemon does); the sim library takes any observer object
-        from edge_runtime.control import LoopObserver
-        from edge_runtime.model import read_model
-
-        info = read_model(args.model)
-        if info.benchmark != args.benchmark:
-            raise ValueError(f"--model {args.model}: a {info.benchmark} model, not {args.benchmark}")
-        neural = LoopObserver(info)
+    neural = _loop_observer(args.benchmark, args.feedback, args.model, "--feedback")
     u0 = bench.sample_initial_state(np.random.default_rng(args.seed), args.n, args.ic)
     start = time.perf_counter()
     result = simulate_loop(bench, u0, args.feedback, frames, delay=args.delay, u_max=args.u_max,

@@ -102,7 +102,9 @@ def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "de
 # this many decades: a stabilised loop decays through them) and the probing input's size
 # relative to the state feedback's initial |U|
 CLOSED_LOOP_DECADES = 2.5
-CLOSED_LOOP_EXCITATION = {"pde": 0.3, "open": 1.0}
+# (`neural`: none by default, the loop's own states; a probe of fixed size would outgrow a loop
+# that decays over its long horizon)
+CLOSED_LOOP_EXCITATION = {"pde": 0.3, "neural": 0.0, "open": 1.0}
 
 
 def excitation_signal(rng, n: int, t: np.ndarray, horizon: float, scale: np.ndarray) -> np.ndarray:
@@ -115,12 +117,16 @@ def excitation_signal(rng, n: int, t: np.ndarray, horizon: float, scale: np.ndar
 
 
 def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic: str = "paper",
-                         variant: str = "design", excitation: float | None = None) -> Dataset:
+                         variant: str = "design", excitation: float | None = None, neural=None) -> Dataset:
     """Training data with the input channel: n instances of the benchmark's horizon under the
-    PDE-observer state feedback plus a probing input (`feedback` "pde"), or under the probing
-    input alone (`open`: inputs the observer did not cause), initial states scaled by
+    PDE-observer state feedback plus a probing input (`feedback` "pde"), under the feedback of
+    the `neural` observer (`neural`: the states a neural loop visits where its own errors have
+    taken it, DAgger's on-policy data: each instance is a window of the benchmark's horizon at a
+    random offset into a loop of the closed-loop horizon), or under the probing input alone
+    (`open`: inputs the observer did not cause), initial states scaled by
     10^U(-CLOSED_LOOP_DECADES, 0); labels: the PDE observer given the applied input (at frame
-    rate, as the daemon's); `inputs[:, k]`: the input held over [t_{k-1}, t_k)."""
+    rate, as the daemon's; a window's first label is where the PDE observer had got to);
+    `inputs[:, k]`: the input held over [t_{k-1}, t_k)."""
     from sim.closed_loop import simulate_loop
 
     if n < 1:
@@ -132,23 +138,41 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     bench = make_benchmark(name, variant)
     if not bench.input_names:
         raise ValueError(f"{name} has no actuated input (closed-loop data: {', '.join(b for b, c in BENCHMARKS.items() if c.input_names)})")
+    if feedback == "neural" and bench.time_varying:
+        # a window's frames would need their own times; the datasets have one time axis
+        raise ValueError(f"--control neural: windows of a long loop need a time-invariant observer ({name}'s gains vary with t)")
     rng = np.random.default_rng(seed)
     u0 = bench.sample_initial_state(rng, n, ic) * 10 ** rng.uniform(-CLOSED_LOOP_DECADES, 0, n)[:, None, None]
     a = CLOSED_LOOP_EXCITATION[feedback] if excitation is None else excitation
-    t = bench.times
+    t, window = bench.times, bench.n_frames + 1
+    frames = int(round(bench.closed_loop_horizon / bench.h)) if feedback == "neural" else bench.n_frames
+    t_loop = np.arange(frames + 1) * bench.h
     scale = a * np.abs(u0[:, :, 0] @ bench.control_row())
-    probe = excitation_signal(rng, n, t, t[-1], scale)
-    loop = simulate_loop(bench, u0, "pde" if feedback == "pde" else "open", bench.n_frames, excitation=probe,
-                         observe=True)
-    inputs = np.zeros((n, len(t), 1), np.float32)
-    inputs[:, 1:, 0] = loop.inputs[:, :-1]
+    probe = excitation_signal(rng, n, t_loop, t_loop[-1], scale)
+    loop = simulate_loop(bench, u0, feedback, frames, excitation=probe, observe=True, neural=neural)
+    held = np.zeros((n, frames + 1))  # inputs[:, k]: held over [t_{k-1}, t_k)
+    held[:, 1:] = loop.inputs[:, :-1]
+    # a window ends before its loop diverged (simulate_loop stops an instance there: its later
+    # frames are zeros and NaN); a growing window is kept, on-policy data of a failing loop
+    end = np.where(loop.diverged_at < 0, frames + 1, loop.diverged_at)
+    if (end < window).any():
+        raise ValueError(f"--control neural: the loop diverged within {window} frames on {int((end < window).sum())} "
+                         f"of {n} instances (not a stabilising observer: fit it on --control pde data first)")
+    pick = (rng.integers(0, end + 1 - window)[:, None] + np.arange(window))[:, :, None]
+
+    def cut(a):  # [n, frames + 1, ...] -> each instance's window [n, window, ...]
+        return np.take_along_axis(a, pick.reshape(n, window, *([1] * (a.ndim - 2))), axis=1)
     meta = {
         **_meta(bench, name, variant, seed, ic, n, False, None),
         "input_names": list(bench.input_names), "source": "closed-loop",
         "closed_loop": {"feedback": feedback, "excitation": a, "amplitude_decades": CLOSED_LOOP_DECADES,
                         "control_damping": bench.control_damping,
-                        "labels": "PDE observer at frame rate, given the applied input"},
+                        "labels": "PDE observer at frame rate, given the applied input",
+                        "loop_frames": frames,
+                        # which neural loop the data is from (an observer object may not say)
+                        **({"model": getattr(neural, "name", None)} if feedback == "neural" else {})},
     }
-    return Dataset(bench.x.astype(np.float64), t.astype(np.float64), loop.u[..., None].astype(np.float32),
-                   loop.pde_estimates[..., None].astype(np.float32), loop.y.astype(np.float32), meta, {}, inputs)
+    return Dataset(bench.x.astype(np.float64), t.astype(np.float64), cut(loop.u)[..., None].astype(np.float32),
+                   cut(loop.pde_estimates)[..., None].astype(np.float32), cut(loop.y).astype(np.float32), meta, {},
+                   cut(held)[..., None].astype(np.float32))
 

@@ -3,6 +3,7 @@ given the applied input, `run --control`'s sink, the plant node's intake, and th
 loopback (plant node + daemon)."""
 import json
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -165,6 +166,44 @@ def test_bad_control_usage_exits_2_in_one_line(models, tmp_path):
         r = subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=60)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and words in lines[0], (argv, r.stderr[-400:])
+
+
+def test_neural_loop_data_are_windows_of_the_models_own_loop_labelled_by_the_pde_observer(models, tmp_path):
+    """`observer-sim generate --control neural --model M` (DAgger's on-policy data): each instance
+    is a window of the benchmark's horizon at a random offset into M's own closed loop; its labels
+    are the PDE observer run on the window's own measurements and inputs, and those inputs came
+    from M's estimates, not the PDE observer's; bad usage is one line, exit 2."""
+    from sim.dataset import load
+    from sim.simulate import StreamingObserver
+
+    sim = [sys.executable, "-m", "sim.cli", "generate", "rd-exp", "--n", "4", "--seed", "3", "--control"]
+    out = tmp_path / "neural.npz"
+    r = subprocess.run([*sim, "neural", "--model", str(models["rd-exp"].path), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-400:]
+    ds, bench = load(out), make_benchmark("rd-exp", "design")
+    meta = ds.meta["closed_loop"]
+    assert meta["model"] == models["rd-exp"].path.name and meta["loop_frames"] == 2400
+    assert ds.u.shape[:2] == (4, bench.n_frames + 1) and ds.inputs.shape == (4, bench.n_frames + 1, 1)
+    # windows at random offsets: not every one starts from the observer's initial estimate
+    start = np.abs(ds.u_hat[:, 0, :, 0] - bench.default_initial_estimate(4)[:, :, 0]).max(axis=1)
+    assert (start > 0).any()
+    stream = StreamingObserver(bench, ds.u_hat[:, 0].astype(np.float64), y0=ds.y[:, 0])
+    labels = np.stack([stream.step(ds.y[:, k], ds.inputs[:, k])[:, :, 0] for k in range(1, bench.n_frames + 1)], 1)
+    want = ds.u_hat[:, 1:, :, 0]
+    assert np.linalg.norm(labels - want) / np.linalg.norm(want) < 1e-4
+    pde_feedback = ds.u_hat[:, :-1, :, 0].astype(np.float64) @ bench.control_row()
+    gap = np.linalg.norm(ds.inputs[:, 1:, 0] - pde_feedback) / np.linalg.norm(pde_feedback)
+    assert gap > 1e-3  # the smoke model's estimates, not the PDE observer's, drove the loop
+    for argv, words in ((["neural", "--out", str(out)], "--control neural needs --model"),
+                        (["pde", "--model", str(models["rd-exp"].path), "--out", str(out)], "--model goes with"),
+                        (["neural", "--model", str(models["rd-pt"].path), "--out", str(out)], "a rd-pt model")):
+        r = subprocess.run([*sim, *argv], capture_output=True, text=True, timeout=60)
+        lines = [line for line in r.stderr.strip().splitlines() if "error" in line]
+        assert r.returncode == 2 and len(lines) == 1 and words in lines[0], (argv, r.stderr[-400:])
+    r = subprocess.run([*sim[:4], "rd-pt", *sim[5:], "neural", "--model", str(models["rd-pt"].path), "--out", str(out)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "time-invariant" in r.stderr, r.stderr[-400:]
 
 
 def test_under_access_control_only_the_daemon_puts_u(models, tmp_path):
