@@ -42,6 +42,35 @@ def test_parity_and_metadata(smoke, tmp_path, bench, kind):
         assert {r["batch"] for r in rows} == {8, 1} and all(r["rel_l2"] < PARITY_TOLERANCE for r in rows)
 
 
+def _broadcasting_nodes(path) -> list:
+    """The binary elementwise nodes on tensors of rank >= 3 whose inputs differ in shape: there
+    onnxruntime's CPU kernels pay per row of the last axis (60x on an axis of size 1, 3-4x on a
+    bias of 12 channels), which dominated a batched recurrent step."""
+    from onnx import shape_inference
+
+    graph = shape_inference.infer_shapes(onnx.load(path)).graph
+    shapes = {i.name: tuple(i.dims) for i in graph.initializer}
+    for v in [*graph.value_info, *graph.input, *graph.output]:
+        shapes[v.name] = tuple(d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim)
+    found = []
+    for node in graph.node:
+        if node.op_type in ("Add", "Sub", "Mul", "Div", "Pow"):
+            ins = [shapes.get(i) for i in node.input]
+            if len(shapes.get(node.output[0], ())) >= 3 and (None in ins or len(set(ins)) > 1):
+                found.append((node.name, ins))
+    return found
+
+
+@pytest.mark.parametrize("bench,kind", [("rd-exp", "recurrent"), ("rd-pt", "recurrent"), ("arz", "recurrent"),
+                                        ("rd-exp", "recurrent-control")])
+def test_a_recurrent_graph_does_its_per_node_arithmetic_without_broadcasting(smoke, bench, kind):
+    """States (S = 1 or 2), coefficients and biases are added and scaled on [B, nx * S] and on
+    the [B nx, C] rows of a Gemm, not broadcast over [B, nx, C]."""
+    path, _ = smoke.onnx(bench, kind)
+    assert _broadcasting_nodes(path) == []
+    assert "Gemm" in {n.op_type for n in onnx.load(path).graph.node}
+
+
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "export.cli", *args], capture_output=True, text=True, timeout=300)
 

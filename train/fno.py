@@ -22,17 +22,25 @@ class FNO1d(nn.Module):
         self.pointwise = nn.ModuleList(nn.Conv1d(width, width, 1) for _ in range(layers))
         self.head = nn.Sequential(nn.Linear(width, head), nn.GELU(), nn.Linear(head, out_channels))
 
-    def forward(self, x):
+    def forward(self, x, flat: bool = False):
+        """`flat`: the output as [B, n * C_out] (the projection's bias added in that layout:
+        onnxruntime broadcasts slowly over a trailing axis of size 1, which C_out = 1 is)."""
         b, n, _ = x.shape
         grid = torch.linspace(0, 1, n, dtype=x.dtype, device=x.device).reshape(1, n, 1).expand(b, n, 1)
-        # channels last throughout: the pointwise Conv1d(k=1) as a linear map, no permutes
-        h = self.lift(torch.cat([x, grid], dim=-1))
+        # channels last throughout, the nodes of all instances as the rows of one matrix [B n, C]:
+        # the pointwise Conv1d(k=1) and the linear layers as a GEMM with its bias (one ONNX Gemm),
+        # because onnxruntime's broadcasting Add (and Add + Gelu fused) costs per row of C
+        lift, head, project = self.lift, self.head[0], self.head[2]
+        h = F.linear(torch.cat([x, grid], dim=-1).reshape(b * n, -1), lift.weight, lift.bias)
         for i, (spec, point) in enumerate(zip(self.spectral, self.pointwise)):
             weight_t = point.weight_t if hasattr(point, "weight_t") else point.weight[:, :, 0].T
-            h = spec.forward_channels_last(h) + h @ weight_t + point.bias
+            h = spec.forward_channels_last(h.reshape(b, n, -1)).reshape(b * n, -1) + torch.addmm(point.bias, h, weight_t)
             if i < len(self.spectral) - 1:
                 h = F.gelu(h)
-        return self.head(h)
+        h = F.gelu(F.linear(h, head.weight, head.bias))
+        if not flat:
+            return F.linear(h, project.weight, project.bias).reshape(b, n, -1)
+        return (h @ project.weight.T).reshape(b, -1) + project.bias.repeat(n)
 
     def freeze_for_export(self) -> None:
         """Hold the weights in the layout the forward pass multiplies by, as named buffers

@@ -22,6 +22,11 @@ from train.config import ModelConfig
 from train.fno import FNO1d, FNO2d
 
 
+def _tiled(per_channel, nx: int):
+    """[C] per-channel statistics -> [nx * C], the layout of a [B, nx, C] tensor flattened."""
+    return per_channel.repeat(nx)
+
+
 class Normalizer(nn.Module):
     """Per-channel affine normalisation of states and measurements (buffers)."""
 
@@ -118,32 +123,41 @@ class RecurrentObserver(_Observer):
         (the plant's coefficients over the step; conditioned models only) -> [B, nx, S]."""
         if self.coeffs and coeffs is None:
             raise ValueError(f"{self.benchmark}: this model is conditioned on {self.coeffs} coefficient(s); none given")
-        c = (coeffs - self.norm.c_mean) / self.norm.c_std if self.coeffs else None
+        # per-node arithmetic on [B, nx * S] (flat): onnxruntime's broadcasting binary ops are
+        # ~60x slower on a trailing axis of size 1 (a state, a coefficient), the rows here
+        b, nx, s = u_hat.shape
+        c = None
+        if self.coeffs:
+            cf = coeffs.reshape(b, -1)
+            c = ((cf - _tiled(self.norm.c_mean, nx)) / _tiled(self.norm.c_std, nx)).reshape(b, nx, -1)
+        u_std = _tiled(self.norm.u_std, nx)
         if self.config.homogeneous:
-            return self._forward_homogeneous(u_hat, y, t, c)
-        n = self.norm
-        return self._step((u_hat - n.u_mean) / n.u_std, self._measurement_channels(y), t, c) * n.u_std + n.u_mean
+            return self._forward_homogeneous(u_hat.reshape(b, -1), u_std, y, t, c).reshape(b, nx, s)
+        u_mean = _tiled(self.norm.u_mean, nx)
+        u = (u_hat.reshape(b, -1) - u_mean) / u_std
+        return (self._step(u, self._measurement_channels(y), t, c) * u_std + u_mean).reshape(b, nx, s)
 
-    def _forward_homogeneous(self, u_hat, y, t, c=None):
-        """Scale-equivariant step: inputs scaled by the normaliser's spreads only (no shift, which
-        would break the equivariance), divided by their RMS r per instance, the network's output
-        times r: G(a u, a y) = a G(u, y) for every a > 0, to float precision."""
+    def _forward_homogeneous(self, u_hat, u_std, y, t, c=None):
+        """Scale-equivariant step (u_hat, u_std flat [B, nx * S], [nx * S]): inputs scaled by the
+        normaliser's spreads only (no shift, which would break the equivariance), divided by
+        their RMS r per instance, the network's output times r: G(a u, a y) = a G(u, y) for every
+        a > 0, to float precision."""
         n = self.norm
-        u = u_hat / n.u_std
+        u = u_hat / u_std
         m = torch.cat([y / n.y_std] + ([self.derive(y) / n.d_std] if self.derived else []), dim=-1)
-        r = torch.sqrt((u.square().mean(dim=(1, 2)) + m.square().mean(dim=1)) / 2 + 1e-24)  # [B]
+        r = torch.sqrt(((u * u).mean(dim=1) + (m * m).mean(dim=1)) / 2 + 1e-24)[:, None]  # [B, 1]
         # the coefficients are the plant's, not the signal's: they are not scaled by r
-        return self._step(u / r[:, None, None], m / r[:, None], t, c) * r[:, None, None] * n.u_std
+        return self._step(u / r, m / r, t, c) * (r * u_std)
 
     def _step(self, u, m, t, c=None):
-        """The network on normalised states u [B, nx, S], measurement channels m [B, C] and
-        normalised coefficients c [B, nx, P] (or None)."""
+        """The network on normalised states u [B, nx * S] (flat), measurement channels m [B, C]
+        and normalised coefficients c [B, nx, P] (or None) -> [B, nx * S]."""
         b = u.shape[0]
-        parts = [u, m[:, None, :].expand(b, self.nx, -1)] + ([c] if c is not None else [])
+        parts = [u.reshape(b, self.nx, self.states), m[:, None, :].expand(b, self.nx, -1)] + ([c] if c is not None else [])
         if self.uses_time:
             t = torch.zeros(b, dtype=m.dtype, device=m.device) if t is None else t
             parts.append((t / self.norm.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
-        out = self.net(torch.cat(parts, dim=-1))
+        out = self.net(torch.cat(parts, dim=-1), flat=True)
         return out + u if self.config.residual else out
 
 
