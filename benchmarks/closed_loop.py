@@ -209,19 +209,19 @@ def table(res: dict) -> str:
         lines += [f"### {name} ({r['model']}, test rel. L2 {r['test_rel_l2']:.2e} on closed-loop data)", "",
                   "| feedback | stable | final norm ratio (median / max) | decay rate (median, 1/s) | effort (median) | "
                   "largest delay tolerated (frames) |", "|---|---|---|---|---|---|"]
-        for fb, s in r["feedback"].items():
-            d = r["delay"].get(fb, "-")
+        for fb, s in r.get("feedback", {}).items():  # a part not run (yet) has no rows
+            d = r.get("delay", {}).get(fb, "-")
             lines.append(f"| {fb} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / {s['norm_ratio_max']:.3g} | "
                          f"{s['decay_rate_median']:.3g} | {s['effort_median']:.3g} | {'-' if d is None else d} |")
-        q = r["neural_over_pde_final_norm"]
+        q = r.get("neural_over_pde_final_norm", {"median": float("nan"), "max": float("nan")})
         lines += ["", f"Neural over PDE-observer final norm: median {q['median']:.3g}, max {q['max']:.3g}.", "",
                   "| disturbance | stable | final norm ratio (median / max) |", "|---|---|---|"]
-        for k, s in r["disturbance"].items():
+        for k, s in r.get("disturbance", {}).items():
             lines.append(f"| {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / {s['norm_ratio_max']:.3g} |")
         lines += ["", f"10x sensor fault from frame {FAULT_FRAME} (daemon path in process, fallback threshold "
                   f"{THRESHOLD:g}):", "", "| fault | loop | stable | final norm ratio (median / max) | fallback frames |",
                   "|---|---|---|---|---|"]
-        for kind, loops in r["fault"].items():
+        for kind, loops in r.get("fault", {}).items():
             for k, s in loops.items():
                 lines.append(f"| {kind} | {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / "
                              f"{s['norm_ratio_max']:.3g} | {s['fallback_frames']} |")
