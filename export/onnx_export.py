@@ -114,7 +114,8 @@ def _metadata(model, meta: dict, run: Path) -> dict:
         "initial_estimate": initial, "time_varying": "true" if model.uses_time else "false",
         "test_rel_l2": repr(evaluation["test_rel_l2"]), "profile": meta["profile_name"],
         "versions": json.dumps({"torch": torch.__version__, "onnx": version("onnx"), "edge-observer": __version__}),
-        "train_data_sha256": file_hash(train_path) if train_path.exists() else "",
+        # a recovered run keeps the digest of the file that trained the model (its own is a regenerated copy)
+        "train_data_sha256": meta.get("model_train_data_sha256") or (file_hash(train_path) if train_path.exists() else ""),
         "train_data_seed": str(meta["train_meta"].get("seed")), "source_commit": commit,
         # the zoo's README is rendered from these (models/*.onnx are its only source)
         "params": str(evaluation.get("params", meta.get("params", ""))), "epochs": str(evaluation.get("epochs", "")),

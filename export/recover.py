@@ -13,7 +13,8 @@ from the ONNX initializers, by name where the exporter kept the parameter's name
 (transposed) shape, unique or refused, where it folded a transpose into the constant.  The
 result is accepted only if onnxruntime on the shipped file and torch on the rebuilt model
 agree to the export's parity tolerance (another training file fails here).
-Training history (epochs, time, peak memory) is carried over from results/<benchmark>.json.
+Training history: the epochs from the file's metadata (else results/<benchmark>.json, as the time
+and peak memory).
 """
 from __future__ import annotations
 
@@ -40,6 +41,18 @@ def _initializers(path) -> dict[str, torch.Tensor]:
 
     graph = onnx.load(str(path)).graph
     return {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in graph.initializer}
+
+
+def sizes_from_file(path) -> dict:
+    """The FNO1d's width, head, modes and layers, read off the constants the exporter keeps by
+    name (the lift's and the head's biases, the spectral blocks [modes, 2 width, 2 width])."""
+    inits = _initializers(path)
+    blocks = sorted(k for k in inits if k.startswith("model.net.spectral.") and k.endswith(".block"))
+    try:
+        return {"width": int(inits["model.net.lift.bias"].shape[0]), "head": int(inits["model.net.head.0.bias"].shape[0]),
+                "modes": int(inits[blocks[0]].shape[0]), "layers": len(blocks)}
+    except (KeyError, IndexError):
+        raise RunError(f"{path}: its sizes cannot be read from its constants (no model_config in its metadata)") from None
 
 
 def load_weights(model, path) -> list[str]:
@@ -100,6 +113,10 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
         from train.config import ModelConfig
 
         prof = replace(prof, model=ModelConfig(**json.loads(meta["model_config"])))
+    else:  # an older file: the network's sizes from its named constants (a -fast model is not the profile's size)
+        from dataclasses import replace
+
+        prof = replace(prof, model=replace(prof.model, **sizes_from_file(model_path)))
     train = ObserverData(train_path, bench)
     test = ObserverData(test_path, bench)
     model = make_model(bench, train, prof.model)
@@ -118,7 +135,7 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
     if results.exists():
         history = json.loads(results.read_text())["models"].get(kind, {})
     summary = {"status": f"recovered from {Path(model_path).name} (training: {history.get('status', 'unknown')})",
-               "epochs": history.get("epochs"), "train_seconds": 3600 * history.get("train_hours", float("nan")),
+               "epochs": int(meta["epochs"]) if meta.get("epochs") else history.get("epochs"), "train_seconds": 3600 * history.get("train_hours", float("nan")),
                "peak_rss_mb": None}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

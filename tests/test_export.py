@@ -62,11 +62,11 @@ def _broadcasting_nodes(path) -> list:
 
 
 @pytest.mark.parametrize("bench,kind", [("rd-exp", "recurrent"), ("rd-pt", "recurrent"), ("arz", "recurrent"),
-                                        ("rd-exp", "recurrent-control")])
+                                        ("rd-exp", "recurrent-control"), ("rd-var", "gains")])
 def test_a_recurrent_graph_does_its_per_node_arithmetic_without_broadcasting(smoke, bench, kind):
     """States (S = 1 or 2), coefficients and biases are added and scaled on [B, nx * S] and on
-    the [B nx, C] rows of a Gemm, not broadcast over [B, nx, C]."""
-    path, _ = smoke.onnx(bench, kind)
+    the [B nx, C] rows of a Gemm, not broadcast over [B, nx, C] (the gains operator's FNO1d too)."""
+    path = smoke.gains()[0] if kind == "gains" else smoke.onnx(bench, kind)[0]
     assert _broadcasting_nodes(path) == []
     assert "Gemm" in {n.op_type for n in onnx.load(path).graph.node}
 
@@ -137,7 +137,8 @@ def test_recover_rebuilds_the_run_from_the_onnx_file(smoke, tmp_path, bench):
     path, _ = export(run, tmp_path / "m.onnx", verify=test)
     train = run.parent / f"{bench}-recurrent-train.npz"
     r = recover(path, tmp_path / "rebuilt", train, test, results_dir=tmp_path)
-    assert r["parity"] < PARITY_TOLERANCE and "net.lift.weight" in r["matched_by_shape"]
+    # the Gemm layout keeps every weight's name (files exported before it are matched by shape)
+    assert r["parity"] < PARITY_TOLERANCE and r["matched_by_shape"] == []
     original, _ = load_run(run)
     rebuilt, meta = load_run(tmp_path / "rebuilt")
     assert meta["recovered_from"] == str(path)

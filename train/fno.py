@@ -22,9 +22,7 @@ class FNO1d(nn.Module):
         self.pointwise = nn.ModuleList(nn.Conv1d(width, width, 1) for _ in range(layers))
         self.head = nn.Sequential(nn.Linear(width, head), nn.GELU(), nn.Linear(head, out_channels))
 
-    def forward(self, x, flat: bool = False):
-        """`flat`: the output as [B, n * C_out] (the projection's bias added in that layout:
-        onnxruntime broadcasts slowly over a trailing axis of size 1, which C_out = 1 is)."""
+    def forward(self, x):
         b, n, _ = x.shape
         grid = torch.linspace(0, 1, n, dtype=x.dtype, device=x.device).reshape(1, n, 1).expand(b, n, 1)
         # channels last throughout, the nodes of all instances as the rows of one matrix [B n, C]:
@@ -38,9 +36,7 @@ class FNO1d(nn.Module):
             if i < len(self.spectral) - 1:
                 h = F.gelu(h)
         h = F.gelu(F.linear(h, head.weight, head.bias))
-        if not flat:
-            return F.linear(h, project.weight, project.bias).reshape(b, n, -1)
-        return (h @ project.weight.T).reshape(b, -1) + project.bias.repeat(n)
+        return F.linear(h, project.weight, project.bias).reshape(b, n, -1)
 
     def freeze_for_export(self) -> None:
         """Hold the weights in the layout the forward pass multiplies by, as named buffers

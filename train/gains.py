@@ -73,7 +73,8 @@ class GainOperator(nn.Module):
     def forward(self, coeffs):
         lam = coeffs[..., 0]
         mean = lam @ self.w  # int_0^1 lam [B]
-        z = (coeffs - self.lam_mean) / self.lam_std
+        # normalised on [B, nx] (onnxruntime broadcasts slowly over the trailing axis of size 1)
+        z = ((lam - self.lam_mean) / self.lam_std)[..., None]
         z = F.pad(z, (0, 0, 0, self.padding))
         out = self.fno(z)[:, :self.nx, 0]
         p1 = self.x * torch.exp(self.scale_a + self.scale_b * mean)[:, None] * out

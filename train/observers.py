@@ -157,7 +157,7 @@ class RecurrentObserver(_Observer):
         if self.uses_time:
             t = torch.zeros(b, dtype=m.dtype, device=m.device) if t is None else t
             parts.append((t / self.norm.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
-        out = self.net(torch.cat(parts, dim=-1), flat=True)
+        out = self.net(torch.cat(parts, dim=-1)).reshape(b, -1)
         return out + u if self.config.residual else out
 
 
