@@ -73,8 +73,19 @@ for b in rd-exp rd-pt; do
     $([ $state = resume ] && echo --resume) > $run.log 2>&1
   $BIN/observer-train evaluate $run --test data/$b-control-test.npz
 done
-$BIN/python -m export.zoo --kinds "" --control rd-exp=runs/rd-exp-recurrent-control \
-  --control rd-pt=runs/rd-pt-recurrent-control
+# rd-exp's shipped model is a DAgger fine-tune of that fit: the fit's own closed loop (600 windows
+# at random offsets into 3 s loops, labelled by the PDE observer), merged with its training data
+first=runs/rd-exp-recurrent-control run=runs/rd-exp-recurrent-control-dagger
+[ -f data/rd-exp-control-dagger.npz ] || { $BIN/export-onnx $first --out $first.onnx
+  $BIN/observer-sim generate rd-exp --n 600 --seed 34 --control neural --model $first.onnx --out data/rd-exp-control-neural.npz
+  $BIN/observer-sim generate rd-exp --n 100 --seed 35 --control neural --model $first.onnx --out data/rd-exp-control-neural-test.npz
+  $BIN/observer-sim merge data/rd-exp-control-train.npz data/rd-exp-control-neural.npz --out data/rd-exp-control-dagger.npz; }
+state=$($BIN/python -m train.run state $run)
+[ $state = done ] || $BIN/observer-train fit rd-exp --model recurrent --homogeneous --resume-from $first --lr 3e-4 \
+  --rollout 9 --epochs 12 --max-minutes 45 --train data/rd-exp-control-dagger.npz --test data/rd-exp-control-test.npz \
+  --out $run $([ $state = resume ] && echo --resume) > $run.log 2>&1
+$BIN/observer-train evaluate $run --test data/rd-exp-control-test.npz
+$BIN/python -m export.zoo --kinds "" --control rd-exp=$run --control rd-pt=runs/rd-pt-recurrent-control
 $BIN/python benchmarks/closed_loop.py
 # Parameter-varying plants (docs/parameter-varying.md): the neural gains (4,000 kernel solves, the
 # 250 epochs), the observer conditioned on lam (40 epochs, 40 minutes), the studies.

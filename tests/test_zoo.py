@@ -88,3 +88,20 @@ def test_zoo_exports_what_it_is_asked_and_renders_every_row_from_metadata(tmp_pa
     assert f"| {MODELS[0].name} | {int(old['params']):,} | {old['epochs']} |" in readme
     assert f"| rd-pt-recurrent.onnx | {int(new['params']):,} | {new['epochs']} |" in readme
     assert float(new["parity_rel_l2"]) <= 1e-5 and int(new["epochs"]) == 3
+
+
+def test_the_shipped_rd_exp_loop_ends_within_1_5x_of_the_pde_observers_loop():
+    """Issue 21's final-norm goal on the shipped rd-exp closed-loop model (its loop, simulated
+    in process with onnxruntime, on fresh instances): within 1.5x of the PDE-observer loop's
+    state norm at the horizon (the model fitted on PDE-loop data alone ended 12.7x above)."""
+    from edge_runtime.control import LoopObserver
+    from sim import make_benchmark
+    from sim.closed_loop import simulate_loop
+
+    bench = make_benchmark("rd-exp", "design")
+    u0 = bench.sample_initial_state(np.random.default_rng(9002), 3, "paper")
+    frames = int(round(bench.closed_loop_horizon / bench.h))
+    info = read_model("rd-exp-recurrent-control")
+    final = {fb: simulate_loop(bench, u0, fb, frames, neural=LoopObserver(info) if fb == "neural" else None).norms[:, -1]
+             for fb in ("pde", "neural")}
+    assert np.all(final["neural"] < 1.5 * final["pde"]), final
