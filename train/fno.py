@@ -29,14 +29,16 @@ class FNO1d(nn.Module):
         # the pointwise Conv1d(k=1) and the linear layers as a GEMM with its bias (one ONNX Gemm),
         # because onnxruntime's broadcasting Add (and Add + Gelu fused) costs per row of C
         lift, head, project = self.lift, self.head[0], self.head[2]
-        h = F.linear(torch.cat([x, grid], dim=-1).reshape(b * n, -1), lift.weight, lift.bias)
+        # explicit sizes, never -1: a rank's empty batch (DDP) has no size to infer
+        width, c_in = lift.out_features, lift.in_features
+        h = F.linear(torch.cat([x, grid], dim=-1).reshape(b * n, c_in), lift.weight, lift.bias)
         for i, (spec, point) in enumerate(zip(self.spectral, self.pointwise)):
             weight_t = point.weight_t if hasattr(point, "weight_t") else point.weight[:, :, 0].T
-            h = spec.forward_channels_last(h.reshape(b, n, -1)).reshape(b * n, -1) + torch.addmm(point.bias, h, weight_t)
+            h = spec.forward_channels_last(h.reshape(b, n, width)).reshape(b * n, width) + torch.addmm(point.bias, h, weight_t)
             if i < len(self.spectral) - 1:
                 h = F.gelu(h)
         h = F.gelu(F.linear(h, head.weight, head.bias))
-        return F.linear(h, project.weight, project.bias).reshape(b, n, -1)
+        return F.linear(h, project.weight, project.bias).reshape(b, n, project.out_features)
 
     def freeze_for_export(self) -> None:
         """Hold the weights in the layout the forward pass multiplies by, as named buffers

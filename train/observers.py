@@ -128,13 +128,13 @@ class RecurrentObserver(_Observer):
         b, nx, s = u_hat.shape
         c = None
         if self.coeffs:
-            cf = coeffs.reshape(b, -1)
-            c = ((cf - _tiled(self.norm.c_mean, nx)) / _tiled(self.norm.c_std, nx)).reshape(b, nx, -1)
+            cf = coeffs.reshape(b, nx * self.coeffs)  # explicit sizes: an empty batch (a DDP rank's) has none to infer
+            c = ((cf - _tiled(self.norm.c_mean, nx)) / _tiled(self.norm.c_std, nx)).reshape(b, nx, self.coeffs)
         u_std = _tiled(self.norm.u_std, nx)
         if self.config.homogeneous:
-            return self._forward_homogeneous(u_hat.reshape(b, -1), u_std, y, t, c).reshape(b, nx, s)
+            return self._forward_homogeneous(u_hat.reshape(b, nx * s), u_std, y, t, c).reshape(b, nx, s)
         u_mean = _tiled(self.norm.u_mean, nx)
-        u = (u_hat.reshape(b, -1) - u_mean) / u_std
+        u = (u_hat.reshape(b, nx * s) - u_mean) / u_std
         return (self._step(u, self._measurement_channels(y), t, c) * u_std + u_mean).reshape(b, nx, s)
 
     def _forward_homogeneous(self, u_hat, u_std, y, t, c=None):
@@ -157,7 +157,7 @@ class RecurrentObserver(_Observer):
         if self.uses_time:
             t = torch.zeros(b, dtype=m.dtype, device=m.device) if t is None else t
             parts.append((t / self.norm.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
-        out = self.net(torch.cat(parts, dim=-1)).reshape(b, -1)
+        out = self.net(torch.cat(parts, dim=-1)).reshape(b, self.nx * self.states)
         return out + u if self.config.residual else out
 
 
