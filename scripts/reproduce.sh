@@ -85,7 +85,13 @@ state=$($BIN/python -m train.run state $run)
   --rollout 9 --epochs 12 --max-minutes 45 --train data/rd-exp-control-dagger.npz --test data/rd-exp-control-test.npz \
   --out $run $([ $state = resume ] && echo --resume) > $run.log 2>&1
 $BIN/observer-train evaluate $run --test data/rd-exp-control-test.npz
-$BIN/python -m export.zoo --kinds "" --control rd-exp=$run --control rd-pt=runs/rd-pt-recurrent-control
+# rd-pt's: its first fit trained on for 20 more epochs at lr 3e-4 (rollouts from 6 frames)
+pt=runs/rd-pt-recurrent-control-ft state=$($BIN/python -m train.run state runs/rd-pt-recurrent-control-ft)
+[ $state = done ] || $BIN/observer-train fit rd-pt --model recurrent --homogeneous --resume-from runs/rd-pt-recurrent-control \
+  --lr 3e-4 --rollout 6 --epochs 20 --max-minutes 45 --train data/rd-pt-control-train.npz --test data/rd-pt-control-test.npz \
+  --out $pt $([ $state = resume ] && echo --resume) > $pt.log 2>&1
+$BIN/observer-train evaluate $pt --test data/rd-pt-control-test.npz
+$BIN/python -m export.zoo --kinds "" --control rd-exp=$run --control rd-pt=$pt
 $BIN/python benchmarks/closed_loop.py
 # Parameter-varying plants (docs/parameter-varying.md): the neural gains (4,000 kernel solves, the
 # 250 epochs), the observer conditioned on lam (40 epochs, 40 minutes), the studies.
