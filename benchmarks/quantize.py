@@ -59,13 +59,48 @@ class _Calibration:
         return next(self.it, None)
 
 
+def gemm_as_matmul(model):
+    """Each Gemm (alpha = beta = 1, transA = 0, a constant B) as MatMul by B (transposed where
+    transB = 1) and Add of its C: the same function in the layout the quantisers know."""
+    from onnx import helper, numpy_helper
+
+    inits = {i.name: i for i in model.graph.initializer}
+    nodes = []
+    for node in model.graph.node:
+        attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        if node.op_type != "Gemm" or attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0 or \
+                attrs.get("beta", 1.0) != 1.0 or node.input[1] not in inits:
+            nodes.append(node)
+            continue
+        weight = node.input[1]
+        if attrs.get("transB", 0):
+            t = numpy_helper.to_array(inits[weight]).T.copy()
+            weight = f"{node.input[1]}_t_{node.name}"
+            model.graph.initializer.append(numpy_helper.from_array(t, weight))
+        product = f"{node.output[0]}_matmul"
+        nodes.append(helper.make_node("MatMul", [node.input[0], weight], [product if len(node.input) > 2 else node.output[0]],
+                                      name=f"{node.name}_matmul"))
+        if len(node.input) > 2:
+            nodes.append(helper.make_node("Add", [product, node.input[2]], [node.output[0]], name=f"{node.name}_add"))
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    used = {i for n in nodes for i in n.input}
+    kept = [i for i in model.graph.initializer if i.name in used]  # the transposed weights replace theirs
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(kept)
+    return model
+
+
 def variants(info, tmp: Path, calib_ds):
     from onnxruntime.quantization import QuantType, quantize_dynamic, quantize_static
     from onnxruntime.transformers.float16 import convert_float_to_float16
     import onnx
 
-    src = str(info.path)
-    yield "float32", src
+    yield "float32", str(info.path)
+    # the quantisers' inputs: Gemm as MatMul + Add (onnxruntime's dynamic quantiser has MatMul
+    # in its integer-op registry, not Gemm); the float32 row runs the shipped file itself
+    src = str(tmp / "matmul.onnx")
+    onnx.save(gemm_as_matmul(onnx.load(str(info.path))), src)
     out = tmp / "dyn.onnx"
     quantize_dynamic(src, str(out), weight_type=QuantType.QInt8)
     yield "int8 dynamic", str(out)
