@@ -69,7 +69,7 @@ def render(models_dir: Path) -> str:
              "the metadata; docs/closed-loop.md), trained with `--homogeneous` on `observer-sim generate --control`",
              "data and tested on 100 closed-loop instances (`python -m export.zoo --control BENCH=RUN_DIR`);",
              "rd-exp's is a 12-epoch DAgger fine-tune (`--control neural` data of its first fit's own loop) of",
-             "an 18-epoch fit, rd-pt's its 20-epoch fit trained 20 epochs more.  The recurrent files were re-exported (same weights, recovered by `export.recover`)",
+             "an 18-epoch fit, rd-pt's its 20-epoch fit trained 2 x 20 epochs more.  The recurrent files were re-exported (same weights, recovered by `export.recover`)",
              "when the graph's per-node arithmetic moved to Gemm rows (commit column: the export's).",
              "`rd-var-recurrent.onnx`: the observer conditioned on each plant's lam(x) (input `coeffs`;",
              "docs/parameter-varying.md), `--homogeneous --width 12 --modes 8 --layers 3 --head 32`, trained on",

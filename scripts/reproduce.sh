@@ -91,7 +91,13 @@ pt=runs/rd-pt-recurrent-control-ft state=$($BIN/python -m train.run state runs/r
   --lr 3e-4 --rollout 6 --epochs 20 --max-minutes 45 --train data/rd-pt-control-train.npz --test data/rd-pt-control-test.npz \
   --out $pt $([ $state = resume ] && echo --resume) > $pt.log 2>&1
 $BIN/observer-train evaluate $pt --test data/rd-pt-control-test.npz
-$BIN/python -m export.zoo --kinds "" --control rd-exp=$run --control rd-pt=$pt
+# and 20 more at lr 1.5e-4 (rollouts from 10 frames)
+pt2=runs/rd-pt-recurrent-control-ft2 state=$($BIN/python -m train.run state runs/rd-pt-recurrent-control-ft2)
+[ $state = done ] || $BIN/observer-train fit rd-pt --model recurrent --homogeneous --resume-from $pt \
+  --lr 1.5e-4 --rollout 10 --epochs 20 --max-minutes 20 --train data/rd-pt-control-train.npz --test data/rd-pt-control-test.npz \
+  --out $pt2 $([ $state = resume ] && echo --resume) > $pt2.log 2>&1
+$BIN/observer-train evaluate $pt2 --test data/rd-pt-control-test.npz
+$BIN/python -m export.zoo --kinds "" --control rd-exp=$run --control rd-pt=$pt2
 $BIN/python benchmarks/closed_loop.py
 # Parameter-varying plants (docs/parameter-varying.md): the neural gains (4,000 kernel solves, the
 # 250 epochs), the observer conditioned on lam (40 epochs, 40 minutes), the studies.
