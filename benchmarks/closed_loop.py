@@ -60,7 +60,7 @@ def model_name(bench: str) -> str:
 
 def loop(bench, u0, feedback, info, **kw):
     neural = LoopObserver(info) if feedback == "neural" else None
-    return simulate_loop(bench, u0, feedback, int(round(bench.closed_loop_horizon / bench.h)), neural=neural, **kw)
+    return simulate_loop(bench, u0, feedback, bench.closed_loop_frames, neural=neural, **kw)
 
 
 def summary(res) -> dict:
@@ -86,7 +86,7 @@ def inprocess_fault_loop(bench, info, u0, shadow: bool, length: int | None = Non
     in-process plants, a 10x sensor gain from FAULT_FRAME for `length` frames (None: to the
     end); U applied the frame it comes.  `backend` "classical": the PDE observer alone (what the
     shadow falls back to)."""
-    frames = int(round(bench.closed_loop_horizon / bench.h))
+    frames = bench.closed_loop_frames
     cfg = DaemonConfig(daemon_id="study", backend=backend, shadow=shadow, stale_after=600.0, max_plants=len(u0),
                        assurance=AssuranceConfig(THRESHOLD if shadow else None))
     d = InProcessDaemon(info, cfg)
@@ -166,14 +166,14 @@ def study(name: str, n: int, parts: tuple) -> tuple[dict, tuple | None]:
     out = {"model": info.path.name, "test_rel_l2": info.test_rel_l2}
     curves = None
     if "feedback" in parts:
-        out["feedback"], curves_n, curves_u = {}, {}, {}
+        out["feedback"], curves_n, curves_u, final = {}, {}, {}, {}
         for fb in ("state", "pde", "neural", "open"):
             res = loop(bench, u0, fb, info)
             out["feedback"][fb] = summary(res)
+            final[fb] = np.array([r["norm_ratio"] for r in res.summary()])
             curves_n[fb], curves_u[fb] = res.norms[0][np.isfinite(res.norms[0])], res.inputs[0][np.isfinite(res.inputs[0])]
             print(name, fb, out["feedback"][fb], flush=True)
-        pde_final = np.array([r["norm_ratio"] for r in loop(bench, u0, "pde", info).summary()])
-        nn_final = np.array([r["norm_ratio"] for r in loop(bench, u0, "neural", info).summary()])
+        pde_final, nn_final = final["pde"], final["neural"]
         out["neural_over_pde_final_norm"] = {"median": float(np.median(nn_final / pde_final)),
                                              "max": float(np.max(nn_final / pde_final))}
         curves = (np.arange(len(curves_n["state"])) * bench.h, curves_n, curves_u)

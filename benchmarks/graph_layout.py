@@ -30,9 +30,8 @@ BATCHES = (1, 1000)
 
 def inputs(info, batch: int, rng):
     u = rng.standard_normal((batch, info.nx, info.states)).astype(np.float32)
-    y = rng.standard_normal((batch, info.measurements + len(info.input_names))).astype(np.float32)
-    if info.benchmark == "arz":  # y_v, y_out > 0: the derived channel divides by y_v
-        y[:, 1:] = np.abs(y[:, 1:]) + 1.0
+    # positive measurements: a derived channel may divide by one (arz's y_out / y_v)
+    y = rng.uniform(0.5, 1.5, (batch, info.measurements + len(info.input_names))).astype(np.float32)
     t = np.full(batch, 0.1 * info.h, np.float32) if info.time_varying else None
     c = None
     if info.coeff_names:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -108,14 +109,10 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
     same_file = file_hash(train_path) == meta["train_data_sha256"]
     prof = get_profile(meta["profile"], kind, bench)
     if meta.get("model_config"):  # the network's own sizes and options (a -fast or --homogeneous model)
-        from dataclasses import replace
-
         from train.config import ModelConfig
 
         prof = replace(prof, model=ModelConfig(**json.loads(meta["model_config"])))
     else:  # an older file: the network's sizes from its named constants (a -fast model is not the profile's size)
-        from dataclasses import replace
-
         prof = replace(prof, model=replace(prof.model, **sizes_from_file(model_path)))
     train = ObserverData(train_path, bench)
     test = ObserverData(test_path, bench)
@@ -135,7 +132,8 @@ def recover(model_path, out_dir, train_path=None, test_path=None, results_dir="r
     if results.exists():
         history = json.loads(results.read_text())["models"].get(kind, {})
     summary = {"status": f"recovered from {Path(model_path).name} (training: {history.get('status', 'unknown')})",
-               "epochs": int(meta["epochs"]) if meta.get("epochs") else history.get("epochs"), "train_seconds": 3600 * history.get("train_hours", float("nan")),
+               "epochs": int(meta["epochs"]) if meta.get("epochs") else history.get("epochs"),
+               "train_seconds": 3600 * history.get("train_hours", float("nan")),
                "peak_rss_mb": None}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

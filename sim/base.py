@@ -59,6 +59,11 @@ class Benchmark:
         return self.h / self.steps_per_frame
 
     @property
+    def closed_loop_frames(self) -> int:
+        """Frames of the closed-loop simulation's default horizon."""
+        return int(round(self.closed_loop_horizon / self.h))
+
+    @property
     def times(self) -> np.ndarray:
         return np.arange(self.n_frames + 1) * self.h
 

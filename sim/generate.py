@@ -145,7 +145,7 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     u0 = bench.sample_initial_state(rng, n, ic) * 10 ** rng.uniform(-CLOSED_LOOP_DECADES, 0, n)[:, None, None]
     a = CLOSED_LOOP_EXCITATION[feedback] if excitation is None else excitation
     t, window = bench.times, bench.n_frames + 1
-    frames = int(round(bench.closed_loop_horizon / bench.h)) if feedback == "neural" else bench.n_frames
+    frames = bench.closed_loop_frames if feedback == "neural" else bench.n_frames
     t_loop = np.arange(frames + 1) * bench.h
     scale = a * np.abs(u0[:, :, 0] @ bench.control_row())
     probe = excitation_signal(rng, n, t_loop, t_loop[-1], scale)

@@ -37,7 +37,7 @@ def test_each_feedback_in_the_loop(name):
     whatever U does (it is given the input); open loop grows."""
     b = make_benchmark(name, "design")
     u0 = b.sample_initial_state(np.random.default_rng(3), 3, "paper")
-    frames = int(round(b.closed_loop_horizon / b.h))
+    frames = b.closed_loop_frames
     target = b.control_damping + SLOWEST_MODE[name]
     state = simulate_loop(b, u0, "state", frames).summary()
     assert all(r["norm_ratio"] < 1e-6 and r["decay_rate"] == pytest.approx(target, rel=0.02) for r in state), state

@@ -100,7 +100,7 @@ def test_the_shipped_rd_exp_loop_ends_within_1_5x_of_the_pde_observers_loop():
 
     bench = make_benchmark("rd-exp", "design")
     u0 = bench.sample_initial_state(np.random.default_rng(9002), 3, "paper")
-    frames = int(round(bench.closed_loop_horizon / bench.h))
+    frames = bench.closed_loop_frames
     info = read_model("rd-exp-recurrent-control")
     final = {fb: simulate_loop(bench, u0, fb, frames, neural=LoopObserver(info) if fb == "neural" else None).norms[:, -1]
              for fb in ("pde", "neural")}
