@@ -59,7 +59,7 @@ class Arz(Benchmark):
     def __init__(self, variant: str = "design", rho_star=0.12, **overrides):
         if variant != "design":
             raise ValueError(f"arz: unknown variant {variant!r} (only 'design')")
-        self.p = p = ArzParams(**overrides)
+        self.p = p = self.params_class(**overrides)
         self._overrides = overrides
         self.x = np.linspace(0.0, p.L, p.nx)
         self.dx = self.x[1] - self.x[0]
@@ -71,6 +71,8 @@ class Arz(Benchmark):
         # per-instance constants as rows [1, B]: solver arrays are [nx, B] (x-major), so
         # that every slice along x is a contiguous block and numpy's loops run over B
         self.rho_star = np.atleast_1d(np.asarray(rho_star, dtype=np.float64))[None, :]
+        # the road's constants: floats here, rows [1, B] where they differ per instance (arz-var)
+        self.rho_m, self.tau = self._road_constants(p)
         self.v_star = self.V(self.rho_star)
         self.q_star = self.rho_star * self.v_star
         self.p_star = self.pressure(self.rho_star)
@@ -79,7 +81,7 @@ class Arz(Benchmark):
         x_half = 0.5 * (self.x[1:] + self.x[:-1])
         self._injection = {}
         for key, xs, scale in (("half", x_half, 0.5 * p.dt), ("full", self.x[1:-1], p.dt)):
-            profile = p.gain_scale * scale * np.exp((p.L - xs[:, None]) / (p.tau * self.v_star)) / p.tau
+            profile = p.gain_scale * scale * np.exp((p.L - xs[:, None]) / (self.tau * self.v_star)) / self.tau
             s_rho = profile / self.v_star
             s_v = -profile / self.rho_star
             self._injection[key] = (s_rho, p.gamma * self.p_star * s_rho + self.rho_star * s_v)
@@ -88,6 +90,16 @@ class Arz(Benchmark):
         if cfl > p.cfl_max:
             raise CflError(f"arz: CFL number {cfl:.3f} at equilibrium exceeds {p.cfl_max} "
                            f"(dt = {p.dt}, dx = {self.dx}); reduce dt")
+
+    def _road_constants(self, p):
+        """(rho_m, tau): the jam density and the relaxation time, one for every instance."""
+        return p.rho_m, p.tau
+
+    @staticmethod
+    def _against(c, a):
+        """A road constant against an array: a row [1, B] meets an array over instances [B]
+        as [B] (a boundary node's values); a float or a row against [nx, B] as it is."""
+        return c[0] if np.ndim(c) == 2 and np.ndim(a) == 1 else c
 
     @property
     def dt(self) -> float:
@@ -106,7 +118,7 @@ class Arz(Benchmark):
 
     # --- model functions ----------------------------------------------------------
     def pressure(self, rho):
-        r = rho / self.p.rho_m
+        r = rho / self._against(self.rho_m, rho)
         return self.p.v_m * (r if self.p.gamma == 1 else r**self.p.gamma)
 
     def V(self, rho):
@@ -114,7 +126,7 @@ class Arz(Benchmark):
 
     def inverse_pressure(self, pres):
         r = pres / self.p.v_m
-        return self.p.rho_m * (r if self.p.gamma == 1 else r ** (1 / self.p.gamma))
+        return self._against(self.rho_m, pres) * (r if self.p.gamma == 1 else r ** (1 / self.p.gamma))
 
     def characteristic_speeds(self, rho, v):
         return v, v - self.p.gamma * self.pressure(rho)
@@ -136,7 +148,7 @@ class Arz(Benchmark):
     def interior_step(self, rho, yc, e_l=None):
         """Richtmyer Lax-Wendroff at the interior nodes; returns (rho, yc) there and the
         half-step density flux (for the discrete mass balance).  Arrays are [nx, B]."""
-        dt, dx, tau = self.p.dt, self.dx, self.p.tau
+        dt, dx, tau = self.p.dt, self.dx, self.tau
         c = dt / dx
         f1, f2 = self.flux(rho, yc)
         rho_h = 0.5 * (rho[1:] + rho[:-1])

@@ -1,0 +1,104 @@
+"""arz-var: arz with rho*, v* and tau per instance (issue 22's heterogeneous traffic fleet)."""
+import numpy as np
+import pytest
+
+from sim import make_benchmark
+from sim.arz import Arz
+from sim.arz_var import ArzVar
+from sim.dataset import load, save
+from sim.generate import generate
+from sim.simulate import StreamingObserver, simulate
+
+CORNERS = dict(rho_star=np.array([0.10, 0.13, 0.115, 0.12]), v_star=np.array([10.0, 13.0, 10.0, 13.0]),
+               tau=np.array([70.0, 40.0, 40.0, 70.0]))
+
+
+def test_at_arzs_constants_it_is_arz_bitwise():
+    rho = np.array([0.11, 0.115, 0.12])
+    a, b = Arz(rho_star=rho), ArzVar(rho_star=rho)  # v* = arz's V(rho*), tau = 60
+    u0 = a.sample_initial_state(np.random.default_rng(1), 3, "paper")
+    ta, tb = simulate(a, u0, a.default_initial_estimate(3)), simulate(b, u0, b.default_initial_estimate(3))
+    assert np.array_equal(ta.u, tb.u) and np.array_equal(ta.u_hat, tb.u_hat) and np.array_equal(ta.y, tb.y)
+
+
+def test_each_instances_equilibrium_is_its_own_and_stays():
+    bench = ArzVar(**CORNERS)
+    np.testing.assert_allclose(bench.V(bench.rho_star), CORNERS["v_star"][None], rtol=1e-14)
+    eq = bench.default_initial_estimate(4)
+    np.testing.assert_allclose(eq[:, 0], np.stack([CORNERS["rho_star"], CORNERS["v_star"]], -1), rtol=1e-14)
+    traj = simulate(bench, eq, eq)
+    assert np.abs(traj.u / eq[:, None] - 1).max() < 1e-12
+    assert np.abs(traj.u_hat / eq[:, None] - 1).max() < 1e-12
+
+
+def _error(u, u_hat, rho_star, v_star):
+    """|| ((rho - hat rho) / rho*, (v - hat v) / v*) || over x; u, u_hat [..., nx, 2]."""
+    return np.sqrt((((u[..., 0] - u_hat[..., 0]) / rho_star) ** 2 + ((u[..., 1] - u_hat[..., 1]) / v_star) ** 2).sum(-1))
+
+
+def test_the_observer_needs_its_own_instances_constants():
+    """With its own (v*, tau) every corner's observer converges (1e-3 of its initial error);
+    with another road's it diverges or ends at least 100x further off."""
+    bench = ArzVar(**CORNERS)
+    u0 = bench.sample_initial_state(np.random.default_rng(4), 4, "paper")
+    traj = simulate(bench, u0, bench.default_initial_estimate(4))
+    rho, v = (CORNERS[k][:, None, None] for k in ("rho_star", "v_star"))
+    e = _error(traj.u, traj.u_hat, rho, v)  # [4, K+1]
+    assert np.all(e[:, -1] < 1e-3 * e[:, 0]), e[:, -1] / e[:, 0]
+    assert traj.cfl_max < 0.9
+    for i in range(4):  # each plant with the observer of another road's (v*, tau)
+        j = 3 - i
+        wrong = ArzVar(rho_star=CORNERS["rho_star"][i:i + 1], v_star=CORNERS["v_star"][j:j + 1], tau=CORNERS["tau"][j:j + 1])
+        obs = StreamingObserver(wrong, wrong.default_initial_estimate(1), y0=traj.y[i:i + 1, 0])
+        try:
+            for k in range(1, traj.y.shape[1]):
+                est = obs.step(traj.y[i:i + 1, k])[0]
+        except (ValueError, FloatingPointError):  # it diverged (past the CFL limit)
+            continue
+        assert _error(traj.u[i, -1], est, rho[i, 0, 0], v[i, 0, 0]) > 100 * e[i, -1], i
+
+
+def test_generation_is_reproducible_in_range_and_stores_the_constants_as_coefficients(tmp_path):
+    a = generate("arz-var", 6, seed=11, chunk=4)
+    b = generate("arz-var", 6, seed=11, chunk=6, workers=1)
+    for key in ("u", "u_hat", "y", "coeffs"):
+        assert np.array_equal(getattr(a, key), getattr(b, key)), key
+    assert a.coeffs.shape == (6, 101, 3) and a.meta["coeff_names"] == ["rho_star", "v_star", "tau"]
+    for i, name in enumerate(a.meta["coeff_names"]):
+        np.testing.assert_array_equal(a.coeffs[:, :, i], np.repeat(a.params[name][:, None], 101, 1))
+        lo, hi = a.meta["params"][f"{name}_low"], a.meta["params"][f"{name}_high"]
+        assert np.all((lo <= a.params[name]) & (a.params[name] <= hi)), name
+    assert np.ptp(a.params["tau"]) > 1 and np.ptp(a.params["v_star"]) > 0.1  # they do differ per instance
+    save(a, tmp_path / "a.npz"), save(b, tmp_path / "b.npz")
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    assert np.array_equal(load(tmp_path / "a.npz").coeffs, a.coeffs)
+    with pytest.raises(ValueError, match="v_star_high must stay below v_m"):
+        generate("arz-var", 2, seed=0, overrides={"v_star_high": 45.0})
+
+
+def test_coefficient_fields_build_the_same_plant_and_a_varying_field_is_refused():
+    fields = {k: np.repeat(v[:, None], 101, 1) for k, v in CORNERS.items()}
+    a, b = ArzVar(**CORNERS), make_benchmark("arz-var", **fields)
+    for name in ("rho_star", "v_star", "tau", "rho_m"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    bad = dict(fields, tau=fields["tau"] * np.linspace(0.9, 1.1, 101))
+    with pytest.raises(ValueError, match="tau is a constant of the road"):
+        ArzVar(**bad)
+    with pytest.raises(ValueError, match="below the free-flow speed"):
+        ArzVar(rho_star=[0.12], v_star=[40.0])
+    with pytest.raises(ValueError, match="positive and finite"):
+        ArzVar(rho_star=[0.12], tau=[np.nan])
+
+
+def test_streams_of_different_roads_step_together_as_they_step_alone():
+    bench = ArzVar(**CORNERS)
+    u0 = bench.sample_initial_state(np.random.default_rng(5), 4, "paper")
+    traj = simulate(bench, u0, bench.default_initial_estimate(4))
+    alone = [ArzVar(**{k: v[i:i + 1] for k, v in CORNERS.items()}) for i in range(4)]
+    assert len({b.stack_key() for b in alone}) == 1
+    together = [StreamingObserver(b, b.default_initial_estimate(1), y0=traj.y[i:i + 1, 0]) for i, b in enumerate(alone)]
+    single = [StreamingObserver(b, b.default_initial_estimate(1), y0=traj.y[i:i + 1, 0]) for i, b in enumerate(alone)]
+    for k in range(1, 30):
+        frames = StreamingObserver.step_together(together, [traj.y[i, k] for i in range(4)])
+        for i in range(4):
+            np.testing.assert_allclose(frames[i], single[i].step(traj.y[i:i + 1, k])[0], rtol=1e-12, atol=0)
