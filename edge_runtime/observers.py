@@ -42,8 +42,11 @@ class _Base:
 
     def set_coeffs(self, values: np.ndarray) -> dict:
         """The plant's coefficients from the next frame on; what the update cost (ms)."""
-        self.coeffs = np.asarray(values, np.float32).reshape(self.info.nx, len(self.info.coeff_names)).copy()
+        self.coeffs = self._coeff_array(values)
         return {}
+
+    def _coeff_array(self, values) -> np.ndarray:
+        return np.asarray(values, np.float32).reshape(self.info.nx, len(self.info.coeff_names)).copy()
 
     def reset(self, u_hat0: np.ndarray | None = None) -> None:
         state = self.info.initial_estimate() if u_hat0 is None else np.asarray(u_hat0, dtype=np.float32)
@@ -55,11 +58,12 @@ class _Base:
     def _start(self, y, observer=None) -> None:
         """Before the first frame after a (re)start without a given state: the initial estimate
         of this plant, which may depend on its stream (arz: the equilibrium at its rho*, as the
-        training data start; the metadata's default is one rho* for every plant).  `observer`:
-        the stream's sim observer where the caller has built it already."""
+        training data start; the metadata's default is one rho* for every plant) or on its
+        coefficients (arz-var: the equilibrium of its own rho*, v*).  `observer`: the stream's
+        sim observer where the caller has built it already."""
         if self.from_stream:
             self.from_stream = False
-            self.state = stream_initial_estimate(self.info, y, observer)
+            self.state = stream_initial_estimate(self.info, y, observer, self.coeffs)
 
     @classmethod
     def push_batch(cls, observers: list, ys: list) -> list:
@@ -171,14 +175,24 @@ def benchmark_problem(info: ModelInfo) -> str | None:
     return None
 
 
-def stream_initial_estimate(info: ModelInfo, y, observer=None) -> np.ndarray:
+def coeff_kwargs(info: ModelInfo, coeffs: np.ndarray) -> dict:
+    """A plant's coefficients [nx, P] as sim's keywords for one instance: {name: field [1, nx]}."""
+    c = np.asarray(coeffs, dtype=np.float64).reshape(info.nx, len(info.coeff_names))
+    return {name: c[None, :, i] for i, name in enumerate(info.coeff_names)}
+
+
+def stream_initial_estimate(info: ModelInfo, y, observer=None, coeffs=None) -> np.ndarray:
     """The model's initial estimate for a plant whose first measurement is y: the benchmark's
-    own default for the stream's observer (`sim`'s observer_for; pass it when already built),
-    or the metadata's where the benchmark's observer does not depend on the stream (or sim
-    does not know the benchmark)."""
+    own default for the stream's observer (`sim`'s observer_for; pass it when already built;
+    a parameter-varying plant's is its own benchmark, built from its `coeffs` [nx, P]), or the
+    metadata's where the benchmark's observer depends on neither (or sim does not know the
+    benchmark)."""
     try:
         bench = _shared_benchmark(info.benchmark, info.meta["variant"])
-    except Exception:  # noqa: BLE001 - a model of a benchmark this install does not have
+        own = observer is None and coeffs is not None and bool(info.coeff_names)
+        if own:
+            bench = observer = bench.__class__(info.meta["variant"], **coeff_kwargs(info, coeffs))
+    except Exception:  # noqa: BLE001 - a model of a benchmark this install does not have (or refuses these coefficients)
         return info.initial_estimate()
     try:
         if observer is None:
@@ -187,7 +201,7 @@ def stream_initial_estimate(info: ModelInfo, y, observer=None) -> np.ndarray:
         initial = observer.default_initial_estimate(1)[0]
     except (ValueError, ArithmeticError):  # a first frame the benchmark cannot read (arz: y_v = 0)
         return info.initial_estimate()
-    if observer is bench or not np.all(np.isfinite(initial)):
+    if (observer is bench and not own) or not np.all(np.isfinite(initial)):
         return info.initial_estimate()
     return initial.astype(np.float32).reshape(info.nx, info.states)
 
@@ -206,25 +220,33 @@ class Classical(_Base):
 
     def set_coeffs(self, values: np.ndarray) -> dict:
         """New gains for the plant's new coefficients (`_gains`), then its propagator for the
-        next step; the stream keeps its state, measurement and clock."""
-        super().set_coeffs(values)
+        next step; the stream keeps its state, measurement and clock.  Coefficients sim refuses
+        (ValueError: a kernel that does not converge, arz-var's field that varies along x)
+        change nothing."""
         from sim import make_benchmark
 
-        kw = {name: self.coeffs[:, i].astype(np.float64) for i, name in enumerate(self.info.coeff_names)}
+        coeffs = self._coeff_array(values)
+        kw = coeff_kwargs(self.info, coeffs)
         t0 = time.perf_counter()
-        what, gains = self._gains(kw)
+        what, gains = self._gains(kw, coeffs)
         t1 = time.perf_counter()
-        self.bench = make_benchmark(self.info.benchmark, self.info.meta["variant"], gains=gains, **kw)
-        self.bench.prepare(0 if self.stream is None else self.stream.n)  # the matrices of the next step
+        bench = make_benchmark(self.info.benchmark, self.info.meta["variant"],
+                               **({} if gains is None else {"gains": gains}), **kw)
+        bench.prepare(0 if self.stream is None else self.stream.n)  # the matrices of the next step
+        self.coeffs, self.bench = coeffs, bench
         if self.stream is not None:
             self.stream.bench = self.bench  # the next frame steps with the new operators
-        return {what: (t1 - t0) * 1e3, "build_ms": (time.perf_counter() - t1) * 1e3}
+        return {**({} if what is None else {what: (t1 - t0) * 1e3}), "build_ms": (time.perf_counter() - t1) * 1e3}
 
-    def _gains(self, kw: dict):
-        """(what the cost is called, (p1 [1, nx], p10 [1])): the kernel solve (sim)."""
+    def _gains(self, kw: dict, coeffs: np.ndarray):
+        """(what the cost is called, (p1 [1, nx], p10 [1])): the kernel solve (sim); (None, None)
+        where the gains are closed form in the coefficients (arz-var: the benchmark computes them)."""
         from sim import make_benchmark
 
-        (g,) = make_benchmark(self.info.benchmark, self.info.meta["variant"], **kw).gains()
+        bench = make_benchmark(self.info.benchmark, self.info.meta["variant"], **kw)
+        if not bench.kernel_gains:
+            return None, None
+        (g,) = bench.gains()
         return "solve_ms", (g.p1[None], np.array([g.p10]))
 
     def reset(self, u_hat0=None) -> None:
@@ -283,8 +305,8 @@ class NeuralGains(Classical):
         super().__init__(info)
         self.gains_runner = gains_runner
 
-    def _gains(self, kw: dict):
-        return "predict_ms", self.gains_runner.predict(self.coeffs[None])
+    def _gains(self, kw: dict, coeffs: np.ndarray):
+        return "predict_ms", self.gains_runner.predict(coeffs[None])
 
 
 def _captured(fn, *args):

@@ -53,6 +53,11 @@ class ModelSlot:
         if not info.coeff_names:
             raise ValueError(f"--backend neural-gains serves parameter-varying plants: {info.path.name} takes no "
                              "coefficients")
+        from sim import BENCHMARKS
+
+        if info.benchmark in BENCHMARKS and not BENCHMARKS[info.benchmark].kernel_gains:
+            raise ValueError(f"--backend neural-gains: {info.benchmark}'s observer gains are closed form in its "
+                             "coefficients (no kernel to solve); --backend classical computes them")
         g = read_gains(gains or f"{info.benchmark}-gains")
         if g.nx != info.nx or g.coeff_names != info.coeff_names:
             raise ValueError(f"gains model {g.path.name} ({g.nx} nodes, {g.coeff_names}) does not fit "

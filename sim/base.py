@@ -41,6 +41,7 @@ class Benchmark:
     # functional coefficients per instance (rd-var's lam(x)): a dataset's `coeffs` [N, nx, P]
     # ([N, K+1, nx, P] when they drift), `instance_coeffs()`; () for none
     coeff_names: tuple[str, ...] = ()
+    kernel_gains = False  # the observer's gains come from a kernel solve per instance (`gains()`: rd-var)
     control_damping: float = 0.0  # the state feedback's target damping c (w_t = eps w_xx - c w)
     closed_loop_horizon: float = 0.0  # seconds: the closed-loop simulation's default horizon
 
@@ -105,6 +106,10 @@ class Benchmark:
         """(low, high) per measurement [M]; the runtime rejects a frame outside them."""
         m = len(self.measurement_names)
         return np.full(m, -VALUE_LIMIT), np.full(m, VALUE_LIMIT)
+
+    def prepare(self, n: int = 0) -> None:
+        """Build what the observer's internal step n needs now (the runtime times a coefficient
+        update's build apart from its gains).  Default: nothing is built ahead."""
 
     def observer_for(self, y: np.ndarray) -> "Benchmark":
         """The benchmark whose observer serves a stream whose first measurements are y [B, M]

@@ -108,6 +108,7 @@ class RdVar(RdExp):
     name = "rd-var"
     input_names = ()  # not actuated (the closed loop is rd-exp's and rd-pt's)
     coeff_names = ("lam",)
+    kernel_gains = True
     params_class = RdVarParams
     scheme = RdExp.scheme + "; per-instance gains from sim.kernels"
     chunks_in_processes = True  # the kernel solves are per instance: one core per process

@@ -102,3 +102,112 @@ def test_streams_of_different_roads_step_together_as_they_step_alone():
         frames = StreamingObserver.step_together(together, [traj.y[i, k] for i in range(4)])
         for i in range(4):
             np.testing.assert_allclose(frames[i], single[i].step(traj.y[i:i + 1, k])[0], rtol=1e-12, atol=0)
+
+
+# --- the runtime: a heterogeneous traffic fleet (onnx and classical backends) -------------------
+
+@pytest.fixture(scope="module")
+def arzvar(smoke):
+    from edge_runtime.model import read_model
+
+    import json
+
+    path, _ = smoke.onnx("arz-var", "recurrent")
+    run, _ = smoke.run("arz-var", "recurrent")
+    # training plants: their constants lie inside the model's training range, which the daemon admits
+    return read_model(str(path)), load(json.loads((run / "config.json").read_text())["train"])
+
+
+def _plant(ds, i):
+    """Instance i's own benchmark (its stated constants) and its coefficient frame [nx, 3]."""
+    return ArzVar(**{k: ds.params[k][i:i + 1] for k in ("rho_star", "v_star", "tau")}), ds.coeffs[i]
+
+
+def test_the_conditioned_model_takes_the_three_constants_and_starts_at_each_plants_equilibrium(arzvar):
+    from edge_runtime.observers import make_observer
+
+    info, ds = arzvar
+    assert info.coeff_names == ["rho_star", "v_star", "tau"] and info.inputs["coeffs"] == [None, 101, 3]
+    assert float(info.meta["parity_rel_l2"]) < 1e-5
+    starts = []
+    for i in range(2):
+        o = make_observer(info, "onnx")
+        o.set_coeffs(ds.coeffs[i])
+        o._start(ds.y[i, 1])  # the estimate its first step starts from: the training data's
+        np.testing.assert_allclose(o.state, ds.u_hat[i, 0], rtol=1e-6)
+        starts.append(o.state)
+    assert np.abs(starts[0] - starts[1]).max() > 1e-3  # two roads, two equilibria (not the metadata's one)
+
+
+def test_the_classical_backend_is_each_plants_own_pde_observer_alone_and_in_a_batch(arzvar):
+    from edge_runtime.observers import make_observer, push_many
+
+    info, ds = arzvar
+    plants = range(3)
+    batch, alone = [make_observer(info, "classical") for _ in plants], [make_observer(info, "classical") for _ in plants]
+    ref = []
+    for i in plants:
+        batch[i].set_coeffs(ds.coeffs[i]), alone[i].set_coeffs(ds.coeffs[i])
+        bench, _ = _plant(ds, i)
+        ref.append(StreamingObserver(bench, bench.default_initial_estimate(1), y0=ds.y[i:i + 1, 1]))
+    for k in range(1, 21):
+        together = push_many(batch, [ds.y[i, k] for i in plants])
+        for i in plants:
+            single = alone[i].push(ds.y[i, k])[0]
+            assert np.abs(together[i][0] - single).max() <= 1e-6 * np.abs(single).max(), k
+            np.testing.assert_allclose(single, ref[i].step(ds.y[i:i + 1, k])[0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["onnx", "classical"])
+def test_a_new_roads_constants_mid_stream_change_the_estimate_without_a_gap(arzvar, backend):
+    from edge_runtime.daemon import DaemonConfig
+    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.protocol import encode_frame
+
+    info, ds = arzvar
+    runs = {}
+    for name, second in (("kept", 0), ("updated", 1)):
+        d = InProcessDaemon(info, DaemonConfig(daemon_id="t", backend=backend))
+        d.put(d.keys.key("p", "coeffs"), encode_frame(0, 0.0, ds.coeffs[0].reshape(-1)))
+        for k in range(1, 61):
+            if k == 31:
+                d.put(d.keys.key("p", "coeffs"), encode_frame(k, (k - 1) * info.h, ds.coeffs[second].reshape(-1)))
+            d.put(d.keys.key("p", "y"), encode_frame(k, k * info.h, ds.y[0, k]))
+            d.drain()
+        st = d.status()["plants"]["p"]
+        assert st["published"] == 60 and st["gaps"] == 0 and st["resets"] == 0 and st["rejected_total"] == 0, st["rejected"]
+        assert st["coeffs"]["updates"] == 2
+        if backend == "classical":  # closed-form gains: a build, no kernel solve
+            assert "solve_ms" not in st["coeffs"]["last_ms"] and st["coeffs"]["last_ms"]["build_ms"] > 0
+        runs[name] = np.stack([f.values for f in d.frames("p")])
+    assert np.array_equal(runs["kept"][:30], runs["updated"][:30])
+    assert np.abs(runs["kept"][30:] - runs["updated"][30:]).max() > 1e-4 * np.abs(runs["kept"][30:]).max()
+
+
+def test_bad_constants_are_refused_and_counted_and_neural_gains_is_refused(arzvar):
+    import subprocess
+
+    from edge_runtime.daemon import DaemonConfig
+    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.launch import CLI
+    from edge_runtime.protocol import encode_frame
+
+    info, ds = arzvar
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", backend="classical"))
+    key = d.keys.key("p", "coeffs")
+    varying = ds.coeffs[0].copy()
+    varying[:, 2] *= np.linspace(1.0, 1.0001, 101)  # tau along x: inside the range, not a road's constant
+    lo, hi = info.coeff_range["tau"]
+    if hi > lo * 1.0001:
+        d.put(key, encode_frame(0, 0.0, varying.reshape(-1)))
+    out = ds.coeffs[0].copy()
+    out[:, 1] = info.coeff_range["v_star"][1] * 1.2
+    d.put(key, encode_frame(0, 0.0, out.reshape(-1)))
+    d.put(key, encode_frame(0, 0.0, ds.coeffs[0, :, :2].reshape(-1)))  # two constants, not three
+    d.drain()
+    p = d.status()["plants"]["p"]
+    assert p["rejected"] == {"coeffs_out_of_range": 1, "coeffs_shape": 1, **({"coeffs_failed": 1} if hi > lo * 1.0001 else {})}
+    assert p["coeffs"]["waiting"] and p["published"] == 0
+    r = subprocess.run([*CLI, "run", "--model", str(info.path), "--backend", "neural-gains", "--print-config"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "closed form" in r.stderr, r.stderr
