@@ -4,6 +4,7 @@ backend's observers, the estimate publisher; no sockets, so the numbers are the 
 compute, which one worker thread must fit into one core).
 
     python benchmarks/param_fleet.py [--plants 1000] [--frames 30] [--backends onnx,neural-gains,classical]
+    python benchmarks/param_fleet.py --benchmark arz-var     # the traffic fleet: onnx and classical
 
 Stated rates: every plant sends one frame per 1/RATE s (RATE = 10 Hz, a field bus), the
 observer's frame interval is the model's h (the stream is the plant at its own time scale).
@@ -13,6 +14,10 @@ observer's frame interval is the model's h (the stream is the plant at its own t
 2. drift: lam drifts (random walk, drift = 1 per sqrt(s)) and is re-sent every M = 10 frames
    (data/rd-var-fleet-drift.npz, 200 drifting plants, seed 2302, cycled over the fleet):
    rounds with an update for every plant, and rounds without.
+3. arz-var (`--benchmark arz-var`): 1,000 road segments, each with its own rho*, v* and tau
+   (data/arz-var-fleet.npz, seed 2311), the constants once, then `--frames` rounds; its
+   observer's gains are closed form, so its backends are onnx (arz-var-recurrent) and classical.
+   Rows are labelled "arz-var <backend>".
 Per backend: CPU seconds per round (steady, and with the fleet's coefficient updates), the CPU
 seconds per second at RATE (with the drift's updates every M frames), the largest fleet one
 worker serves in real time at RATE (from the measured per-plant costs: linear in the plants,
@@ -40,6 +45,25 @@ from sim.dataset import load
 RATE = 10.0  # frames per second per plant
 EVERY = 10  # drift: coefficients re-sent every M frames
 RESULTS = Path("results")
+# per benchmark: its fleet datasets (path -> how generate makes it), the conditioned model, the backends
+FLEETS = {
+    "rd-var": {"data": {"constant": "data/rd-var-fleet.npz", "drift": "data/rd-var-fleet-drift.npz"},
+               "model": "rd-var-recurrent", "backends": "onnx,neural-gains,classical"},
+    "arz-var": {"data": {"constant": "data/arz-var-fleet.npz"}, "model": "arz-var-recurrent",
+                "backends": "onnx,classical"},
+}
+GENERATE = {"data/arz-var-fleet.npz": ("arz-var", 1000, 2311)}  # (the rd-var ones: scripts/reproduce.sh)
+
+
+def fleet_data(path: str):
+    p = Path(path)
+    if not p.exists() and path in GENERATE:
+        from sim.dataset import save
+        from sim.generate import generate
+
+        name, n, seed = GENERATE[path]
+        save(generate(name, n, seed, progress=False), p)
+    return load(p)
 
 
 def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, drift: bool) -> dict:
@@ -81,9 +105,10 @@ def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, d
     published = sum(p["published"] for p in st["plants"].values())
     k_last = frames - (frames - 1) % 10  # the first frame after the last clear
     served = [i for i, p in enumerate(names) if len(d.frames(p)) == frames + 1 - k_last]
-    est = np.stack([np.stack([f.values for f in d.frames(names[i])]) for i in served])  # [P, frames since the clear, nx]
-    ref = ds.u_hat[src[served], k_last:frames + 1, :, 0]
-    err = np.linalg.norm(est - ref, axis=(1, 2)) / np.linalg.norm(ref, axis=(1, 2))
+    ref = ds.u_hat[src[served], k_last:frames + 1]  # [P, frames since the clear, nx, S]
+    est = np.stack([np.stack([f.values for f in d.frames(names[i])]) for i in served]).reshape(ref.shape)
+    # per state field (arz: rho and v apart, as training measures), then their mean
+    err = (np.linalg.norm(est - ref, axis=(1, 2)) / np.linalg.norm(ref, axis=(1, 2))).mean(-1)
     steady = [c for c, u in rounds if not u][1:]  # the first round allocates
     with_update = [c for c, u in rounds if u]
     costs = [p["coeffs"]["last_ms"] for p in st["plants"].values() if p["coeffs"]["last_ms"]]
@@ -104,7 +129,7 @@ def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, d
 
 def table(r: dict) -> str:
     lines = [f"One worker thread, in process; every plant sends {RATE:g} frames/s; drift: lam re-sent every {EVERY} "
-             "frames.", "",
+             "frames.  rd-var's rows unlabelled; arz-var's (roads with their own rho*, v*, tau) labelled.", "",
              "| backend | case | plants | CPU s per round (steady / with updates) | CPU s per s | plants in real time "
              "| these plants at up to | update per plant | update -> estimate (alone / all at once) "
              "| error vs exact-gain PDE (mean / max) |",
@@ -123,8 +148,8 @@ def table(r: dict) -> str:
     refused = max((v["plants"] - v["served"] for k, v in r.items() if k.endswith(":constant")), default=0)
     lines += ["", "Plants in real time: one worker thread (one core) at the stated rate, from the measured costs "
               "(linear in the plants); \"these plants at up to\": the rate at which this fleet still fits one core.  "
-              f"{refused} of the constant plants have a lam outside the conditioned model's training range: refused "
-              "(`coeffs_out_of_range`) and not served, by every backend (the range is the model's).  The error "
+              f"Up to {refused} of a fleet's constant plants have coefficients outside the conditioned model's training "
+              "range: refused (`coeffs_out_of_range`) and not served, by every backend (the range is the model's).  The error "
               "of the PDE backends is the streamed observer's against the dataset's (frame-rate measurements, "
               "started at frame 1): their floor, the same for exact and neural gains."]
     return "\n".join(lines) + "\n"
@@ -134,11 +159,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plants", type=int, default=1000)
     ap.add_argument("--frames", type=int, default=30)
-    ap.add_argument("--backends", default="onnx,neural-gains,classical")
-    ap.add_argument("--model", default="rd-var-recurrent", help="the conditioned model (another than the default: "
-                    "its onnx rows are labelled with its name)")
+    ap.add_argument("--benchmark", choices=sorted(FLEETS), default="rd-var")
+    ap.add_argument("--backends", default=None, help="default: the benchmark's (rd-var onnx,neural-gains,classical; "
+                    "arz-var onnx,classical)")
+    ap.add_argument("--model", default=None, help="the conditioned model (default <benchmark>-recurrent; another: its "
+                    "onnx rows are labelled with its name)")
     ap.add_argument("--gains", default="rd-var-gains")
-    ap.add_argument("--cases", default="constant,drift")
+    ap.add_argument("--cases", default=None, help="default: the benchmark's (rd-var constant,drift; arz-var constant)")
     ap.add_argument("--render", action="store_true", help="only render results/param-fleet.md from the JSON")
     args = ap.parse_args(argv)
     path = RESULTS / "param-fleet.json"
@@ -147,13 +174,17 @@ def main(argv=None) -> int:
         (RESULTS / "param-fleet.md").write_text(text)
         print(text)
         return 0
-    info = read_model(args.model)
-    data = {"constant": load("data/rd-var-fleet.npz"), "drift": load("data/rd-var-fleet-drift.npz")}
+    spec = FLEETS[args.benchmark]
+    model = args.model or spec["model"]
+    info = read_model(model)
+    cases = (args.cases or ",".join(spec["data"])).split(",")
+    data = {case: fleet_data(spec["data"][case]) for case in cases}
     results = json.loads(path.read_text()) if path.exists() else {}
-    for backend in args.backends.split(","):
-        for case in args.cases.split(","):
+    for backend in (args.backends or spec["backends"]).split(","):
+        for case in cases:
             r = fleet(info, backend, args.gains, data[case], args.plants, args.frames, case == "drift")
-            label = backend if args.model == ap.get_default("model") or backend != "onnx" else f"{backend} ({args.model})"
+            label = backend if model == spec["model"] or backend != "onnx" else f"{backend} ({model})"
+            label = label if args.benchmark == "rd-var" else f"{args.benchmark} {label}"
             results[f"{label}:{case}"] = r
             print(backend, case, json.dumps({k: v for k, v in r.items() if k != "setup"}), flush=True)
             path.write_text(json.dumps(results, indent=1))

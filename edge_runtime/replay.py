@@ -68,6 +68,8 @@ def drifted(dataset, instance: int, rate: float, seed: int = 0, every: int = 1):
 
     if getattr(dataset, "coeffs", None) is None:
         raise ValueError(f"--drift: {dataset.benchmark} data have no coefficients to drift")
+    if "drift" not in dataset.meta.get("params", {}):  # arz-var: a road's constants, no drift model
+        raise ValueError(f"--drift: {dataset.benchmark}'s coefficients have no drift model (rd-var's lam has)")
     if not 0 < rate < 100:
         raise ValueError(f"--drift {rate:g} must be in (0, 100) (relative change per sqrt(second))")
     lam0 = dataset.coeffs[instance] if dataset.coeffs.ndim == 3 else dataset.coeffs[instance, 0]

@@ -211,3 +211,50 @@ def test_bad_constants_are_refused_and_counted_and_neural_gains_is_refused(arzva
     r = subprocess.run([*CLI, "run", "--model", str(info.path), "--backend", "neural-gains", "--print-config"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "closed form" in r.stderr, r.stderr
+
+
+def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_runs_its_own_observer(arzvar, tmp_path):
+    """`edge-observer replay` of a training road to a classical daemon on loopback: the constants
+    arrive once before the frames, every frame is answered without a gap, and the estimates are
+    that road's own PDE observer (sim's, streamed); `--drift` is refused (no drift model)."""
+    import json
+    import subprocess
+    import time
+
+    from edge_runtime.launch import CLI, Process, loopback_endpoint
+    from edge_runtime.protocol import decode_frame
+    from sim.dataset import save
+
+    info, ds = arzvar
+    path = tmp_path / "roads.npz"
+    save(ds, path)
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", str(info.path), "--backend", "classical", "-l", endpoint, "--id", "av",
+                     "--stale-after", "60", stderr=subprocess.PIPE)
+    try:
+        client = daemon.client(endpoint)
+        got = {}
+        try:
+            sub = client.subscribe("edge-observer/road/estimate",
+                                   lambda key, payload: got.__setitem__(decode_frame(payload).seq, decode_frame(payload).values))
+            r = subprocess.run([*CLI, "replay", str(path), "--instance", "2", "--plant", "road", "--rate", "200",
+                                "-e", endpoint], capture_output=True, text=True, timeout=120)
+            assert r.returncode == 0 and "1 coefficient frames" in r.stdout, r.stderr
+            deadline = time.time() + 30
+            while len(got) < 120 and time.time() < deadline:
+                time.sleep(0.05)
+            status = json.loads(client.get("edge-observer/@status/av")[0][1])["plants"]["road"]
+            del sub
+        finally:
+            client.close()
+        r = subprocess.run([*CLI, "replay", str(path), "--instance", "2", "--plant", "road", "--drift", "1", "-e", endpoint],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "no drift model" in r.stderr, r.stderr
+    finally:
+        assert daemon.stop() == 0
+    assert status["published"] == 120 and status["gaps"] == 0 and status["rejected_total"] == 0, status
+    assert status["coeffs"]["updates"] == 1
+    bench, _ = _plant(ds, 2)
+    ref = StreamingObserver(bench, bench.default_initial_estimate(1))
+    want = np.stack([ref.step(ds.y[2:3, k])[0] for k in range(1, 121)])
+    np.testing.assert_allclose(np.stack([got[k] for k in range(1, 121)]).reshape(want.shape), want, rtol=1e-5)
