@@ -18,6 +18,32 @@ def wait_for(cond, timeout: float = 20.0) -> bool:
     return False
 
 
+def replay_collecting(client, endpoint: str, dataset, plant: str, frames: int, daemon_id: str, *replay_args) -> tuple:
+    """`edge-observer replay DATASET --plant PLANT REPLAY_ARGS` to a daemon on `endpoint` while
+    `client` collects the plant's estimates: (the replay's CompletedProcess, {seq: values},
+    the plant's status once `frames` estimates arrived or 30 s passed)."""
+    import json
+    import subprocess
+
+    from edge_runtime.launch import CLI
+    from edge_runtime.protocol import decode_frame
+
+    got = {}
+
+    def on_estimate(key, payload):
+        frame = decode_frame(payload)
+        got[frame.seq] = frame.values
+
+    sub = client.subscribe(f"edge-observer/{plant}/estimate", on_estimate)
+    r = subprocess.run([*CLI, "replay", str(dataset), "--plant", plant, *replay_args, "-e", endpoint],
+                       capture_output=True, text=True, timeout=120)
+    if r.returncode == 0:
+        wait_for(lambda: len(got) >= frames, 30)
+    status = json.loads(client.get(f"edge-observer/@status/{daemon_id}")[0][1])["plants"].get(plant)
+    del sub
+    return r, got, status
+
+
 def send_frames(net, plants, ys, start: int, frames: int, h: float = 1.25e-3, period: float = 0.05) -> int:
     """Frames start..start+frames-1 of `ys` [P, K, M] for every plant (plant i plays row i mod
     P) through a LocalNet, one round every `period` s; returns the next seq."""

@@ -217,12 +217,10 @@ def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_r
     """`edge-observer replay` of a training road to a classical daemon on loopback: the constants
     arrive once before the frames, every frame is answered without a gap, and the estimates are
     that road's own PDE observer (sim's, streamed); `--drift` is refused (no drift model)."""
-    import json
     import subprocess
-    import time
 
     from edge_runtime.launch import CLI, Process, loopback_endpoint
-    from edge_runtime.protocol import decode_frame
+    from helpers import replay_collecting
     from sim.dataset import save
 
     info, ds = arzvar
@@ -233,18 +231,9 @@ def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_r
                      "--stale-after", "60", stderr=subprocess.PIPE)
     try:
         client = daemon.client(endpoint)
-        got = {}
         try:
-            sub = client.subscribe("edge-observer/road/estimate",
-                                   lambda key, payload: got.__setitem__(decode_frame(payload).seq, decode_frame(payload).values))
-            r = subprocess.run([*CLI, "replay", str(path), "--instance", "2", "--plant", "road", "--rate", "200",
-                                "-e", endpoint], capture_output=True, text=True, timeout=120)
+            r, got, status = replay_collecting(client, endpoint, path, "road", 120, "av", "--instance", "2", "--rate", "200")
             assert r.returncode == 0 and "1 coefficient frames" in r.stdout, r.stderr
-            deadline = time.time() + 30
-            while len(got) < 120 and time.time() < deadline:
-                time.sleep(0.05)
-            status = json.loads(client.get("edge-observer/@status/av")[0][1])["plants"]["road"]
-            del sub
         finally:
             client.close()
         r = subprocess.run([*CLI, "replay", str(path), "--instance", "2", "--plant", "road", "--drift", "1", "-e", endpoint],

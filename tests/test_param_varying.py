@@ -166,9 +166,9 @@ def test_over_loopback_a_coeffs_update_mid_stream_changes_the_estimate_without_a
     loopback: every frame answered, no gap, two updates applied, and the estimates follow the
     exact-gain observer of that plant, which the plant with the first lam alone leaves."""
     import dataclasses
-    import time
 
     from edge_runtime.launch import Process, loopback_endpoint
+    from helpers import replay_collecting
     from sim import make_benchmark
     from sim.dataset import save
     from sim.simulate import simulate
@@ -186,22 +186,10 @@ def test_over_loopback_a_coeffs_update_mid_stream_changes_the_estimate_without_a
                      "--stale-after", "60", stderr=subprocess.PIPE)
     try:
         client = daemon.client(endpoint)
-        got = {}
         try:
-            def on_estimate(key, payload):
-                frame = decode_frame(payload)
-                got[frame.seq] = frame.values
-
-            sub = client.subscribe("edge-observer/p/estimate", on_estimate)
-            r = subprocess.run([*CLI, "replay", str(tmp_path / "step.npz"), "--instance", "0", "--plant", "p",
-                                "--rate", "200", "--coeffs-every", "50", "-e", endpoint],
-                               capture_output=True, text=True, timeout=120)
+            r, got, status = replay_collecting(client, endpoint, tmp_path / "step.npz", "p", 100, "pv", "--instance", "0",
+                                               "--rate", "200", "--coeffs-every", "50")
             assert r.returncode == 0 and "2 coefficient frames" in r.stdout, r.stderr
-            deadline = time.time() + 30
-            while len(got) < 100 and time.time() < deadline:
-                time.sleep(0.05)
-            status = json.loads(client.get("edge-observer/@status/pv")[0][1])["plants"]["p"]
-            del sub
         finally:
             client.close()
     finally:
