@@ -73,7 +73,10 @@ def render(models_dir: Path) -> str:
              "when the graph's per-node arithmetic moved to Gemm rows (commit column: the export's).",
              "`rd-var-recurrent.onnx`: the observer conditioned on each plant's lam(x) (input `coeffs`;",
              "docs/parameter-varying.md), `--homogeneous --width 12 --modes 8 --layers 3 --head 32`, trained on",
-             "`observer-sim generate rd-var --n 1500 --seed 51`, tested on `--n 200 --seed 52`.", "",
+             "`observer-sim generate rd-var --n 1500 --seed 51`, tested on `--n 200 --seed 52`.",
+             "`arz-var-recurrent.onnx`: the traffic observer conditioned on each road's rho*, v* and tau (input",
+             "`coeffs` [B, nx, 3]), `--width 16 --modes 16 --layers 3 --head 64` (arz-recurrent-fast's sizes), 30",
+             "epochs on `observer-sim generate arz-var --n 1000 --seed 1`.", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):

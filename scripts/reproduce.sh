@@ -118,3 +118,14 @@ $BIN/python -m export.zoo --benchmarks rd-var --kinds recurrent
   --param drift_every=10 --out data/rd-var-fleet-drift.npz
 $BIN/python benchmarks/param_varying.py
 $BIN/python benchmarks/param_fleet.py
+# The heterogeneous traffic fleet (docs/parameter-varying.md, "arz-var"): roads with their own rho*,
+# v*, tau; the observer conditioned on them (the -fast size, 30 epochs, about 30 minutes on one core)
+[ -f data/arz-var-train.npz ] || $BIN/observer-sim generate arz-var --n 1000 --seed 1 --out data/arz-var-train.npz
+[ -f data/arz-var-test.npz ] || $BIN/observer-sim generate arz-var --n 100 --seed 2 --out data/arz-var-test.npz
+state=$($BIN/python -m train.run state runs/arz-var-recurrent)
+[ $state = done ] || $BIN/observer-train fit arz-var --model recurrent --profile cpu --width 16 --modes 16 --layers 3 \
+  --head 64 --epochs 30 --max-minutes 75 --train data/arz-var-train.npz --test data/arz-var-test.npz --out runs/arz-var-recurrent \
+  $([ $state = resume ] && echo --resume) > runs/arz-var-recurrent.log 2>&1
+$BIN/observer-train evaluate runs/arz-var-recurrent --test data/arz-var-test.npz
+$BIN/python -m export.zoo --benchmarks arz-var --kinds recurrent
+$BIN/python benchmarks/param_fleet.py --benchmark arz-var

@@ -61,7 +61,7 @@ def _broadcasting_nodes(path) -> list:
     return found
 
 
-@pytest.mark.parametrize("bench,kind", [("rd-exp", "recurrent"), ("rd-pt", "recurrent"), ("arz", "recurrent"),
+@pytest.mark.parametrize("bench,kind", [("rd-exp", "recurrent"), ("rd-pt", "recurrent"), ("arz", "recurrent"), ("arz-var", "recurrent"),
                                         ("rd-exp", "recurrent-control"), ("rd-var", "gains")])
 def test_a_recurrent_graph_does_its_per_node_arithmetic_without_broadcasting(smoke, bench, kind):
     """States (S = 1 or 2), coefficients and biases are added and scaled on [B, nx * S] and on
