@@ -6,8 +6,10 @@ compute, which one worker thread must fit into one core).
     python benchmarks/param_fleet.py [--plants 1000] [--frames 30] [--backends onnx,neural-gains,classical]
     python benchmarks/param_fleet.py --benchmark arz-var     # the traffic fleet: onnx and classical
 
-Stated rates: every plant sends one frame per 1/RATE s (RATE = 10 Hz, a field bus), the
-observer's frame interval is the model's h (the stream is the plant at its own time scale).
+Stated rates: every plant sends one frame per 1/RATE s (rd-var: RATE = 10 Hz, a field bus; the
+observer's frame interval is the model's h, the stream is the plant at its own time scale;
+arz-var: a road's own rate, one frame per h = 2 s, as loop detectors report), and the table
+says what the same fleet's cost allows at up to what rate.
 
 1. constant lam: 1,000 distinct plants (data/rd-var-fleet.npz, seed 2301): the coefficients
    of every plant once, then `--frames` rounds of one frame per plant;
@@ -42,7 +44,7 @@ from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame
 from sim.dataset import load
 
-RATE = 10.0  # frames per second per plant
+RATE = 10.0  # frames per second per plant (rd-var; a fleet spec may state its own)
 EVERY = 10  # drift: coefficients re-sent every M frames
 RESULTS = Path("results")
 # per benchmark: its fleet datasets (path -> how generate makes it), the conditioned model, the backends
@@ -50,7 +52,7 @@ FLEETS = {
     "rd-var": {"data": {"constant": "data/rd-var-fleet.npz", "drift": "data/rd-var-fleet-drift.npz"},
                "model": "rd-var-recurrent", "backends": "onnx,neural-gains,classical"},
     "arz-var": {"data": {"constant": "data/arz-var-fleet.npz"}, "model": "arz-var-recurrent",
-                "backends": "onnx,classical"},
+                "backends": "onnx,classical", "rate": 0.5},
 }
 GENERATE = {"data/arz-var-fleet.npz": ("arz-var", 1000, 2311)}  # (the rd-var ones: scripts/reproduce.sh)
 
@@ -66,9 +68,9 @@ def fleet_data(path: str):
     return load(p)
 
 
-def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, drift: bool) -> dict:
+def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, drift: bool, rate: float = RATE) -> dict:
     cfg = DaemonConfig(daemon_id="fleet", backend=backend, gains=gains if backend == "neural-gains" else None,
-                       max_plants=plants + 1, queue_limit=8, max_batch=1024, frame_interval=1 / RATE)
+                       max_plants=plants + 1, queue_limit=8, max_batch=1024, frame_interval=1 / rate)
     d = InProcessDaemon(info, cfg)
     names = [f"p{i}" for i in range(plants)]
     src = np.arange(plants) % ds.n
@@ -115,8 +117,8 @@ def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, d
     update_ms = float(np.median([sum(c.values()) for c in costs])) if costs else 0.0
     step_s = float(np.median(steady))
     update_round = float(np.median(with_update)) if with_update else None
-    cpu_per_s = step_s * RATE + ((update_round - step_s) * RATE / EVERY if update_round is not None else 0.0)
-    return {"plants": plants, "served": len(served), "frames": frames, "published": published, "expected": plants * frames,
+    cpu_per_s = step_s * rate + ((update_round - step_s) * rate / EVERY if update_round is not None else 0.0)
+    return {"plants": plants, "rate_hz": rate, "served": len(served), "frames": frames, "published": published, "expected": plants * frames,
             "rejected": sum(p["rejected_total"] for p in st["plants"].values()), "setup": setup,
             "round_cpu_s": step_s, "update_round_cpu_s": update_round, "cpu_s_per_s": cpu_per_s,
             "real_time_plants": int(plants / cpu_per_s) if cpu_per_s > 0 else None,
@@ -128,20 +130,21 @@ def fleet(info, backend: str, gains: str | None, ds, plants: int, frames: int, d
 
 
 def table(r: dict) -> str:
-    lines = [f"One worker thread, in process; every plant sends {RATE:g} frames/s; drift: lam re-sent every {EVERY} "
+    lines = [f"One worker thread, in process; every plant sends a frame at the stated rate; drift: lam re-sent every {EVERY} "
              "frames.  rd-var's rows unlabelled; arz-var's (roads with their own rho*, v*, tau) labelled.", "",
-             "| backend | case | plants | CPU s per round (steady / with updates) | CPU s per s | plants in real time "
+             "| backend | case | plants | rate | CPU s per round (steady / with updates) | CPU s per s | plants in real time "
              "| these plants at up to | update per plant | update -> estimate (alone / all at once) "
              "| error vs exact-gain PDE (mean / max) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, v in sorted(r.items()):
         backend, case = key.split(":")
         upd = "" if v["update_round_cpu_s"] is None else f" / {v['update_round_cpu_s']:.3f}"
         all_at_once = "" if v["update_to_estimate_ms_all_at_once"] is None else \
             f" / {v['update_to_estimate_ms_all_at_once'] / 1e3:.2f} s"
         parts = ", ".join(f"{k.replace('_ms', '')} {x:.2f}" for k, x in v["update_cost_parts_ms"].items())
-        lines.append(f"| {backend} | {case} | {v['plants']} | {v['round_cpu_s']:.3f}{upd} | {v['cpu_s_per_s']:.2f} | "
-                     f"{v['real_time_plants']} | {RATE / v['cpu_s_per_s']:.2g} Hz | "
+        rate = v.get("rate_hz", RATE)  # (rows measured before rates were per fleet: RATE)
+        lines.append(f"| {backend} | {case} | {v['plants']} | {rate:g} Hz | {v['round_cpu_s']:.3f}{upd} | {v['cpu_s_per_s']:.2f} | "
+                     f"{v['real_time_plants']} | {rate / v['cpu_s_per_s']:.2g} Hz | "
                      f"{v['update_cost_ms_per_plant']:.2f} ms ({parts}) | "
                      f"{v['update_to_estimate_ms_alone']:.2f} ms{all_at_once} | "
                      f"{v['rel_l2_vs_exact_gain_pde']['mean']:.2e} / {v['rel_l2_vs_exact_gain_pde']['max']:.2e} |")
@@ -182,7 +185,7 @@ def main(argv=None) -> int:
     results = json.loads(path.read_text()) if path.exists() else {}
     for backend in (args.backends or spec["backends"]).split(","):
         for case in cases:
-            r = fleet(info, backend, args.gains, data[case], args.plants, args.frames, case == "drift")
+            r = fleet(info, backend, args.gains, data[case], args.plants, args.frames, case == "drift", spec.get("rate", RATE))
             label = backend if model == spec["model"] or backend != "onnx" else f"{backend} ({model})"
             label = label if args.benchmark == "rd-var" else f"{args.benchmark} {label}"
             results[f"{label}:{case}"] = r

@@ -30,7 +30,7 @@ from sim.arz import Arz, ArzParams
 class ArzVarParams(ArzParams):
     rho_star_low: float = 0.10
     rho_star_high: float = 0.13
-    v_star_low: float = 10.0  # m/s: below ~9.8 (at tau 40-80) the open road itself goes unstable (stop-and-go waves past the CFL limit)
+    v_star_low: float = 10.0  # m/s: below ~9.8 (tau 40-80) rho* nears rho_m and the 10 % initial waves leave the CFL limit
     v_star_high: float = 13.0
     tau_low: float = 40.0  # s
     tau_high: float = 70.0
