@@ -62,12 +62,16 @@ class Bench:
             if sent is not None:
                 self.lat.append(now - sent)
 
-    def first_estimate_s(self, y=None):
+    def first_estimate_s(self, y=None, coeffs=None):
+        """Seconds from the daemon's start to its first estimate (a parameter-varying model's
+        plant gets `coeffs` first)."""
         y = self.y if y is None else y
         pub = self.session.declare_publisher(self.keys.key("warm", "y"))
         seq = 0
         while True:
             seq += 1
+            if coeffs is not None:  # every time: the daemon may not have subscribed yet
+                self.session.put(self.keys.key("warm", "coeffs"), encode_frame(seq, seq * self.info.h, coeffs))
             with self.lock:
                 self.arrivals[("warm", seq)] = time.perf_counter()
                 n = len(self.lat)
@@ -133,7 +137,7 @@ def fleet(models, counts, seconds, max_batch, backends=("onnx", "classical")):
 
     for model in models:
         info = read_model(model)
-        ys = measurements(info)
+        ys, coeffs = measurements(info)
         print(f"\n{model}: h = {info.h * 1e3:g} ms, plants spread over the interval, {seconds:g} s each, "
               f"one inference thread, --max-batch {max_batch}\n")
         print("| backend | plants | estimates back | e2e p50 (ms) | e2e p99 (ms) | p99 < h/2 | daemon CPU (s/s) | "
@@ -143,9 +147,9 @@ def fleet(models, counts, seconds, max_batch, backends=("onnx", "classical")):
         for backend in backends:
             for plants in counts:
                 bench = Bench(model, ["--backend", backend, "--max-batch", str(max_batch)], max_plants=plants + 1)
-                bench.first_estimate_s(ys[0, 1])
+                bench.first_estimate_s(ys[0, 1], None if coeffs is None else coeffs[0])
                 bench.sub.undeclare()  # the fleet client receives the estimates
-                r = run_fleet(bench, plants, seconds, ys)
+                r = run_fleet(bench, plants, seconds, ys, coeffs)
                 ok = r["received"] == r["expected"] and r["p99_ms"] < info.h * 1e3 / 2
                 rss = vm_hwm_mb(bench.proc.pid)
                 bench.stop()
@@ -162,7 +166,7 @@ def fleet(models, counts, seconds, max_batch, backends=("onnx", "classical")):
               ", ".join(f"{p}: {cpu_at['onnx', p] / cpu_at['classical', p]:.2f}" for p in both))
         print("where a frame's time goes in the daemon (in process, no zenoh; us per plant-frame):")
         for backend in backends:
-            costs = stage_costs(info, backend, max(counts), ys)
+            costs = stage_costs(info, backend, max(counts), ys, coeffs=coeffs)
             print(f"  {backend}: " + ", ".join(f"{k} {v:.1f}" for k, v in costs.items()))
 
 

@@ -4,7 +4,9 @@ For each backend (onnx recurrent, classical) and plant count: a fresh daemon pro
 inference thread, the load generator (this process) sending every plant's frames at 1/h with
 the plants' phases spread evenly over the interval (road segments are not synchronised),
 receiving every estimate.  A count is served in real time when every estimate comes back and
-the end-to-end p99 stays below h/2.  Reports p50/p99, the daemon's peak RSS and its CPU
+the end-to-end p99 stays below h/2.  A parameter-varying model's plants (arz-var, rd-var) each
+get their coefficients first, on `<plant>/coeffs` (plant i plays stream i mod N, with its own
+coefficients: a heterogeneous fleet).  Reports p50/p99, the daemon's peak RSS and its CPU
 seconds per second, and the stage costs of the daemon's path measured in process.
 """
 from __future__ import annotations
@@ -30,11 +32,31 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICKS_PER_S  # utime + stime
 
 
-def measurements(info, trajectories: int = 8, seed: int = 9) -> np.ndarray:
-    """[N, K, M] measurement streams from the benchmark's own solver (arz's observer needs
-    physical streams: its rho* comes from them)."""
-    ds = generate(info.benchmark, trajectories, seed=seed, variant=info.meta["variant"], progress=False)
-    return ds.y.astype(np.float32)
+def measurements(info, trajectories: int = 8, seed: int = 9) -> tuple[np.ndarray, np.ndarray | None]:
+    """(y [N, K, M], coefficients [N, nx * P] or None) of streams from the benchmark's own solver
+    (arz's observer needs physical streams: its rho* comes from them).  A conditioned model gets
+    64 distinct plants, those of them inside its training range (what the daemon admits)."""
+    n = 64 if info.coeff_names else trajectories
+    ds = generate(info.benchmark, n, seed=seed, variant=info.meta["variant"], progress=False)
+    if not info.coeff_names:
+        return ds.y.astype(np.float32), None
+    lo = np.array([info.coeff_range[c][0] for c in info.coeff_names])
+    hi = np.array([info.coeff_range[c][1] for c in info.coeff_names])
+    c = ds.coeffs if ds.coeffs.ndim == 3 else ds.coeffs[:, 0]
+    inside = np.all((c >= lo) & (c <= hi), axis=(1, 2))
+    return ds.y[inside].astype(np.float32), c[inside].reshape(int(inside.sum()), -1).astype(np.float32)
+
+
+def send_coefficients(put, keys, names, coeffs, pace: float = 0.0) -> None:
+    """Each plant's coefficients (plant i: row i mod N) before its first frame, `pace` s after
+    every 100 (zenoh drops a put its full transmission queue cannot take, and a plant whose
+    coefficients were dropped waits: a burst of thousands of frames of 1-2 KB overflows it)."""
+    if coeffs is None:
+        return
+    for i, name in enumerate(names):
+        put(keys.key(name, "coeffs"), encode_frame(0, 0.0, coeffs[i % len(coeffs)]))
+        if pace and i % 100 == 99:
+            time.sleep(pace)
 
 
 class FleetClient:
@@ -65,14 +87,16 @@ class FleetClient:
         return lat[np.isfinite(lat)]
 
 
-def run_fleet(bench, plants: int, seconds: float, ys: np.ndarray) -> dict:
+def run_fleet(bench, plants: int, seconds: float, ys: np.ndarray, coeffs: np.ndarray | None = None) -> dict:
     """Every plant sends one frame per h, plant i at phase i/plants of the interval; frames
     that fall due within one tick go out together."""
     h = bench.info.h
     tick = min(0.005, h / 2)
     frames = max(2, int(round(seconds / h)))
     client = FleetClient(bench.session, plants, frames)
-    keys = [client.keys.key(f"f{i}-{plants}", "y") for i in range(plants)]  # session puts: no declaration storm
+    names = [f"f{i}-{plants}" for i in range(plants)]
+    keys = [client.keys.key(name, "y") for name in names]  # session puts: no declaration storm
+    send_coefficients(bench.session.put, client.keys, names, coeffs, pace=0.01)
     k_max = ys.shape[1] - 1
     payloads = {}  # encoded ahead: the generator's time goes to zenoh, not to encoding
     for k in range(frames):
@@ -122,7 +146,7 @@ class TimedSink(SinkBase):
         self.seconds += time.perf_counter() - t
 
 
-def stage_costs(info, backend: str, plants: int, ys: np.ndarray, frames: int = 3) -> dict:
+def stage_costs(info, backend: str, plants: int, ys: np.ndarray, frames: int = 3, coeffs: np.ndarray | None = None) -> dict:
     """Microseconds per plant-frame of each stage of the daemon's own path, in process (no
     zenoh): intake (decode + validation + queue), batch assembly, the observer call
     (onnxruntime, or sim's batched operators), publication (encode + put)."""
@@ -130,6 +154,7 @@ def stage_costs(info, backend: str, plants: int, ys: np.ndarray, frames: int = 3
     d = InProcessDaemon(info, DaemonConfig(daemon_id="stages", backend=backend, max_plants=plants + 1,
                                            max_batch=10 ** 6), publisher=publish.wrapping)
     keys = d.daemon.keys
+    send_coefficients(d.put, keys, [f"s{i}" for i in range(plants)], coeffs)
     intake = work = step0 = 0.0
     for k in range(frames + 1):
         if k == 1:  # frame 0 warms caches and creates the channels
