@@ -51,8 +51,9 @@ def test_the_observer_needs_its_own_instances_constants():
         wrong = ArzVar(rho_star=CORNERS["rho_star"][i:i + 1], v_star=CORNERS["v_star"][j:j + 1], tau=CORNERS["tau"][j:j + 1])
         obs = StreamingObserver(wrong, wrong.default_initial_estimate(1), y0=traj.y[i:i + 1, 0])
         try:
-            for k in range(1, traj.y.shape[1]):
-                est = obs.step(traj.y[i:i + 1, k])[0]
+            with np.errstate(all="ignore"):  # a diverging observer overflows before sim stops it
+                for k in range(1, traj.y.shape[1]):
+                    est = obs.step(traj.y[i:i + 1, k])[0]
         except (ValueError, FloatingPointError):  # it diverged (past the CFL limit)
             continue
         assert _error(traj.u[i, -1], est, rho[i, 0, 0], v[i, 0, 0]) > 100 * e[i, -1], i
