@@ -60,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="print a dataset's or a recording's metadata and contents")
     i.add_argument("file")
     cl = sub.add_parser("closed-loop", help="observer-based boundary control of a benchmark, simulated")
-    cl.add_argument("benchmark", choices=[n for n, b in BENCHMARKS.items() if b.input_names])
+    cl.add_argument("benchmark", choices=[*(n for n, b in BENCHMARKS.items() if b.input_names), "arz"],
+                    help="arz: outlet ramp metering (sim/arz_ramp.py), feedbacks state, pde, open")
     cl.add_argument("--feedback", required=True, choices=("state", "pde", "neural", "open"),
                     help="what the state feedback acts on: the true state, the PDE observer's estimate, a neural "
                     "observer's (--model), nothing")
@@ -162,18 +163,30 @@ def _closed_loop(args) -> None:
     from sim import make_benchmark
     from sim.closed_loop import simulate_loop
 
-    bench = make_benchmark(args.benchmark, "design")
+    rng = np.random.default_rng(args.seed)
+    if args.benchmark == "arz":  # ramp metering: arz's own roads with the metered outlet
+        from sim.arz_ramp import RampMeteredArz, simulate_ramp_loop
+
+        bench = RampMeteredArz(**BENCHMARKS["arz"].sample_instance_params(rng, max(args.n, 1)))
+    else:
+        bench = make_benchmark(args.benchmark, "design")
     horizon = bench.closed_loop_horizon if args.horizon is None else args.horizon
     frames = int(round(horizon / bench.h))
     if args.n < 1 or frames < 1:
         raise ValueError(f"--n must be >= 1 and --horizon at least one frame ({bench.h:g} s)")
     if args.delay < 0 or (args.u_max is not None and not args.u_max > 0):
         raise ValueError("--delay must be >= 0 and --u-max > 0")
-    neural = _loop_observer(args.benchmark, args.feedback, args.model, "--feedback")
-    u0 = bench.sample_initial_state(np.random.default_rng(args.seed), args.n, args.ic)
-    start = time.perf_counter()
-    result = simulate_loop(bench, u0, args.feedback, frames, delay=args.delay, u_max=args.u_max,
-                           disturbance=args.disturbance, neural=neural)
+    if args.benchmark == "arz":
+        u0 = bench.sample_initial_state(rng, args.n, args.ic)
+        start = time.perf_counter()
+        result = simulate_ramp_loop(bench, u0, args.feedback, frames, delay=args.delay, u_max=args.u_max,
+                                    disturbance=args.disturbance)
+    else:
+        neural = _loop_observer(args.benchmark, args.feedback, args.model, "--feedback")
+        u0 = bench.sample_initial_state(rng, args.n, args.ic)
+        start = time.perf_counter()
+        result = simulate_loop(bench, u0, args.feedback, frames, delay=args.delay, u_max=args.u_max,
+                               disturbance=args.disturbance, neural=neural)
     rows = result.summary()
     keys = ("norm_ratio", "decay_rate", "effort")
     mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}

@@ -1,0 +1,212 @@
+"""Outlet ramp metering of the arz road (issue 21): a minimum-time boundary law for the
+linearised ARZ system, and its closed loop on the nonlinear plant.
+
+The plant (`RampMeteredArz`): arz's road (each instance its own rho*, v*, tau, as arz-var's)
+whose outlet flow is metered, q(L, t) = q* + U(t), where arz holds rho(L) = rho*.  U = 0 is a
+constant outflow q*.  The outlet density follows from the metered flow and the outgoing
+characteristic's invariant (the congested root of rho (w - p(rho)) = q).
+
+The law.  Around (rho*, v*), with w = v + p(rho) and p' = dp/drho at rho* (gamma = 1), the
+linearised system is diagonal in (w~, v~):
+
+    w~_t + v* w~_x = -w~ / tau,          w~(0, t) = (lambda2 / v*) v~(0, t)   (inflow q* fixed)
+    v~_t + lambda2 v~_x = -w~ / tau,     lambda2 = v* - rho* p' < 0           (congested)
+
+and the metered flow sets v~(L) = (v* w~(L) - p' U) / lambda2.  Along the v~-characteristic
+that leaves x = L at t, d v~ / ds = -w~ / tau, so the outlet speed
+
+    v~_L(t) = (1 / tau) int_0^{T2} w~(L - |lambda2| s, t + s) ds,     T2 = L / |lambda2|,
+
+makes v~(0, t + T2) = 0; from then on no w~ enters, w~ leaves after T1 = L / v* and v~ after a
+further T2: the linearised loop is at rest after t_f = T1 + 2 T2 (about 100 s at arz's design
+point).  The w~ on that path is a linear function of the present state (w~ travels right at v*
+with decay 1/tau; what enters at x = 0 is the v~ already on the road), so v~_L = k_rho . rho~ +
+k_v . v~, a row over the nodes per instance (`MinimumTimeLaw`), computed once by a linear
+predictor of the characteristics on the grid.  The network loop sends v~_L once a frame and
+holds it; the meter converts it to a flow at its own rate (the solver's step) from its local
+outlet measurement, U = rho* v~_L + v* (w~_L - v~_L) / p', w~_L from (y_v, y_out): a local loop
+at the detector, the way a ramp meter runs.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from sim.arz_var import ArzVar
+from sim.kernels import trapezoid_weights
+
+
+class RampMeteredArz(ArzVar):
+    """arz-var's road with the outlet flow metered: q(L, t) = q* + U (`outlet_flow`, [B] veh/s)."""
+
+    closed_loop_horizon = 300.0  # s: three times the design point's rest time t_f
+
+    def __init__(self, variant: str = "design", **kwargs):
+        super().__init__(variant, **kwargs)
+        self.outlet_flow = np.zeros(self.rho_star.shape[1])
+
+    def plant_step(self, state, n):
+        rho_in, yc_in, _ = self.interior_step(*state)
+        rho, yc = self._assemble(rho_in, yc_in, self.q_star[0], None)
+        z = 2 * yc_in[-1] / rho_in[-1] - yc_in[-2] / rho_in[-2]  # the outgoing invariant yc / rho = w - v_m
+        w, a = z + self.p.v_m, self.p.v_m / self.rho_m[0]  # p(rho) = a rho (gamma = 1)
+        q = self.q_star[0] + self.outlet_flow
+        rho[-1] = (w + np.sqrt(np.maximum(w * w - 4 * a * q, 0.0))) / (2 * a)  # congested root of rho (w - a rho) = q
+        yc[-1] = rho[-1] * z
+        return rho, yc
+
+    def characteristics(self):
+        """Per instance [B]: (v*, |lambda2|, p', 1 / tau) of the linearisation."""
+        if self.p.gamma != 1:
+            raise ValueError("arz ramp metering: the law is derived for gamma = 1")
+        p1 = self.p.v_m / self.rho_m[0]
+        return self.v_star[0], p1 * self.rho_star[0] - self.v_star[0], p1, 1.0 / self.tau[0]
+
+    def rest_time(self) -> np.ndarray:
+        """t_f = L / v* + 2 L / |lambda2| [B]: the linearised closed loop is at rest after it."""
+        c1, c2, _, _ = self.characteristics()
+        return self.p.L / c1 + 2 * self.p.L / c2
+
+
+class MinimumTimeLaw:
+    """v~_L = k_rho . (rho - rho*) + k_v . (v - v*) per instance (module docstring), and the
+    meter's flow for a held v~_L from the outlet measurement.
+
+    bench: the road(s) the law is designed for (its constants: a mismatched plant keeps the
+    design's law).  cfl: the predictor's step as a fraction of dx over the faster speed."""
+
+    def __init__(self, bench: RampMeteredArz, cfl: float = 0.25):
+        self.bench = bench
+        rows = [self._row(i, cfl) for i in range(bench.rho_star.shape[1])]
+        self.k_rho = np.stack([r[0] for r in rows])  # [B, nx]
+        self.k_v = np.stack([r[1] for r in rows])
+
+    def _row(self, i: int, cfl: float):
+        b = self.bench
+        c1, c2, p1, sigma = (a[i] for a in b.characteristics())
+        x, dx, length, nx = b.x, b.dx, b.p.L, b.nx
+        r0 = -c2 / c1  # w~(0) = (lambda2 / v*) v~(0)
+        steps = int(np.ceil(length / c2 / (cfl * dx / max(c1, c2))))
+        dt = length / c2 / steps
+        w = np.hstack([np.eye(nx), np.zeros((nx, nx))])  # the predicted w~, v~ of each basis state
+        v = np.hstack([np.zeros((nx, nx)), np.eye(nx)])  # (columns: w~ at node j, then v~ at node j)
+
+        def at(f, xq):  # linear interpolation of the rows of f at the points xq
+            j = np.clip(np.searchsorted(x, xq) - 1, 0, nx - 2)
+            s = ((xq - x[j]) / dx)[:, None]
+            return (1 - s) * f[j] + s * f[j + 1]
+
+        acc = np.zeros(2 * nx)
+        for k in range(steps + 1):  # trapezoid rule along the path x = L - |lambda2| s
+            acc += (0.5 if k in (0, steps) else 1.0) * dt * sigma * at(w, np.array([length - c2 * k * dt]))[0]
+            if k == steps:
+                break
+            back = x - c1 * dt  # w~ moves right (what enters at x = 0 is r0 v~(0)), decaying
+            w_next = np.where((back >= 0)[:, None], at(w, np.maximum(back, 0.0)), r0 * v[0][None]) * np.exp(-sigma * dt)
+            ahead = x + c2 * dt  # v~ moves left, forced by w~; what enters at x = L (the law's own output) is not
+            v = np.where((ahead <= length)[:, None], at(v, np.minimum(ahead, length)), 0.0) - sigma * dt * w  # needed within T2
+            w = w_next
+        a_w, a_v = acc[:nx], acc[nx:]
+        return p1 * a_w, a_w + a_v  # w~ = v~ + p' rho~
+
+    def outlet_speed(self, frames: np.ndarray) -> np.ndarray:
+        """v~_L [B] of states (or estimates) [B, nx, 2] (rho, v)."""
+        b = self.bench
+        d_rho, d_v = frames[..., 0] - b.rho_star.T, frames[..., 1] - b.v_star.T
+        return np.einsum("bx,bx->b", self.k_rho, d_rho) + np.einsum("bx,bx->b", self.k_v, d_v)
+
+    def flow(self, v_target: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The meter's U [B] for a held v~_L from its outlet measurement y [B, M] (y_v, y_out)."""
+        c1, c2, p1, _ = self.bench.characteristics()
+        rho_l = y[:, 2] / y[:, 1]
+        w_l = (y[:, 1] - self.bench.v_star[0]) + p1 * (rho_l - self.bench.rho_star[0])
+        return self.bench.rho_star[0] * v_target + c1 * (w_l - v_target) / p1
+
+
+def deviation_norms(bench: RampMeteredArz, frames: np.ndarray) -> np.ndarray:
+    """|| ((rho - rho*) / rho*, (v - v*) / v*) || over x (trapezoid rule) of frames [B, ..., nx, 2]."""
+    shape = (-1,) + (1,) * (frames.ndim - 3) + (1,)
+    d_rho = (frames[..., 0] - bench.rho_star[0].reshape(shape)) / bench.rho_star[0].reshape(shape)
+    d_v = (frames[..., 1] - bench.v_star[0].reshape(shape)) / bench.v_star[0].reshape(shape)
+    return np.sqrt((d_rho**2 + d_v**2) @ trapezoid_weights(bench.x))
+
+
+FEEDBACKS = ("state", "pde", "open")
+DISTURBANCES = ("none", "mismatch")
+MISMATCH = 0.2  # the plant's tau is (1 + delta) the design's, delta +0.2 on even instances, -0.2 on odd
+
+
+def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, frames: int, delay: int = 0,
+                       u_max: float | None = None, disturbance: str = "none"):
+    """Closed loops of the roads of `design` from the states u0 [B, nx, 2] for `frames` frames
+    (`sim.closed_loop.LoopResult`): frame k's state (`state`) or PDE-observer estimate (`pde`,
+    the observer given the measurements, which carry the metered flow) gives v~_L, applied from
+    frame k + delay, held; the meter's flow U (saturated at |U| <= u_max) follows the outlet
+    measurement at every solver step; `open`: U = 0 (the outflow held at q*).  `mismatch`: the
+    plant's tau is off by +-20 % (module constant), the law and observer keep the design's.
+    An instance whose plant leaves the scheme's range (CFL, density) diverges there; the others
+    go on (each road is its own loop)."""
+    from sim.closed_loop import LoopResult
+
+    if feedback not in FEEDBACKS:
+        raise ValueError(f"arz: unknown feedback {feedback!r} (choose from {', '.join(FEEDBACKS)}; no closed-loop "
+                         "arz model is trained, so no neural feedback)")
+    if disturbance not in DISTURBANCES:
+        raise ValueError(f"arz: disturbance {disturbance!r} is not modelled (choose from {', '.join(DISTURBANCES)})")
+    if delay < 0 or frames < 1 or (u_max is not None and not u_max > 0):
+        raise ValueError("delay must be >= 0, frames >= 1 and u_max > 0")
+    nb = u0.shape[0]
+    law = MinimumTimeLaw(design)
+    consts = {k: design.instance_params()[k] for k in ("rho_star", "v_star", "tau")}
+    overrides = dict(design._overrides)
+    norms, inputs = np.full((nb, frames + 1), np.nan), np.zeros((nb, frames + 1))
+    u_frames, est = np.full((nb, frames + 1, design.nx, 2), np.nan), None
+    if feedback == "pde":
+        est = np.full_like(u_frames, np.nan)
+    diverged = np.full(nb, -1)
+    for i in range(nb):
+        one = {k: v[i:i + 1] for k, v in consts.items()}
+        road = RampMeteredArz(**one, **overrides)  # the design of road i (observer, law)
+        tau = one["tau"] * (1 + (MISMATCH if i % 2 == 0 else -MISMATCH)) if disturbance == "mismatch" else one["tau"]
+        plant = RampMeteredArz(**dict(one, tau=tau), **overrides)
+        mine = MinimumTimeLaw.__new__(MinimumTimeLaw)
+        mine.bench, mine.k_rho, mine.k_v = road, law.k_rho[i:i + 1], law.k_v[i:i + 1]
+        x = plant.from_frame(u0[i:i + 1])
+        obs = road.from_frame(road.default_initial_estimate(1))
+        y_now = plant.measure(x)
+        pending = [np.zeros(1) for _ in range(delay)]
+        n = 0
+        try:
+            for k in range(frames + 1):
+                u_frames[i, k] = plant.to_frame(x)[0]
+                if est is not None:
+                    est[i, k] = road.to_frame(obs)[0]
+                if k == frames:
+                    break
+                target = mine.outlet_speed(u_frames[i, k:k + 1] if feedback == "state" else est[i, k:k + 1]) \
+                    if feedback != "open" else None
+                if target is not None:
+                    pending.append(target)
+                    target = pending.pop(0)
+                flows = []
+                for _ in range(plant.steps_per_frame):
+                    u = np.zeros(1) if target is None else mine.flow(target, y_now)
+                    if u_max is not None:
+                        u = np.clip(u, -u_max, u_max)
+                    plant.outlet_flow = u
+                    flows.append(u[0])
+                    x = plant.plant_step(x, n)
+                    y_next = plant.measure(x)
+                    if est is not None:
+                        obs = road.observer_step(obs, n, y_now, y_next)
+                    y_now, n = y_next, n + 1
+                inputs[i, k] = np.sqrt(np.mean(np.square(flows)))  # the frame's RMS flow (effort: its square times h)
+                plant.check_state(x, n, "plant")
+                if est is not None:
+                    road.check_state(obs, n, "observer")
+        except (ValueError, FloatingPointError, ArithmeticError):  # CFL, density: this road's loop diverged
+            diverged[i] = k
+        norms[i] = deviation_norms(road, u_frames[i:i + 1])[0]
+        if diverged[i] >= 0:
+            norms[i, diverged[i] + 1:] = np.nan
+    return LoopResult(np.arange(frames + 1) * design.h, norms, inputs, u_frames, est,
+                      float(np.max(design.rest_time())), diverged)

@@ -1,0 +1,94 @@
+"""arz outlet ramp metering (issue 21): the metered plant, the minimum-time law, the closed loop."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sim.arz import Arz
+from sim.arz_ramp import MinimumTimeLaw, RampMeteredArz, deviation_norms, simulate_ramp_loop
+from sim.simulate import simulate
+
+ROADS = dict(rho_star=np.array([0.12, 0.10, 0.13, 0.115]), v_star=np.array([10.0, 13.0, 10.0, 11.5]),
+             tau=np.array([60.0, 40.0, 70.0, 55.0]))
+
+
+def test_the_metered_outlet_passes_the_flow_it_is_given_and_u_0_keeps_the_equilibrium():
+    road = RampMeteredArz(**ROADS)
+    eq = road.default_initial_estimate(4)
+    traj = simulate(road, eq, eq)
+    assert np.abs(traj.u / eq[:, None] - 1).max() < 1e-12  # U = 0: outflow q*, the equilibrium stays
+    road.outlet_flow = np.array([0.01, -0.02, 0.0, 0.03])
+    x = road.from_frame(road.sample_initial_state(np.random.default_rng(0), 4, "paper"))
+    for n in range(5):
+        x = road.plant_step(x, n)
+    np.testing.assert_allclose(road.measure(x)[:, 2], road.q_star[0] + road.outlet_flow, rtol=1e-12)
+
+
+def test_the_linearised_loop_comes_to_rest_after_its_minimum_time():
+    """Small waves (the linear regime): with the law on the true state the road's deviation is
+    1e-3 of its initial at t_f + 50 s (t_f = L/v* + 2 L/|lambda2|, 100-112 s here: in continuous
+    time it is zero from t_f on; the scheme's diffusion leaves a tail), where the open road keeps
+    more than 5 %; on smooth states the law of a finer predictor step gives the same outlet speed."""
+    road = RampMeteredArz(**ROADS, ic_amplitude=1e-3)
+    u0 = road.sample_initial_state(np.random.default_rng(1), 4, "paper")
+    frames = int(np.ceil((road.rest_time().max() + 50) / road.h))
+    closed = simulate_ramp_loop(road, u0, "state", frames)
+    opened = simulate_ramp_loop(road, u0, "open", frames)
+    ratio = closed.norms[:, -1] / closed.norms[:, 0]
+    assert np.all(ratio < 1e-3), ratio
+    assert np.all(opened.norms[:, -1] / opened.norms[:, 0] > 0.05)
+    smooth = road.sample_initial_state(np.random.default_rng(7), 4, "smooth")
+    coarse, fine = (MinimumTimeLaw(road, cfl=c).outlet_speed(smooth) for c in (0.25, 0.1))
+    assert np.abs(fine - coarse).max() < 0.02 * np.abs(fine).max(), (coarse, fine)
+
+
+def test_without_relaxation_the_law_has_nothing_to_cancel():
+    """tau -> infinity: no in-domain coupling, v~ reaches the inlet as it leaves the outlet, so
+    the minimum-time outlet speed is v~_L = 0 (the rows vanish)."""
+    law = MinimumTimeLaw(RampMeteredArz(rho_star=[0.12], v_star=[10.0], tau=[1e12]))
+    assert np.abs(law.k_rho).max() < 1e-6 and np.abs(law.k_v).max() < 1e-9
+
+
+def test_observer_feedback_damps_the_stop_and_go_waves_that_the_open_road_keeps():
+    """The paper's 10 % waves on four roads of the arz-var family: the PDE observer's estimate
+    with the law ends at least 1e3 below the open road, within 3x of the state feedback; one
+    frame of delay and a tau 20 % off the design keep it below 1e-3 of the initial deviation."""
+    road = RampMeteredArz(**ROADS)
+    u0 = road.sample_initial_state(np.random.default_rng(2), 4, "paper")
+    runs = {fb: simulate_ramp_loop(road, u0, fb, 150) for fb in ("open", "state", "pde")}
+    end = {fb: r.norms[:, -1] / r.norms[:, 0] for fb, r in runs.items()}
+    assert np.all(end["pde"] < 1e-3 * end["open"]), end
+    assert np.all(end["pde"] < 3 * end["state"]), end
+    rates = {fb: np.array([s["decay_rate"] for s in r.summary()]) for fb, r in runs.items()}
+    assert np.all(rates["pde"] > 4 * rates["open"]), rates
+    for kw in ({"delay": 1}, {"disturbance": "mismatch"}):
+        r = simulate_ramp_loop(road, u0, "pde", 150, **kw)
+        assert np.all(r.diverged_at < 0) and np.all(r.norms[:, -1] / r.norms[:, 0] < 1e-3), (kw, r.norms[:, -1])
+    assert np.allclose(deviation_norms(road, runs["state"].u[:, :1])[:, 0], runs["state"].norms[:, 0])
+
+
+def test_saturation_bounds_the_metered_flow():
+    road = RampMeteredArz(**ROADS)
+    u0 = road.sample_initial_state(np.random.default_rng(3), 4, "paper")
+    free = simulate_ramp_loop(road, u0, "state", 40)
+    capped = simulate_ramp_loop(road, u0, "state", 40, u_max=0.05 * float(road.q_star.min()))
+    assert capped.inputs.max() <= 0.05 * road.q_star.min() * (1 + 1e-12) < free.inputs.max()
+
+
+def test_closed_loop_cli_runs_arz_and_refuses_what_it_cannot(tmp_path):
+    out = tmp_path / "arz.json"
+    cli = [sys.executable, "-m", "sim.cli", "closed-loop", "arz"]
+    r = subprocess.run([*cli, "--feedback", "pde", "--n", "2", "--seed", "4", "--horizon", "120", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert len(res["instances"]) == 2 and {"norm_ratio", "decay_rate", "effort"} <= set(res["instances"][0])
+    assert res["mean"]["norm_ratio"] < 0.1 and res["frames"] == 60
+    for args, msg in ((["--feedback", "neural"], "no closed-loop arz model"),
+                      (["--feedback", "pde", "--disturbance", "source"], "not modelled")):
+        r = subprocess.run([*cli, *args, "--n", "1", "--seed", "0", "--out", str(tmp_path / "x.json")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert Arz().p.tau == 60.0  # arz itself is untouched
