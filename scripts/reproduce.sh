@@ -129,3 +129,5 @@ state=$($BIN/python -m train.run state runs/arz-var-recurrent)
 $BIN/observer-train evaluate runs/arz-var-recurrent --test data/arz-var-test.npz
 $BIN/python -m export.zoo --benchmarks arz-var --kinds recurrent
 $BIN/python benchmarks/param_fleet.py --benchmark arz-var
+# arz outlet ramp metering (docs/closed-loop.md): the minimum-time law's study
+$BIN/python benchmarks/ramp_metering.py

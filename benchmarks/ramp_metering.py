@@ -1,0 +1,72 @@
+"""arz outlet ramp metering (issue 21, `sim/arz_ramp.py`): 20 fresh roads of the arz-var family
+(rho*, v*, tau each their own; seed 2101), the paper's 10 % waves, 300 s (150 frames of 2 s).
+
+    python benchmarks/ramp_metering.py [--n 20] [--seed 2101]
+
+Rows: the open road (U = 0: outflow held at q*), the minimum-time law on the true state and on
+the PDE observer's estimate; the PDE loop with 1 to 20 frames of delay; tau 20 % off the design
+in the plant; the meter saturated at 5 % of q* (the smallest road's).  Per row, over the roads: the deviation's norm
+ratio at 300 s (mean, worst), its decay rate after the slowest road's rest time t_f (mean), the
+effort int U^2 dt (mean), diverged roads.  Writes results/ramp-metering.md and .json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sim.arz_ramp import RampMeteredArz, simulate_ramp_loop
+from sim.arz_var import ArzVar
+
+RESULTS = Path("results")
+FRAMES = 150
+DELAYS = (1, 2, 5, 10, 20, 40)
+
+
+def row(result) -> dict:
+    s = result.summary()
+    ratio = np.array([r["norm_ratio"] for r in s])
+    return {"norm_ratio_mean": float(np.nanmean(ratio)), "norm_ratio_max": float(np.nanmax(ratio)),
+            "decay_rate_mean": float(np.mean([r["decay_rate"] for r in s])),
+            "effort_mean": float(np.mean([r["effort"] for r in s])),
+            "diverged": int(sum(r["diverged_at_s"] is not None for r in s))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=2101)
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    roads = RampMeteredArz(**ArzVar.sample_instance_params(rng, args.n))
+    u0 = roads.sample_initial_state(rng, args.n, "paper")
+    q_min = float(roads.q_star.min())
+    cases = [("open", "open", {}), ("state feedback", "state", {}), ("PDE-observer feedback", "pde", {})]
+    cases += [(f"PDE-observer feedback, delay {d} frames ({2 * d} s)", "pde", {"delay": d}) for d in DELAYS]
+    cases += [("state feedback, tau +-20 % in the plant", "state", {"disturbance": "mismatch"}),
+              ("PDE-observer feedback, tau +-20 % in the plant", "pde", {"disturbance": "mismatch"}),
+              ("PDE-observer feedback, U saturated at 5 % of q*", "pde", {"u_max": 0.05 * q_min})]
+    out = {"n": args.n, "seed": args.seed, "frames": FRAMES, "horizon_s": FRAMES * roads.h,
+           "rest_time_s": [float(roads.rest_time().min()), float(roads.rest_time().max())], "rows": {}}
+    for label, feedback, kw in cases:
+        t0 = time.perf_counter()
+        out["rows"][label] = r = row(simulate_ramp_loop(roads, u0, feedback, FRAMES, **kw))
+        print(f"{label}: {json.dumps(r)} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    (RESULTS / "ramp-metering.json").write_text(json.dumps(out, indent=1))
+    lines = [f"{args.n} fresh arz-var roads (seed {args.seed}), the paper's 10 % waves, {out['horizon_s']:g} s; the "
+             f"linearised loop's rest time t_f {out['rest_time_s'][0]:.0f}-{out['rest_time_s'][1]:.0f} s.", "",
+             "| loop | norm ratio at 300 s (mean / worst) | decay rate after t_f (1/s) | effort int U^2 dt | diverged |",
+             "|---|---|---|---|---|"]
+    for label, r in out["rows"].items():
+        lines.append(f"| {label} | {r['norm_ratio_mean']:.2e} / {r['norm_ratio_max']:.2e} | {r['decay_rate_mean']:.4f} | "
+                     f"{r['effort_mean']:.3g} | {r['diverged']}/{args.n} |")
+    (RESULTS / "ramp-metering.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
