@@ -198,6 +198,11 @@ class ClusterSeat:
         self.membership = Membership(self_id, cache_limit=max(4 * max_records, 4096))
         self.frames, self.max_records, self.cover_s, self.plausible = frames, max_records, cover_s, plausible
         self.records: dict[str, StandbyRecord] = {}
+        # the latest coefficient frame (raw) of every parameter-varying plant seen, whatever this
+        # member's role: any member may own a plant after the next change, and a sensor sends
+        # its coefficients once; bounded like the rank cache (the oldest plants drop first)
+        self.coeffs: collections.OrderedDict[str, bytes] = collections.OrderedDict()
+        self.coeffs_limit = max(4 * max_records, 4096)
         self.records_lock = threading.Lock()
         self.refused_records = 0
         self.serving = False
@@ -243,7 +248,7 @@ class ClusterSeat:
             refused.update(rec.refused)
         return {"members": self.membership.members(), "owned": owned, "standby": len(self.records),
                 "standby_refused": self.refused_records, "estimates_refused": dict(refused),
-                "rank_cache": len(self.membership._ranks), "serving": self.serving}
+                "rank_cache": len(self.membership._ranks), "coeffs_kept": len(self.coeffs), "serving": self.serving}
 
 
 class ClusterHost(Protocol):
@@ -300,6 +305,16 @@ class ClusterMember:
         elif route == "ignore":
             self.counters["not_owned"] += 1
         return route == "serve"
+
+    def admit_coeffs(self, plant: str, payload: bytes) -> bool:
+        """A coefficient frame: kept by every member (a takeover applies it first); True when
+        this daemon serves the plant, whose channel takes it now."""
+        with self.seat.records_lock:
+            self.seat.coeffs.pop(plant, None)
+            self.seat.coeffs[plant] = payload
+            while len(self.seat.coeffs) > self.seat.coeffs_limit:
+                self.seat.coeffs.popitem(last=False)
+        return self.seat.route(plant) == "serve"
 
     def admit_reset(self, plant: str) -> bool:
         route = self.seat.route(plant)
@@ -361,7 +376,9 @@ class ClusterMember:
             if overflowed:
                 log.warning("cluster: plant %r taken over cold: its standby buffer overflowed (%d frames kept)",
                             plant, len(frames))
-        self.host.take_over(plant, WarmStart(state, seq, t, index or 0, frames, overflowed))
+        with self.seat.records_lock:
+            coeffs = self.seat.coeffs.get(plant)
+        self.host.take_over(plant, WarmStart(state, seq, t, index or 0, frames, overflowed, coeffs))
 
     def join(self) -> None:
         """Watch the members and the estimates first (standby records only), then declare the

@@ -141,10 +141,6 @@ class DaemonConfig:
     def check_model(self, info: ModelInfo) -> None:
         """What this configuration cannot do with this model (ValueError, one line): checked by
         the daemon and by `run --print-config`, before any socket."""
-        if info.coeff_names and self.cluster:
-            # a takeover would need the plant's coefficients, which standbys do not keep yet
-            raise ValueError(f"--cluster does not serve parameter-varying plants yet ({info.path.name} takes "
-                             f"{', '.join(info.coeff_names)})")
         if self.backend == "neural-gains":
             from edge_runtime.slot import ModelSlot
 
@@ -363,7 +359,13 @@ class Daemon:
         """A parameter-varying plant's coefficients (sensor role): into its queue, in order with
         its measurements (a plant may announce them before its first frame)."""
         plant = self._plant(key, "coeffs")
-        ch = self.channel(plant) if plant else None
+        if plant is None or self.stopping.is_set():
+            return
+        if self.member is None:
+            ch = self.channel(plant)
+        else:  # every member keeps them (a takeover applies them); the owner's channel takes them now
+            with self.lock:
+                ch = self.channel(plant) if self.member.admit_coeffs(plant, payload) else None
         if ch is not None and ch.offer_coeffs(payload):
             self.schedule(ch)
 

@@ -133,6 +133,7 @@ class WarmStart(NamedTuple):
     frame: int
     replayed: list  # [(payload bytes, arrival)] as the standby received them
     overflowed: bool = False
+    coeffs: bytes | None = None  # a parameter-varying plant's latest coefficient frame (raw), applied first
     droppable = False  # a takeover waiting at the head stays when the queue overflows
 
     @property
@@ -232,16 +233,21 @@ class PlantChannel:
     def offer_coeffs(self, payload: bytes) -> bool:
         """A coefficient frame: validated here (shape, finite, the model's training range), then
         queued in order with the measurements."""
+        values = self._coeff_values(payload)
+        return values is not None and self._enqueue(Coefficients(values))
+
+    def _coeff_values(self, payload: bytes) -> np.ndarray | None:
+        """A coefficient frame's values [nx, P], or None (counted) when it is refused."""
         frame = self._decode(payload)
         if frame is None:
-            return False
+            return None
         problem = "coeffs_shape" if self.coeff_range is None else self.coeff_range.problem(frame.values)
         if problem is None and frame.flags:
             problem = "reserved_flags"
         if problem:
             self.rejected_intake[problem] += 1
-            return False
-        return self._enqueue(Coefficients(frame.values.reshape(self.coeff_range.nx, -1).astype(np.float64)))
+            return None
+        return frame.values.reshape(self.coeff_range.nx, -1).astype(np.float64)
 
     def _set_coeffs(self, values: np.ndarray) -> None:
         """Worker: the observer (and the shadow's PDE observer) take the new coefficients."""
@@ -385,7 +391,13 @@ class PlantChannel:
         """Worker: continue a plant another daemon served (cluster takeover), from that daemon's
         last published estimate at seq/t, `frame` frames into the plant's stream (the clock of
         time-varying observers); cold when there is none, or when frames since it were lost
-        (a gap).  Then the frames the old owner did not answer, before anything newer."""
+        (a gap).  A parameter-varying plant first takes the coefficients the cluster kept for it
+        (the sensor sent them once, to every member).  Then the frames the old owner did not
+        answer, before anything newer."""
+        if item.coeffs is not None:
+            values = self._coeff_values(item.coeffs)
+            if values is not None:
+                self._set_coeffs(values)
         if item.state is not None and not item.overflowed:
             state = np.asarray(item.state, dtype=np.float32).reshape(self.state_shape)
             self.observer.reset(state)

@@ -248,3 +248,72 @@ def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_r
     ref = StreamingObserver(bench, bench.default_initial_estimate(1))
     want = np.stack([ref.step(ds.y[2:3, k])[0] for k in range(1, 121)])
     np.testing.assert_allclose(np.stack([got[k] for k in range(1, 121)]).reshape(want.shape), want, rtol=1e-5)
+
+
+# --- a cluster of daemons serving roads with their own constants -------------------------------
+
+def test_a_takeover_applies_the_coefficients_the_cluster_kept_before_its_frames(arzvar):
+    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.observers import make_observer
+    from edge_runtime.plant import WarmStart
+    from edge_runtime.protocol import encode_frame
+
+    info, ds = arzvar
+    ref = make_observer(info)
+    ref.set_coeffs(ds.coeffs[1])
+    states = [ref.push(ds.y[1, k])[0] for k in range(1, 13)]
+    coeffs = encode_frame(0, 0.0, ds.coeffs[1].reshape(-1))
+    d = InProcessDaemon(info)
+    replay = [(encode_frame(k, k * info.h, ds.y[1, k]), 0.0) for k in (11, 12)]
+    d.daemon.take_over("road", WarmStart(states[9], 10, 10 * info.h, 10, replay, False, coeffs))
+    d.drain()
+    out = d.frames("road")
+    assert [f.seq for f in out] == [11, 12]
+    np.testing.assert_allclose(out[-1].values.reshape(states[11].shape), states[11], rtol=1e-5)
+    s = d.daemon.status()["plants"]["road"]
+    assert s["takeovers_warm"] == 1 and s["coeffs"]["updates"] == 1 and not s["coeffs"]["waiting"]
+    bad = ds.coeffs[1].copy()
+    bad[:, 2] = info.coeff_range["tau"][1] * 2
+    d.daemon.take_over("other", WarmStart(None, None, None, 0, [], False, encode_frame(0, 0.0, bad.reshape(-1))))
+    d.drain()
+    s = d.daemon.status()["plants"]["other"]
+    assert s["rejected"] == {"coeffs_out_of_range": 1} and s["coeffs"]["waiting"]
+
+
+def test_cluster_failover_keeps_each_roads_constants(arzvar):
+    """Two --cluster daemons; each road's constants sent once, to both.  The owner of some roads
+    is killed: the survivor takes them over warm with their constants (it kept every road's),
+    so they go on without waiting and without a cold start."""
+    import time
+
+    from edge_runtime.localnet import LocalNet, owners
+    from edge_runtime.protocol import encode_frame
+    from helpers import send_frames
+
+    info, ds = arzvar
+    net = LocalNet(str(info.path), ["--cluster-warmup", "0.3", "--stale-after", "60"])
+    try:
+        for d in ("dA", "dB"):
+            net.start(d)
+        net.wait_members(["dA", "dB"])
+        plants = [f"road{i}" for i in range(8)]
+        for i, p in enumerate(plants):
+            net.put(p, "coeffs", encode_frame(0, 0.0, ds.coeffs[i % ds.n].reshape(-1)))
+        time.sleep(0.3)
+        k = send_frames(net, plants, ds.y, 1, 10, h=info.h)
+        own = owners({d: net.status(d) for d in ("dA", "dB")})
+        victims = [p for p, ds_ in own.items() if ds_ == ["dB"]]
+        assert sorted(own) == sorted(plants) and victims and len(victims) < len(plants)
+        net.kill("dB")
+        t_kill = time.perf_counter()
+        send_frames(net, plants, ds.y, k, 10, h=info.h)
+        st = net.wait_members(["dA"])["dA"]
+    finally:
+        net.close()
+    served = {p for p, _, _, _ in net.estimates(t_kill)}
+    assert set(victims) <= served
+    for p in victims:
+        s = st["plants"][p]
+        assert not s["coeffs"]["waiting"] and s["coeffs"]["updates"] >= 1 and s["takeovers_warm"] == 1, (p, s)
+        assert "no_coeffs" not in s["rejected"], s["rejected"]
+    assert st["cluster"]["coeffs_kept"] == len(plants)

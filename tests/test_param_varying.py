@@ -154,8 +154,7 @@ def test_the_cli_refuses_what_the_backends_cannot_do(rdvar, smoke):
     info, gains, _, _ = rdvar
     rd_exp = str(smoke.onnx("rd-exp", "recurrent")[0])
     for args, msg in ((["--model", rd_exp, "--backend", "neural-gains", "--gains", str(gains.path)], "takes no coefficients"),
-                      (["--model", str(info.path), "--gains", str(gains.path)], "--gains names the gains model"),
-                      (["--model", str(info.path), "--cluster"], "parameter-varying")):
+                      (["--model", str(info.path), "--gains", str(gains.path)], "--gains names the gains model")):
         r = subprocess.run([*CLI, "run", *args, "--print-config"], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
 
