@@ -9,7 +9,9 @@ published estimate: the PDE observer's while the neural one is out of range.  A 
 is never sent (counted).  Worker thread only, like every sink.
 
 `LoopObserver`: a closed-loop ONNX model stepped by `sim.closed_loop.simulate_loop` (its
-`neural` feedback): `reset(n)`, `step(y [B, M], w [B, P]) -> [B, nx, S]`.
+`neural` feedback): `reset(n)`, `step(y [B, M], w [B, P]) -> [B, nx, S]`.  `RoadObserver`: a
+road-conditioned model (arz-var) as the observer of the ramp-metered loop (`sim.arz_ramp`):
+`start(u_hat0 [1, nx, S], coeffs [1, nx, P])`, `step(y [1, M]) -> [1, nx, S]`.
 """
 from __future__ import annotations
 
@@ -77,5 +79,27 @@ class LoopObserver:
     def step(self, y: np.ndarray, w: np.ndarray) -> np.ndarray:
         values = np.concatenate([np.asarray(y, np.float32), np.asarray(w, np.float32)], axis=-1)
         self.state = self.runner.step(self.state, values, self.frame * self.info.h)
+        self.frame += 1
+        return self.state.astype(np.float64)
+
+
+class RoadObserver:
+    """A model conditioned on a road's constants (arz-var) as `sim.arz_ramp`'s neural observer:
+    the metered flow reaches it through the measurement (y_out), so it takes no input channel."""
+
+    def __init__(self, info: ModelInfo, threads: int = 1):
+        if info.kind != "recurrent" or info.coeff_names != ["rho_star", "v_star", "tau"]:
+            raise ValueError(f"{info.path.name}: the ramp-metered loop needs a recurrent model conditioned on the "
+                             "road's rho_star, v_star, tau (arz-var)")
+        self.info, self.runner, self.name = info, OnnxRunner(info, threads=threads), info.path.name
+        self.state = self.coeffs = None
+        self.frame = 0
+
+    def start(self, u_hat0: np.ndarray, coeffs: np.ndarray) -> None:
+        self.state = np.asarray(u_hat0, np.float32).copy()
+        self.coeffs, self.frame = np.asarray(coeffs, np.float32), 0
+
+    def step(self, y: np.ndarray) -> np.ndarray:
+        self.state = self.runner.step(self.state, np.asarray(y, np.float32), self.frame * self.info.h, self.coeffs)
         self.frame += 1
         return self.state.astype(np.float64)

@@ -130,26 +130,30 @@ def deviation_norms(bench: RampMeteredArz, frames: np.ndarray) -> np.ndarray:
     return np.sqrt((d_rho**2 + d_v**2) @ trapezoid_weights(bench.x))
 
 
-FEEDBACKS = ("state", "pde", "open")
+FEEDBACKS = ("state", "pde", "neural", "open")
 DISTURBANCES = ("none", "mismatch")
 MISMATCH = 0.2  # the plant's tau is (1 + delta) the design's, delta +0.2 on even instances, -0.2 on odd
 
 
 def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, frames: int, delay: int = 0,
-                       u_max: float | None = None, disturbance: str = "none"):
+                       u_max: float | None = None, disturbance: str = "none", neural=None):
     """Closed loops of the roads of `design` from the states u0 [B, nx, 2] for `frames` frames
     (`sim.closed_loop.LoopResult`): frame k's state (`state`) or PDE-observer estimate (`pde`,
     the observer given the measurements, which carry the metered flow) gives v~_L, applied from
     frame k + delay, held; the meter's flow U (saturated at |U| <= u_max) follows the outlet
-    measurement at every solver step; `open`: U = 0 (the outflow held at q*).  `mismatch`: the
+    measurement at every solver step; `open`: U = 0 (the outflow held at q*).  `neural`: an
+    observer with `start(u_hat0 [1, nx, 2], coeffs [1, nx, 3])` and `step(y [1, M])` (the
+    runtime's `RoadObserver`), one step a frame, started at the road's equilibrium.  `mismatch`: the
     plant's tau is off by +-20 % (module constant), the law and observer keep the design's.
     An instance whose plant leaves the scheme's range (CFL, density) diverges there; the others
     go on (each road is its own loop)."""
     from sim.closed_loop import LoopResult
 
     if feedback not in FEEDBACKS:
-        raise ValueError(f"arz: unknown feedback {feedback!r} (choose from {', '.join(FEEDBACKS)}; no closed-loop "
-                         "arz model is trained, so no neural feedback)")
+        raise ValueError(f"arz: unknown feedback {feedback!r} (choose from {', '.join(FEEDBACKS)})")
+    if (feedback == "neural") != (neural is not None):
+        raise ValueError("arz: the neural feedback needs a neural observer (an arz-var model: the roads' constants "
+                         "are its input), and only it takes one")
     if disturbance not in DISTURBANCES:
         raise ValueError(f"arz: disturbance {disturbance!r} is not modelled (choose from {', '.join(DISTURBANCES)})")
     if delay < 0 or frames < 1 or (u_max is not None and not u_max > 0):
@@ -160,7 +164,8 @@ def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, fr
     overrides = dict(design._overrides)
     norms, inputs = np.full((nb, frames + 1), np.nan), np.zeros((nb, frames + 1))
     u_frames, est = np.full((nb, frames + 1, design.nx, 2), np.nan), None
-    if feedback == "pde":
+    measured = np.full((nb, frames + 1, len(design.measurement_names)), np.nan)
+    if feedback in ("pde", "neural"):
         est = np.full_like(u_frames, np.nan)
     diverged = np.full(nb, -1)
     for i in range(nb):
@@ -172,13 +177,16 @@ def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, fr
         mine.bench, mine.k_rho, mine.k_v = road, law.k_rho[i:i + 1], law.k_v[i:i + 1]
         x = plant.from_frame(u0[i:i + 1])
         obs = road.from_frame(road.default_initial_estimate(1))
+        if neural is not None:  # started as the PDE observer is: at the road's equilibrium
+            neural.start(road.default_initial_estimate(1), road.instance_coeffs())
         y_now = plant.measure(x)
         pending = [np.zeros(1) for _ in range(delay)]
         n = 0
         try:
             for k in range(frames + 1):
                 u_frames[i, k] = plant.to_frame(x)[0]
-                if est is not None:
+                measured[i, k] = y_now[0]
+                if est is not None and (neural is None or k == 0):
                     est[i, k] = road.to_frame(obs)[0]
                 if k == frames:
                     break
@@ -196,12 +204,16 @@ def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, fr
                     flows.append(u[0])
                     x = plant.plant_step(x, n)
                     y_next = plant.measure(x)
-                    if est is not None:
+                    if est is not None and neural is None:
                         obs = road.observer_step(obs, n, y_now, y_next)
                     y_now, n = y_next, n + 1
                 inputs[i, k] = np.sqrt(np.mean(np.square(flows)))  # the frame's RMS flow (effort: its square times h)
                 plant.check_state(x, n, "plant")
-                if est is not None:
+                if neural is not None:  # one step a frame, from the frame's measurement (its outlet flow included)
+                    est[i, k + 1] = neural.step(y_now)[0]
+                    if not np.all(np.isfinite(est[i, k + 1])):
+                        raise FloatingPointError("arz: the neural estimate is not finite")
+                elif est is not None:
                     road.check_state(obs, n, "observer")
         except (ValueError, FloatingPointError, ArithmeticError):  # CFL, density: this road's loop diverged
             diverged[i] = k
@@ -209,4 +221,48 @@ def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, fr
         if diverged[i] >= 0:
             norms[i, diverged[i] + 1:] = np.nan
     return LoopResult(np.arange(frames + 1) * design.h, norms, inputs, u_frames, est,
-                      float(np.max(design.rest_time())), diverged)
+                      float(np.max(design.rest_time())), diverged, y=measured)
+
+
+def metered_dataset(n: int, seed: int, feedback: str = "pde", neural=None, ic: str = "paper"):
+    """An arz-var dataset of metered roads in closed loop (arz-var's horizon, 120 frames): the
+    roads drawn from arz-var's family, their loops under the law on the PDE observer's estimate
+    (`pde`) or on `neural`'s (the states a neural loop visits), labelled by the PDE observer of
+    the same measurements (which carry the metered flow: the observer needs no input channel).
+    Roads that diverge are dropped (counted in the metadata)."""
+    import json
+
+    from sim.dataset import Dataset
+    from sim.generate import _meta
+
+    if feedback not in ("pde", "neural"):
+        raise ValueError(f"arz-var --control: {feedback!r} (choose pde or neural: the law on an estimate)")
+    rng = np.random.default_rng(seed)
+    roads = RampMeteredArz(**ArzVar.sample_instance_params(rng, n))
+    u0 = roads.sample_initial_state(rng, n, ic)
+    frames = roads.n_frames
+    loop = simulate_ramp_loop(roads, u0, feedback, frames, neural=neural)
+    if feedback == "neural":  # the labels: the PDE observer of the loop's own measurements
+        from sim.simulate import StreamingObserver
+
+        labels = np.empty_like(loop.u)
+        for i in range(n):
+            one = RampMeteredArz(**{k: v[i:i + 1] for k, v in roads.instance_params().items()}, **roads._overrides)
+            if loop.diverged_at[i] >= 0:
+                continue
+            st = StreamingObserver(one, one.default_initial_estimate(1), y0=loop.y[i, :1])
+            labels[i, 0] = one.to_frame(st.state)[0]
+            for k in range(1, frames + 1):
+                labels[i, k] = st.step(loop.y[i, k:k + 1])[0]
+    else:
+        labels = loop.estimates
+    keep = loop.diverged_at < 0
+    meta = _meta(roads, "arz-var", "design", seed, ic, int(keep.sum()), False, None)
+    meta["coeff_names"] = list(roads.coeff_names)
+    meta["closed_loop"] = {"feedback": feedback, "actuation": "outlet ramp metering (sim/arz_ramp.py)",
+                           "diverged": int((~keep).sum()), "model": getattr(neural, "name", None)}
+    json.dumps(meta)
+    params = {k: v[keep] for k, v in roads.instance_params().items()}
+    return Dataset(roads.x.astype(np.float64), roads.times.astype(np.float64), loop.u[keep].astype(np.float32),
+                   labels[keep].astype(np.float32), loop.y[keep].astype(np.float32), meta, params, None,
+                   roads.instance_coeffs()[keep])

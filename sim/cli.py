@@ -52,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--control", choices=("pde", "neural", "open"), default=None,
                    help="closed-loop data with the input channel: under the PDE-observer state feedback plus a "
                    "probing input (pde), under a neural observer's feedback (neural, --model: the states its own "
-                   "loop visits, labelled by the PDE observer), or the probing input alone (open); rd-exp and rd-pt")
+                   "loop visits, labelled by the PDE observer), or the probing input alone (open); rd-exp and rd-pt; arz-var: "
+                   "roads with the outlet ramp meter's law on the PDE observer's or a neural estimate (pde, neural)")
     g.add_argument("--model", default=None, help="--control neural: a closed-loop model's name or path, as run takes")
     g.add_argument("--excitation", type=float, default=None,
                    help="--control: the probing input's size relative to the feedback's initial |U| "
@@ -61,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("file")
     cl = sub.add_parser("closed-loop", help="observer-based boundary control of a benchmark, simulated")
     cl.add_argument("benchmark", choices=[*(n for n, b in BENCHMARKS.items() if b.input_names), "arz"],
-                    help="arz: outlet ramp metering (sim/arz_ramp.py), feedbacks state, pde, open")
+                    help="arz: outlet ramp metering (sim/arz_ramp.py); its neural feedback takes an arz-var model")
     cl.add_argument("--feedback", required=True, choices=("state", "pde", "neural", "open"),
                     help="what the state feedback acts on: the true state, the PDE observer's estimate, a neural "
                     "observer's (--model), nothing")
@@ -97,10 +98,14 @@ def _loop_observer(benchmark: str, feedback: str | None, model: str | None, flag
         raise ValueError(f"--model goes with {flag} neural, and {flag} neural needs --model")
     if model is None:
         return None
-    from edge_runtime.control import LoopObserver
+    from edge_runtime.control import LoopObserver, RoadObserver
     from edge_runtime.model import read_model
 
     info = read_model(model)
+    if benchmark in ("arz", "arz-var"):  # the ramp-metered road: a model conditioned on its constants
+        if info.benchmark != "arz-var":
+            raise ValueError(f"--model {model}: a {info.benchmark} model; the metered road takes an arz-var model")
+        return RoadObserver(info)
     if info.benchmark != benchmark:
         raise ValueError(f"--model {model}: a {info.benchmark} model, not {benchmark}")
     return LoopObserver(info)
@@ -112,7 +117,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "generate":
             overrides = _parse_overrides(args.benchmark, args.param)
             start = time.perf_counter()
-            if args.control is not None:
+            if args.control is not None and args.benchmark == "arz-var":  # metered roads (sim/arz_ramp.py)
+                from sim.arz_ramp import metered_dataset
+
+                if overrides or args.random_initial_estimate or args.excitation is not None:
+                    raise ValueError("arz-var --control takes neither --param, --random-initial-estimate nor --excitation")
+                neural = _loop_observer(args.benchmark, args.control, args.model, "--control")
+                ds = metered_dataset(args.n, args.seed, args.control, neural=neural, ic=args.ic)
+            elif args.control is not None:
                 from sim.generate import generate_closed_loop
 
                 if overrides or args.random_initial_estimate:
@@ -177,10 +189,11 @@ def _closed_loop(args) -> None:
     if args.delay < 0 or (args.u_max is not None and not args.u_max > 0):
         raise ValueError("--delay must be >= 0 and --u-max > 0")
     if args.benchmark == "arz":
+        neural = _loop_observer("arz", args.feedback, args.model, "--feedback")
         u0 = bench.sample_initial_state(rng, args.n, args.ic)
         start = time.perf_counter()
         result = simulate_ramp_loop(bench, u0, args.feedback, frames, delay=args.delay, u_max=args.u_max,
-                                    disturbance=args.disturbance)
+                                    disturbance=args.disturbance, neural=neural)
     else:
         neural = _loop_observer(args.benchmark, args.feedback, args.model, "--feedback")
         u0 = bench.sample_initial_state(rng, args.n, args.ic)

@@ -86,9 +86,36 @@ def test_closed_loop_cli_runs_arz_and_refuses_what_it_cannot(tmp_path):
     res = json.loads(out.read_text())
     assert len(res["instances"]) == 2 and {"norm_ratio", "decay_rate", "effort"} <= set(res["instances"][0])
     assert res["mean"]["norm_ratio"] < 0.1 and res["frames"] == 60
-    for args, msg in ((["--feedback", "neural"], "no closed-loop arz model"),
+    for args, msg in ((["--feedback", "neural"], "needs --model"),
+                      (["--feedback", "neural", "--model", "rd-exp-recurrent"], "takes an arz-var model"),
                       (["--feedback", "pde", "--disturbance", "source"], "not modelled")):
         r = subprocess.run([*cli, *args, "--n", "1", "--seed", "0", "--out", str(tmp_path / "x.json")],
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert Arz().p.tau == 60.0  # arz itself is untouched
+
+
+def test_metered_road_data_are_closed_loops_labelled_by_the_pde_observer(tmp_path):
+    """`observer-sim generate arz-var --control pde`: the roads' loops under the law on the PDE
+    observer's estimate (the meter moves the outflow: y_out leaves q*), the labels that
+    observer's estimates, the constants as coefficients; the same seed gives the same bytes."""
+    out = [tmp_path / f"{k}.npz" for k in "ab"]
+    for path in out:
+        r = subprocess.run([sys.executable, "-m", "sim.cli", "generate", "arz-var", "--control", "pde", "--n", "2",
+                            "--seed", "5", "--out", str(path)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+    assert out[0].read_bytes() == out[1].read_bytes()
+    from sim.dataset import load
+    from sim.simulate import StreamingObserver
+
+    ds = load(out[0])
+    assert ds.coeffs.shape == (2, 101, 3) and ds.meta["closed_loop"]["feedback"] == "pde" and ds.inputs is None
+    q_star = ds.params["rho_star"] * ds.params["v_star"]
+    assert np.abs(ds.y[:, 1:, 2] / q_star[:, None] - 1).max() > 1e-3  # the meter acted
+    road = RampMeteredArz(**{k: ds.params[k][:1] for k in ("rho_star", "v_star", "tau")})
+    np.testing.assert_allclose(ds.u_hat[0, 0], road.default_initial_estimate(1)[0], rtol=1e-6)
+    err = np.linalg.norm(ds.u[:, -1] - ds.u_hat[:, -1]) / np.linalg.norm(ds.u[:, 0] - ds.u_hat[:, 0])
+    assert err < 1e-3  # the labels are a converging observer of these very loops
+    r = subprocess.run([sys.executable, "-m", "sim.cli", "generate", "arz-var", "--control", "open", "--n", "1",
+                        "--seed", "5", "--out", str(tmp_path / "c.npz")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "choose pde or neural" in r.stderr
