@@ -3,8 +3,9 @@
 
     python benchmarks/ramp_metering.py [--n 20] [--seed 2101]
 
-Rows: the open road (U = 0: outflow held at q*), the minimum-time law on the true state and on
-the PDE observer's estimate; the PDE loop with 1 to 20 frames of delay; tau 20 % off the design
+Rows: the open road (U = 0: outflow held at q*), the minimum-time law on the true state, on
+the PDE observer's estimate and on the neural observer's (`--model`, an arz-var model; anchored
+at the road's equilibrium, `edge_runtime.control.RoadObserver`, and not); the PDE loop with 1 to 40 frames of delay, the neural one with 5 and 20; tau 20 % off the design
 in the plant; the meter saturated at 5 % of q* (the smallest road's).  Per row, over the roads: the deviation's norm
 ratio at 300 s (mean, worst), its decay rate after the slowest road's rest time t_f (mean), the
 effort int U^2 dt (mean), diverged roads.  Writes results/ramp-metering.md and .json.
@@ -39,13 +40,23 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--seed", type=int, default=2101)
+    ap.add_argument("--model", default="arz-var-recurrent", help="the neural rows' road-conditioned model")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     roads = RampMeteredArz(**ArzVar.sample_instance_params(rng, args.n))
     u0 = roads.sample_initial_state(rng, args.n, "paper")
     q_min = float(roads.q_star.min())
-    cases = [("open", "open", {}), ("state feedback", "state", {}), ("PDE-observer feedback", "pde", {})]
+    from edge_runtime.control import RoadObserver
+    from edge_runtime.model import read_model
+
+    model = read_model(args.model)
+    cases = [("open", "open", {}), ("state feedback", "state", {}), ("PDE-observer feedback", "pde", {}),
+             (f"neural feedback ({model.path.name}, anchored)", "neural", {"neural": RoadObserver(model)}),
+             (f"neural feedback ({model.path.name}, not anchored)", "neural",
+              {"neural": RoadObserver(model, anchored=False)})]
     cases += [(f"PDE-observer feedback, delay {d} frames ({2 * d} s)", "pde", {"delay": d}) for d in DELAYS]
+    cases += [(f"neural feedback (anchored), delay {d} frames ({2 * d} s)", "neural",
+               {"delay": d, "neural": RoadObserver(model)}) for d in (5, 20)]
     cases += [("state feedback, tau +-20 % in the plant", "state", {"disturbance": "mismatch"}),
               ("PDE-observer feedback, tau +-20 % in the plant", "pde", {"disturbance": "mismatch"}),
               ("PDE-observer feedback, U saturated at 5 % of q*", "pde", {"u_max": 0.05 * q_min})]

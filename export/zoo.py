@@ -76,7 +76,8 @@ def render(models_dir: Path) -> str:
              "`observer-sim generate rd-var --n 1500 --seed 51`, tested on `--n 200 --seed 52`.",
              "`arz-var-recurrent.onnx`: the traffic observer conditioned on each road's rho*, v* and tau (input",
              "`coeffs` [B, nx, 3]), `--width 16 --modes 16 --layers 3 --head 64` (arz-recurrent-fast's sizes), 30",
-             "epochs on `observer-sim generate arz-var --n 1000 --seed 1`.", "",
+             "epochs on `observer-sim generate arz-var --n 1000 --seed 1`, then 12 more (lr 3e-4) on those and 800",
+             "ramp-metered roads in closed loop (`--control pde --seed 61, 62`): open and metered roads alike.", "",
              "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):

@@ -127,7 +127,20 @@ state=$($BIN/python -m train.run state runs/arz-var-recurrent)
   --head 64 --epochs 30 --max-minutes 75 --train data/arz-var-train.npz --test data/arz-var-test.npz --out runs/arz-var-recurrent \
   $([ $state = resume ] && echo --resume) > runs/arz-var-recurrent.log 2>&1
 $BIN/observer-train evaluate runs/arz-var-recurrent --test data/arz-var-test.npz
-$BIN/python -m export.zoo --benchmarks arz-var --kinds recurrent
+# ... then 12 epochs more on those roads and 800 ramp-metered ones in closed loop (docs/closed-loop.md)
+for s in 61 62; do
+  [ -f data/arz-var-metered-$s.npz ] || $BIN/observer-sim generate arz-var --control pde --n 400 --seed $s --out data/arz-var-metered-$s.npz
+done
+[ -f data/arz-var-metered-test.npz ] || $BIN/observer-sim generate arz-var --control pde --n 100 --seed 63 --out data/arz-var-metered-test.npz
+[ -f data/arz-var-mixed-train.npz ] || $BIN/observer-sim merge data/arz-var-train.npz data/arz-var-metered-61.npz \
+  data/arz-var-metered-62.npz --out data/arz-var-mixed-train.npz
+state=$($BIN/python -m train.run state runs/arz-var-recurrent-metered)
+[ $state = done ] || $BIN/observer-train fit arz-var --model recurrent --profile cpu --resume-from runs/arz-var-recurrent \
+  --lr 3e-4 --rollout 8 --epochs 12 --max-minutes 25 --train data/arz-var-mixed-train.npz --test data/arz-var-test.npz \
+  --out runs/arz-var-recurrent-metered $([ $state = resume ] && echo --resume) > runs/arz-var-recurrent-metered.log 2>&1
+$BIN/observer-train evaluate runs/arz-var-recurrent-metered --test data/arz-var-test.npz
+$BIN/export-onnx runs/arz-var-recurrent-metered --out edge_runtime/models/arz-var-recurrent.onnx --verify data/arz-var-test.npz
+$BIN/python -m export.zoo --benchmarks arz-var --kinds ""
 $BIN/python benchmarks/param_fleet.py --benchmark arz-var
 # arz outlet ramp metering (docs/closed-loop.md): the minimum-time law's study
 $BIN/python benchmarks/ramp_metering.py

@@ -119,3 +119,26 @@ def test_metered_road_data_are_closed_loops_labelled_by_the_pde_observer(tmp_pat
     r = subprocess.run([sys.executable, "-m", "sim.cli", "generate", "arz-var", "--control", "open", "--n", "1",
                         "--seed", "5", "--out", str(tmp_path / "c.npz")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "choose pde or neural" in r.stderr
+
+
+def test_the_shipped_road_model_closes_the_metered_loop():
+    """arz-var-recurrent.onnx in the loop (anchored at each road's equilibrium), 3 fresh roads of
+    the family: stable and at least 1e3 below the open road at 300 s (measured here: 5e-6 to
+    2e-4, the PDE-observer loop 1e-6 to 2e-6; the study has 20 roads); not anchored, its median
+    ends more than 10x higher."""
+    from edge_runtime.control import RoadObserver
+    from edge_runtime.model import read_model
+    from sim.arz_var import ArzVar
+
+    info = read_model("arz-var-recurrent")
+    rng = np.random.default_rng(9007)
+    roads = RampMeteredArz(**ArzVar.sample_instance_params(rng, 3))
+    u0 = roads.sample_initial_state(rng, 3, "paper")
+    end = {}
+    for label, fb, kw in (("open", "open", {}), ("neural", "neural", {"neural": RoadObserver(info)}),
+                          ("plain", "neural", {"neural": RoadObserver(info, anchored=False)})):
+        r = simulate_ramp_loop(roads, u0, fb, 150, **kw)
+        assert np.all(r.diverged_at < 0), label
+        end[label] = r.norms[:, -1] / r.norms[:, 0]
+    assert np.all(end["neural"] < 1e-3 * end["open"]), end
+    assert np.median(end["plain"]) > 10 * np.median(end["neural"]), end

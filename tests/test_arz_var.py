@@ -317,3 +317,20 @@ def test_cluster_failover_keeps_each_roads_constants(arzvar):
         assert not s["coeffs"]["waiting"] and s["coeffs"]["updates"] >= 1 and s["takeovers_warm"] == 1, (p, s)
         assert "no_coeffs" not in s["rejected"], s["rejected"]
     assert st["cluster"]["coeffs_kept"] == len(plants)
+
+
+def test_an_anchored_road_observer_keeps_the_roads_equilibrium_a_fixed_point(arzvar):
+    from edge_runtime.control import RoadObserver
+
+    info, ds = arzvar
+    road = ArzVar(**{k: ds.params[k][:1] for k in ("rho_star", "v_star", "tau")})
+    eq = road.default_initial_estimate(1)
+    y_eq = road.measure(road.from_frame(eq))
+    runs = {}
+    for anchored in (True, False):
+        obs = RoadObserver(info, anchored=anchored)
+        obs.start(eq, ds.coeffs[:1])
+        for _ in range(5):
+            out = obs.step(y_eq)
+        runs[anchored] = np.abs(out / eq - 1).max()
+    assert runs[True] < 1e-6 < runs[False], runs  # (a smoke model's own drift at its equilibrium: far above)
