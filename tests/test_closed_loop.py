@@ -113,7 +113,7 @@ def test_closed_loop_cli_writes_the_result_and_refuses_bad_input(tmp_path):
     res = json.loads(out.read_text())
     assert len(res["instances"]) == 2 and set(res["mean"]) == {"norm_ratio", "decay_rate", "effort"}
     assert res["frames"] == 200 and res["mean"]["norm_ratio"] < 1e-3 and res["diverged"] == 0
-    for argv, words in ((["arz", "--feedback", "pde"], "invalid choice: 'arz'"),
+    for argv, words in ((["rd-var", "--feedback", "pde"], "invalid choice: 'rd-var'"),  # (arz: ramp metering)
                         (["rd-exp", "--feedback", "pde", "--delay", "-1"], "--delay must be >= 0"),
                         (["rd-exp", "--feedback", "pde", "--u-max", "0"], "--u-max > 0"),
                         (["rd-exp", "--feedback", "pde", "--horizon", "0"], "--horizon at least one frame")):
