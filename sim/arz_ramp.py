@@ -108,6 +108,12 @@ class MinimumTimeLaw:
         a_w, a_v = acc[:nx], acc[nx:]
         return p1 * a_w, a_w + a_v  # w~ = v~ + p' rho~
 
+    def of_road(self, i: int, road: RampMeteredArz) -> "MinimumTimeLaw":
+        """Road i's law alone, for `road` (that road's own one-instance benchmark)."""
+        law = MinimumTimeLaw.__new__(MinimumTimeLaw)
+        law.bench, law.k_rho, law.k_v = road, self.k_rho[i:i + 1], self.k_v[i:i + 1]
+        return law
+
     def outlet_speed(self, frames: np.ndarray) -> np.ndarray:
         """v~_L [B] of states (or estimates) [B, nx, 2] (rho, v)."""
         b = self.bench
@@ -173,8 +179,7 @@ def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, fr
         road = RampMeteredArz(**one, **overrides)  # the design of road i (observer, law)
         tau = one["tau"] * (1 + (MISMATCH if i % 2 == 0 else -MISMATCH)) if disturbance == "mismatch" else one["tau"]
         plant = RampMeteredArz(**dict(one, tau=tau), **overrides)
-        mine = MinimumTimeLaw.__new__(MinimumTimeLaw)
-        mine.bench, mine.k_rho, mine.k_v = road, law.k_rho[i:i + 1], law.k_v[i:i + 1]
+        mine = law.of_road(i, road)
         x = plant.from_frame(u0[i:i + 1])
         obs = road.from_frame(road.default_initial_estimate(1))
         if neural is not None:  # started as the PDE observer is: at the road's equilibrium
@@ -246,10 +251,8 @@ def metered_dataset(n: int, seed: int, feedback: str = "pde", neural=None, ic: s
         from sim.simulate import StreamingObserver
 
         labels = np.empty_like(loop.u)
-        for i in range(n):
+        for i in np.flatnonzero(loop.diverged_at < 0):
             one = RampMeteredArz(**{k: v[i:i + 1] for k, v in roads.instance_params().items()}, **roads._overrides)
-            if loop.diverged_at[i] >= 0:
-                continue
             st = StreamingObserver(one, one.default_initial_estimate(1), y0=loop.y[i, :1])
             labels[i, 0] = one.to_frame(st.state)[0]
             for k in range(1, frames + 1):

@@ -116,6 +116,15 @@ def test_metered_road_data_are_closed_loops_labelled_by_the_pde_observer(tmp_pat
     np.testing.assert_allclose(ds.u_hat[0, 0], road.default_initial_estimate(1)[0], rtol=1e-6)
     err = np.linalg.norm(ds.u[:, -1] - ds.u_hat[:, -1]) / np.linalg.norm(ds.u[:, 0] - ds.u_hat[:, 0])
     assert err < 1e-3  # the labels are a converging observer of these very loops
+    from edge_runtime.control import RoadObserver
+    from edge_runtime.model import read_model
+    from sim.arz_ramp import metered_dataset
+
+    on_policy = metered_dataset(1, 5, "neural", neural=RoadObserver(read_model("arz-var-recurrent")))
+    assert on_policy.meta["closed_loop"]["model"] == "arz-var-recurrent.onnx"
+    assert not np.allclose(on_policy.y, ds.y[:1])  # the neural loop's own measurements
+    err = np.linalg.norm(on_policy.u[0, -1] - on_policy.u_hat[0, -1]) / np.linalg.norm(on_policy.u[0, 0] - on_policy.u_hat[0, 0])
+    assert err < 1e-2  # labelled by the PDE observer of those measurements (streamed at frame rate)
     r = subprocess.run([sys.executable, "-m", "sim.cli", "generate", "arz-var", "--control", "open", "--n", "1",
                         "--seed", "5", "--out", str(tmp_path / "c.npz")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "choose pde or neural" in r.stderr
