@@ -136,6 +136,28 @@ def deviation_norms(bench: RampMeteredArz, frames: np.ndarray) -> np.ndarray:
     return np.sqrt((d_rho**2 + d_v**2) @ trapezoid_weights(bench.x))
 
 
+def meter_frame(plant: RampMeteredArz, law: MinimumTimeLaw, x, n: int, y_now: np.ndarray, target, u_max=None,
+                observer=None):
+    """One frame of a metered road (one road): at every solver step the meter's flow for the
+    held outlet-speed target v~_L [1] (None: U = 0) from the outlet measurement, saturated at
+    |U| <= u_max, then the plant's step, and the observer's (`observer`: (its road, its state),
+    or None).  Returns (x, n, y_now, the observer's state or None, the frame's flows [steps])."""
+    flows = []
+    obs = None if observer is None else observer[1]
+    for _ in range(plant.steps_per_frame):
+        u = np.zeros(1) if target is None else law.flow(target, y_now)
+        if u_max is not None:
+            u = np.clip(u, -u_max, u_max)
+        plant.outlet_flow = u
+        flows.append(u[0])
+        x = plant.plant_step(x, n)
+        y_next = plant.measure(x)
+        if observer is not None:
+            obs = observer[0].observer_step(obs, n, y_now, y_next)
+        y_now, n = y_next, n + 1
+    return x, n, y_now, obs, np.array(flows)
+
+
 FEEDBACKS = ("state", "pde", "neural", "open")
 DISTURBANCES = ("none", "mismatch")
 MISMATCH = 0.2  # the plant's tau is (1 + delta) the design's, delta +0.2 on even instances, -0.2 on odd
@@ -200,18 +222,8 @@ def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, fr
                 if target is not None:
                     pending.append(target)
                     target = pending.pop(0)
-                flows = []
-                for _ in range(plant.steps_per_frame):
-                    u = np.zeros(1) if target is None else mine.flow(target, y_now)
-                    if u_max is not None:
-                        u = np.clip(u, -u_max, u_max)
-                    plant.outlet_flow = u
-                    flows.append(u[0])
-                    x = plant.plant_step(x, n)
-                    y_next = plant.measure(x)
-                    if est is not None and neural is None:
-                        obs = road.observer_step(obs, n, y_now, y_next)
-                    y_now, n = y_next, n + 1
+                x, n, y_now, obs, flows = meter_frame(plant, mine, x, n, y_now, target, u_max,
+                                                       (road, obs) if est is not None and neural is None else None)
                 inputs[i, k] = np.sqrt(np.mean(np.square(flows)))  # the frame's RMS flow (effort: its square times h)
                 plant.check_state(x, n, "plant")
                 if neural is not None:  # one step a frame, from the frame's measurement (its outlet flow included)

@@ -3,6 +3,7 @@ PDEControlGym is the anchor), for controller design and reinforcement learning o
 plants the observers are trained on.  Optional: `pip install edge-observer[gym]`.
 
     env = BoundaryControlEnv("rd-exp")        # or "rd-pt"; gymnasium.make("edge_observer/rd-exp")
+    env = RampMeteringEnv()                    # arz's outlet ramp meter; "edge_observer/arz-ramp"
     y, info = env.reset(seed=0)
     y, reward, terminated, truncated, info = env.step(np.array([U]))
 
@@ -77,8 +78,85 @@ class BoundaryControlEnv(gym.Env):
         return y, float(reward) if np.isfinite(reward) else -np.inf, bool(terminated), bool(truncated), info
 
 
+class RampMeteringEnv(gym.Env):
+    """arz's road with its outlet ramp meter (`sim.arz_ramp`), one road of the arz-var family per
+    episode (its own rho*, v*, tau, in `info["road"]`).
+
+    - observation: y = (y_q, y_v, y_out) [3] (the outlet flow is the metered one);
+    - action: the outlet-speed target v~_L [1] (m/s from v*), held over a frame (2 s); the meter
+      turns it into a flow at every solver step from its outlet measurement, as in the loops
+      (`sim.arz_ramp.meter_frame`).  The minimum-time law's action is
+      `MinimumTimeLaw(env.road).outlet_speed(info["state"][None])`;
+    - reward: -(||deviation||^2 + effort_weight int U^2 dt / q*^2) h, the deviation relative to
+      (rho*, v*) (`deviation_norms`);
+    - terminated when the plant leaves the scheme's range (CFL, density); truncated at `horizon`."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, target_max: float = 5.0, u_max: float | None = None, horizon: float = 300.0,
+                 ic: str = "paper", effort_weight: float = 1e-3):
+        """
+        Parameters
+        ----------
+        target_max : the action's bound |v~_L| <= target_max (m/s)
+        u_max : the meter's flow bound |U| <= u_max (veh/s; default none)
+        horizon : seconds per episode
+        ic : the initial-state family
+        effort_weight : weight of the metered flow (relative to q*) against the deviation
+        """
+        from sim.arz_ramp import RampMeteredArz
+
+        self.u_max, self.ic, self.effort_weight = u_max, ic, effort_weight
+        self.frames = int(round(horizon / RampMeteredArz().h))
+        self.action_space = spaces.Box(-target_max, target_max, (1,), np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.road = None
+
+    def _observe(self):
+        from sim.arz_ramp import deviation_norms
+
+        frame = self.road.to_frame(self.x)
+        norm = float(deviation_norms(self.road, frame)[0])
+        return self.y.astype(np.float32)[0], {"state": frame[0], "state_norm": norm, "t": self.k * self.road.h,
+                                              "road": dict(self.constants)}
+
+    def reset(self, *, seed=None, options=None):
+        from sim.arz_ramp import MinimumTimeLaw, RampMeteredArz
+        from sim.arz_var import ArzVar
+
+        super().reset(seed=seed)
+        self.constants = {k: float(v[0]) for k, v in ArzVar.sample_instance_params(self.np_random, 1).items()}
+        self.road = RampMeteredArz(**{k: [v] for k, v in self.constants.items()})
+        self.meter = MinimumTimeLaw.__new__(MinimumTimeLaw)  # its flow conversion only: no rows needed
+        self.meter.bench = self.road
+        self.x = self.road.from_frame(self.road.sample_initial_state(self.np_random, 1, self.ic))
+        self.y, self.n, self.k = self.road.measure(self.x), 0, 0
+        return self._observe()
+
+    def step(self, action):
+        from sim.arz_ramp import meter_frame
+
+        target = np.clip(np.asarray(action, np.float64).reshape(1), self.action_space.low, self.action_space.high)
+        try:
+            self.x, self.n, self.y, _, flows = meter_frame(self.road, self.meter, self.x, self.n, self.y, target,
+                                                           self.u_max)
+            self.road.check_state(self.x, self.n, "plant")
+        except (ValueError, FloatingPointError, ArithmeticError):
+            self.k += 1
+            return self.y.astype(np.float32)[0], -1e6, True, False, {"t": self.k * self.road.h, "road": dict(self.constants)}
+        self.k += 1
+        y, info = self._observe()
+        q = float(self.road.q_star[0, 0])
+        effort = float(np.mean((flows / q) ** 2))
+        reward = -(info["state_norm"] ** 2 + self.effort_weight * effort) * self.road.h
+        info["flow_rms"] = float(np.sqrt(np.mean(flows**2)))
+        return y, float(reward), False, self.k >= self.frames, info
+
+
 def register() -> None:
-    """`gymnasium.make("edge_observer/rd-exp")` and `"edge_observer/rd-pt"`."""
+    """`gymnasium.make("edge_observer/rd-exp")`, `"edge_observer/rd-pt"` and `"edge_observer/arz-ramp"`."""
     for name in ("rd-exp", "rd-pt"):
         if f"edge_observer/{name}" not in gym.registry:
             gym.register(f"edge_observer/{name}", entry_point=BoundaryControlEnv, kwargs={"benchmark": name})
+    if "edge_observer/arz-ramp" not in gym.registry:
+        gym.register("edge_observer/arz-ramp", entry_point=RampMeteringEnv)

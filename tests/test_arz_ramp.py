@@ -151,3 +151,31 @@ def test_the_shipped_road_model_closes_the_metered_loop():
         end[label] = r.norms[:, -1] / r.norms[:, 0]
     assert np.all(end["neural"] < 1e-3 * end["open"]), end
     assert np.median(end["plain"]) > 10 * np.median(end["neural"]), end
+
+
+def test_the_ramp_metering_gymnasium_environment_is_the_loops_plant():
+    """check_env passes; the minimum-time law acting through the environment's own step ends
+    where `simulate_ramp_loop`'s state feedback ends on the same road (the same plant and meter;
+    20x below its start after 100 s), and the environment registers."""
+    pytest.importorskip("gymnasium")
+    from gymnasium.utils.env_checker import check_env
+
+    from sim.gym_env import RampMeteringEnv, register
+
+    env = RampMeteringEnv(horizon=100.0)
+    check_env(env, skip_render_check=True)
+    y, info = env.reset(seed=3)
+    u0, law = info["state"][None], MinimumTimeLaw(env.road)
+    norms, done = [info["state_norm"]], False
+    while not done:
+        y, reward, terminated, truncated, info = env.step(law.outlet_speed(info["state"][None]).astype(np.float32))
+        assert y.shape == (3,) and reward <= 0 and not terminated
+        norms.append(info["state_norm"])
+        done = truncated
+    ref = simulate_ramp_loop(env.road, u0, "state", env.frames)
+    np.testing.assert_allclose(norms, ref.norms[0], rtol=1e-6)  # (the action space is float32)
+    assert norms[-1] < 0.05 * norms[0]
+    register()
+    import gymnasium
+
+    assert isinstance(gymnasium.make("edge_observer/arz-ramp").unwrapped, RampMeteringEnv)
