@@ -191,7 +191,9 @@ def stream_initial_estimate(info: ModelInfo, y, observer=None, coeffs=None) -> n
         bench = _shared_benchmark(info.benchmark, info.meta["variant"])
         own = observer is None and coeffs is not None and bool(info.coeff_names)
         if own:
-            bench = observer = bench.__class__(info.meta["variant"], **coeff_kwargs(info, coeffs))
+            from sim import make_benchmark
+
+            bench = observer = make_benchmark(info.benchmark, info.meta["variant"], **coeff_kwargs(info, coeffs))
     except Exception:  # noqa: BLE001 - a model of a benchmark this install does not have (or refuses these coefficients)
         return info.initial_estimate()
     try:
@@ -241,12 +243,11 @@ class Classical(_Base):
     def _gains(self, kw: dict, coeffs: np.ndarray):
         """(what the cost is called, (p1 [1, nx], p10 [1])): the kernel solve (sim); (None, None)
         where the gains are closed form in the coefficients (arz-var: the benchmark computes them)."""
-        from sim import make_benchmark
+        from sim import BENCHMARKS, make_benchmark
 
-        bench = make_benchmark(self.info.benchmark, self.info.meta["variant"], **kw)
-        if not bench.kernel_gains:
+        if not BENCHMARKS[self.info.benchmark].kernel_gains:  # decided by the class: nothing built twice
             return None, None
-        (g,) = bench.gains()
+        (g,) = make_benchmark(self.info.benchmark, self.info.meta["variant"], **kw).gains()
         return "solve_ms", (g.p1[None], np.array([g.p10]))
 
     def reset(self, u_hat0=None) -> None:

@@ -182,11 +182,16 @@ class Arz(Benchmark):
         yc[0] = rho[0] * (v0 - self.V(rho[0]))
         z_n = 2 * yc_in[-1] / rho_in[-1] - yc_in[-2] / rho_in[-2]  # lambda1 leaves at x = L
         if v_out is None:
-            rho[-1] = self.rho_star[0]
+            rho[-1] = self.plant_outlet_density(z_n)
         else:  # observer: hat v(L) = y_v, density from the extrapolated invariant
             rho[-1] = self.inverse_pressure(z_n - v_out + self.p.v_m)
         yc[-1] = rho[-1] * z_n
         return rho, yc
+
+    def plant_outlet_density(self, z_n):
+        """The plant's density at x = L given the outgoing invariant z_n = yc / rho there [B]:
+        held at rho* (a metered outlet sets its flow instead: `sim.arz_ramp`)."""
+        return self.rho_star[0]
 
     def plant_step(self, state, n):
         rho_in, yc_in, _ = self.interior_step(*state)

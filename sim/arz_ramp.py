@@ -44,15 +44,11 @@ class RampMeteredArz(ArzVar):
         super().__init__(variant, **kwargs)
         self.outlet_flow = np.zeros(self.rho_star.shape[1])
 
-    def plant_step(self, state, n):
-        rho_in, yc_in, _ = self.interior_step(*state)
-        rho, yc = self._assemble(rho_in, yc_in, self.q_star[0], None)
-        z = 2 * yc_in[-1] / rho_in[-1] - yc_in[-2] / rho_in[-2]  # the outgoing invariant yc / rho = w - v_m
-        w, a = z + self.p.v_m, self.p.v_m / self.rho_m[0]  # p(rho) = a rho (gamma = 1)
+    def plant_outlet_density(self, z_n):
+        """The congested root of rho (w - p(rho)) = q* + U, w = z_n + v_m the outgoing invariant."""
+        w, a = z_n + self.p.v_m, self.p.v_m / self.rho_m[0]  # p(rho) = a rho (gamma = 1)
         q = self.q_star[0] + self.outlet_flow
-        rho[-1] = (w + np.sqrt(np.maximum(w * w - 4 * a * q, 0.0))) / (2 * a)  # congested root of rho (w - a rho) = q
-        yc[-1] = rho[-1] * z
-        return rho, yc
+        return (w + np.sqrt(np.maximum(w * w - 4 * a * q, 0.0))) / (2 * a)
 
     def characteristics(self):
         """Per instance [B]: (v*, |lambda2|, p', 1 / tau) of the linearisation."""
@@ -121,11 +117,16 @@ class MinimumTimeLaw:
         return np.einsum("bx,bx->b", self.k_rho, d_rho) + np.einsum("bx,bx->b", self.k_v, d_v)
 
     def flow(self, v_target: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """The meter's U [B] for a held v~_L from its outlet measurement y [B, M] (y_v, y_out)."""
-        c1, c2, p1, _ = self.bench.characteristics()
-        rho_l = y[:, 2] / y[:, 1]
-        w_l = (y[:, 1] - self.bench.v_star[0]) + p1 * (rho_l - self.bench.rho_star[0])
-        return self.bench.rho_star[0] * v_target + c1 * (w_l - v_target) / p1
+        """The meter's U [B] for a held v~_L (`meter_flow` on the law's road)."""
+        return meter_flow(self.bench, v_target, y)
+
+
+def meter_flow(road: RampMeteredArz, v_target: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The meter's U [B] that sets the outlet speed v~_L, from its outlet measurement y [B, M]
+    (y_v, y_out): U = rho* v~_L + v* (w~_L - v~_L) / p'."""
+    c1, _, p1, _ = road.characteristics()
+    w_l = (y[:, 1] - road.v_star[0]) + p1 * (y[:, 2] / y[:, 1] - road.rho_star[0])
+    return road.rho_star[0] * v_target + c1 * (w_l - v_target) / p1
 
 
 def deviation_norms(bench: RampMeteredArz, frames: np.ndarray) -> np.ndarray:
@@ -136,16 +137,17 @@ def deviation_norms(bench: RampMeteredArz, frames: np.ndarray) -> np.ndarray:
     return np.sqrt((d_rho**2 + d_v**2) @ trapezoid_weights(bench.x))
 
 
-def meter_frame(plant: RampMeteredArz, law: MinimumTimeLaw, x, n: int, y_now: np.ndarray, target, u_max=None,
+def meter_frame(plant: RampMeteredArz, road: RampMeteredArz, x, n: int, y_now: np.ndarray, target, u_max=None,
                 observer=None):
     """One frame of a metered road (one road): at every solver step the meter's flow for the
-    held outlet-speed target v~_L [1] (None: U = 0) from the outlet measurement, saturated at
+    held outlet-speed target v~_L [1] (None: U = 0; `road`: the design the meter converts with)
+    from the outlet measurement, saturated at
     |U| <= u_max, then the plant's step, and the observer's (`observer`: (its road, its state),
     or None).  Returns (x, n, y_now, the observer's state or None, the frame's flows [steps])."""
     flows = []
     obs = None if observer is None else observer[1]
     for _ in range(plant.steps_per_frame):
-        u = np.zeros(1) if target is None else law.flow(target, y_now)
+        u = np.zeros(1) if target is None else meter_flow(road, target, y_now)
         if u_max is not None:
             u = np.clip(u, -u_max, u_max)
         plant.outlet_flow = u
@@ -222,7 +224,7 @@ def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, fr
                 if target is not None:
                     pending.append(target)
                     target = pending.pop(0)
-                x, n, y_now, obs, flows = meter_frame(plant, mine, x, n, y_now, target, u_max,
+                x, n, y_now, obs, flows = meter_frame(plant, road, x, n, y_now, target, u_max,
                                                        (road, obs) if est is not None and neural is None else None)
                 inputs[i, k] = np.sqrt(np.mean(np.square(flows)))  # the frame's RMS flow (effort: its square times h)
                 plant.check_state(x, n, "plant")

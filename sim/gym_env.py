@@ -121,14 +121,12 @@ class RampMeteringEnv(gym.Env):
                                               "road": dict(self.constants)}
 
     def reset(self, *, seed=None, options=None):
-        from sim.arz_ramp import MinimumTimeLaw, RampMeteredArz
+        from sim.arz_ramp import RampMeteredArz
         from sim.arz_var import ArzVar
 
         super().reset(seed=seed)
         self.constants = {k: float(v[0]) for k, v in ArzVar.sample_instance_params(self.np_random, 1).items()}
         self.road = RampMeteredArz(**{k: [v] for k, v in self.constants.items()})
-        self.meter = MinimumTimeLaw.__new__(MinimumTimeLaw)  # its flow conversion only: no rows needed
-        self.meter.bench = self.road
         self.x = self.road.from_frame(self.road.sample_initial_state(self.np_random, 1, self.ic))
         self.y, self.n, self.k = self.road.measure(self.x), 0, 0
         return self._observe()
@@ -138,7 +136,7 @@ class RampMeteringEnv(gym.Env):
 
         target = np.clip(np.asarray(action, np.float64).reshape(1), self.action_space.low, self.action_space.high)
         try:
-            self.x, self.n, self.y, _, flows = meter_frame(self.road, self.meter, self.x, self.n, self.y, target,
+            self.x, self.n, self.y, _, flows = meter_frame(self.road, self.road, self.x, self.n, self.y, target,
                                                            self.u_max)
             self.road.check_state(self.x, self.n, "plant")
         except (ValueError, FloatingPointError, ArithmeticError):

@@ -1,6 +1,7 @@
 """Shared test helpers (imported by the tests; fixtures live in conftest.py)."""
 from __future__ import annotations
 
+import contextlib
 import time
 
 # the LSTM exports with its rollout unrolled over the horizon: short horizons keep it quick
@@ -16,6 +17,27 @@ def wait_for(cond, timeout: float = 20.0) -> bool:
             return True
         time.sleep(0.05)
     return False
+
+
+@contextlib.contextmanager
+def loopback_daemon(model: str, daemon_id: str, *args: str):
+    """`edge-observer run --model MODEL --id ID ARGS` on a free loopback endpoint: yields
+    (endpoint, client session); closes the session, then stops the daemon by its PID and asserts
+    it exited 0."""
+    import subprocess
+
+    from edge_runtime.launch import Process, loopback_endpoint
+
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", model, "-l", endpoint, "--id", daemon_id, *args, stderr=subprocess.PIPE)
+    try:
+        client = daemon.client(endpoint)
+        try:
+            yield endpoint, client
+        finally:
+            client.close()
+    finally:
+        assert daemon.stop() == 0
 
 
 def replay_collecting(client, endpoint: str, dataset, plant: str, frames: int, daemon_id: str, *replay_args) -> tuple:

@@ -220,28 +220,19 @@ def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_r
     that road's own PDE observer (sim's, streamed); `--drift` is refused (no drift model)."""
     import subprocess
 
-    from edge_runtime.launch import CLI, Process, loopback_endpoint
-    from helpers import replay_collecting
+    from edge_runtime.launch import CLI
+    from helpers import loopback_daemon, replay_collecting
     from sim.dataset import save
 
     info, ds = arzvar
     path = tmp_path / "roads.npz"
     save(ds, path)
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", str(info.path), "--backend", "classical", "-l", endpoint, "--id", "av",
-                     "--stale-after", "60", stderr=subprocess.PIPE)
-    try:
-        client = daemon.client(endpoint)
-        try:
-            r, got, status = replay_collecting(client, endpoint, path, "road", 120, "av", "--instance", "2", "--rate", "200")
-            assert r.returncode == 0 and "1 coefficient frames" in r.stdout, r.stderr
-        finally:
-            client.close()
+    with loopback_daemon(str(info.path), "av", "--backend", "classical", "--stale-after", "60") as (endpoint, client):
+        r, got, status = replay_collecting(client, endpoint, path, "road", 120, "av", "--instance", "2", "--rate", "200")
+        assert r.returncode == 0 and "1 coefficient frames" in r.stdout, r.stderr
         r = subprocess.run([*CLI, "replay", str(path), "--instance", "2", "--plant", "road", "--drift", "1", "-e", endpoint],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and "no drift model" in r.stderr, r.stderr
-    finally:
-        assert daemon.stop() == 0
     assert status["published"] == 120 and status["gaps"] == 0 and status["rejected_total"] == 0, status
     assert status["coeffs"]["updates"] == 1
     bench, _ = _plant(ds, 2)

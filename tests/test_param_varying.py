@@ -166,8 +166,7 @@ def test_over_loopback_a_coeffs_update_mid_stream_changes_the_estimate_without_a
     exact-gain observer of that plant, which the plant with the first lam alone leaves."""
     import dataclasses
 
-    from edge_runtime.launch import Process, loopback_endpoint
-    from helpers import replay_collecting
+    from helpers import loopback_daemon, replay_collecting
     from sim import make_benchmark
     from sim.dataset import save
     from sim.simulate import simulate
@@ -180,19 +179,10 @@ def test_over_loopback_a_coeffs_update_mid_stream_changes_the_estimate_without_a
     ds = dataclasses.replace(train, u=traj.u.astype(np.float32), u_hat=traj.u_hat.astype(np.float32),
                              y=traj.y.astype(np.float32), coeffs=lam[..., None], meta=dict(train.meta, n=1))
     save(ds, tmp_path / "step.npz")
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", str(info.path), "--backend", "classical", "-l", endpoint, "--id", "pv",
-                     "--stale-after", "60", stderr=subprocess.PIPE)
-    try:
-        client = daemon.client(endpoint)
-        try:
-            r, got, status = replay_collecting(client, endpoint, tmp_path / "step.npz", "p", 100, "pv", "--instance", "0",
-                                               "--rate", "200", "--coeffs-every", "50")
-            assert r.returncode == 0 and "2 coefficient frames" in r.stdout, r.stderr
-        finally:
-            client.close()
-    finally:
-        assert daemon.stop() == 0
+    with loopback_daemon(str(info.path), "pv", "--backend", "classical", "--stale-after", "60") as (endpoint, client):
+        r, got, status = replay_collecting(client, endpoint, tmp_path / "step.npz", "p", 100, "pv", "--instance", "0",
+                                           "--rate", "200", "--coeffs-every", "50")
+        assert r.returncode == 0 and "2 coefficient frames" in r.stdout, r.stderr
     assert status["published"] == 100 and status["gaps"] == 0 and status["resets"] == 0, status
     assert status["coeffs"]["updates"] == 2 and status["rejected_total"] == 0
     est = np.stack([got[k] for k in range(1, 101)]).reshape(100, 101)
