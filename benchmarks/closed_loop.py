@@ -117,8 +117,9 @@ def inprocess_fault_loop(bench, info, u0, shadow: bool, length: int | None = Non
             "frames": len(norms) - 1}
 
 
-def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx") -> dict:
-    """Daemon and plant node as processes on loopback, at the benchmark's native rate."""
+def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: float | None = None) -> dict:
+    """Daemon and plant node as processes on loopback, at the benchmark's native rate (or
+    `rate` frames per second); `benchmarks/ramp_metering.py` runs arz's through it too."""
     endpoint = loopback_endpoint()
     daemon = Process("run", "--model", str(info.path), "--control", "--backend", backend, "-l", endpoint,
                      "--id", "loop", "--stale-after", "60")
@@ -127,7 +128,8 @@ def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx") -> dict:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "traj.json"
             r = subprocess.run([*CLI, "plant", "--benchmark", bench_name, "--plant", "p", "--seed", str(seed),
-                                "-e", endpoint, "--out", str(out)], capture_output=True, text=True, timeout=600)
+                                *(["--rate", str(rate)] if rate else []), "-e", endpoint, "--out", str(out)],
+                               capture_output=True, text=True, timeout=900)
             if r.returncode:
                 raise SystemExit(f"plant node failed: {r.stderr[-400:]}")
             traj = json.loads(out.read_text())

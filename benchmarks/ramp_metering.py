@@ -8,7 +8,10 @@ the PDE observer's estimate and on the neural observer's (`--model`, an arz-var 
 at the road's equilibrium, `edge_runtime.control.RoadObserver`, and not); the PDE loop with 1 to 40 frames of delay, the neural one with 5 and 20; tau 20 % off the design
 in the plant; the meter saturated at 5 % of q* (the smallest road's).  Per row, over the roads: the deviation's norm
 ratio at 300 s (mean, worst), its decay rate after the slowest road's rest time t_f (mean), the
-effort int U^2 dt (mean), diverged roads.  Writes results/ramp-metering.md and .json.
+effort int U^2 dt (mean), diverged roads.  Then the loop over Zenoh (`--zenoh`, default on): the
+daemon (`run --control`, onnx and classical) and `edge-observer plant --benchmark arz` as
+processes on loopback, the road of seed `--seed`, at the native rate (a frame every 2 s: 300 s
+each) and 25x faster.  Writes results/ramp-metering.md and .json.
 """
 from __future__ import annotations
 
@@ -41,6 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--seed", type=int, default=2101)
     ap.add_argument("--model", default="arz-var-recurrent", help="the neural rows' road-conditioned model")
+    ap.add_argument("--no-zenoh", dest="zenoh", action="store_false", help="skip the loop over Zenoh (10 minutes)")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     roads = RampMeteredArz(**ArzVar.sample_instance_params(rng, args.n))
@@ -66,6 +70,21 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         out["rows"][label] = r = row(simulate_ramp_loop(roads, u0, feedback, FRAMES, **kw))
         print(f"{label}: {json.dumps(r)} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    if args.zenoh:
+        from closed_loop import zenoh_loop  # the one runner of daemon + plant node
+
+        from sim.arz_ramp import metered_road
+
+        node = metered_road(args.seed)
+        opened = simulate_ramp_loop(node.bench, node.frame(None), "open", FRAMES).norms[0]
+        out["zenoh_open_norm_ratio"] = float(opened[-1] / opened[0])  # the same road, U = 0, in process
+        out["zenoh"] = {}
+        for backend, speed in (("onnx", 1), ("classical", 1), ("onnx", 25), ("classical", 25)):
+            label = f"{'neural (' + model.path.name + ')' if backend == 'onnx' else 'PDE observer'}, " \
+                    f"{'native rate' if speed == 1 else f'{speed}x real time'}"
+            t0 = time.perf_counter()
+            out["zenoh"][label] = z = zenoh_loop("arz", model, args.seed, backend, rate=speed / roads.h)[0]
+            print(f"zenoh {label}: {json.dumps(z)} ({time.perf_counter() - t0:.1f} s)", flush=True)
     (RESULTS / "ramp-metering.json").write_text(json.dumps(out, indent=1))
     lines = [f"{args.n} fresh arz-var roads (seed {args.seed}), the paper's 10 % waves, {out['horizon_s']:g} s; the "
              f"linearised loop's rest time t_f {out['rest_time_s'][0]:.0f}-{out['rest_time_s'][1]:.0f} s.", "",
@@ -74,6 +93,16 @@ def main(argv=None) -> int:
     for label, r in out["rows"].items():
         lines.append(f"| {label} | {r['norm_ratio_mean']:.2e} / {r['norm_ratio_max']:.2e} | {r['decay_rate_mean']:.4f} | "
                      f"{r['effort_mean']:.3g} | {r['diverged']}/{args.n} |")
+    if "zenoh" in out:
+        lines += ["", f"Over Zenoh (daemon `run --model {model.path.name} --control` + `edge-observer plant --benchmark "
+                  f"arz --seed {args.seed}`, loopback; the daemon's neural observer is not anchored; the same road open: "
+                  f"{out['zenoh_open_norm_ratio']:.2e}):", "",
+                  "| observer, rate | frames | seconds | norm ratio at 300 s | inputs applied | loop latency p50 / p99 (ms) |",
+                  "|---|---|---|---|---|---|"]
+        for label, z in out["zenoh"].items():
+            lat = z["latency_s"] or {}
+            lines.append(f"| {label} | {z['frames']} | {z['seconds']:.0f} | {z['norm_ratio']:.2e} | {z['u_applied']} | "
+                         f"{lat.get('p50', float('nan')) * 1e3:.2f} / {lat.get('p99', float('nan')) * 1e3:.2f} |")
     (RESULTS / "ramp-metering.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -214,7 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--queue", type=POSITIVE_INT, default=100_000, help="frames that may wait for the writer")
     _zenoh_flags(rec, default_mode="client")
     pl = sub.add_parser("plant", help="a real-time plant simulator: publishes y and truth, applies the U it is sent")
-    pl.add_argument("--benchmark", required=True, choices=sorted(n for n, b in BENCHMARKS.items() if b.input_names))
+    pl.add_argument("--benchmark", required=True, choices=[*sorted(n for n, b in BENCHMARKS.items() if b.input_names), "arz"],
+                    help="arz: a ramp-metered road of arz-var's family (its U: the outlet-speed target)")
     pl.add_argument("--plant", required=True, type=_id("--plant"))
     src = pl.add_mutually_exclusive_group()
     src.add_argument("--seed", type=_number(int, 0, 2**63), default=None,
@@ -383,11 +384,13 @@ def _run(args, parser) -> int:
     keys = KeySpace(config.prefix)
     # the estimate goes out on zenoh first: visualisation never delays it
     sinks = [EstimatePublisher(transport, keys)]
+    control = None
     try:
         if args.control:  # after the publisher: U follows the estimate that went out
             from edge_runtime.control import ControlSink
 
-            sinks.append(ControlSink(transport, keys, info, args.u_max))
+            control = ControlSink(transport, keys, info, args.u_max)
+            sinks.append(control)
         if args.record_fallbacks is not None:
             from edge_runtime.fallback_recorder import FallbackRecorder
 
@@ -400,6 +403,8 @@ def _run(args, parser) -> int:
             except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
                 raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
         daemon = Daemon(transport, info, config, sinks, notifier=notifier)
+        if control is not None:  # a road's law takes the road's constants in force
+            control.coeffs_of = daemon.coeffs_of
         if models_dir is not None:
             daemon.attach_models(ModelDir(daemon, models_dir, args.model_poll, args.threads))
         metrics = MetricsServer(daemon, args.metrics, args.metrics_plants) if args.metrics else None
@@ -444,19 +449,29 @@ def _plant(args) -> int:
 
     from edge_runtime.plant_node import PlantNode
     from sim import make_benchmark
+    from sim.closed_loop import ActuatedPlant
 
-    bench = make_benchmark(args.benchmark, "design")
+    ds = None
     if args.data is not None:
         from sim.dataset import load
 
         ds = load(args.data)
-        if ds.benchmark != args.benchmark:
+        if ds.benchmark != ("arz-var" if args.benchmark == "arz" else args.benchmark):
             raise ValueError(f"--data {args.data}: holds {ds.benchmark} data, not {args.benchmark}")
         if args.instance >= ds.n:
             raise ValueError(f"--instance {args.instance} is out of range: the file holds {ds.n} instances")
-        u0 = ds.u[args.instance, 0]
+    if args.benchmark == "arz":  # a metered road: its constants and initial state
+        from sim.arz_ramp import metered_road
+
+        if args.disturbance == "source":
+            raise ValueError("--disturbance source: not modelled on the metered road (choose none or mismatch)")
+        actuated = metered_road(args.seed, ds, args.instance, args.disturbance)
+        bench = actuated.bench
     else:
-        u0 = bench.sample_initial_state(np.random.default_rng(args.seed or 0), 1, "paper")[0]
+        bench = make_benchmark(args.benchmark, "design")
+        u0 = ds.u[args.instance, 0] if ds is not None else \
+            bench.sample_initial_state(np.random.default_rng(args.seed or 0), 1, "paper")[0]
+        actuated = ActuatedPlant(bench, np.asarray(u0, np.float64).reshape(1, bench.nx, 1), args.disturbance)
     horizon = args.horizon or bench.closed_loop_horizon
     frames = max(1, int(round(horizon / bench.h)))
     rate = args.rate or 1.0 / bench.h
@@ -464,7 +479,7 @@ def _plant(args) -> int:
         raise ValueError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
     transport = _transport(args)
     try:
-        node = PlantNode(transport, bench, u0, args.plant, args.prefix, args.disturbance)
+        node = PlantNode(transport, actuated, args.plant, args.prefix)
         if not transport.wait_matched(node.keys.key(args.plant, "y"), args.wait):
             raise ConnectionError(f"no daemon subscribed to {node.keys.key(args.plant, 'y')} within {args.wait:g} s")
         traj = node.run(frames, rate)

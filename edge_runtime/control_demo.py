@@ -19,7 +19,7 @@ def control_demo(model: str, seed: int = 7, out_dir: str = ".", rate: float | No
     from edge_runtime.launch import Process, loopback_endpoint
     from edge_runtime.plant_node import PlantNode
     from sim import make_benchmark
-    from sim.closed_loop import simulate_loop
+    from sim.closed_loop import ActuatedPlant, simulate_loop
 
     info = read_model(model)
     problem = control_problem(info)
@@ -38,7 +38,7 @@ def control_demo(model: str, seed: int = 7, out_dir: str = ".", rate: float | No
     try:
         client = proc.client(endpoint)
         try:
-            node = PlantNode(client, bench, u0[0], "demo")
+            node = PlantNode(client, ActuatedPlant(bench, u0), "demo")
             if not client.wait_matched(node.keys.key("demo", "y"), 20.0):
                 raise ConnectionError("the demo daemon did not subscribe")
             traj = node.run(frames, rate or 1.0 / bench.h)

@@ -388,6 +388,11 @@ class Daemon:
         self.ready.append(ch)
         self.wake.set()
 
+    def coeffs_of(self, plant: str):
+        """Worker (a sink's call): the plant's coefficients in force [nx, P], or None."""
+        ch = self.channels.get(plant)
+        return None if ch is None else ch.coeffs
+
     def status(self) -> dict:
         with self.lock:
             plants = {p: ch.status() for p, ch in self.channels.items()}

@@ -176,6 +176,7 @@ class PlantChannel:
         self.coeff_range = coeff_range  # None: the model takes no coefficients (a coeffs frame is refused)
         self.coeff_last_ms: dict | None = None  # what the last update cost (the worker's)
         self.coeff_count = 0
+        self.coeffs: np.ndarray | None = None  # [nx, P] in force (the worker's)
         self.shadow = shadow  # edge_runtime.assurance.Shadow, or None
         self.stale_after = stale_after  # seconds without an accepted frame before the plant is `stale`
         self.last_accepted: float | None = None  # time.monotonic()
@@ -258,6 +259,7 @@ class PlantChannel:
         except (ValueError, ArithmeticError, RuntimeError):  # e.g. a kernel that does not converge
             self.rejected["coeffs_failed"] += 1  # the plant keeps its previous coefficients
             return
+        self.coeffs = values
         self.counters["accepted"] += 1
         self.coeff_count += 1
         self.coeff_last_ms = {k: round(v, 3) for k, v in cost.items()}

@@ -5,7 +5,9 @@ It steps the true plant (`sim.closed_loop.ActuatedPlant`) in wall-clock time at 
 per second, each internal step with the input it holds at that moment, so the loop's delay is
 the real latency of daemon and network.  At every frame it publishes `<prefix>/<plant>/y` (the
 measurement followed by the input it held over the last internal step, the closed-loop frame)
-and `<prefix>/<plant>/truth`.  It subscribes to `<prefix>/<plant>/u` and applies the latest U
+and `<prefix>/<plant>/truth`; a metered road (`sim.arz_ramp.MeteredRoad`) publishes y alone,
+and its constants on `<prefix>/<plant>/coeffs` before frame 1 and with every frame until its
+first U arrives (a U answers an estimate, which needed them).  It subscribes to `<prefix>/<plant>/u` and applies the latest U
 (zero-order hold) that answers a measurement it sent: a U whose seq is not one of its own y
 frames, or not newer than the one it holds, is counted (`u_refused`) and dropped; a U that is
 not finite or has the wrong size is counted and the last one held.
@@ -24,24 +26,26 @@ import numpy as np
 
 from edge_runtime.keys import KeySpace
 from edge_runtime.protocol import FrameError, decode_frame, encode_frame
+from edge_runtime.replay import COEFF_HEAD_START_S
 
 SENT_KEPT = 4096  # the y seqs a U may answer (older answers are stale)
 
 
 class PlantNode:
-    def __init__(self, transport, bench, u0: np.ndarray, plant: str, prefix: str = "edge-observer",
-                 disturbance: str = "none"):
-        from sim.closed_loop import ActuatedPlant
-
-        self.transport, self.bench, self.plant_id = transport, bench, plant
+    def __init__(self, transport, actuated, plant: str, prefix: str = "edge-observer"):
+        """`actuated`: the simulated plant, one instance (`sim.closed_loop.ActuatedPlant`, or
+        `sim.arz_ramp.MeteredRoad`, whose frames carry no input and which publishes its
+        constants on `<prefix>/<plant>/coeffs`)."""
+        self.transport, self.plant, self.plant_id = transport, actuated, plant
+        self.bench = actuated.bench
         self.keys = KeySpace(prefix)
-        self.plant = ActuatedPlant(bench, np.asarray(u0, np.float64).reshape(1, bench.nx, 1), disturbance)
-        self.p = len(bench.input_names)
+        self.p = actuated.inputs
         self.lock = threading.Lock()
         self.sent: collections.OrderedDict = collections.OrderedDict()  # seq -> publish time
         self.latest: tuple[int, np.ndarray] | None = None
         self.latencies: list[float] = []
         self.counters = collections.Counter()
+        self.failure: str | None = None  # why the plant stopped early (a diverged loop), or None
         self._sub = transport.subscribe(self.keys.key(plant, "u"), self._on_u)
 
     def _on_u(self, key: str, payload: bytes) -> None:
@@ -73,6 +77,10 @@ class PlantNode:
         held = np.zeros((1, self.p))
         norms, inputs = [float(self.plant.norm(held)[0])], [0.0]
         applied_seqs = set()
+        coeffs = self.plant.coeffs
+        if coeffs is not None:  # before frame 1 (a head start: zenoh orders samples per key only)
+            self.transport.put(self.keys.key(self.plant_id, "coeffs"), encode_frame(0, 0.0, coeffs.reshape(-1)))
+            time.sleep(COEFF_HEAD_START_S)
         start = time.perf_counter()
         for k in range(1, frames + 1):
             for j in range(spf):
@@ -83,9 +91,18 @@ class PlantNode:
                 with self.lock:
                     if self.latest is not None:
                         applied_seqs.add(self.latest[0])
-                self.plant.substep(held)
+                try:
+                    self.plant.substep(held)
+                except (ValueError, ArithmeticError) as e:  # a road's scheme out of range: the loop diverged
+                    self.failure = str(e).splitlines()[0]
+                    break
+            if self.failure:
+                break
             y = self.plant.measure(held)
-            frame = np.concatenate([y.reshape(-1), held.reshape(-1)])
+            frame = np.concatenate([y.reshape(-1), held.reshape(-1)]) if self.plant.input_in_frame else y.reshape(-1)
+            if coeffs is not None and self.counters["u_accepted"] == 0:
+                # again until the first U answers: that the daemon had them (a U needs an estimate)
+                self.transport.put(self.keys.key(self.plant_id, "coeffs"), encode_frame(k, k * b.h, coeffs.reshape(-1)))
             with self.lock:
                 self.sent[k] = time.perf_counter()
                 while len(self.sent) > SENT_KEPT:
@@ -101,6 +118,7 @@ class PlantNode:
         time.sleep(0.2)  # the last answers
         lat = np.asarray(self.latencies)
         return {"benchmark": b.name, "plant": self.plant_id, "frames": len(norms) - 1, "rate_hz": rate,
+                "diverged": self.failure,
                 "horizon_s": (len(norms) - 1) * b.h, "seconds": seconds,
                 "norm_ratio": norms[-1] / norms[0], "norms": norms, "inputs": inputs,
                 "u_applied": len(applied_seqs), **{k: self.counters[k] for k in

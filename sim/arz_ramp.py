@@ -147,17 +147,87 @@ def meter_frame(plant: RampMeteredArz, road: RampMeteredArz, x, n: int, y_now: n
     flows = []
     obs = None if observer is None else observer[1]
     for _ in range(plant.steps_per_frame):
-        u = np.zeros(1) if target is None else meter_flow(road, target, y_now)
-        if u_max is not None:
-            u = np.clip(u, -u_max, u_max)
-        plant.outlet_flow = u
+        x, y_next, u = meter_step(plant, road, x, n, y_now, target, u_max)
         flows.append(u[0])
-        x = plant.plant_step(x, n)
-        y_next = plant.measure(x)
         if observer is not None:
             obs = observer[0].observer_step(obs, n, y_now, y_next)
         y_now, n = y_next, n + 1
     return x, n, y_now, obs, np.array(flows)
+
+
+def meter_step(plant: RampMeteredArz, road: RampMeteredArz, x, n: int, y_now: np.ndarray, target, u_max=None):
+    """One solver step of a metered road: the meter's flow for the held target v~_L [1] (None:
+    U = 0) from the outlet measurement y_now, saturated at |U| <= u_max, then the plant's step.
+    Returns (x, y after the step, U [1])."""
+    u = np.zeros(1) if target is None else meter_flow(road, target, y_now)
+    if u_max is not None:
+        u = np.clip(u, -u_max, u_max)
+    plant.outlet_flow = u
+    x = plant.plant_step(x, n)
+    return x, plant.measure(x), u
+
+
+class MeteredRoad:
+    """One metered road stepped in real time (`edge-observer plant --benchmark arz`), with the
+    interface of `sim.closed_loop.ActuatedPlant`: `substep(held)`, `measure(held)`,
+    `frame(held)`, `norm(held)`; `held` [1, 1] is the outlet-speed target v~_L the network
+    sent (0 until the first: the meter holds v*, as `simulate_ramp_loop`'s delayed frames do).
+    `u_max` saturates the meter's flow.  The meter's local loop runs inside
+    `substep` at the solver's step, as in `meter_frame`.  What the node publishes: y alone (the
+    metered flow reaches the observer through y_out, so the frame carries no input) and the
+    road's constants (`coeffs` [nx, 3], the conditioned model's input)."""
+
+    inputs = 1  # values in a `u` frame: v~_L
+    input_in_frame = False
+
+    def __init__(self, road: RampMeteredArz, u0: np.ndarray, u_max: float | None = None):
+        if road.rho_star.shape[1] != 1:
+            raise ValueError("a metered road node runs one road")
+        self.bench, self.u_max = road, u_max
+        self.x = road.from_frame(np.asarray(u0, np.float64).reshape(1, road.nx, 2))
+        self.y = road.measure(self.x)
+        self.n = 0
+        self.coeffs = road.instance_coeffs()[0]
+        self.flows: list[float] = []
+
+    def substep(self, held: np.ndarray) -> None:
+        self.x, self.y, u = meter_step(self.bench, self.bench, self.x, self.n, self.y, held[:, 0], self.u_max)
+        self.bench.check_state(self.x, self.n, "plant")
+        self.flows.append(float(u[0]))
+        self.n += 1
+
+    def measure(self, held: np.ndarray) -> np.ndarray:
+        return self.y[0]
+
+    def frame(self, held: np.ndarray) -> np.ndarray:
+        return self.bench.to_frame(self.x)
+
+    def norm(self, held: np.ndarray) -> np.ndarray:
+        return deviation_norms(self.bench, self.frame(held))
+
+
+def metered_road(seed: int | None = None, dataset=None, instance: int = 0, disturbance: str = "none",
+                 u_max: float | None = None) -> MeteredRoad:
+    """The plant node's road: drawn from arz-var's family with its initial state (`seed`, as
+    `observer-sim closed-loop arz` draws its first road), or an arz-var dataset's `instance`
+    (its constants and initial state).  `mismatch`: the road's tau is 1.2 times the constants
+    it states (what the observer and the law are given)."""
+    if disturbance not in DISTURBANCES:
+        raise ValueError(f"arz: disturbance {disturbance!r} is not modelled (choose from {', '.join(DISTURBANCES)})")
+    if dataset is None:
+        rng = np.random.default_rng(seed or 0)
+        stated = ArzVar.sample_instance_params(rng, 1)
+        u0 = RampMeteredArz(**stated).sample_initial_state(rng, 1, "paper")
+    else:
+        if dataset.benchmark != "arz-var" or dataset.coeffs is None:
+            raise ValueError(f"a metered road takes an arz-var dataset (its roads' constants), not {dataset.benchmark}")
+        c = dataset.coeffs[instance] if dataset.coeffs.ndim == 3 else dataset.coeffs[instance, 0]
+        stated = {n: c[0, j:j + 1].astype(np.float64) for j, n in enumerate(("rho_star", "v_star", "tau"))}
+        u0 = dataset.u[instance, :1].astype(np.float64)
+    true = dict(stated, tau=stated["tau"] * (1 + MISMATCH)) if disturbance == "mismatch" else stated
+    road = MeteredRoad(RampMeteredArz(**true), u0, u_max)
+    road.coeffs = RampMeteredArz(**stated).instance_coeffs()[0]  # what it states, not what it is
+    return road
 
 
 FEEDBACKS = ("state", "pde", "neural", "open")

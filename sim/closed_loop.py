@@ -80,6 +80,9 @@ class ActuatedPlant:
     current frame (`held`: the input applied over the last interval [B, P]), `step(held)` over
     the next interval with `held` applied (zero-order hold), `zero(mask)` stops instances."""
 
+    input_in_frame = True  # a measurement frame carries the input held over the last interval
+    coeffs = None  # no coefficients to publish (a metered road's are its constants)
+
     def __init__(self, bench: ParabolicBenchmark, u0: np.ndarray, disturbance: str = "none"):
         if disturbance not in DISTURBANCES:
             raise ValueError(f"unknown disturbance {disturbance!r} (choose from {', '.join(DISTURBANCES)})")
@@ -99,6 +102,7 @@ class ActuatedPlant:
                         if disturbance == "source" else np.zeros(nb))
         self.x = bench.from_frame(u0)
         self.n = 0  # internal steps taken
+        self.inputs = len(bench.input_names)  # values in a `u` frame
 
     def frame(self, held: np.ndarray) -> np.ndarray:
         """[B, nx] the plant's frame now."""

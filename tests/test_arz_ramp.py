@@ -179,3 +179,56 @@ def test_the_ramp_metering_gymnasium_environment_is_the_loops_plant():
     import gymnasium
 
     assert isinstance(gymnasium.make("edge_observer/arz-ramp").unwrapped, RampMeteringEnv)
+
+
+def test_the_metered_road_node_steps_the_loops_plant():
+    """`edge-observer plant --benchmark arz`'s road (`MeteredRoad`, the meter's local loop at
+    every solver step) given the law's target each frame ends where `simulate_ramp_loop`'s state
+    feedback ends on the same road; under `mismatch` it states the drawn constants and runs with
+    tau 1.2 times theirs."""
+    from sim.arz_ramp import metered_road
+
+    node = metered_road(seed=5)
+    road = node.bench
+    assert node.coeffs.shape == (road.nx, 3) and np.allclose(node.coeffs[:, 2], road.tau[0, 0])
+    want = simulate_ramp_loop(road, road.to_frame(node.x), "state", 60)
+    law = MinimumTimeLaw(road)
+    norms = [node.norm(None)[0]]
+    for _ in range(60):
+        held = law.outlet_speed(node.frame(None))[:, None]
+        for _ in range(road.steps_per_frame):
+            node.substep(held)
+        norms.append(node.norm(held)[0])
+    assert np.allclose(norms, want.norms[0], rtol=1e-9), (norms[-1], want.norms[0, -1])
+    assert norms[-1] < 0.05 * norms[0]
+    off = metered_road(seed=5, disturbance="mismatch")
+    assert np.array_equal(off.coeffs, node.coeffs) and np.isclose(off.bench.tau[0, 0], 1.2 * road.tau[0, 0])
+    with pytest.raises(ValueError, match="disturbance"):
+        metered_road(seed=5, disturbance="source")
+
+
+def test_the_ramp_loop_over_loopback_damps_the_road(tmp_path):
+    """`edge-observer plant --benchmark arz` + `run --model arz-var-recurrent --control`: the
+    node states its road's constants until the first U answers, the daemon's U is that road's
+    outlet-speed target (its law built once), and over 300 s of road time (25x real time) the
+    loop ends far below the open road (measured: 1.7e-3 against 0.2)."""
+    from helpers import loopback_daemon
+
+    from edge_runtime.launch import CLI
+    from sim.arz_ramp import metered_road
+
+    road = metered_road(seed=3)
+    opened = simulate_ramp_loop(road.bench, road.frame(None), "open", 150)
+    open_ratio = opened.norms[0, -1] / opened.norms[0, 0]
+    out = tmp_path / "traj.json"
+    with loopback_daemon("arz-var-recurrent", "ramp", "--control", "--stale-after", "600") as (endpoint, client):
+        r = subprocess.run([*CLI, "plant", "--benchmark", "arz", "--plant", "road", "--seed", "3", "--rate", "25",
+                            "-e", endpoint, "--out", str(out)], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr[-600:]
+        status = json.loads(client.get("edge-observer/@status/ramp")[0][1])
+    traj = json.loads(out.read_text())
+    assert traj["frames"] == 150 and traj["diverged"] is None and traj["u_applied"] >= 100, traj
+    assert traj["norm_ratio"] < 0.1 * open_ratio, (traj["norm_ratio"], open_ratio)
+    plant = status["plants"]["road"]
+    assert plant["published"] == status["control"]["published"] == 150 and status["control"]["laws_built"] == 1
+    assert plant["received"] > 150 and plant["rejected_total"] == 0  # the constants, sent until answered

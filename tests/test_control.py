@@ -17,7 +17,7 @@ from edge_runtime.model import read_model
 from edge_runtime.observers import Classical
 from edge_runtime.protocol import encode_frame
 from sim import make_benchmark
-from sim.closed_loop import simulate_loop
+from sim.closed_loop import ActuatedPlant, simulate_loop
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +98,7 @@ def test_the_plant_node_applies_only_answers_to_its_own_frames():
 
     bus = MemoryBus()
     b = make_benchmark("rd-exp", "design")
-    node = PlantNode(bus.session(), b, b.sample_initial_state(np.random.default_rng(0), 1, "paper")[0], "p")
+    node = PlantNode(bus.session(), ActuatedPlant(b, b.sample_initial_state(np.random.default_rng(0), 1, "paper")), "p")
     node.sent.update({1: time.perf_counter(), 2: time.perf_counter()})
     sensor, key = bus.session(), "edge-observer/p/u"
     for seq, values in ((2, [3.0]), (1, [4.0]), (7, [5.0]), (2, [float("nan")]), (2, [1.0, 2.0])):
@@ -159,7 +159,8 @@ def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
 def test_bad_control_usage_exits_2_in_one_line(models, tmp_path):
     for argv, words in ((["run", "--model", "rd-exp-recurrent", "--control"], "not a closed-loop model"),
                         (["run", "--model", str(models["rd-exp"].path), "--u-max", "5"], "--u-max"),
-                        (["plant", "--benchmark", "arz", "--plant", "p"], "invalid choice"),
+                        (["plant", "--benchmark", "arz-var", "--plant", "p"], "invalid choice"),
+                        (["plant", "--benchmark", "arz", "--plant", "p", "--disturbance", "source"], "not modelled"),
                         (["plant", "--benchmark", "rd-exp", "--plant", "a/b"], "--plant"),
                         (["plant", "--benchmark", "rd-exp", "--plant", "p", "--data", str(tmp_path / "none.npz")],
                          "no such file")):
@@ -201,9 +202,19 @@ def test_neural_loop_data_are_windows_of_the_models_own_loop_labelled_by_the_pde
         r = subprocess.run([*sim, *argv], capture_output=True, text=True, timeout=60)
         lines = [line for line in r.stderr.strip().splitlines() if "error" in line]
         assert r.returncode == 2 and len(lines) == 1 and words in lines[0], (argv, r.stderr[-400:])
+    # a time-varying observer's window is its loop's first horizon: its frames keep their times
     r = subprocess.run([*sim[:4], "rd-pt", *sim[5:], "neural", "--model", str(models["rd-pt"].path), "--out", str(out)],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "time-invariant" in r.stderr, r.stderr[-400:]
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-400:]
+    ds, bench = load(out), make_benchmark("rd-pt", "design")
+    assert ds.meta["closed_loop"]["loop_frames"] == bench.n_frames and ds.u.shape[:2] == (4, bench.n_frames + 1)
+    assert np.array_equal(ds.u_hat[:, 0], bench.default_initial_estimate(4).astype(np.float32))
+    stream = StreamingObserver(bench, ds.u_hat[:, 0].astype(np.float64), y0=ds.y[:, 0])
+    labels = np.stack([stream.step(ds.y[:, k], ds.inputs[:, k])[:, :, 0] for k in range(1, bench.n_frames + 1)], 1)
+    want = ds.u_hat[:, 1:, :, 0]
+    assert np.linalg.norm(labels - want) / np.linalg.norm(want) < 1e-4
+    pde_feedback = ds.u_hat[:, :-1, :, 0].astype(np.float64) @ bench.control_row()
+    assert np.linalg.norm(ds.inputs[:, 1:, 0] - pde_feedback) / np.linalg.norm(pde_feedback) > 1e-3
 
 
 def test_under_access_control_only_the_daemon_puts_u(models, tmp_path):
