@@ -10,9 +10,10 @@ onnxruntime) and no feedback, on fresh instances.
 3. disturbances: the in-domain source and the +-20 % lam mismatch;
 4. a 10x sensor fault from frame 50, through the daemon's own path in process
    (`edge_runtime.inprocess`, the control sink, the plant stepped frame by frame with the U
-   the daemon put): the bare neural loop against `--shadow --fallback-threshold D`, for a
-   permanent fault and for bursts of 3 and 10 frames (a glitch, after which the sensor reads
-   right again); `fault_pde`: the PDE observer alone under the same faults (the fallback);
+   the daemon put): the bare neural loop against `--shadow --fallback-threshold D`, without
+   and with `--innovation-gate G`, for a permanent fault and for bursts of 3 and 10 frames (a
+   glitch, after which the sensor reads right again); `fault_pde`: the PDE observer alone
+   under the same faults (the fallback);
 5. the loop over Zenoh at the benchmark's native rate: `edge-observer run --control` and
    `edge-observer plant` as processes on loopback, measured loop latency and norm ratio, with
    the neural observer and with the PDE observer (`--backend classical`).
@@ -48,6 +49,7 @@ FAULT_FRAME, FAULT_GAIN = 50, 10.0
 FAULTS = {"permanent": None, "3-frame burst": 3, "10-frame burst": 10}  # frames at 10x (None: to the end)
 PARTS = ("feedback", "delay", "disturbance", "fault", "fault_pde", "zenoh")
 THRESHOLD = 0.02  # the fallback threshold of the fault study
+GATE = 2.0  # its innovation gate (--innovation-gate)
 
 
 MODELS = {"dir": None}  # --model-dir: another folder than the shipped models
@@ -81,14 +83,15 @@ def largest_delay(bench, u0, feedback, info) -> int | None:
     return best
 
 
-def inprocess_fault_loop(bench, info, u0, shadow: bool, length: int | None = None, backend: str = "onnx") -> dict:
+def inprocess_fault_loop(bench, info, u0, shadow: bool, length: int | None = None, backend: str = "onnx",
+                         gate: float | None = None) -> dict:
     """The daemon's own path (intake, observers, assurance, control sink) closing the loop on
     in-process plants, a 10x sensor gain from FAULT_FRAME for `length` frames (None: to the
     end); U applied the frame it comes.  `backend` "classical": the PDE observer alone (what the
     shadow falls back to)."""
     frames = bench.closed_loop_frames
     cfg = DaemonConfig(daemon_id="study", backend=backend, shadow=shadow, stale_after=600.0, max_plants=len(u0),
-                       assurance=AssuranceConfig(THRESHOLD if shadow else None))
+                       assurance=AssuranceConfig(THRESHOLD if shadow else None, gate=gate))
     d = InProcessDaemon(info, cfg)
     d.daemon.sinks.append(ControlSink(d.daemon.transport, d.daemon.keys, info))
     plant = ActuatedPlant(bench, u0)
@@ -111,10 +114,11 @@ def inprocess_fault_loop(bench, info, u0, shadow: bool, length: int | None = Non
         if np.all(norms[-1] > 1e12 * norms[0]):
             break
     ratio = norms[-1] / norms[0]
-    fallback = sum(s["monitor"]["fallback_frames"] for s in d.status()["plants"].values()) if shadow else 0
+    plants = d.status()["plants"].values()
+    fallback = sum(s["monitor"]["fallback_frames"] for s in plants) if shadow else 0
     return {"norm_ratio_median": float(np.median(ratio)), "norm_ratio_max": float(np.max(ratio)),
             "stable": int(np.sum(ratio < 1)), "n": len(u0), "fallback_frames": int(fallback),
-            "frames": len(norms) - 1}
+            "frames": len(norms) - 1, **({"gated": sum(s["monitor"]["gated"] for s in plants)} if gate else {})}
 
 
 def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: float | None = None) -> dict:
@@ -187,7 +191,9 @@ def study(name: str, n: int, parts: tuple) -> tuple[dict, tuple | None]:
                               for fb in ("state", "pde", "neural") for dist in ("source", "mismatch")}
     if "fault" in parts:
         out["fault"] = {kind: {"bare neural": inprocess_fault_loop(bench, info, u0, False, length),
-                               "neural + shadow": inprocess_fault_loop(bench, info, u0, True, length)}
+                               "neural + shadow": inprocess_fault_loop(bench, info, u0, True, length),
+                               f"neural + shadow + innovation gate {GATE:g}":
+                                   inprocess_fault_loop(bench, info, u0, True, length, gate=GATE)}
                         for kind, length in FAULTS.items()}
         print(name, "fault", out["fault"], flush=True)
     if "fault_pde" in parts:  # the certified fallback alone under the same faults
@@ -221,16 +227,17 @@ def table(res: dict) -> str:
         for k, s in r.get("disturbance", {}).items():
             lines.append(f"| {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / {s['norm_ratio_max']:.3g} |")
         lines += ["", f"10x sensor fault from frame {FAULT_FRAME} (daemon path in process, fallback threshold "
-                  f"{THRESHOLD:g}):", "", "| fault | loop | stable | final norm ratio (median / max) | fallback frames |",
-                  "|---|---|---|---|---|"]
+                  f"{THRESHOLD:g}):", "", "| fault | loop | stable | final norm ratio (median / max) | fallback frames | gated frames |",
+                  "|---|---|---|---|---|---|"]
         for kind, loops in r.get("fault", {}).items():
             for k, s in loops.items():
                 lines.append(f"| {kind} | {k} | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / "
-                             f"{s['norm_ratio_max']:.3g} | {s['fallback_frames']} |")
+                             f"{s['norm_ratio_max']:.3g} | {s['fallback_frames']} |"
+                             + (f" {s['gated']} |" if "gated" in s else " - |"))
             s = r.get("fault_pde", {}).get(kind)
             if s is not None:
                 lines.append(f"| {kind} | PDE observer alone | {s['stable']}/{s['n']} | {s['norm_ratio_median']:.3g} / "
-                             f"{s['norm_ratio_max']:.3g} | - |")
+                             f"{s['norm_ratio_max']:.3g} | - | - |")
         if "zenoh" in r:
             lines += ["", "Over Zenoh (daemon `run --control` + `edge-observer plant`, loopback, the instance of seed "
                       f"{SEED}):", "", "| observer | rate | frames | norm ratio | inputs applied | loop latency p50 / p99 "

@@ -29,6 +29,26 @@ machine with hysteresis decides which estimate goes out.
 - Warm-up: for the first `warmup` frames after a (re)start both observers are in their own
   transient from the initial estimate, where the clean divergence is largest (measured:
   0.2 at frame 1, 0.01 from frame 20 on rd-exp); no alarm is raised there.
+- Innovation gate (`gate` G, off by default): a fault in the sensor misleads the PDE observer
+  as much as the neural one (both take the measurement), so switching observers cannot help
+  while it lasts.  Before the observers step, each measurement is compared with what the
+  certified observer predicts it to be (`Classical.predicted`: the estimate's own
+  measurement, with the frame's inputs):
+
+      r_k = max_i |y_i - y_pred_i| / max(|y_pred_i|, max |y_i| over the last 5 frames taken / 4)
+
+  (relative, since the observers are linear and a loop's signals decay by decades; a quarter
+  of the recent maximum keeps a zero crossing of y_pred from looking like a fault without
+  inflating the scale of a fast decay: rd-pt's y falls 20 % a frame at t = 0.3 s).  r_k > G after
+  the warm-up: the frame is not taken (counted `gated`).  The PDE observer carries its
+  estimate over it by its model alone (no output injection: `Classical.predict`), and the
+  neural observer is given the measurement that model predicts instead of the sensor's.
+  (Feeding the PDE observer a predicted measurement instead is not the same: rd-pt's gain,
+  large near its prescribed time, turns the frame-old prediction's error into a kick.)  A sensor that stays
+  off for `gate_hold` frames in a row is taken again (counted `gate_released`), and the gate
+  re-arms after `warmup` frames taken: a real change of the plant must not be ignored for
+  longer, and a permanent fault is then a sensor problem that no observer can hide (the
+  status shows it).
 """
 from __future__ import annotations
 
@@ -49,6 +69,8 @@ class AssuranceConfig:
     dwell: int = 20  # probation window: frames under threshold / 2 (from a re-sync) before the switch back
     warmup: int = 20  # frames after a (re)start in which no alarm is raised
     floor: float = 1e-3  # RMS floor of the reference norm
+    gate: float | None = None  # innovation gate G (None: off): a measurement this far off the prediction is not taken
+    gate_hold: int = 20  # at most this many frames in a row are gated; the next is taken
 
 
 def divergence(u_nn: np.ndarray, u_pde: np.ndarray, floor: float = 1e-3) -> float:
@@ -79,15 +101,56 @@ class Shadow:
         self.last = float("nan")
         self.failing = False  # the PDE observer's latest step failed (health `degraded`)
         self.failure = ""  # why, one line
+        self.gated_run = 0  # frames gated in a row
+        self.taken_since_release = config.warmup  # frames taken since the gate last let a fault through
+        self.carried: list | None = None  # the PDE estimates of a gated frame (stepped in `gate`)
+        self.y_scale: collections.deque = collections.deque(maxlen=5)  # |y| of the last frames taken
 
     def restart(self, state=None) -> None:
         """The plant's observers start again (reset, gap): the shadow with them."""
         self.pde.reset(state)
         self.pending.clear()
-        self.since_start = self.over = self.window = 0
+        self.since_start = self.over = self.window = self.gated_run = 0
+        self.taken_since_release = self.config.warmup
         self.window_max = 0.0
+        self.y_scale.clear()
+        self.carried = None
+
+    def gate(self, values):
+        """The frame's values as the observers should take them: as sent, or (innovation gate,
+        module docstring) with the measurements replaced by the certified prediction."""
+        cfg = self.config
+        if cfg.gate is None:
+            return values
+        m = self.pde.info.measurements
+        v = np.asarray(values, np.float64).reshape(-1)
+        if self.gated_run >= cfg.gate_hold:  # held long enough: taken from here, re-armed after a warm-up
+            self.counters["gate_released"] += 1
+            self.gated_run, self.taken_since_release = 0, 0
+        armed = self.since_start > cfg.warmup and self.taken_since_release >= cfg.warmup
+        pred = self.pde.predicted(v) if armed else None
+        if pred is not None and np.all(np.isfinite(pred)):
+            scale = np.maximum(np.abs(pred[:m]), np.max(self.y_scale, axis=0) / 4 if self.y_scale else 0.0)
+            r = np.max(np.abs(v[:m] - pred[:m]) / np.maximum(scale, 1e-30))
+            if not r <= cfg.gate:  # NaN too
+                self.gated_run += 1
+                self.counters["gated"] += 1
+                try:
+                    self.carried, taken = self.pde.predict(v)
+                except (ValueError, ArithmeticError):  # the model alone left the state's range: take the frame
+                    self.carried = None
+                    return values
+                return taken.astype(np.asarray(values).dtype)
+        self.gated_run = 0
+        self.taken_since_release += 1
+        self.y_scale.append(np.abs(v[:m]))
+        return values
 
     def step(self, y) -> None:
+        if self.carried is not None:  # a gated frame: the PDE observer stepped in `gate`
+            self.pending.extend(self.carried)
+            self.carried = None
+            return
         t0 = time.perf_counter()
         try:
             self.pending.extend(self.pde.push(y))
@@ -172,6 +235,7 @@ class Shadow:
                 "divergence_max": float(d.max()) if d.size else None,
                 "alarms": self.counters["alarms"], "returns": self.counters["returns"],
                 "fallback_frames": self.counters["fallback_frames"], "shadow_failed": self.counters["shadow_failed"],
-                "withheld": self.counters["withheld"],
+                "withheld": self.counters["withheld"], "gated": self.counters["gated"],
+                "gate_released": self.counters["gate_released"],
                 "shadow_step_us_p50": float(np.percentile(self.step_s, 50) * 1e6) if self.step_s else None,
-                "threshold": self.config.threshold}
+                "threshold": self.config.threshold, "gate": self.config.gate}

@@ -164,6 +164,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "window that stays under D/2 switches back (default 20)")
     ra.add_argument("--monitor-warmup", type=NONNEG_INT, default=20, metavar="N",
                     help="frames after a (re)start without alarms (default 20)")
+    ra.add_argument("--innovation-gate", type=POSITIVE, default=None, metavar="G",
+                    help="do not take a measurement G times (relative) off what the PDE observer predicts: both "
+                    "observers carry the frame on the model (a sensor glitch; needs --shadow; default off)")
+    ra.add_argument("--gate-hold", type=POSITIVE_INT, default=20, metavar="N",
+                    help="at most N frames in a row are gated, the next is taken (default 20)")
     ra.add_argument("--record-fallbacks", default=None, metavar="DIR",
                     help="write the frames around each fallback episode to DIR/<plant>-<seq>.mcap (training material "
                     "for observer-sim label; needs --fallback-threshold)")
@@ -357,7 +362,8 @@ def _run(args, parser) -> int:
             raise ValueError(f"--control: {problem}")
     if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
         raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
-    assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup)
+    assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup,
+                                gate=args.innovation_gate, gate_hold=args.gate_hold)
     if args.cluster:
         # members meet through a router: in peer mode (zenoh's default) a member connected to
         # a router never sees the others, owns every plant and every estimate goes out N times

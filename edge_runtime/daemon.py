@@ -122,13 +122,17 @@ class DaemonConfig:
         a = self.assurance
         if a.threshold is not None and not (math.isfinite(a.threshold) and a.threshold > 0):
             bad("assurance.threshold", "--fallback-threshold", f"must be a finite number > 0, got {a.threshold!r}")
+        if a.gate is not None and not (math.isfinite(a.gate) and a.gate > 0):
+            bad("assurance.gate", "--innovation-gate", f"must be a finite number > 0, got {a.gate!r}")
         for name, flag, low in (("frames", "--fallback-frames", 1), ("dwell", "--fallback-dwell", 1),
-                                ("warmup", "--monitor-warmup", 0)):
+                                ("warmup", "--monitor-warmup", 0), ("gate_hold", "--gate-hold", 1)):
             v = getattr(a, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 bad(f"assurance.{name}", flag, f"must be a whole number >= {low}, got {v!r}")
         if a.threshold is not None and not self.shadow:
             raise ValueError("--fallback-threshold needs --shadow")
+        if a.gate is not None and not self.shadow:
+            raise ValueError("--innovation-gate compares each measurement with the PDE observer's prediction: it needs --shadow")
         if self.cluster_warmup is not None and not self.cluster:
             raise ValueError("--cluster-warmup needs --cluster")
         if self.cluster and self.plants:
@@ -415,7 +419,8 @@ class Daemon:
                 "unknown_keys": self.counters["unknown_key"], "bad_plant_id": self.counters["bad_plant_id"],
                 **(self.member.status(len(plants)) if self.member else {}),
                 "shadow": cfg.shadow, "assurance": {"threshold": cfg.assurance.threshold, "frames": cfg.assurance.frames,
-                                                    "dwell": cfg.assurance.dwell, "warmup": cfg.assurance.warmup},
+                                                    "dwell": cfg.assurance.dwell, "warmup": cfg.assurance.warmup,
+                                                    "gate": cfg.assurance.gate, "gate_hold": cfg.assurance.gate_hold},
                 # a sink with a status of its own (--control's) shows it under its name
                 **{s.status_key: s.status() for s in self.sinks if getattr(s, "status_key", None)}}
 
@@ -549,9 +554,11 @@ class Daemon:
         if canary is not None:
             for ch, _ in ready:
                 canary.before_step(ch)
+        # what the observers take: a plant with a shadow may gate a measurement (assurance.Shadow.gate)
+        values = [m.frame.values if ch.shadow is None else ch.shadow.gate(m.frame.values) for ch, m in ready]
         try:
             t0 = time.perf_counter()
-            results = push_many([ch.observer for ch, _ in ready], [m.frame.values for _, m in ready])
+            results = push_many([ch.observer for ch, _ in ready], values)
             spent = time.perf_counter() - t0
             self.batch_sizes.observe(len(ready))
             self.step_seconds += spent
@@ -565,8 +572,8 @@ class Daemon:
                 ch.step_failed()
             return
         if canary is not None:
-            canary.step([(ch, m.frame.values) for (ch, m), est in zip(ready, results) if not isinstance(est, Exception)])
-        for (ch, m), estimates in zip(ready, results):
+            canary.step([(ch, v) for (ch, _), v, est in zip(ready, values, results) if not isinstance(est, Exception)])
+        for (ch, m), v, estimates in zip(ready, values, results):
             if isinstance(estimates, Exception):  # this plant's own step failed: it restarts alone
                 log.warning("plant %r: observer step failed (%s); observer restarted", ch.plant, estimates,
                             extra=fields("observer_failed", ch.plant))
@@ -581,7 +588,7 @@ class Daemon:
                 for seq, t, est, arrival in released:
                     self._emit(ch, seq, t, est, arrival)
             else:
-                self._assured(ch, m.frame.values, released)
+                self._assured(ch, v, released)
 
     def _emit(self, ch, seq, t, est, arrival, flags=0):
         latency = time.perf_counter() - arrival

@@ -253,6 +253,7 @@ class Classical(_Base):
     def reset(self, u_hat0=None) -> None:
         super().reset(u_hat0)
         self.stream = None  # built at the first frame: the observer may depend on the stream (arz's rho*)
+        self.last_inputs = None  # the inputs of the last frame stepped (`predicted`)
 
     def _split(self, values) -> tuple[np.ndarray, np.ndarray | None]:
         """A frame's values -> (y [1, M], the inputs applied [1, P] or None)."""
@@ -267,10 +268,35 @@ class Classical(_Base):
             self._start(y[0], observer)
             self.stream = self._make(observer, self.state[None].astype(np.float64))
 
+    def predicted(self, values) -> np.ndarray | None:
+        """A frame's values with the measurements replaced by what the sensors read on the
+        current estimate: its own measurement at its frame, with the input it was stepped with
+        (the new frame's input is not yet in the state: rd-pt's flux sees a Dirichlet input
+        75x, and the nodes beside it follow within a frame).  None before the stream started."""
+        if self.stream is None:
+            return None
+        m = self.info.measurements
+        with np.errstate(all="ignore"):
+            pred = self.stream.bench.predicted_measurement(self.stream.state, self.last_inputs)
+        return np.concatenate([pred.reshape(-1), np.asarray(values, np.float64).reshape(-1)[m:]])
+
+    def predict(self, values) -> tuple[list[np.ndarray], np.ndarray]:
+        """The frame without its measurements: the estimate carried by the model alone
+        (`StreamingObserver.predict`, with the frame's inputs).  Returns (the estimates released,
+        the frame's values with the measurements the model predicts at its end)."""
+        _, w = self._split(values)
+        frame, y_pred = self.stream.predict(w)
+        self.state = frame[0].astype(np.float32)
+        self.last_inputs = w
+        self.frame += 1
+        m = self.info.measurements
+        return [self.state], np.concatenate([y_pred.reshape(-1), np.asarray(values, np.float64).reshape(-1)[m:]])
+
     def push(self, y: np.ndarray) -> list[np.ndarray]:
         y, w = self._split(y)
         self._ensure_stream(y)
         self.state = (self.stream.step(y) if w is None else self.stream.step(y, w))[0].astype(np.float32)
+        self.last_inputs = w
         self.frame += 1
         return [self.state]
 
@@ -293,6 +319,7 @@ class Classical(_Base):
                 out[i] = frame
                 continue
             o.state = frame.astype(np.float32)
+            o.last_inputs = split[i][1]
             o.frame += 1
             out[i] = [o.state]
         return out

@@ -56,7 +56,7 @@ HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale")
 COUNTER_KEYS = ("received", "accepted", "published", "gaps", "dropped_overload", "resets", "resets_requested",
                 "non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded", "stale",
                 "takeovers_warm", "takeovers_cold")
-MONITOR_COUNTER_KEYS = ("alarms", "returns", "fallback_frames", "shadow_failed")
+MONITOR_COUNTER_KEYS = ("alarms", "returns", "fallback_frames", "shadow_failed", "gated", "gate_released")
 
 
 def counter_totals(plant_status: dict) -> dict:

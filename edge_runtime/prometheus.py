@@ -50,6 +50,8 @@ MONITOR_COUNTERS = {
     "returns": ("assurance_returns", "switches back to the neural observer"),
     "fallback_frames": ("assurance_fallback_frames", "frames published from the PDE observer"),
     "shadow_failed": ("assurance_shadow_failed", "PDE observer steps that failed"),
+    "gated": ("assurance_gated", "measurements the innovation gate did not take"),
+    "gate_released": ("assurance_gate_released", "gated runs that reached the gate's hold"),
 }
 DAEMON_COUNTERS = {
     "plants_refused_frames": ("max_plants_refused_frames", "frames of plants refused at --max-plants"),

@@ -154,9 +154,20 @@ class Benchmark:
         """Advance the plant from internal step n to n + 1."""
         raise NotImplementedError
 
+    def model_step(self, state, n: int, w=None):
+        """The observer's model without its output injection, from internal step n to n + 1
+        (with an actuated benchmark's input w [B, P]): how an estimate is carried over a
+        measurement that is not to be trusted (the runtime's innovation gate)."""
+        return self.plant_step(state, n)
+
     def measure(self, state) -> np.ndarray:
         """Boundary measurements of a plant state, [B, M]."""
         raise NotImplementedError
+
+    def predicted_measurement(self, state, w=None) -> np.ndarray:
+        """What the sensors would read [B, M] from this state (an observer's) with the input w
+        [B, P] applied (an actuated benchmark's feedthrough; None: U = 0)."""
+        return self.measure(state)
 
     def observer_step(self, state, n: int, y_now: np.ndarray, y_next: np.ndarray, w=None):
         """Advance the observer from internal step n to n + 1 given y(t_n), y(t_{n+1}) (and an
@@ -247,6 +258,14 @@ class ParabolicBenchmark(Benchmark):
     def plant_step(self, state, n):
         return self._plant.step(state, n, self.theta(n))
 
+    def model_step(self, state, n, w=None):
+        if w is None:
+            return self.plant_step(state, n)
+        if getattr(self, "_model", None) is None:  # the plant with its input (built when first needed)
+            self._model = LinearPropagator(self.plant_operator(), self.measurement_row(), None, self.dt, False,
+                                           inputs=self.input_matrix(), feedthrough=self.input_feedthrough())
+        return self._model.step(state, n, self.theta(n), w=np.asarray(w, np.float64))
+
     def measure(self, state):
         return (state @ self.measurement_row())[:, None]
 
@@ -266,6 +285,10 @@ class ParabolicBenchmark(Benchmark):
     def input_feedthrough(self) -> np.ndarray:
         """d [P]: y = c . u + d . U (a Dirichlet input seen by a flux measurement)."""
         return np.zeros(len(self.input_names))
+
+    def predicted_measurement(self, state, w=None) -> np.ndarray:
+        y = self.measure(state)
+        return y if w is None else y + (np.asarray(w, np.float64) @ self.input_feedthrough())[:, None]
 
     def control_row(self, damping: float | None = None) -> np.ndarray:
         """The backstepping state feedback as a row over a frame's nodes [nx]: U = row . u,

@@ -97,6 +97,20 @@ class StreamingObserver:
         # a Dirichlet input is the estimate's boundary value (the closed-loop labels' layout)
         return self.bench.to_frame(self.state) if w is None else self.bench.frame_with_input(self.state, w)
 
+    def predict(self, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One frame of the model alone (`Benchmark.model_step`, no output injection): the
+        estimate carried over a frame whose measurement is not taken.  Returns (the frame, the
+        measurement predicted at its end, which the next frame's interpolation starts from)."""
+        state, n = self.state, self.n
+        for _ in range(self.bench.steps_per_frame):
+            state = self.bench.model_step(state, n, w)
+            n += 1
+        self.bench.check_state(state, n, "observer")  # raises before anything changed
+        self.state, self.n = state, n
+        self.y_prev = self.bench.predicted_measurement(state, w)
+        frame = self.bench.to_frame(state) if w is None else self.bench.frame_with_input(state, w)
+        return frame, self.y_prev
+
     @classmethod
     def step_together(cls, streams: list["StreamingObserver"], ys: list, ws: list | None = None) -> list:
         """`step` for many single-instance streams: those whose benchmarks stack (equal

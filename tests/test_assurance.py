@@ -26,9 +26,10 @@ def data():
     return generate("rd-exp", 4, seed=21, progress=False)
 
 
-def serve(info, ys, threshold=D, **config):
+def serve(info, ys, threshold=D, gate=None, **config):
     config = {"stale_after": 60.0, **config}  # (the default, 10 h = 12.5 ms, passes while the test looks)
-    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", shadow=True, assurance=AssuranceConfig(threshold), **config))
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", shadow=True, assurance=AssuranceConfig(threshold, gate=gate),
+                                           **config))
     plants = [f"p{i}" for i in range(len(ys))]
     out = d.stream(np.asarray(ys, np.float32), info.h, plants)
     return [out[p] for p in plants], d.daemon.status()["plants"], d
@@ -191,3 +192,29 @@ def test_a_failing_certified_observer_is_degraded_and_fallback_never_sends_neura
     withheld = s["withheld_degraded"]
     lost = s["non_finite_estimate"] + s["out_of_range_estimate"]  # the neural estimate itself withheld
     assert withheld > 0 and len(est) == s["published"] and s["published"] + withheld + lost == len(y)
+
+
+def test_the_innovation_gate_carries_a_glitch_on_the_model_and_takes_a_lasting_change(rec, data):
+    """--innovation-gate 2: a clean stream is never gated; a 3-frame 10x glitch is not taken
+    (3 gated per plant) and the estimate after it is the clean run's to 3e-2 where, ungated, the
+    neural observer stays 0.3 off; a permanent 10x change is held 20 frames (--gate-hold),
+    then taken (gate_released) and not gated again before the gate re-arms."""
+    clean, st, _ = serve(rec, data.y[:, 1:], threshold=None, gate=2.0)
+    assert all(s["monitor"]["gated"] == 0 and s["monitor"]["gate"] == 2.0 for s in st.values())
+    glitch = data.y[:, 1:].copy()
+    glitch[:, 40:43] *= 10
+    gated, st, _ = serve(rec, glitch, threshold=None, gate=2.0)
+    bare, _, _ = serve(rec, glitch, threshold=None)
+    assert all(s["monitor"]["gated"] == 3 and s["monitor"]["gate_released"] == 0 for s in st.values())
+
+    def off(res):  # the neural estimate's distance from the clean run's, 20 frames after the glitch
+        return max(np.linalg.norm(r["estimates"][62] - c["estimates"][62]) / np.linalg.norm(c["estimates"][62])
+                   for r, c in zip(res, clean))
+    assert off(gated) < 3e-2 and off(bare) > 0.3, (off(gated), off(bare))  # measured 0.012 and 0.65
+    lasting = data.y[:, 1:].copy()
+    lasting[:, 40:] *= 10
+    _, st, _ = serve(rec, lasting, threshold=None, gate=2.0)
+    assert all(s["monitor"]["gated"] == 20 and s["monitor"]["gate_released"] == 1 for s in st.values()), \
+        [s["monitor"] for s in st.values()]
+    with pytest.raises(ValueError, match="needs --shadow"):
+        DaemonConfig(daemon_id="t", assurance=AssuranceConfig(gate=2.0)).check_model(rec)

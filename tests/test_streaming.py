@@ -42,3 +42,34 @@ def test_frame_index_and_batch_of_one():
     out = obs.step(np.array([[0.5]]))
     assert out.shape == (1, bench.nx, 1) and obs.frame_index == 1
     assert np.all(np.isfinite(out)) and np.abs(out).max() > 0
+
+
+@pytest.mark.parametrize("name", ["rd-exp", "rd-pt", "arz"])
+def test_the_model_alone_carries_a_true_state_with_its_input(name):
+    """`StreamingObserver.predict` (the innovation gate's frame: no output injection) started
+    on the true state follows the plant frame by frame, with the held input of an actuated
+    plant (rd-pt's Dirichlet input enters its flux 75x) or without one, and predicts the
+    measurement the plant's sensors read."""
+    from sim.closed_loop import ActuatedPlant
+
+    bench = make_benchmark(name)
+    u0 = bench.sample_initial_state(np.random.default_rng(4), 2, "paper")
+    if name == "arz":  # not actuated: the plant model is arz's own step
+        x = bench.from_frame(u0)
+        stream = StreamingObserver(bench, u0)
+        for k in range(5):
+            for j in range(bench.steps_per_frame):
+                x = bench.plant_step(x, k * bench.steps_per_frame + j)
+            frame, y = stream.predict()
+            np.testing.assert_allclose(frame, bench.to_frame(x), rtol=1e-12)
+            np.testing.assert_allclose(y, bench.measure(x), rtol=1e-12)
+        return
+    plant = ActuatedPlant(bench, u0)
+    stream = StreamingObserver(bench, u0)
+    held = np.array([[0.3], [-0.2]])
+    for k in range(5):
+        plant.step(held)
+        frame, y = stream.predict(held)
+        np.testing.assert_allclose(frame[:, :, 0], plant.frame(held), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(y[:, 0], plant.measure(held), rtol=1e-10, atol=1e-12)
+        held = -1.3 * held
