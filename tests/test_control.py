@@ -159,6 +159,7 @@ def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
 def test_bad_control_usage_exits_2_in_one_line(models, tmp_path):
     for argv, words in ((["run", "--model", "rd-exp-recurrent", "--control"], "not a closed-loop model"),
                         (["run", "--model", str(models["rd-exp"].path), "--u-max", "5"], "--u-max"),
+                        (["run", "--model", str(models["rd-exp"].path), "--innovation-gate", "2"], "needs --shadow"),
                         (["plant", "--benchmark", "arz-var", "--plant", "p"], "invalid choice"),
                         (["plant", "--benchmark", "arz", "--plant", "p", "--disturbance", "source"], "not modelled"),
                         (["plant", "--benchmark", "rd-exp", "--plant", "a/b"], "--plant"),
