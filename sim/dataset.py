@@ -41,6 +41,9 @@ class Dataset:
     # [N, nx, P] (or [N, K+1, nx, P] when they drift) float64: functional coefficients per instance
     # (rd-var's lam(x) on the grid), named by meta "coeff_names"; None for the other benchmarks
     coeffs: np.ndarray | None = None
+    # [N] float64: each instance's start time, its frame k at t_start + t[k] (a window of a long
+    # closed loop, of a time-varying observer); None: every instance starts at 0
+    t_start: np.ndarray | None = None
 
     @property
     def benchmark(self) -> str:
@@ -62,6 +65,8 @@ class Dataset:
             out["inputs"] = self.inputs
         if self.coeffs is not None:
             out["coeffs"] = self.coeffs
+        if self.t_start is not None:
+            out["t_start"] = self.t_start
         return out
 
 
@@ -102,7 +107,9 @@ def concatenate(parts: list[tuple[str, Dataset]]) -> Dataset:
         meta["truth"] = TRUTH_ABSENT
     params = {k: np.concatenate([ds.params[k] for _, ds in parts]) for k in first.params}
     coeffs = None if first.coeffs is None else np.concatenate([ds.coeffs for _, ds in parts])
-    out = Dataset(first.x, first.t, *cat, meta, params, inputs, coeffs)
+    t_start = None if all(ds.t_start is None for _, ds in parts) else \
+        np.concatenate([np.zeros(ds.n) if ds.t_start is None else ds.t_start for _, ds in parts])
+    out = Dataset(first.x, first.t, *cat, meta, params, inputs, coeffs, t_start)
     validate(out, "merged dataset")
     return out
 
@@ -142,7 +149,7 @@ def load(path) -> Dataset:
         raise DatasetError(f"{name}: 'meta' must be a JSON object")
     params = {k[len("param_"):]: v for k, v in data.items() if k.startswith("param_")}
     ds = Dataset(data["x"], data["t"], data["u"], data["u_hat"], data["y"], meta, params, data.get("inputs"),
-                 data.get("coeffs"))
+                 data.get("coeffs"), data.get("t_start"))
     validate(ds, name)
     return ds
 
@@ -197,6 +204,13 @@ def validate(ds: Dataset, name: str = "dataset") -> None:
         if not np.all(np.isfinite(ds.inputs)):
             raise DatasetError(f"{name}: 'inputs' contains NaN or Inf")
     _validate_coeffs(ds, name, n, k1, nx)
+    if ds.t_start is not None:
+        ts = ds.t_start
+        if not isinstance(ts, np.ndarray) or ts.dtype != np.float64 or ts.shape != (n,):
+            raise DatasetError(f"{name}: 't_start' must be float64 of shape ({n},), got "
+                               f"{getattr(ts, 'dtype', type(ts))} {np.shape(ts)}")
+        if not np.all(np.isfinite(ts)) or np.any(ts < 0):
+            raise DatasetError(f"{name}: 't_start' must be finite and >= 0")
     for key in ("u", "u_hat", "y") if meta.get("truth") != TRUTH_ABSENT else ("u_hat", "y"):
         if not np.all(np.isfinite(getattr(ds, key))):
             raise DatasetError(f"{name}: '{key}' contains NaN or Inf")

@@ -122,8 +122,8 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     PDE-observer state feedback plus a probing input (`feedback` "pde"), under the feedback of
     the `neural` observer (`neural`: the states a neural loop visits where its own errors have
     taken it, DAgger's on-policy data: each instance is a window of the benchmark's horizon at a
-    random offset into a loop of the closed-loop horizon; a time-varying observer's, the loop's
-    first horizon), or under the probing input alone
+    random offset into a loop of the closed-loop horizon, its start time in `t_start` where the
+    observer is time-varying), or under the probing input alone
     (`open`: inputs the observer did not cause), initial states scaled by
     10^U(-CLOSED_LOOP_DECADES, 0); labels: the PDE observer given the applied input (at frame
     rate, as the daemon's; a window's first label is where the PDE observer had got to);
@@ -139,14 +139,11 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     bench = make_benchmark(name, variant)
     if not bench.input_names:
         raise ValueError(f"{name} has no actuated input (closed-loop data: {', '.join(b for b, c in BENCHMARKS.items() if c.input_names)})")
-    # a window's frames keep their times (the datasets have one time axis): a time-varying
-    # observer's (rd-pt's) on-policy window is its loop's first horizon, from frame 0
-    from_start = feedback == "neural" and bench.time_varying
     rng = np.random.default_rng(seed)
     u0 = bench.sample_initial_state(rng, n, ic) * 10 ** rng.uniform(-CLOSED_LOOP_DECADES, 0, n)[:, None, None]
     a = CLOSED_LOOP_EXCITATION[feedback] if excitation is None else excitation
     t, window = bench.times, bench.n_frames + 1
-    frames = bench.closed_loop_frames if feedback == "neural" and not from_start else bench.n_frames
+    frames = bench.closed_loop_frames if feedback == "neural" else bench.n_frames
     t_loop = np.arange(frames + 1) * bench.h
     scale = a * np.abs(u0[:, :, 0] @ bench.control_row())
     probe = excitation_signal(rng, n, t_loop, t_loop[-1], scale)
@@ -159,7 +156,7 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     if (end < window).any():
         raise ValueError(f"--control neural: the loop diverged within {window} frames on {int((end < window).sum())} "
                          f"of {n} instances (not a stabilising observer: fit it on --control pde data first)")
-    offset = np.zeros(n, int) if from_start else rng.integers(0, end + 1 - window)
+    offset = rng.integers(0, end + 1 - window)
     pick = (offset[:, None] + np.arange(window))[:, :, None]
 
     def cut(a):  # [n, frames + 1, ...] -> each instance's window [n, window, ...]
@@ -176,5 +173,7 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     }
     return Dataset(bench.x.astype(np.float64), t.astype(np.float64), cut(loop.u)[..., None].astype(np.float32),
                    cut(loop.pde_estimates)[..., None].astype(np.float32), cut(loop.y).astype(np.float32), meta, {},
-                   cut(held)[..., None].astype(np.float32))
+                   cut(held)[..., None].astype(np.float32), None,
+                   # a time-varying observer's window keeps its time: the dataset's t_start
+                   (offset * bench.h).astype(np.float64) if feedback == "neural" and bench.time_varying else None)
 

@@ -203,17 +203,20 @@ def test_neural_loop_data_are_windows_of_the_models_own_loop_labelled_by_the_pde
         r = subprocess.run([*sim, *argv], capture_output=True, text=True, timeout=60)
         lines = [line for line in r.stderr.strip().splitlines() if "error" in line]
         assert r.returncode == 2 and len(lines) == 1 and words in lines[0], (argv, r.stderr[-400:])
-    # a time-varying observer's window is its loop's first horizon: its frames keep their times
+    # a time-varying observer's window keeps its time: t_start, its first frame's time in the loop
     r = subprocess.run([*sim[:4], "rd-pt", *sim[5:], "neural", "--model", str(models["rd-pt"].path), "--out", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-400:]
     ds, bench = load(out), make_benchmark("rd-pt", "design")
-    assert ds.meta["closed_loop"]["loop_frames"] == bench.n_frames and ds.u.shape[:2] == (4, bench.n_frames + 1)
-    assert np.array_equal(ds.u_hat[:, 0], bench.default_initial_estimate(4).astype(np.float32))
-    stream = StreamingObserver(bench, ds.u_hat[:, 0].astype(np.float64), y0=ds.y[:, 0])
-    labels = np.stack([stream.step(ds.y[:, k], ds.inputs[:, k])[:, :, 0] for k in range(1, bench.n_frames + 1)], 1)
-    want = ds.u_hat[:, 1:, :, 0]
-    assert np.linalg.norm(labels - want) / np.linalg.norm(want) < 1e-4
+    assert ds.meta["closed_loop"]["loop_frames"] == bench.closed_loop_frames and ds.u.shape[:2] == (4, bench.n_frames + 1)
+    assert ds.t_start.shape == (4,) and (ds.t_start > 0).any()
+    for i in range(4):  # the PDE observer from the window's first label, at the window's own time
+        stream = StreamingObserver(bench, ds.u_hat[i:i + 1, 0].astype(np.float64), y0=ds.y[i:i + 1, 0])
+        stream.n = int(round(ds.t_start[i] / bench.dt))
+        labels = np.stack([stream.step(ds.y[i:i + 1, k], ds.inputs[i:i + 1, k])[0, :, 0]
+                           for k in range(1, bench.n_frames + 1)])
+        want = ds.u_hat[i, 1:, :, 0]
+        assert np.linalg.norm(labels - want) / np.linalg.norm(want) < 1e-4, i
     pde_feedback = ds.u_hat[:, :-1, :, 0].astype(np.float64) @ bench.control_row()
     assert np.linalg.norm(ds.inputs[:, 1:, 0] - pde_feedback) / np.linalg.norm(pde_feedback) > 1e-3
 

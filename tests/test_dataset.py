@@ -117,3 +117,28 @@ def test_merge_concatenates_instances_and_refuses_mismatches(small, tmp_path):
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and words in lines[0], r.stderr
         assert not (tmp_path / "x.npz").exists()
+
+
+def test_instance_start_times_round_trip_merge_as_zeros_and_are_validated(small, tmp_path):
+    """`t_start` (a window of a long loop of a time-varying observer): saved and loaded as
+    given; merged with a file without one, that file's instances start at 0; negative or
+    misshapen start times are refused."""
+    import dataclasses
+
+    from sim.dataset import concatenate
+
+    base = small["rd-pt"]
+    late = dataclasses.replace(base, t_start=np.array([0.0, 0.6, 1.2, 2.4, 3.0]))
+    save(late, tmp_path / "late.npz")
+    back = load(tmp_path / "late.npz")
+    assert np.array_equal(back.t_start, late.t_start) and load_plain_has_none(base, tmp_path)
+    merged = concatenate([("late", back), ("plain", base)])
+    assert np.array_equal(merged.t_start, np.concatenate([late.t_start, np.zeros(5)]))
+    for bad in (np.array([0.0, -1.0, 0, 0, 0]), np.zeros(4), np.zeros(5, np.float32)):
+        with pytest.raises(DatasetError, match="t_start"):
+            save(dataclasses.replace(base, t_start=bad), tmp_path / "bad.npz")
+
+
+def load_plain_has_none(ds, tmp_path) -> bool:
+    save(ds, tmp_path / "plain.npz")
+    return load(tmp_path / "plain.npz").t_start is None

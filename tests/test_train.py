@@ -246,3 +246,20 @@ def test_a_fine_tune_resumes_from_a_shipped_models_run(tmp_path):
     assert meta["fine_tuned_from"]["model_sha256"] == file_hash(tmp_path / "shipped" / "model.pt")
     first = json.loads((tmp_path / "tuned" / "metrics.jsonl").read_text().splitlines()[0])
     assert first["test_rel_l2_20"] == pytest.approx(info.test_rel_l2, rel=0.25)  # 20 of its 100 test instances
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "feedforward"])
+def test_a_time_varying_model_holds_its_time_at_the_horizons_last_step(kind):
+    """As the runtime holds it (edge_runtime.runner): past (K - 1) h the model's output no longer
+    depends on t, so a window of a long loop (a dataset's t_start) trains what it sees there."""
+    from train.config import ModelConfig
+    from train.observers import FeedForwardObserver, RecurrentObserver
+
+    torch.manual_seed(0)
+    cls = RecurrentObserver if kind == "recurrent" else FeedForwardObserver
+    model = cls("rd-pt", 51, 1, 1, ModelConfig(kind, modes=4, width=8, layers=1, head=8, padding=2), time_varying=True)
+    model.norm.t_scale.fill_(0.6)
+    model.norm.h.fill_(0.006)
+    u, y = torch.randn(2, 51, 1), torch.randn(2, 1) if kind == "recurrent" else torch.randn(2, 5, 1)
+    out = {t: model(u, y, torch.full((2,), t)) for t in (0.3, 0.7, 2.0)}
+    assert torch.equal(out[0.7], out[2.0]) and not torch.allclose(out[0.3], out[0.7])

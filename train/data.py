@@ -32,6 +32,8 @@ class ObserverData:
         if ds.coeffs is not None:
             c = torch.from_numpy(ds.coeffs[sl].astype(np.float32))
             self.coeffs = c if c.ndim == 4 else c[:, None].expand(-1, len(ds.t), -1, -1)
+        # each instance's start time (a window of a long closed loop of a time-varying observer)
+        self.t_start = torch.from_numpy(np.zeros(ds.n) if ds.t_start is None else ds.t_start)[sl].float()
         self.time_varying = BENCHMARKS[ds.benchmark].time_varying
         self.global_n, self.rank, self.world = self.u_hat.shape[0], 0, 1
 
@@ -42,6 +44,7 @@ class ObserverData:
         self.rank, self.world = rank, world
         self.u, self.u_hat, self.y = self.u[rank::world], self.u_hat[rank::world], self.y[rank::world]
         self.params = {k: v[rank::world] for k, v in self.params.items()}
+        self.t_start = self.t_start[rank::world]
         if self.coeffs is not None:
             self.coeffs = self.coeffs[rank::world]
 

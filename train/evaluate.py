@@ -27,9 +27,9 @@ def _per_field(err: torch.Tensor, names) -> dict:
 @torch.no_grad()
 def _predict(model, kind, data: ObserverData, sl=slice(None), batch: int = 50):
     n = data.u_hat[sl].shape[0]
-    c = data.coeffs_of(sl)
+    c, ts = data.coeffs_of(sl), data.t_start[sl]
     outs = [predict_horizon(model, kind, data.u_hat[sl][b:b + batch, 0], data.y[sl][b:b + batch], data.h,
-                            None if c is None else c[b:b + batch]) for b in range(0, n, batch)]
+                            None if c is None else c[b:b + batch], ts[b:b + batch]) for b in range(0, n, batch)]
     return torch.cat(outs)
 
 
@@ -41,7 +41,7 @@ def one_step_error(model, kind, data: ObserverData, limit: int = 100) -> dict:
         k = data.frames
         u = data.u_hat[:n, :-1].reshape(n * k, *data.u_hat.shape[2:])
         y = data.y[:n, 1:].reshape(n * k, -1)
-        t = (torch.arange(k, dtype=torch.float32) * data.h).repeat(n)
+        t = (torch.arange(k, dtype=torch.float32)[None] * data.h + data.t_start[:n, None]).reshape(-1)
         c = data.coeffs_of(slice(n))
         c = None if c is None else c[:, 1:].reshape(n * k, *c.shape[2:])
         pred = torch.cat([model(u[b:b + 500], y[b:b + 500], t[b:b + 500], *(() if c is None else (c[b:b + 500],)))

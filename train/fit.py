@@ -118,7 +118,8 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
                 y, target = data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar][:, :, ::s]
             else:
                 y, target = data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
-            yield (lambda u0=u0, y=y, st=st: net(u0, y, st.float() * data.h)), target, len(idx)
+            t0 = data.t_start[rows] + st.float() * data.h
+            yield (lambda u0=u0, y=y, t0=t0: net(u0, y, t0)), target, len(idx)
     elif kind == "recurrent":
         length = rollout_length(cfg, epoch, k)
         per_instance = max(1, k // length)  # the same number of model steps per epoch for any length
@@ -132,7 +133,8 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
             ar = st[:, None] + torch.arange(1, length + 1)[None]
             u0, y, target = data.u_hat[rows, st], data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
             c = data.coeffs_of(rows[:, None], ar)
-            yield (lambda u0=u0, y=y, st=st, c=c: net(u0, y, st.float() * data.h, None, c)), target, len(idx)
+            t0 = data.t_start[rows] + st.float() * data.h
+            yield (lambda u0=u0, y=y, t0=t0, c=c: net(u0, y, t0, None, c)), target, len(idx)
     else:  # lstm: whole sequences from frame 0, teacher-forced (the paper) unless rollout > 1
         teacher = cfg.rollout <= 1
         for b in range(0, n, cfg.batch):
@@ -150,7 +152,7 @@ def horizon_error(model, kind, data: ObserverData, limit: int | None = None, bat
     errs = []
     for b in range(0, n, batch):
         sl = slice(b, min(n, b + batch))
-        pred = predict_horizon(model, kind, data.u_hat[sl, 0], data.y[sl], data.h, data.coeffs_of(sl))
+        pred = predict_horizon(model, kind, data.u_hat[sl, 0], data.y[sl], data.h, data.coeffs_of(sl), data.t_start[sl])
         errs.append(rel_l2_per_field(pred, data.u_hat[sl, 1:1 + pred.shape[1]]))
     model.train()
     return float(torch.cat(errs).mean())

@@ -106,6 +106,7 @@ class FeedForwardObserver(_Observer):
                  self._measurement_channels(y)[:, None, :, :].expand(b, nx, w, -1)]
         if self.uses_time:
             t0 = torch.zeros(b, dtype=y.dtype, device=y.device) if t0 is None else t0
+            t0 = torch.minimum(t0, n.t_scale - n.h)  # held as the runtime holds it (the recurrent step's note)
             parts.append((t0 / n.t_scale).reshape(b, 1, 1, 1).expand(b, nx, w, 1))
         out = self.net(torch.cat(parts, dim=-1))  # [B, nx, W, S]
         if self.config.residual:
@@ -156,6 +157,9 @@ class RecurrentObserver(_Observer):
         parts = [u.reshape(b, self.nx, self.states), m[:, None, :].expand(b, self.nx, -1)] + ([c] if c is not None else [])
         if self.uses_time:
             t = torch.zeros(b, dtype=m.dtype, device=m.device) if t is None else t
+            # held at the training horizon's last step, as the runtime holds it (edge_runtime.runner):
+            # a window of a long loop (a dataset's t_start) trains what the model sees there
+            t = torch.minimum(t, self.norm.t_scale - self.norm.h)
             parts.append((t / self.norm.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))
         out = self.net(torch.cat(parts, dim=-1)).reshape(b, self.nx * self.states)
         return out + u if self.config.residual else out
