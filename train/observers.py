@@ -42,7 +42,7 @@ class Normalizer(nn.Module):
         self.register_buffer("d_mean", torch.zeros(derived))
         self.register_buffer("d_std", torch.ones(derived))
         self.register_buffer("t_scale", torch.ones(()))  # the horizon T: time channels are t / T
-        self.register_buffer("h", torch.ones(()))  # the frame interval
+        self.register_buffer("h", torch.zeros(()))  # the frame interval (set by fit; 0: the time hold is at T)
 
     def fit(self, u_hat, y, derived, horizon: float, h: float, coeffs=None):
         """u_hat [..., S], y [..., M], derived [..., D], coeffs [..., P] or None (float tensors)."""
