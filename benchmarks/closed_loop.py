@@ -121,12 +121,13 @@ def inprocess_fault_loop(bench, info, u0, shadow: bool, length: int | None = Non
             "frames": len(norms) - 1, **({"gated": sum(s["monitor"]["gated"] for s in plants)} if gate else {})}
 
 
-def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: float | None = None) -> dict:
+def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: float | None = None,
+               daemon_args: tuple = ()) -> dict:
     """Daemon and plant node as processes on loopback, at the benchmark's native rate (or
     `rate` frames per second); `benchmarks/ramp_metering.py` runs arz's through it too."""
     endpoint = loopback_endpoint()
     daemon = Process("run", "--model", str(info.path), "--control", "--backend", backend, "-l", endpoint,
-                     "--id", "loop", "--stale-after", "60")
+                     "--id", "loop", "--stale-after", "60", *daemon_args)
     try:
         daemon.client(endpoint).close()
         with tempfile.TemporaryDirectory() as tmp:

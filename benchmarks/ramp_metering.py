@@ -9,7 +9,7 @@ at the road's equilibrium, `edge_runtime.control.RoadObserver`, and not); the PD
 in the plant; the meter saturated at 5 % of q* (the smallest road's).  Per row, over the roads: the deviation's norm
 ratio at 300 s (mean, worst), its decay rate after the slowest road's rest time t_f (mean), the
 effort int U^2 dt (mean), diverged roads.  Then the loop over Zenoh (`--zenoh`, default on): the
-daemon (`run --control`, onnx and classical) and `edge-observer plant --benchmark arz` as
+daemon (`run --control`, onnx with and without `--anchor`, and classical) and `edge-observer plant --benchmark arz` as
 processes on loopback, the road of seed `--seed`, at the native rate (a frame every 2 s: 300 s
 each) and 25x faster.  Writes results/ramp-metering.md and .json.
 """
@@ -79,11 +79,14 @@ def main(argv=None) -> int:
         opened = simulate_ramp_loop(node.bench, node.frame(None), "open", FRAMES).norms[0]
         out["zenoh_open_norm_ratio"] = float(opened[-1] / opened[0])  # the same road, U = 0, in process
         out["zenoh"] = {}
-        for backend, speed in (("onnx", 1), ("classical", 1), ("onnx", 25), ("classical", 25)):
-            label = f"{'neural (' + model.path.name + ')' if backend == 'onnx' else 'PDE observer'}, " \
-                    f"{'native rate' if speed == 1 else f'{speed}x real time'}"
+        for backend, anchor, speed in (("onnx", True, 1), ("classical", False, 1), ("onnx", True, 25),
+                                       ("onnx", False, 25), ("classical", False, 25)):
+            who = f"neural ({model.path.name}{', --anchor' if anchor else ', not anchored'})" if backend == "onnx" \
+                else "PDE observer"
+            label = f"{who}, {'native rate' if speed == 1 else f'{speed}x real time'}"
             t0 = time.perf_counter()
-            out["zenoh"][label] = z = zenoh_loop("arz", model, args.seed, backend, rate=speed / roads.h)[0]
+            out["zenoh"][label] = z = zenoh_loop("arz", model, args.seed, backend, rate=speed / roads.h,
+                                                 daemon_args=("--anchor",) if anchor else ())[0]
             print(f"zenoh {label}: {json.dumps(z)} ({time.perf_counter() - t0:.1f} s)", flush=True)
     (RESULTS / "ramp-metering.json").write_text(json.dumps(out, indent=1))
     lines = [f"{args.n} fresh arz-var roads (seed {args.seed}), the paper's 10 % waves, {out['horizon_s']:g} s; the "
@@ -95,7 +98,7 @@ def main(argv=None) -> int:
                      f"{r['effort_mean']:.3g} | {r['diverged']}/{args.n} |")
     if "zenoh" in out:
         lines += ["", f"Over Zenoh (daemon `run --model {model.path.name} --control` + `edge-observer plant --benchmark "
-                  f"arz --seed {args.seed}`, loopback; the daemon's neural observer is not anchored; the same road open: "
+                  f"arz --seed {args.seed}`, loopback; the same road open: "
                   f"{out['zenoh_open_norm_ratio']:.2e}):", "",
                   "| observer, rate | frames | seconds | norm ratio at 300 s | inputs applied | loop latency p50 / p99 (ms) |",
                   "|---|---|---|---|---|---|"]

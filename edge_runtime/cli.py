@@ -114,6 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "re-solved at every coefficient update); neural-gains: the PDE observer with gains from --gains")
     r.add_argument("--gains", default=None, metavar="MODEL", help="--backend neural-gains: the gains model, shipped "
                    "name or .onnx path (default <benchmark>-gains)")
+    r.add_argument("--anchor", action="store_true", help="onnx, a model conditioned on its plant's coefficients "
+                   "(arz-var): anchor each step at the plant's equilibrium, so that it is a fixed point (a closed loop)")
     r.add_argument("--hop", type=POSITIVE_INT, default=None, help="feed-forward: frames a window advances (default W)")
     r.add_argument("--threads", type=_number(int, 1, 256), default=1, help="onnxruntime intra-op threads")
     r.add_argument("--rerun-save", default=None, metavar="FILE.rrd")
@@ -372,7 +374,7 @@ def _run(args, parser) -> int:
                              f"--cluster): not -m {args.mode}")
         args.mode = "client"
     conf = build_config(args.zenoh_config, args.listen, args.connect, args.mode)
-    config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, gains=args.gains, hop=args.hop,
+    config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, gains=args.gains, anchor=args.anchor, hop=args.hop,
                           threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
                           max_batch=args.max_batch, frame_interval=args.frame_interval,
                           daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,

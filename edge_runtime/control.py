@@ -137,36 +137,28 @@ class LoopObserver:
 class RoadObserver:
     """A model conditioned on a road's constants (arz-var) as `sim.arz_ramp`'s neural observer:
     the metered flow reaches it through the measurement (y_out), so it takes no input channel.
+    It is the daemon's own observer (`observers.RecurrentOnnx`), one road.
 
-    `anchored` (default): each step subtracts the model's own step at the road's equilibrium,
-    u_{k+1} = G(u_k, y, c) - G(u*, y*, c) + u*, so that the equilibrium is a fixed point, as it is
-    of the PDE observer.  A loop drives the road to its equilibrium, where the model's small
-    bias there (about 1e-3 of the field) would be all the feedback sees; anchored, the loop ends
-    5-150x lower (docs/closed-loop.md), for one more call a step."""
+    `anchored` (default; the daemon's `--anchor`): each step is anchored at the road's
+    equilibrium, u_{k+1} = G(u_k, y, c) + u* - G(u*, y*, c), so that the equilibrium is a fixed
+    point, as it is of the PDE observer.  A loop drives the road to its equilibrium, where the
+    model's small bias there (about 1e-3 of the field) would be all the feedback sees; anchored,
+    the loop ends 5-150x lower (docs/closed-loop.md)."""
 
     def __init__(self, info: ModelInfo, threads: int = 1, anchored: bool = True):
-        if info.kind != "recurrent" or info.coeff_names != ["rho_star", "v_star", "tau"]:
+        from edge_runtime.observers import RecurrentOnnx
+
+        if not is_road_model(info):
             raise ValueError(f"{info.path.name}: the ramp-metered loop needs a recurrent model conditioned on the "
                              "road's rho_star, v_star, tau (arz-var)")
-        self.info, self.runner, self.name = info, OnnxRunner(info, threads=threads), info.path.name
-        self.anchored = anchored
-        self.state = self.coeffs = self.equilibrium = self.y_equilibrium = None
-        self.frame = 0
+        self.info, self.name = info, info.path.name
+        self.observer = RecurrentOnnx(info, OnnxRunner(info, threads=threads), anchored)
 
     def start(self, u_hat0: np.ndarray, coeffs: np.ndarray) -> None:
         """u_hat0 [1, nx, 2]: the road's equilibrium (where its loop starts its estimate); coeffs
         [1, nx, 3] (rho*, v*, tau along x)."""
-        self.state = np.asarray(u_hat0, np.float32).copy()
-        self.coeffs, self.frame = np.asarray(coeffs, np.float32), 0
-        rho, v = self.coeffs[:, 0, 0], self.coeffs[:, 0, 1]
-        self.equilibrium = np.stack([np.broadcast_to(rho[:, None], self.state.shape[:2]),
-                                     np.broadcast_to(v[:, None], self.state.shape[:2])], axis=-1).astype(np.float32)
-        self.y_equilibrium = np.stack([rho * v, v, rho * v], axis=-1).astype(np.float32)  # y_q, y_v, y_out
+        self.observer.reset(np.asarray(u_hat0, np.float32)[0])
+        self.observer.set_coeffs(np.asarray(coeffs)[0])
 
     def step(self, y: np.ndarray) -> np.ndarray:
-        t = self.frame * self.info.h
-        out = self.runner.step(self.state, np.asarray(y, np.float32), t, self.coeffs)
-        if self.anchored:
-            out = out - self.runner.step(self.equilibrium, self.y_equilibrium, t, self.coeffs) + self.equilibrium
-        self.state, self.frame = out, self.frame + 1
-        return self.state.astype(np.float64)
+        return self.observer.push(np.asarray(y, np.float32)[0])[0][None].astype(np.float64)

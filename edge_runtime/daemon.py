@@ -53,6 +53,7 @@ class DaemonConfig:
     plants: list[str] = field(default_factory=list)  # serve only these (default: any valid id)
     backend: str = "onnx"  # or "classical", "neural-gains" (parameter-varying plants)
     gains: str | None = None  # neural-gains: the gains model (default: <benchmark>-gains)
+    anchor: bool = False  # onnx: a road model's steps anchored at each road's equilibrium (--anchor)
     hop: int | None = None  # feed-forward release step (default: the window)
     threads: int = 1  # onnxruntime intra-op threads
     max_plants: int = 64
@@ -149,6 +150,12 @@ class DaemonConfig:
             from edge_runtime.slot import ModelSlot
 
             ModelSlot.check_gains(info, self.gains)
+        if self.anchor:
+            from edge_runtime.observers import anchor_problem
+
+            problem = anchor_problem(info, self.backend)
+            if problem:
+                raise ValueError(f"--anchor: {problem}")
 
 
 class Daemon:
@@ -177,7 +184,7 @@ class Daemon:
             raise ValueError(f"--hop must be in 1..{info.window} for this model, got {config.hop}")
         # one runner (one onnxruntime session) for every plant: their frames are stepped together
         self.slot = ModelSlot.build(info, config.backend, config.hop, config.threads,
-                                    config.assurance if config.shadow else None, runner, config.gains)
+                                    config.assurance if config.shadow else None, runner, config.gains, config.anchor)
         self._next_slot: ModelSlot | None = None
         self.generation = 1
         self.bounds = value_bounds(info)

@@ -319,5 +319,6 @@ class ModelDir:
         except CandidateRefused as e:
             self.daemon.swap_refused(path.name, source, str(e))
             return
-        slot = ModelSlot.build(info, serving.backend, serving.hop, self.threads, serving.assurance, runner)
+        slot = ModelSlot.build(info, serving.backend, serving.hop, self.threads, serving.assurance, runner,
+                               anchor=serving.anchor)
         self.daemon.propose(slot, source, err)

@@ -77,15 +77,47 @@ class _Base:
         self.state = np.asarray(state, dtype=np.float32).reshape(self.info.nx, self.info.states).copy()
 
 
+def anchor_problem(info: ModelInfo, backend: str = "onnx") -> str | None:
+    """Why a plant of this model cannot be anchored at its equilibrium, or None."""
+    if backend != "onnx" or info.kind != "recurrent" or info.time_varying or not info.coeff_names:
+        return (f"anchors a time-invariant recurrent model conditioned on its plant's coefficients (arz-var) on the "
+                f"onnx backend, not {info.path.name} on {backend}")
+    return None
+
+
 class RecurrentOnnx(_Base):
-    def __init__(self, info: ModelInfo, runner: OnnxRunner):
+    """`anchored`: every step is G(u, y, c) + (u* - G(u*, y*, c)), u* the plant's equilibrium for
+    its coefficients (the benchmark's initial estimate: arz-var's (rho*, v*)) and y* what its
+    sensors read there, so the equilibrium is a fixed point, as it is of the PDE observer.  A
+    loop drives its plant there, where the model's own bias (about 1e-3 of arz-var's field)
+    would be all the feedback sees.  The offset is the coefficients' (computed when they
+    arrive, one call): nothing is added per frame but a sum."""
+
+    def __init__(self, info: ModelInfo, runner: OnnxRunner, anchored: bool = False):
         super().__init__(info)
-        self.runner = runner
+        self.runner, self.anchored = runner, anchored
+        self.offset: np.ndarray | None = None  # [nx, S]: u* - G(u*, y*, c) of the coefficients in force
+
+    def set_coeffs(self, values: np.ndarray) -> dict:
+        out = super().set_coeffs(values)
+        if self.anchored:
+            from sim import make_benchmark
+
+            t0 = time.perf_counter()
+            bench = make_benchmark(self.info.benchmark, self.info.meta["variant"], **coeff_kwargs(self.info, self.coeffs))
+            eq = bench.default_initial_estimate(1).astype(np.float32)
+            y_eq = bench.predicted_measurement(bench.from_frame(eq.astype(np.float64))).astype(np.float32)
+            self.offset = (eq - self.runner.step(eq, y_eq, 0.0, self.coeffs[None]))[0]
+            out["anchor_ms"] = (time.perf_counter() - t0) * 1e3
+        return out
+
+    def _anchor(self, state: np.ndarray) -> np.ndarray:
+        return state if self.offset is None else state + self.offset
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
         self._start(y)
-        self.state = self.runner.step(self.state[None], np.asarray(y)[None], self.frame * self.info.h,
-                                      None if self.coeffs is None else self.coeffs[None])[0]
+        self.state = self._anchor(self.runner.step(self.state[None], np.asarray(y)[None], self.frame * self.info.h,
+                                                   None if self.coeffs is None else self.coeffs[None])[0])
         self.frame += 1
         return [self.state]
 
@@ -108,8 +140,8 @@ class RecurrentOnnx(_Base):
             states = runner.step(np.stack([o.state for o in group]), np.stack([ys[i] for i in idx]),
                                  np.array([o.frame * h for o in group]), coeffs)
             for i, o, state in zip(idx, group, states):
-                o.state, o.frame = state, o.frame + 1
-                out[i] = [state]
+                o.state, o.frame = o._anchor(state), o.frame + 1
+                out[i] = [o.state]
         return out
 
 
@@ -346,7 +378,7 @@ def _captured(fn, *args):
 
 
 def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None, runner: OnnxRunner | None = None,
-                  threads: int = 1, gains_runner=None):
+                  threads: int = 1, gains_runner=None, anchor: bool = False):
     """One plant's observer; plants that share `runner` are stepped together."""
     if backend == "classical":
         return Classical(info)
@@ -354,7 +386,7 @@ def make_observer(info: ModelInfo, backend: str = "onnx", hop: int | None = None
         return NeuralGains(info, gains_runner)
     runner = runner or OnnxRunner(info, threads=threads)
     if info.kind == "recurrent":
-        return RecurrentOnnx(info, runner)
+        return RecurrentOnnx(info, runner, anchor)
     return WindowOnnx(info, runner, hop)
 
 

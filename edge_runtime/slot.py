@@ -28,11 +28,12 @@ class ModelSlot:
     hop: int | None = None
     assurance: AssuranceConfig | None = None  # None: no shadow
     gains_runner: object | None = None  # the neural-gains backend's GainsRunner (edge_runtime.gains)
+    anchor: bool = False  # onnx: each plant's step anchored at its equilibrium (observers.RecurrentOnnx)
 
     @classmethod
     def build(cls, info: ModelInfo, backend: str = "onnx", hop: int | None = None, threads: int = 1,
               assurance: AssuranceConfig | None = None, runner: OnnxRunner | None = None,
-              gains: str | None = None) -> "ModelSlot":
+              gains: str | None = None, anchor: bool = False) -> "ModelSlot":
         """A slot with its own runner (`threads` intra-op threads), unless one is given; the
         neural-gains backend opens the gains model `gains` (default: `<benchmark>-gains`)."""
         if backend == "neural-gains":
@@ -41,7 +42,7 @@ class ModelSlot:
             return cls(info, None, backend, hop, assurance, GainsRunner(cls.check_gains(info, gains), threads))
         if backend == "onnx" and runner is None:
             runner = OnnxRunner(info, threads=threads)
-        return cls(info, None if backend == "classical" else runner, backend, hop, assurance)
+        return cls(info, None if backend == "classical" else runner, backend, hop, assurance, anchor=anchor)
 
     @staticmethod
     def check_gains(info: ModelInfo, gains: str | None):
@@ -89,7 +90,8 @@ class ModelSlot:
 
     def observer(self):
         """A new plant's observer; plants of one slot share its runner (stepped together)."""
-        return make_observer(self.info, self.backend, self.hop, runner=self.runner, gains_runner=self.gains_runner)
+        return make_observer(self.info, self.backend, self.hop, runner=self.runner, gains_runner=self.gains_runner,
+                             anchor=self.anchor)
 
     def shadow(self) -> Shadow | None:
         return Shadow(Classical(self.info), self.assurance) if self.assurance is not None else None

@@ -232,3 +232,43 @@ def test_the_ramp_loop_over_loopback_damps_the_road(tmp_path):
     plant = status["plants"]["road"]
     assert plant["published"] == status["control"]["published"] == 150 and status["control"]["laws_built"] == 1
     assert plant["received"] > 150 and plant["rejected_total"] == 0  # the constants, sent until answered
+
+
+def test_the_daemons_anchored_road_observer_is_the_loops():
+    """`run --anchor` (onnx, arz-var-recurrent): a road fed its equilibrium's measurement stays
+    at its equilibrium (1e-6; not anchored the model's bias moves it), and on a metered loop's
+    measurements the daemon's estimates are `RoadObserver`'s anchored steps (1e-5); a model that
+    is not conditioned on its plant's coefficients is refused in one line."""
+    from edge_runtime.control import RoadObserver
+    from edge_runtime.daemon import DaemonConfig
+    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.model import read_model
+    from edge_runtime.protocol import encode_frame
+    from sim.arz_ramp import metered_road
+
+    info = read_model("arz-var-recurrent")
+    node = metered_road(seed=7)
+    road = node.bench
+    eq = road.default_initial_estimate(1)
+    y_eq = road.measure(road.from_frame(eq))[0]
+    loop = simulate_ramp_loop(road, road.to_frame(node.x), "pde", 30)
+    ends = {}
+    for anchored in (True, False):
+        d = InProcessDaemon(info, DaemonConfig(daemon_id="a", anchor=anchored, stale_after=600.0))
+        for plant, ys in (("still", np.repeat(y_eq[None], 30, axis=0)), ("loop", loop.y[0, 1:])):
+            d.put(d.daemon.keys.key(plant, "coeffs"), encode_frame(0, 0.0, node.coeffs.reshape(-1)))
+            d.drain()
+            for k, y in enumerate(ys, start=1):
+                d.put(d.daemon.keys.key(plant, "y"), encode_frame(k, k * road.h, y))
+            d.drain()
+        ends[anchored] = {p: np.stack([f.values for f in d.frames(p, "estimate")]) for p in ("still", "loop")}
+    still = ends[True]["still"].reshape(30, road.nx, 2)
+    assert np.abs(still - eq).max() < 1e-6 * np.abs(eq).max()
+    assert np.abs(ends[False]["still"].reshape(30, road.nx, 2) - eq).max() > 1e-5 * np.abs(eq).max()
+    ref = RoadObserver(info)
+    ref.start(eq, node.coeffs[None])
+    want = np.stack([ref.step(y[None])[0] for y in loop.y[0, 1:]])
+    got = ends[True]["loop"].reshape(30, road.nx, 2)
+    assert np.abs(got - want).max() < 1e-5 * np.abs(want).max()
+    with pytest.raises(ValueError, match="--anchor"):
+        DaemonConfig(daemon_id="a", anchor=True).check_model(read_model("arz-recurrent"))
