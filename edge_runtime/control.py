@@ -49,7 +49,7 @@ def control_problem(info: ModelInfo) -> str | None:
 class RoadLaw:
     """The ramp meter's minimum-time law (`sim.arz_ramp.MinimumTimeLaw`) for each road, from
     the road's own constants: v~_L = k_rho . (rho - rho*) + k_v . (v - v*).  A road's row is
-    built when its constants are first seen or change (about 0.2 s of numpy: once per road, not
+    built when its constants are first seen or change (about 6 ms of numpy: once per road, not
     per frame)."""
 
     def __init__(self):

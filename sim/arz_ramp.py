@@ -77,32 +77,42 @@ class MinimumTimeLaw:
         self.k_v = np.stack([r[1] for r in rows])
 
     def _row(self, i: int, cfl: float):
+        """Road i's row.  The predictor is linear: the state S = [w~; v~] on the grid steps as
+        S_{k+1} = A S_k (w~ moves right at v* and decays, what enters at x = 0 is r0 v~(0); v~
+        moves left at |lambda2|, forced by -w~ / tau; linear interpolation at the feet of the
+        characteristics), and the law is the path integral sum_k q_k c_k . S_k of w~ at the
+        points x = L - |lambda2| k dt (trapezoid weights q_k, interpolation rows c_k).  From S_0
+        = I the row is sum_k q_k c_k A^k, summed backwards (Horner) with A^T applied to one
+        vector a step: O(steps nx^2) instead of carrying every basis state."""
         b = self.bench
         c1, c2, p1, sigma = (a[i] for a in b.characteristics())
         x, dx, length, nx = b.x, b.dx, b.p.L, b.nx
         r0 = -c2 / c1  # w~(0) = (lambda2 / v*) v~(0)
         steps = int(np.ceil(length / c2 / (cfl * dx / max(c1, c2))))
         dt = length / c2 / steps
-        w = np.hstack([np.eye(nx), np.zeros((nx, nx))])  # the predicted w~, v~ of each basis state
-        v = np.hstack([np.zeros((nx, nx)), np.eye(nx)])  # (columns: w~ at node j, then v~ at node j)
 
-        def at(f, xq):  # linear interpolation of the rows of f at the points xq
+        def interp(xq):  # [len(xq), nx]: linear interpolation on the grid at the points xq
             j = np.clip(np.searchsorted(x, xq) - 1, 0, nx - 2)
-            s = ((xq - x[j]) / dx)[:, None]
-            return (1 - s) * f[j] + s * f[j + 1]
+            s = (xq - x[j]) / dx
+            m = np.zeros((len(xq), nx))
+            m[np.arange(len(xq)), j] += 1 - s
+            m[np.arange(len(xq)), j + 1] += s
+            return m
 
-        acc = np.zeros(2 * nx)
-        for k in range(steps + 1):  # trapezoid rule along the path x = L - |lambda2| s
-            acc += (0.5 if k in (0, steps) else 1.0) * dt * sigma * at(w, np.array([length - c2 * k * dt]))[0]
-            if k == steps:
-                break
-            back = x - c1 * dt  # w~ moves right (what enters at x = 0 is r0 v~(0)), decaying
-            w_next = np.where((back >= 0)[:, None], at(w, np.maximum(back, 0.0)), r0 * v[0][None]) * np.exp(-sigma * dt)
-            ahead = x + c2 * dt  # v~ moves left, forced by w~; what enters at x = L (the law's own output) is not
-            v = np.where((ahead <= length)[:, None], at(v, np.minimum(ahead, length)), 0.0) - sigma * dt * w  # needed within T2
-            w = w_next
-        a_w, a_v = acc[:nx], acc[nx:]
-        return p1 * a_w, a_w + a_v  # w~ = v~ + p' rho~
+        back, ahead = x - c1 * dt, x + c2 * dt
+        inside_b, inside_a = back >= 0, ahead <= length
+        decay = np.exp(-sigma * dt)
+        b_w = interp(np.maximum(back, 0.0)) * inside_b[:, None] * decay  # w~ from w~
+        b_v = np.zeros((nx, nx))
+        b_v[~inside_b, 0] = r0 * decay  # w~ entering at x = 0 from v~(0)
+        f_v = interp(np.minimum(ahead, length)) * inside_a[:, None]  # v~ from v~ (nothing enters at x = L)
+        paths = interp(length - c2 * dt * np.arange(steps + 1))  # [steps + 1, nx]
+        weights = np.full(steps + 1, dt * sigma)
+        weights[[0, steps]] *= 0.5
+        lam_w, lam_v = weights[steps] * paths[steps], np.zeros(nx)
+        for k in range(steps - 1, -1, -1):  # lam <- q_k c_k + A^T lam
+            lam_w, lam_v = weights[k] * paths[k] + b_w.T @ lam_w - sigma * dt * lam_v, b_v.T @ lam_w + f_v.T @ lam_v
+        return p1 * lam_w, lam_w + lam_v  # w~ = v~ + p' rho~
 
     def of_road(self, i: int, road: RampMeteredArz) -> "MinimumTimeLaw":
         """Road i's law alone, for `road` (that road's own one-instance benchmark)."""
