@@ -26,9 +26,10 @@ from edge_runtime.model import ModelInfo
 from edge_runtime.protocol import encode_frame
 from edge_runtime.runner import OnnxRunner
 from edge_runtime.sinks import SinkBase
+from sim.arz_var import ArzVar
 
 
-ROAD_COEFFS = ["rho_star", "v_star", "tau"]  # a road-conditioned model's (arz-var): the ramp meter's law
+ROAD_COEFFS = list(ArzVar.coeff_names)  # a road-conditioned model's (arz-var): the ramp meter's law
 ROAD_LAWS_KEPT = 10_000  # plants whose law rows the sink keeps (least recently used go first)
 
 

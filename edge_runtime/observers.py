@@ -307,10 +307,13 @@ class Classical(_Base):
         75x, and the nodes beside it follow within a frame).  None before the stream started."""
         if self.stream is None:
             return None
-        m = self.info.measurements
         with np.errstate(all="ignore"):
             pred = self.stream.bench.predicted_measurement(self.stream.state, self.last_inputs)
-        return np.concatenate([pred.reshape(-1), np.asarray(values, np.float64).reshape(-1)[m:]])
+        return self._with_measurements(values, pred)
+
+    def _with_measurements(self, values, y) -> np.ndarray:
+        """A frame's values with its measurements replaced by y (its inputs kept)."""
+        return np.concatenate([np.reshape(y, -1), np.asarray(values, np.float64).reshape(-1)[self.info.measurements:]])
 
     def predict(self, values) -> tuple[list[np.ndarray], np.ndarray]:
         """The frame without its measurements: the estimate carried by the model alone
@@ -321,8 +324,7 @@ class Classical(_Base):
         self.state = frame[0].astype(np.float32)
         self.last_inputs = w
         self.frame += 1
-        m = self.info.measurements
-        return [self.state], np.concatenate([y_pred.reshape(-1), np.asarray(values, np.float64).reshape(-1)[m:]])
+        return [self.state], self._with_measurements(values, y_pred)
 
     def push(self, y: np.ndarray) -> list[np.ndarray]:
         y, w = self._split(y)

@@ -185,25 +185,25 @@ class MeteredRoad:
     `u_max` saturates the meter's flow.  The meter's local loop runs inside
     `substep` at the solver's step, as in `meter_frame`.  What the node publishes: y alone (the
     metered flow reaches the observer through y_out, so the frame carries no input) and the
-    road's constants (`coeffs` [nx, 3], the conditioned model's input)."""
+    road's constants (`coeffs` [nx, 3], the conditioned model's input: `stated`'s, by default the
+    road's own)."""
 
     inputs = 1  # values in a `u` frame: v~_L
     input_in_frame = False
 
-    def __init__(self, road: RampMeteredArz, u0: np.ndarray, u_max: float | None = None):
+    def __init__(self, road: RampMeteredArz, u0: np.ndarray, u_max: float | None = None,
+                 stated: RampMeteredArz | None = None):
         if road.rho_star.shape[1] != 1:
             raise ValueError("a metered road node runs one road")
         self.bench, self.u_max = road, u_max
         self.x = road.from_frame(np.asarray(u0, np.float64).reshape(1, road.nx, 2))
         self.y = road.measure(self.x)
         self.n = 0
-        self.coeffs = road.instance_coeffs()[0]
-        self.flows: list[float] = []
+        self.coeffs = (stated or road).instance_coeffs()[0]
 
     def substep(self, held: np.ndarray) -> None:
-        self.x, self.y, u = meter_step(self.bench, self.bench, self.x, self.n, self.y, held[:, 0], self.u_max)
+        self.x, self.y, _ = meter_step(self.bench, self.bench, self.x, self.n, self.y, held[:, 0], self.u_max)
         self.bench.check_state(self.x, self.n, "plant")
-        self.flows.append(float(u[0]))
         self.n += 1
 
     def measure(self, held: np.ndarray) -> np.ndarray:
@@ -227,17 +227,18 @@ def metered_road(seed: int | None = None, dataset=None, instance: int = 0, distu
     if dataset is None:
         rng = np.random.default_rng(seed or 0)
         stated = ArzVar.sample_instance_params(rng, 1)
-        u0 = RampMeteredArz(**stated).sample_initial_state(rng, 1, "paper")
+        road = RampMeteredArz(**stated)
+        u0 = road.sample_initial_state(rng, 1, "paper")
     else:
         if dataset.benchmark != "arz-var" or dataset.coeffs is None:
             raise ValueError(f"a metered road takes an arz-var dataset (its roads' constants), not {dataset.benchmark}")
         c = dataset.coeffs[instance] if dataset.coeffs.ndim == 3 else dataset.coeffs[instance, 0]
-        stated = {n: c[0, j:j + 1].astype(np.float64) for j, n in enumerate(("rho_star", "v_star", "tau"))}
+        stated = {n: c[0, j:j + 1].astype(np.float64) for j, n in enumerate(ArzVar.coeff_names)}
+        road = RampMeteredArz(**stated)
         u0 = dataset.u[instance, :1].astype(np.float64)
-    true = dict(stated, tau=stated["tau"] * (1 + MISMATCH)) if disturbance == "mismatch" else stated
-    road = MeteredRoad(RampMeteredArz(**true), u0, u_max)
-    road.coeffs = RampMeteredArz(**stated).instance_coeffs()[0]  # what it states, not what it is
-    return road
+    if disturbance == "mismatch":  # it states its constants, not what it is
+        return MeteredRoad(RampMeteredArz(**dict(stated, tau=stated["tau"] * (1 + MISMATCH))), u0, u_max, stated=road)
+    return MeteredRoad(road, u0, u_max)
 
 
 FEEDBACKS = ("state", "pde", "neural", "open")

@@ -65,6 +65,10 @@ class ObserverData:
     def shape(self) -> tuple[int, int, int]:  # nx, S, M
         return self.u_hat.shape[2], self.u_hat.shape[3], self.y.shape[2]
 
+    def start_times(self, rows, starts) -> torch.Tensor:
+        """The times of frames `starts` of instances `rows` (their `t_start` plus the frame's)."""
+        return self.t_start[rows] + starts.float() * self.h
+
     def coeffs_of(self, rows, frames=None):
         """Coefficients of instances `rows` at frames `frames` (None: all), or None."""
         if self.coeffs is None:

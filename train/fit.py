@@ -118,7 +118,7 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
                 y, target = data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar][:, :, ::s]
             else:
                 y, target = data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
-            t0 = data.t_start[rows] + st.float() * data.h
+            t0 = data.start_times(rows, st)
             yield (lambda u0=u0, y=y, t0=t0: net(u0, y, t0)), target, len(idx)
     elif kind == "recurrent":
         length = rollout_length(cfg, epoch, k)
@@ -133,7 +133,7 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
             ar = st[:, None] + torch.arange(1, length + 1)[None]
             u0, y, target = data.u_hat[rows, st], data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
             c = data.coeffs_of(rows[:, None], ar)
-            t0 = data.t_start[rows] + st.float() * data.h
+            t0 = data.start_times(rows, st)
             yield (lambda u0=u0, y=y, t0=t0, c=c: net(u0, y, t0, None, c)), target, len(idx)
     else:  # lstm: whole sequences from frame 0, teacher-forced (the paper) unless rollout > 1
         teacher = cfg.rollout <= 1
