@@ -407,12 +407,13 @@ def _run(args, parser) -> int:
             from edge_runtime.rerun_sink import RerunSink
 
             try:
-                sinks.append(RerunSink(info, args.rerun_save, args.rerun_connect))
+                sinks.append(RerunSink(info, args.rerun_save, args.rerun_connect, control=args.control))
             except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
                 raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
         daemon = Daemon(transport, info, config, sinks, notifier=notifier)
         if control is not None:  # a road's law takes the road's constants in force
             control.coeffs_of = daemon.coeffs_of
+            control.downstream = sinks[sinks.index(control) + 1:]
         if models_dir is not None:
             daemon.attach_models(ModelDir(daemon, models_dir, args.model_poll, args.threads))
         metrics = MetricsServer(daemon, args.metrics, args.metrics_plants) if args.metrics else None

@@ -7,7 +7,9 @@ from sim is needed), saturated at `--u-max`, put on `<prefix>/<plant>/u` with th
 seq and t.  A road model's (arz-var) U is the road's outlet-speed target v~_L, by the ramp
 meter's law of the road's own constants (`RoadLaw`; the meter turns it into a flow locally).  It follows the publisher in the sink list, so with `--shadow` it acts on the
 published estimate: the PDE observer's while the neural one is out of range.  A non-finite U
-is never sent (counted).  Worker thread only, like every sink.
+is never sent (counted).  Each U sent is handed to the sinks after it (`command`): Rerun draws
+the commanded U even where a plant's frame carries no input (a metered road's).  Worker thread
+only, like every sink.
 
 `LoopObserver`: a closed-loop ONNX model stepped by `sim.closed_loop.simulate_loop` (its
 `neural` feedback): `reset(n)`, `step(y [B, M], w [B, P]) -> [B, nx, S]`.  `RoadObserver`: a
@@ -88,6 +90,7 @@ class ControlSink(SinkBase):
         self.coeffs_of = coeffs_of  # may be set once the daemon exists (the CLI builds the sinks first)
         self.gain = None if self.road_law is not None else np.asarray(info.control_gain, np.float64)
         self.counters = collections.Counter()
+        self.downstream: list = []  # the sinks after this one, told each U sent (set by the CLI)
 
     def _u(self, plant, estimate) -> float:
         if self.road_law is not None:
@@ -107,6 +110,8 @@ class ControlSink(SinkBase):
             u = math.copysign(self.u_max, u)
         self.transport.put(self.keys.key(plant, "u"), encode_frame(seq, t, [u]))
         self.counters["published"] += 1
+        for sink in self.downstream:
+            sink.command(plant, seq, t, [u])
 
     def status(self) -> dict:
         return {"u_max": self.u_max, **{k: self.counters[k] for k in ("published", "saturated", "non_finite")},

@@ -19,7 +19,9 @@ class RerunSink:
     wants_truth = True  # it draws the true state beside the estimates
 
     def __init__(self, info, save: str | None = None, connect: str | None = None, app_id: str = "edge-observer",
-                 max_pending: int = 20000):
+                 max_pending: int = 20000, control: bool = False):
+        """`control`: the daemon runs a control sink (`--control`), whose commanded U is drawn."""
+        self.control = control
         self.pending: queue.Queue = queue.Queue(max_pending)
         self.dropped = 0
         self.thread = threading.Thread(target=self._drain, name="rerun-sink", daemon=True)
@@ -55,6 +57,9 @@ class RerunSink:
     def monitor(self, *args):
         self._submit(self._monitor, *args)
 
+    def command(self, *args):
+        self._submit(self._command, *args)
+
     def _init(self, info, save, connect, app_id):
         import rerun as rr
 
@@ -73,7 +78,8 @@ class RerunSink:
     def _blueprint(self):
         """The layout first: per plant (the first 8; then one view over all), the profiles of
         truth, published estimate, neural and PDE observer, and over time the divergence,
-        the health (0 neural, 1 classical) and the errors; for a closed-loop model, U."""
+        the health (0 neural, 1 classical) and the errors; in a closed loop, U: as applied (the
+        frame's inputs, a closed-loop model's) and as commanded (`--control`'s)."""
         import rerun.blueprint as rrb
 
         def plant_views(origin, name):
@@ -84,7 +90,8 @@ class RerunSink:
                                                    contents=["$origin/divergence", "$origin/health",
                                                              "$origin/error_vs_truth"]),
                                 *([rrb.TimeSeriesView(origin=origin, name=f"{name}: boundary input U",
-                                                      contents=["$origin/input/**"])] if self.info.input_names else []),
+                                                      contents=["$origin/input/**", "$origin/command/**"])]
+                                  if self.info.input_names or self.control else []),
                                 name=name)
 
         tabs = [plant_views(f"/plants/{p}", p) for p in self.plants[:8]] or [plant_views("/plants", "plants")]
@@ -105,6 +112,11 @@ class RerunSink:
         m = len(self.info.measurement_names)  # a closed-loop frame: the inputs applied follow
         for name, v in zip(self.info.input_names, values[m:]):
             self.rec.log(f"plants/{plant}/input/{name}", self.rr.Scalars(float(v)))
+
+    def _command(self, plant: str, seq: int, t: float, values):
+        self._time(seq, t)
+        for v in values:
+            self.rec.log(f"plants/{plant}/command/U", self.rr.Scalars(float(v)))
 
     def _estimate(self, plant: str, seq: int, t: float, state: np.ndarray, latency_s: float, flags: int = 0):
         if plant not in self.plants:

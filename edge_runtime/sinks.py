@@ -20,6 +20,7 @@ class Sink(Protocol):
     def estimate(self, plant: str, seq: int, t: float, estimate, latency_s: float, flags: int = 0) -> None: ...
     def monitor(self, plant: str, seq: int, t: float, d: float, source: int, u_nn, u_pde) -> None: ...
     def truth_frame(self, plant: str, seq: int, t: float, state) -> None: ...
+    def command(self, plant: str, seq: int, t: float, values) -> None: ...
     def close(self) -> None: ...
 
 
@@ -39,6 +40,9 @@ class SinkBase:
 
     def truth_frame(self, plant, seq, t, state):
         pass
+
+    def command(self, plant, seq, t, values):
+        """The inputs the control sink (`--control`) sent this plant for this estimate."""
 
     def close(self):
         pass

@@ -1,4 +1,5 @@
 """arz outlet ramp metering (issue 21): the metered plant, the minimum-time law, the closed loop."""
+import collections
 import json
 import subprocess
 import sys
@@ -211,7 +212,8 @@ def test_the_ramp_loop_over_loopback_damps_the_road(tmp_path):
     """`edge-observer plant --benchmark arz` + `run --model arz-var-recurrent --control`: the
     node states its road's constants until the first U answers, the daemon's U is that road's
     outlet-speed target (its law built once), and over 300 s of road time (25x real time) the
-    loop ends far below the open road (measured: 1.7e-3 against 0.2)."""
+    loop ends far below the open road (measured: 1.7e-3 against 0.2); Rerun draws each U the
+    daemon commanded, though the road's frames carry none."""
     from helpers import loopback_daemon
 
     from edge_runtime.launch import CLI
@@ -221,7 +223,9 @@ def test_the_ramp_loop_over_loopback_damps_the_road(tmp_path):
     opened = simulate_ramp_loop(road.bench, road.frame(None), "open", 150)
     open_ratio = opened.norms[0, -1] / opened.norms[0, 0]
     out = tmp_path / "traj.json"
-    with loopback_daemon("arz-var-recurrent", "ramp", "--control", "--stale-after", "600") as (endpoint, client):
+    rrd = tmp_path / "ramp.rrd"
+    with loopback_daemon("arz-var-recurrent", "ramp", "--control", "--stale-after", "600",
+                         "--rerun-save", str(rrd)) as (endpoint, client):
         r = subprocess.run([*CLI, "plant", "--benchmark", "arz", "--plant", "road", "--seed", "3", "--rate", "25",
                             "-e", endpoint, "--out", str(out)], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr[-600:]
@@ -232,6 +236,12 @@ def test_the_ramp_loop_over_loopback_damps_the_road(tmp_path):
     plant = status["plants"]["road"]
     assert plant["published"] == status["control"]["published"] == 150 and status["control"]["laws_built"] == 1
     assert plant["received"] > 150 and plant["rejected_total"] == 0  # the constants, sent until answered
+    from rerun.chunk import RrdReader
+
+    rows = collections.Counter()
+    for chunk in RrdReader(str(rrd)).stream().collect().stream():
+        rows[str(chunk.entity_path)] += chunk.num_rows
+    assert rows["/plants/road/command/U"] == 150 and "/plants/road/input/U" not in rows
 
 
 def test_the_daemons_anchored_road_observer_is_the_loops():

@@ -154,6 +154,7 @@ def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
     for chunk in RrdReader(str(tmp_path / "loop.rrd")).stream().collect().stream():
         rows[str(chunk.entity_path)] += chunk.num_rows
     assert rows["/plants/p/input/U"] == 400 and rows["/plants/p/y/y"] == 400  # Rerun shows U beside y
+    assert rows["/plants/p/command/U"] == 400  # and the U commanded, one per estimate
 
 
 def test_bad_control_usage_exits_2_in_one_line(models, tmp_path):
