@@ -16,7 +16,11 @@ onnxruntime) and no feedback, on fresh instances.
    under the same faults (the fallback);
 5. the loop over Zenoh at the benchmark's native rate: `edge-observer run --control` and
    `edge-observer plant` as processes on loopback, measured loop latency and norm ratio, with
-   the neural observer and with the PDE observer (`--backend classical`).
+   the neural observer and with the PDE observer (`--backend classical`);
+6. `sensitivity`: what the final-norm goal asks of an observer.  An exact observer whose
+   estimate carries a relative error eps ||u|| phi (phi: a unit mode, sin(pi x) or sin(2 pi x))
+   feeds the same law; its final norm over the exact observer's, against eps; and the neural
+   loop's own relative estimate error after the first T (its norm and its sin(pi x) part).
 Writes results/closed-loop.md and results/closed-loop.json, and the figure
 results/closed-loop.png (state norm over time for the four feedbacks, and U).  `--parts`
 reruns some parts only, `--benches` some benchmarks (merged into the JSON; the figure is redrawn
@@ -42,12 +46,14 @@ from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame
 from sim import make_benchmark
 from sim.closed_loop import ActuatedPlant, simulate_loop
+from sim.kernels import trapezoid_weights
 
 SEED = 2101  # fresh instances (the training data used seeds 31-33 and 41-43)
 DELAYS = (0, 1, 2, 3, 4, 6, 8, 12, 16, 24)
 FAULT_FRAME, FAULT_GAIN = 50, 10.0
 FAULTS = {"permanent": None, "3-frame burst": 3, "10-frame burst": 10}  # frames at 10x (None: to the end)
-PARTS = ("feedback", "delay", "disturbance", "fault", "fault_pde", "zenoh")
+PARTS = ("feedback", "delay", "disturbance", "fault", "fault_pde", "zenoh", "sensitivity")
+ERRORS = (-6e-2, -1e-2, -3e-3, -1e-3, 1e-3, 1e-2, 6e-2)  # relative estimate errors of the sensitivity part
 THRESHOLD = 0.02  # the fallback threshold of the fault study
 GATE = 2.0  # its innovation gate (--innovation-gate)
 
@@ -72,6 +78,45 @@ def summary(res) -> dict:
             "stable": int(np.sum(ratios < 1)), "diverged": int(sum(r["diverged_at_s"] is not None for r in rows)),
             "decay_rate_median": float(np.median([r["decay_rate"] for r in rows])),
             "effort_median": float(np.median([r["effort"] for r in rows])), "n": len(rows)}
+
+
+class ErredObserver:
+    """An exact observer (a copy of the plant, given the same inputs: the loop is undisturbed)
+    whose estimate is the state plus eps ||u|| phi: `simulate_loop`'s neural feedback."""
+
+    def __init__(self, bench, u0, eps: float, phi: np.ndarray):
+        self.bench, self.u0, self.eps = bench, u0, eps
+        self.phi = phi / np.sqrt(phi**2 @ trapezoid_weights(bench.x))
+
+    def reset(self, n):
+        self.copy = ActuatedPlant(self.bench, self.u0)
+
+    def step(self, y, w):
+        self.copy.step(w)
+        frame = self.copy.frame(w)
+        return (frame + self.eps * self.copy.norm(w)[:, None] * self.phi[None])[:, :, None]
+
+
+def sensitivity(bench, u0, info) -> dict:
+    """Final norm over the exact observer's (median over the instances) for each error and mode;
+    the neural loop's relative estimate error after the first T (medians over frames, then
+    instances)."""
+    def final(eps, phi):
+        res = simulate_loop(bench, u0, "neural", bench.closed_loop_frames, neural=ErredObserver(bench, u0, eps, phi))
+        return np.array([r["norm_ratio"] for r in res.summary()])
+
+    modes = {"sin(pi x)": np.sin(np.pi * bench.x), "sin(2 pi x)": np.sin(2 * np.pi * bench.x)}
+    exact = final(0.0, modes["sin(pi x)"])
+    rows = {m: {f"{eps:+.0e}": float(np.median(final(eps, phi) / exact)) for eps in ERRORS} for m, phi in modes.items()}
+    res = loop(bench, u0, "neural", info)
+    late = res.t >= res.horizon_T
+    w = trapezoid_weights(bench.x)
+    err = res.estimates[:, late] - res.u[:, late]
+    size = np.sqrt(res.u[:, late] ** 2 @ w)
+    phi = modes["sin(pi x)"] / np.sqrt(modes["sin(pi x)"] ** 2 @ w)
+    return {"final_over_exact": rows,
+            "neural_late_error": float(np.median(np.median(np.sqrt(err**2 @ w) / size, axis=1))),
+            "neural_late_error_first_mode": float(np.median(np.median((err @ (w * phi)) / size, axis=1)))}
 
 
 def largest_delay(bench, u0, feedback, info) -> int | None:
@@ -208,6 +253,9 @@ def study(name: str, n: int, parts: tuple) -> tuple[dict, tuple | None]:
             if curves is not None and label == "neural":
                 curves[1]["neural over zenoh"] = np.asarray(zn)
             print(name, "zenoh", label, out["zenoh"][label], flush=True)
+    if "sensitivity" in parts:
+        out["sensitivity"] = sensitivity(bench, u0, info)
+        print(name, "sensitivity", out["sensitivity"], flush=True)
     return out, curves
 
 
@@ -248,6 +296,15 @@ def table(res: dict) -> str:
                 lines.append(f"| {label} | {z['rate_hz']:.0f} Hz | {z['frames']} in {z['seconds']:.1f} s | "
                              f"{z['norm_ratio']:.3g} | {z['u_applied']} | {lat.get('p50', float('nan')) * 1e3:.2f} / "
                              f"{lat.get('p99', float('nan')) * 1e3:.2f} |")
+        if "sensitivity" in r:
+            sv = r["sensitivity"]
+            lines += ["", "What the final-norm goal asks of an observer: an exact observer whose estimate is off by "
+                      "eps ||u|| phi, final norm over the exact observer's (median):", "",
+                      "| phi | " + " | ".join(f"eps {e:+.0e}" for e in ERRORS) + " |", "|---|" + "---|" * len(ERRORS)]
+            for m, row in sv["final_over_exact"].items():
+                lines.append(f"| {m} | " + " | ".join(f"{row[f'{e:+.0e}']:.3g}" for e in ERRORS) + " |")
+            lines += ["", f"The neural loop's estimate after the first T: relative error {sv['neural_late_error']:.2e} "
+                      f"(its sin(pi x) part {sv['neural_late_error_first_mode']:+.2e})."]
         lines.append("")
     return "\n".join(lines)
 

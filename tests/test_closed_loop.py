@@ -150,3 +150,24 @@ def test_the_gymnasium_environment(name):
     import gymnasium
 
     assert isinstance(gymnasium.make(f"edge_observer/{name}").unwrapped, BoundaryControlEnv)
+
+
+def test_the_studys_erred_observer_is_exact_at_zero_and_moves_the_loop_by_its_sign():
+    """benchmarks/closed_loop.py's sensitivity instrument: with eps = 0 its estimates are the
+    plant's frames (the loop is the state feedback's from frame 1); on rd-pt an estimate 1 %
+    short along sin(pi x) slows the loop (a weaker U), 1 % over speeds it."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("closed_loop_study",
+                                                  Path(__file__).parents[1] / "benchmarks" / "closed_loop.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    b = make_benchmark("rd-pt", "design")
+    u0 = b.sample_initial_state(np.random.default_rng(5), 2, "paper")
+    phi = np.sin(np.pi * b.x)
+    exact = simulate_loop(b, u0, "neural", 300, neural=study.ErredObserver(b, u0, 0.0, phi))
+    np.testing.assert_allclose(exact.estimates[:, 1:], exact.u[:, 1:], rtol=0, atol=1e-12 * np.abs(exact.u).max())
+    ends = {eps: simulate_loop(b, u0, "neural", 300, neural=study.ErredObserver(b, u0, eps, phi)).norms[:, -1]
+            for eps in (-1e-2, 0.0, 1e-2)}
+    assert np.all(ends[-1e-2] > 1.2 * ends[0.0]) and np.all(ends[1e-2] < ends[0.0] / 1.2), ends
