@@ -16,14 +16,14 @@ from sim.generate import IC_FAMILIES, generate
 PROG = "observer-sim"
 
 
-def _parse_overrides(name: str, items: list[str]) -> dict:
-    """--param KEY=VALUE pairs, typed by the benchmark's parameter dataclass."""
+def _parse_overrides(name: str, items: list[str], flag: str = "--param") -> dict:
+    """--param (or `flag`) KEY=VALUE pairs, typed by the benchmark's parameter dataclass."""
     fields = {f.name: f.type for f in dataclasses.fields(BENCHMARKS[name].params_class)}
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep:
-            raise ValueError(f"--param wants KEY=VALUE, got {item!r}")
+            raise ValueError(f"{flag} wants KEY=VALUE, got {item!r}")
         if key not in fields:
             raise ValueError(f"{name} has no parameter {key!r} (known: {', '.join(fields)})")
         kind = {"int": int, "float": float}.get(str(fields[key]), str)
@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "loop visits, labelled by the PDE observer), or the probing input alone (open); rd-exp and rd-pt; arz-var: "
                    "roads with the outlet ramp meter's law on the PDE observer's or a neural estimate (pde, neural)")
     g.add_argument("--model", default=None, help="--control neural: a closed-loop model's name or path, as run takes")
+    g.add_argument("--teacher", action="append", default=[], metavar="KEY=VALUE",
+                   help="--control neural: label each window from the neural estimate at its start with the PDE "
+                   "observer of these parameters (repeatable; DAgger's corrective labels), e.g. rd-pt freeze=0.5")
     g.add_argument("--excitation", type=float, default=None,
                    help="--control: the probing input's size relative to the feedback's initial |U| "
                    "(default 0.3 for pde, 1 for open)")
@@ -120,8 +123,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.control is not None and args.benchmark == "arz-var":  # metered roads (sim/arz_ramp.py)
                 from sim.arz_ramp import metered_dataset
 
-                if overrides or args.random_initial_estimate or args.excitation is not None:
-                    raise ValueError("arz-var --control takes neither --param, --random-initial-estimate nor --excitation")
+                if overrides or args.random_initial_estimate or args.excitation is not None or args.teacher:
+                    raise ValueError("arz-var --control takes neither --param, --random-initial-estimate, --excitation "
+                                     "nor --teacher")
                 neural = _loop_observer(args.benchmark, args.control, args.model, "--control")
                 ds = metered_dataset(args.n, args.seed, args.control, neural=neural, ic=args.ic)
             elif args.control is not None:
@@ -132,10 +136,12 @@ def main(argv: list[str] | None = None) -> int:
                 if args.excitation is not None and not args.excitation >= 0:
                     raise ValueError(f"--excitation must be >= 0, got {args.excitation:g}")
                 neural = _loop_observer(args.benchmark, args.control, args.model, "--control")
+                teacher = _parse_overrides(args.benchmark, args.teacher, "--teacher") if args.teacher else None
                 ds = generate_closed_loop(args.benchmark, args.n, args.seed, args.control, ic=args.ic,
-                                          variant=args.variant, excitation=args.excitation, neural=neural)
-            elif args.excitation is not None or args.model is not None:
-                raise ValueError("--excitation and --model go with --control")
+                                          variant=args.variant, excitation=args.excitation, neural=neural,
+                                          teacher=teacher)
+            elif args.excitation is not None or args.model is not None or args.teacher:
+                raise ValueError("--excitation, --model and --teacher go with --control")
             else:
                 ds = generate(args.benchmark, args.n, args.seed, ic=args.ic, variant=args.variant,
                               random_initial_estimate=args.random_initial_estimate, overrides=overrides,
@@ -231,7 +237,9 @@ def _merge(args) -> None:
             if not 1 <= n <= ds.n:
                 raise ValueError(f"{item}: N must be in 1..{ds.n} (the file's instances)")
             ds = dataclasses.replace(ds, u=ds.u[:n], u_hat=ds.u_hat[:n], y=ds.y[:n], params={k: v[:n] for k, v in ds.params.items()},
-                                     inputs=None if ds.inputs is None else ds.inputs[:n])
+                                     inputs=None if ds.inputs is None else ds.inputs[:n],
+                                     coeffs=None if ds.coeffs is None else ds.coeffs[:n],
+                                     t_start=None if ds.t_start is None else ds.t_start[:n])
         parts.append((item, ds))
     ds = concatenate(parts)
     _save(ds, args.out)

@@ -107,6 +107,22 @@ CLOSED_LOOP_DECADES = 2.5
 CLOSED_LOOP_EXCITATION = {"pde": 0.3, "neural": 0.0, "open": 1.0}
 
 
+def _teacher_labels(teacher, start: np.ndarray, y: np.ndarray, held: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """[n, window, nx]: the `teacher` benchmark's observer from `start` [n, nx] at each window's
+    first frame (its time: offset frames into the loop) over the window's measurements y
+    [n, window, M] and held inputs [n, window]."""
+    from sim.simulate import StreamingObserver
+
+    out = np.empty((len(start), y.shape[1], teacher.nx))
+    for i in range(len(start)):  # each window at its own time: one stream apiece
+        stream = StreamingObserver(teacher, start[i][None, :, None], y0=y[i, 0][None])
+        stream.n = int(offset[i]) * teacher.steps_per_frame
+        out[i, 0] = start[i]
+        for k in range(1, y.shape[1]):
+            out[i, k] = stream.step(y[i, k][None], held[i, k][None, None])[0, :, 0]
+    return out
+
+
 def excitation_signal(rng, n: int, t: np.ndarray, horizon: float, scale: np.ndarray) -> np.ndarray:
     """Smooth random inputs [n, len(t)]: four sines per instance, 0.5 to 8 cycles per horizon,
     random phases, N(0, 1/4) amplitudes, times `scale` [n]."""
@@ -117,7 +133,8 @@ def excitation_signal(rng, n: int, t: np.ndarray, horizon: float, scale: np.ndar
 
 
 def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic: str = "paper",
-                         variant: str = "design", excitation: float | None = None, neural=None) -> Dataset:
+                         variant: str = "design", excitation: float | None = None, neural=None,
+                         teacher: dict | None = None) -> Dataset:
     """Training data with the input channel: n instances of the benchmark's horizon under the
     PDE-observer state feedback plus a probing input (`feedback` "pde"), under the feedback of
     the `neural` observer (`neural`: the states a neural loop visits where its own errors have
@@ -127,7 +144,15 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     (`open`: inputs the observer did not cause), initial states scaled by
     10^U(-CLOSED_LOOP_DECADES, 0); labels: the PDE observer given the applied input (at frame
     rate, as the daemon's; a window's first label is where the PDE observer had got to);
-    `inputs[:, k]`: the input held over [t_{k-1}, t_k)."""
+    `inputs[:, k]`: the input held over [t_{k-1}, t_k).
+
+    `teacher` (with `neural`: parameter overrides, e.g. rd-pt's {"freeze": 0.5}): DAgger's
+    corrective labels.  Each window's labels start at the neural estimate of its first frame,
+    where the model's own errors took it, and follow the PDE observer of those parameters over
+    the window's measurements: how a certified observer returns from there.  (The PDE observer
+    itself is exact late in a loop, so its windows never show a return; rd-pt's own gain,
+    frozen at 0.7 T, kicks an error 15-fold in one frame, the gain frozen at 0.5 T shrinks it
+    to a fifth, without a kick.)"""
     from sim.closed_loop import simulate_loop
 
     if n < 1:
@@ -161,18 +186,25 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
 
     def cut(a):  # [n, frames + 1, ...] -> each instance's window [n, window, ...]
         return np.take_along_axis(a, pick.reshape(n, window, *([1] * (a.ndim - 2))), axis=1)
+    labels, labelled_by = cut(loop.pde_estimates), "PDE observer at frame rate, given the applied input"
+    if teacher:
+        if feedback != "neural":
+            raise ValueError("--teacher goes with --control neural (it labels a neural loop's windows)")
+        labels = _teacher_labels(make_benchmark(name, variant, **teacher), cut(loop.estimates)[:, 0], cut(loop.y),
+                                 cut(held), offset)
+        labelled_by = (f"the PDE observer with {', '.join(f'{k}={v:g}' for k, v in teacher.items())}, from the neural "
+                       "estimate at each window's first frame, given the applied input")
     meta = {
         **_meta(bench, name, variant, seed, ic, n, False, None),
         "input_names": list(bench.input_names), "source": "closed-loop",
         "closed_loop": {"feedback": feedback, "excitation": a, "amplitude_decades": CLOSED_LOOP_DECADES,
                         "control_damping": bench.control_damping,
-                        "labels": "PDE observer at frame rate, given the applied input",
-                        "loop_frames": frames,
+                        "labels": labelled_by, "loop_frames": frames,
                         # which neural loop the data is from (an observer object may not say)
                         **({"model": getattr(neural, "name", None)} if feedback == "neural" else {})},
     }
     return Dataset(bench.x.astype(np.float64), t.astype(np.float64), cut(loop.u)[..., None].astype(np.float32),
-                   cut(loop.pde_estimates)[..., None].astype(np.float32), cut(loop.y).astype(np.float32), meta, {},
+                   labels[..., None].astype(np.float32), cut(loop.y).astype(np.float32), meta, {},
                    cut(held)[..., None].astype(np.float32), None,
                    # a time-varying observer's window keeps its time: the dataset's t_start
                    (offset * bench.h).astype(np.float64) if feedback == "neural" and bench.time_varying else None)

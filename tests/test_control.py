@@ -222,6 +222,39 @@ def test_neural_loop_data_are_windows_of_the_models_own_loop_labelled_by_the_pde
     assert np.linalg.norm(ds.inputs[:, 1:, 0] - pde_feedback) / np.linalg.norm(pde_feedback) > 1e-3
 
 
+def test_teacher_labels_start_where_the_model_went_and_follow_the_named_observer(models, tmp_path):
+    """`generate --control neural --teacher freeze=0.5` (DAgger's corrective labels): the same
+    windows of the same loop as without it, each labelled from the model's own estimate at its
+    first frame by the PDE observer with those parameters, at the window's time; bad usage is
+    one line, exit 2."""
+    from sim.dataset import load
+    from sim.simulate import StreamingObserver
+
+    sim = [sys.executable, "-m", "sim.cli", "generate", "rd-pt", "--n", "3", "--seed", "4", "--control"]
+    plain, taught = tmp_path / "plain.npz", tmp_path / "taught.npz"
+    for out, extra in ((plain, []), (taught, ["--teacher", "freeze=0.5"])):
+        r = subprocess.run([*sim, "neural", "--model", str(models["rd-pt"].path), *extra, "--out", str(out)],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr[-400:]
+    a, b = load(plain), load(taught)
+    assert np.array_equal(a.y, b.y) and np.array_equal(a.inputs, b.inputs) and np.array_equal(a.t_start, b.t_start)
+    assert "freeze=0.5" in b.meta["closed_loop"]["labels"]
+    assert np.abs(a.u_hat[:, 0] - b.u_hat[:, 0]).max() > 1e-3 * np.abs(a.u_hat[:, 0]).max()  # not the PDE observer's
+    teacher = make_benchmark("rd-pt", "design", freeze=0.5)
+    for i in range(3):
+        stream = StreamingObserver(teacher, b.u_hat[i:i + 1, 0].astype(np.float64), y0=b.y[i:i + 1, 0])
+        stream.n = int(round(b.t_start[i] / teacher.dt))
+        labels = np.stack([stream.step(b.y[i:i + 1, k], b.inputs[i:i + 1, k])[0, :, 0] for k in range(1, teacher.n_frames + 1)])
+        want = b.u_hat[i, 1:, :, 0]
+        assert np.linalg.norm(labels - want) / np.linalg.norm(want) < 1e-4, i
+    for argv, words in ((["pde", "--teacher", "freeze=0.5"], "--teacher goes with --control neural"),
+                        (["neural", "--model", str(models["rd-pt"].path), "--teacher", "nope=1"], "no parameter 'nope'"),
+                        (["neural", "--model", str(models["rd-pt"].path), "--teacher", "freeze"], "--teacher wants KEY=VALUE")):
+        r = subprocess.run([*sim, *argv, "--out", str(tmp_path / "x.npz")], capture_output=True, text=True, timeout=60)
+        lines = [line for line in r.stderr.strip().splitlines() if "error" in line]
+        assert r.returncode == 2 and len(lines) == 1 and words in lines[0], (argv, r.stderr[-400:])
+
+
 def test_under_access_control_only_the_daemon_puts_u(models, tmp_path):
     """daemon-acl.json5: the plant node (a sensor) gets the daemon's U; a second sensor's U
     with the plant's own seqs (accepted without access control) never reaches it."""

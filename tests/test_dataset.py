@@ -1,5 +1,7 @@
 """Dataset files: generation determinism, round trip, and refusal of bad files."""
 import json
+import subprocess
+import sys
 import zipfile
 
 import numpy as np
@@ -122,7 +124,7 @@ def test_merge_concatenates_instances_and_refuses_mismatches(small, tmp_path):
 def test_instance_start_times_round_trip_merge_as_zeros_and_are_validated(small, tmp_path):
     """`t_start` (a window of a long loop of a time-varying observer): saved and loaded as
     given; merged with a file without one, that file's instances start at 0; negative or
-    misshapen start times are refused."""
+    misshapen start times are refused; `merge FILE:N` keeps the first N start times."""
     import dataclasses
 
     from sim.dataset import concatenate
@@ -134,6 +136,10 @@ def test_instance_start_times_round_trip_merge_as_zeros_and_are_validated(small,
     assert np.array_equal(back.t_start, late.t_start) and load_plain_has_none(base, tmp_path)
     merged = concatenate([("late", back), ("plain", base)])
     assert np.array_equal(merged.t_start, np.concatenate([late.t_start, np.zeros(5)]))
+    r = subprocess.run([sys.executable, "-m", "sim.cli", "merge", f"{tmp_path / 'late.npz'}:3", str(tmp_path / "late.npz"),
+                        "--out", str(tmp_path / "m.npz")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert np.array_equal(load(tmp_path / "m.npz").t_start, np.concatenate([late.t_start[:3], late.t_start]))
     for bad in (np.array([0.0, -1.0, 0, 0, 0]), np.zeros(4), np.zeros(5, np.float32)):
         with pytest.raises(DatasetError, match="t_start"):
             save(dataclasses.replace(base, t_start=bad), tmp_path / "bad.npz")
