@@ -74,3 +74,20 @@ def test_lstm_teacher_forcing_matches_rollout_on_its_own_predictions():
     rollout = model(u0, y)
     forced = model(u0, y, teacher=rollout)
     assert torch.allclose(rollout, forced, atol=1e-5)
+
+
+@pytest.mark.parametrize("nx", [50, 51])
+def test_a_homogeneous_step_is_scale_equivariant_over_fifty_decades(nx):
+    """G(a u, a y, a U) = a G(u, y, U) from a = 1e-25 (a stabilised loop's late signals, whose
+    squares underflow float32) to 1e25, in float32; zero in, zero out."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind="recurrent", modes=8, width=12, layers=2, head=16, homogeneous=True)
+    model = build("rd-pt", nx, 1, 2, cfg, True, inputs=1).eval()
+    u, y, t = torch.randn(3, nx, 1), torch.randn(3, 2), torch.full((3,), 0.3)
+    with torch.no_grad():
+        ref = model(u, y, t)
+        for a in (1e-25, 1e-12, 1e3, 1e25):
+            got = model(a * u, a * y, t)
+            assert torch.isfinite(got).all() and float((got / a - ref).abs().max() / ref.abs().max()) < 1e-5, a
+        zero = model(torch.zeros(3, nx, 1), torch.zeros(3, 2), t)
+    assert torch.isfinite(zero).all() and float(zero.abs().max()) < 1e-25

@@ -142,11 +142,15 @@ class RecurrentObserver(_Observer):
         """Scale-equivariant step (u_hat, u_std flat [B, nx * S], [nx * S]): inputs scaled by the
         normaliser's spreads only (no shift, which would break the equivariance), divided by
         their RMS r per instance, the network's output times r: G(a u, a y) = a G(u, y) for every
-        a > 0, to float precision."""
+        a > 0, to float precision, from 1e-25 to 1e25 in float32."""
         n = self.norm
         u = u_hat / u_std
         m = torch.cat([y / n.y_std] + ([self.derive(y) / n.d_std] if self.derived else []), dim=-1)
-        r = torch.sqrt(((u * u).mean(dim=1) + (m * m).mean(dim=1)) / 2 + 1e-24)[:, None]  # [B, 1]
+        # the RMS of inputs taken to their largest first: squares of a loop's late signals (1e-20
+        # and below, where an exact observer takes a stabilised loop) underflow float32
+        big = torch.maximum(u.abs().amax(dim=1), m.abs().amax(dim=1)).clamp_min(1e-20)[:, None]  # [B, 1]
+        us, ms = u / big, m / big
+        r = big * torch.sqrt(((us * us).mean(dim=1) + (ms * ms).mean(dim=1)) / 2 + 1e-24)[:, None]  # [B, 1]
         # the coefficients are the plant's, not the signal's: they are not scaled by r
         return self._step(u / r, m / r, t, c) * (r * u_std)
 
