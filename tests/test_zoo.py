@@ -90,18 +90,21 @@ def test_zoo_exports_what_it_is_asked_and_renders_every_row_from_metadata(tmp_pa
     assert float(new["parity_rel_l2"]) <= 1e-5 and int(new["epochs"]) == 3
 
 
-def test_the_shipped_rd_exp_loop_ends_within_1_5x_of_the_pde_observers_loop():
-    """Issue 21's final-norm goal on the shipped rd-exp closed-loop model (its loop, simulated
-    in process with onnxruntime, on fresh instances): within 1.5x of the PDE-observer loop's
-    state norm at the horizon (the model fitted on PDE-loop data alone ended 12.7x above)."""
+@pytest.mark.parametrize("name", ["rd-exp", "rd-pt"])
+def test_the_shipped_loop_ends_within_1_5x_of_the_pde_observers_loop(name):
+    """Issue 21's final-norm goal on the shipped closed-loop models (their loops, simulated in
+    process with onnxruntime, on fresh instances): within 1.5x of the PDE-observer loop's state
+    norm at the horizon.  rd-exp's fitted on PDE-loop data alone ended 12.7x above; rd-pt's
+    before its corrective-label round ended 1e14x above, its error decaying at 2.8/s where the
+    PDE observer's frozen gain makes its loop's 10.8/s, down to 1e-22 of the initial norm."""
     from edge_runtime.control import LoopObserver
     from sim import make_benchmark
     from sim.closed_loop import simulate_loop
 
-    bench = make_benchmark("rd-exp", "design")
+    bench = make_benchmark(name, "design")
     u0 = bench.sample_initial_state(np.random.default_rng(9002), 3, "paper")
     frames = bench.closed_loop_frames
-    info = read_model("rd-exp-recurrent-control")
+    info = read_model(f"{name}-recurrent-control")
     final = {fb: simulate_loop(bench, u0, fb, frames, neural=LoopObserver(info) if fb == "neural" else None).norms[:, -1]
              for fb in ("pde", "neural")}
     assert np.all(final["neural"] < 1.5 * final["pde"]), final
