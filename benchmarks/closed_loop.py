@@ -45,7 +45,7 @@ from edge_runtime.launch import CLI, Process, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame
 from sim import make_benchmark
-from sim.closed_loop import ActuatedPlant, simulate_loop
+from sim.closed_loop import ActuatedPlant, l2_norms, simulate_loop
 from sim.kernels import trapezoid_weights
 
 SEED = 2101  # fresh instances (the training data used seeds 31-33 and 41-43)
@@ -86,7 +86,7 @@ class ErredObserver:
 
     def __init__(self, bench, u0, eps: float, phi: np.ndarray):
         self.bench, self.u0, self.eps = bench, u0, eps
-        self.phi = phi / np.sqrt(phi**2 @ trapezoid_weights(bench.x))
+        self.phi = phi / l2_norms(bench.x, phi)
 
     def reset(self, n):
         self.copy = ActuatedPlant(self.bench, self.u0)
@@ -110,13 +110,13 @@ def sensitivity(bench, u0, info) -> dict:
     rows = {m: {f"{eps:+.0e}": float(np.median(final(eps, phi) / exact)) for eps in ERRORS} for m, phi in modes.items()}
     res = loop(bench, u0, "neural", info)
     late = res.t >= res.horizon_T
-    w = trapezoid_weights(bench.x)
     err = res.estimates[:, late] - res.u[:, late]
-    size = np.sqrt(res.u[:, late] ** 2 @ w)
-    phi = modes["sin(pi x)"] / np.sqrt(modes["sin(pi x)"] ** 2 @ w)
+    size = l2_norms(bench.x, res.u[:, late])
+    first = modes["sin(pi x)"] / l2_norms(bench.x, modes["sin(pi x)"])  # the unit mode
+    along = (err * first) @ trapezoid_weights(bench.x)  # the error's sin(pi x) component
     return {"final_over_exact": rows,
-            "neural_late_error": float(np.median(np.median(np.sqrt(err**2 @ w) / size, axis=1))),
-            "neural_late_error_first_mode": float(np.median(np.median((err @ (w * phi)) / size, axis=1)))}
+            "neural_late_error": float(np.median(np.median(l2_norms(bench.x, err) / size, axis=1))),
+            "neural_late_error_first_mode": float(np.median(np.median(along / size, axis=1)))}
 
 
 def largest_delay(bench, u0, feedback, info) -> int | None:

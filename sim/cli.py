@@ -236,10 +236,7 @@ def _merge(args) -> None:
             n = int(count)
             if not 1 <= n <= ds.n:
                 raise ValueError(f"{item}: N must be in 1..{ds.n} (the file's instances)")
-            ds = dataclasses.replace(ds, u=ds.u[:n], u_hat=ds.u_hat[:n], y=ds.y[:n], params={k: v[:n] for k, v in ds.params.items()},
-                                     inputs=None if ds.inputs is None else ds.inputs[:n],
-                                     coeffs=None if ds.coeffs is None else ds.coeffs[:n],
-                                     t_start=None if ds.t_start is None else ds.t_start[:n])
+            ds = ds.head(n)
         parts.append((item, ds))
     ds = concatenate(parts)
     _save(ds, args.out)

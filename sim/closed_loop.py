@@ -70,7 +70,8 @@ class LoopResult:
         return out
 
 
-def _norms(x: np.ndarray, frames: np.ndarray) -> np.ndarray:
+def l2_norms(x: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """[...] the L2 norm over x of frames [..., nx] (trapezoid rule)."""
     return np.sqrt(frames**2 @ trapezoid_weights(x))
 
 
@@ -130,7 +131,7 @@ class ActuatedPlant:
 
     def norm(self, held: np.ndarray) -> np.ndarray:
         """[B] the L2 norm of the plant state over x now."""
-        return _norms(self.bench.x, self.frame(held))
+        return l2_norms(self.bench.x, self.frame(held))
 
     def zero(self, mask: np.ndarray) -> None:
         self.x[mask] = 0.0
@@ -168,11 +169,11 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
     norms = np.empty((nb, frames + 1))
     measured = np.empty((nb, frames + 1, len(bench.measurement_names)))
     stream = None  # the PDE observer (sim's streaming form: frames only, y interpolated, U held)
-    norm0 = _norms(bench.x, u0[:, :, 0])
+    norm0 = l2_norms(bench.x, u0[:, :, 0])
     diverged_at = np.full(nb, -1)
     for k in range(frames + 1):
         u_frames[:, k] = plant.frame(held)
-        norms[:, k] = _norms(bench.x, u_frames[:, k])
+        norms[:, k] = l2_norms(bench.x, u_frames[:, k])
         # an instance whose state grew DIVERGED-fold has diverged: it stops at this frame
         # (zeroed from here on, so that the others go on in finite numbers)
         grown = (norms[:, k] > DIVERGED * norm0) & (diverged_at < 0)

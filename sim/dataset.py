@@ -11,7 +11,7 @@ import hashlib
 import io
 import json
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -56,6 +56,14 @@ class Dataset:
     @property
     def h(self) -> float:
         return float(self.meta["h"])
+
+    def head(self, n: int) -> "Dataset":
+        """The first n instances: every per-instance array cut, the rest shared."""
+        def cut(a):
+            return None if a is None else a[:n]
+        return replace(self, u=self.u[:n], u_hat=self.u_hat[:n], y=self.y[:n],
+                       params={k: v[:n] for k, v in self.params.items()}, inputs=cut(self.inputs),
+                       coeffs=cut(self.coeffs), t_start=cut(self.t_start))
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {"x": self.x, "t": self.t, "u": self.u, "u_hat": self.u_hat, "y": self.y,

@@ -161,6 +161,8 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
         raise ValueError(f"--control must be one of {', '.join(CLOSED_LOOP_EXCITATION)}, got {feedback!r}")
     if ic not in IC_FAMILIES:
         raise ValueError(f"unknown initial-condition family {ic!r} (choose from {', '.join(IC_FAMILIES)})")
+    if teacher and feedback != "neural":
+        raise ValueError("--teacher goes with --control neural (it labels a neural loop's windows)")
     bench = make_benchmark(name, variant)
     if not bench.input_names:
         raise ValueError(f"{name} has no actuated input (closed-loop data: {', '.join(b for b, c in BENCHMARKS.items() if c.input_names)})")
@@ -186,14 +188,13 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
 
     def cut(a):  # [n, frames + 1, ...] -> each instance's window [n, window, ...]
         return np.take_along_axis(a, pick.reshape(n, window, *([1] * (a.ndim - 2))), axis=1)
-    labels, labelled_by = cut(loop.pde_estimates), "PDE observer at frame rate, given the applied input"
     if teacher:
-        if feedback != "neural":
-            raise ValueError("--teacher goes with --control neural (it labels a neural loop's windows)")
         labels = _teacher_labels(make_benchmark(name, variant, **teacher), cut(loop.estimates)[:, 0], cut(loop.y),
                                  cut(held), offset)
         labelled_by = (f"the PDE observer with {', '.join(f'{k}={v:g}' for k, v in teacher.items())}, from the neural "
                        "estimate at each window's first frame, given the applied input")
+    else:
+        labels, labelled_by = cut(loop.pde_estimates), "PDE observer at frame rate, given the applied input"
     meta = {
         **_meta(bench, name, variant, seed, ic, n, False, None),
         "input_names": list(bench.input_names), "source": "closed-loop",
