@@ -6,6 +6,7 @@ import edge_runtime.one_blas_thread  # noqa: F401 - before numpy loads
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -139,7 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--model-dir", default=None, metavar="DIR", help="serve the newest valid model in DIR (of "
                     "--model's benchmark and kind, when given) and swap to a newer one through the gate and the "
                     "canary; also takes <prefix>/@admin/<id>/model puts naming a file in DIR")
-    rl.add_argument("--model-poll", type=POSITIVE, default=5.0, metavar="S",
+    rl.add_argument("--state-dir", default=os.environ.get("STATE_DIRECTORY", "").split(":")[0] or None, metavar="DIR",
+                    help="where the daemon keeps what must survive a restart (the models refused by the gate or "
+                    "rolled back: refused-models.json; default systemd's $STATE_DIRECTORY, else none)")
+    rl.add_argument("--model-poll", type=_number(float, 0, 86400, low_open=True), default=5.0, metavar="S",
                     help="seconds between two looks at --model-dir (default 5)")
     rl.add_argument("--canary-frames", type=POSITIVE_INT, default=200, metavar="N",
                     help="frames per sampled plant the candidate runs beside the serving model (default 200)")
@@ -333,18 +337,22 @@ def _run(args, parser) -> int:
     from edge_runtime.sinks import EstimatePublisher
     from edge_runtime.supervision import Notifier
 
-    from edge_runtime.lifecycle import ModelDir, newest_model
+    from edge_runtime.lifecycle import ModelDir, RefusedModels, start_model
 
     info = read_model(args.model) if args.model is not None else None
-    models_dir = None
+    models_dir = refused = None
+    if args.state_dir is not None and not Path(args.state_dir).is_dir():
+        raise ValueError(f"--state-dir {args.state_dir}: not a folder")
     if args.model_dir is not None:
         models_dir = ModelDir.check_folder(args.model_dir)
         if args.backend != "onnx":
             raise ValueError(f"--model-dir swaps neural models: not with --backend {args.backend}")
-        newest = newest_model(models_dir, *((info.benchmark, info.kind) if info else (None, None)))
-        if newest is None and info is None:
-            raise ValueError(f"--model-dir {args.model_dir}: no valid .onnx model there (and no --model)")
-        info = newest or info
+        refused = RefusedModels(args.state_dir)
+        # the same gate as a swap: a file refused once (or rolled back) never serves after a restart
+        chosen = start_model(models_dir, info, refused, args.threads)
+        if chosen is None:
+            raise ValueError(f"--model-dir {args.model_dir}: no model there passes the gate (and no --model)")
+        info = chosen
         args.model = str(info.path)
     if info is None:
         raise ValueError("--model is required (a flag, or the key model in the --config file)")
@@ -415,7 +423,7 @@ def _run(args, parser) -> int:
             control.coeffs_of = daemon.coeffs_of
             control.downstream = sinks[sinks.index(control) + 1:]
         if models_dir is not None:
-            daemon.attach_models(ModelDir(daemon, models_dir, args.model_poll, args.threads))
+            daemon.attach_models(ModelDir(daemon, models_dir, args.model_poll, args.threads, refused))
         metrics = MetricsServer(daemon, args.metrics, args.metrics_plants) if args.metrics else None
     except ValueError:
         for sink in sinks[1:]:

@@ -499,6 +499,8 @@ class Daemon:
         promote, reason = decided
         if promote:
             self._apply_swap(canary.slot)
+        elif self.models is not None:  # a restart must not serve what the canary rolled back
+            self.models.rolled_back(canary.slot.info, reason)
         self._swap_outcome("promoted" if promote else "rolled_back", name, canary.source, reason)
 
     # --- worker ----------------------------------------------------------------------

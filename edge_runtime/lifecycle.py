@@ -23,6 +23,9 @@ from __future__ import annotations
 
 import collections
 import functools
+import hashlib
+import json
+import logging
 import os
 import threading
 import time
@@ -32,11 +35,13 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.assurance import divergence
+from edge_runtime.logs import fields
 from edge_runtime.metrics import rel_l2_whole_state
 from edge_runtime.model import ModelError, ModelInfo, contract_io, read_model
 from edge_runtime.observers import push_many
 
 PROBE_SEED, PROBE_INSTANCES = 424242, 2
+log = logging.getLogger("edge-observer")
 PROBE_FACTOR, PROBE_FLOOR = 5.0, 5e-3
 
 
@@ -210,32 +215,107 @@ class Canary:
                 "divergence_serving": d_s, "since_s": round(time.time() - self.started, 3)}
 
 
-def newest_model(folder, benchmark: str | None = None, kind: str | None = None) -> ModelInfo | None:
-    """The newest readable model in `folder` (of this benchmark and kind, if given)."""
-    best = None
+class RefusedModels:
+    """The model files refused here, by the gate or by a canary, named by their sha256: a
+    refused file is not tried again (at a poll, an admin's put or a restart) until its bytes
+    change.  Kept across restarts in `<state dir>/refused-models.json` when the daemon has a
+    state directory (`--state-dir`, default systemd's $STATE_DIRECTORY), else for this process
+    only (start-up still runs the gate, so a file the probe refuses never serves)."""
+
+    FILE = "refused-models.json"
+    KEPT = 256  # the newest refusals kept: the file stays small whatever is dropped in the folder
+
+    def __init__(self, state_dir: str | Path | None = None):
+        self.path = Path(state_dir) / self.FILE if state_dir is not None else None
+        self.entries: dict[str, dict] = {}
+        if self.path is not None and self.path.is_file():
+            try:
+                loaded = json.loads(self.path.read_text())
+                self.entries = {k: v for k, v in loaded.items() if isinstance(v, dict)} if isinstance(loaded, dict) else {}
+            except (OSError, ValueError):
+                self.entries = {}  # an unreadable state file forgets; the gate still runs on every file
+
+    def reason(self, sha256: str) -> str | None:
+        e = self.entries.get(sha256)
+        return None if e is None else str(e.get("reason", "refused"))
+
+    def add(self, sha256: str, name: str, reason: str) -> None:
+        self.entries.pop(sha256, None)
+        self.entries[sha256] = {"name": name, "reason": reason[:300], "at": round(time.time(), 3)}
+        while len(self.entries) > self.KEPT:
+            self.entries.pop(next(iter(self.entries)))
+        if self.path is not None:
+            try:
+                tmp = self.path.with_suffix(".tmp")
+                tmp.write_text(json.dumps(self.entries, indent=1))
+                os.replace(tmp, self.path)
+            except OSError as e:  # the decision holds in memory; the next restart gates the file again
+                log.warning("cannot write %s (%s): refusals last until restart", self.path, e.strerror)
+
+
+def file_sha256(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def start_model(folder, given: ModelInfo | None, refused: RefusedModels, threads: int = 1) -> ModelInfo | None:
+    """The model to serve at start from `--model-dir`: the newest file (of `given`'s benchmark
+    and kind, when given) that passes the same gate as a swap (against `given`'s contract, or
+    its own with no serving model to compare: the probe) and was not refused before; `given`
+    when none does.  Each refusal is logged and remembered."""
+    paths = []
     for p in Path(folder).glob("*.onnx"):
         try:
+            paths.append((p.stat().st_mtime_ns, p))
+        except OSError:
+            continue
+    for _, p in sorted(paths, reverse=True):
+        sha = file_sha256(p)
+        if sha is None:
+            continue
+        if given is not None and sha == given.sha256:
+            return given
+        why = refused.reason(sha)
+        if why is not None:
+            log.warning("start: %s was refused before (%s): not served", p.name, why, extra=fields("start_refused"))
+            continue
+        try:
             info = read_model(str(p))
-        except ModelError:
+        except ModelError as e:
+            refused.add(sha, p.name, f"not a valid model: {str(e).splitlines()[0][:200]}")
             continue
-        if (benchmark and info.benchmark != benchmark) or (kind and info.kind != kind):
+        if given is not None and (info.benchmark, info.kind) != (given.benchmark, given.kind):
+            continue  # another benchmark's or kind's file: not a candidate for this daemon
+        try:
+            gate(p, given or info, threads)
+        except CandidateRefused as e:
+            refused.add(sha, p.name, str(e))
+            log.warning("start: %s refused by the gate: %s", p.name, e, extra=fields("start_refused"))
             continue
-        if best is None or p.stat().st_mtime > best.path.stat().st_mtime:
-            best = info
-    return best
+        return info
+    return given
 
 
 class ModelDir:
     """`--model-dir DIR`: the newest valid model of the serving model's benchmark and kind
     in DIR, polled every `poll_s` seconds on its own thread; `request(name)` (an admin's put)
     asks for one file by name.  A candidate passes `gate` here, then goes to the daemon
-    (`Daemon.propose`), which runs the canary; a refused file is not tried again until it
-    changes (name, size and mtime)."""
+    (`Daemon.propose`), which runs the canary.  A file is a candidate when its bytes differ from
+    the serving model's (a new file, or the served file overwritten in place); a refused or
+    rolled-back file (`refused`, by sha256) is not tried again until its bytes change.  Of the
+    new files of one poll, the newest that passes the gate is proposed: newer junk does not
+    hide a valid file."""
 
-    def __init__(self, daemon, folder: str | Path, poll_s: float = 5.0, threads: int = 1):
+    REQUESTS_KEPT = 16
+
+    def __init__(self, daemon, folder: str | Path, poll_s: float = 5.0, threads: int = 1,
+                 refused: RefusedModels | None = None):
         self.daemon, self.folder, self.poll_s, self.threads = daemon, Path(folder), poll_s, threads
-        self.requests: collections.deque = collections.deque(maxlen=16)
-        self.seen: dict[str, tuple] = {}  # file name -> (size, mtime) when last tried
+        self.refused = refused if refused is not None else RefusedModels()
+        self.requests: collections.deque = collections.deque()
+        self.seen: dict[str, tuple] = {}  # file name -> (size, mtime) when last looked at
         self.wake, self.stopping = threading.Event(), threading.Event()
         self.thread = threading.Thread(target=self._run, name="model-dir", daemon=True)
 
@@ -247,8 +327,11 @@ class ModelDir:
         return p
 
     def start(self) -> None:
-        for p in self.folder.glob("*.onnx"):  # what is there at start is known, not a candidate
-            self.seen[p.name] = self._stamp(p)
+        for p in self.folder.glob("*.onnx"):  # what is there at start was judged by start_model
+            try:
+                self.seen[p.name] = self._stamp(p)
+            except OSError:
+                continue
         self.thread.start()
 
     def stop(self) -> None:
@@ -258,9 +341,17 @@ class ModelDir:
             self.thread.join(10)
 
     def request(self, name: str) -> None:
-        """(any thread, never blocks) An admin's swap to `name`, a file in the folder."""
+        """(any thread, never blocks) An admin's swap to `name`, a file in the folder; beyond
+        REQUESTS_KEPT waiting, a request is refused (counted and logged by the daemon)."""
+        if len(self.requests) >= self.REQUESTS_KEPT:
+            self.daemon.swap_refused(name[:80], "admin", f"{self.REQUESTS_KEPT} requests are already waiting")
+            return
         self.requests.append(name)
         self.wake.set()
+
+    def rolled_back(self, info: ModelInfo, reason: str) -> None:
+        """(the worker) A candidate the canary rolled back: remembered like a gate refusal."""
+        self.refused.add(info.sha256, info.path.name, f"rolled back by the canary: {reason}")
 
     @staticmethod
     def _stamp(p: Path) -> tuple:
@@ -273,9 +364,13 @@ class ModelDir:
             self.wake.clear()
             if self.stopping.is_set():
                 return
-            while self.requests:
-                self._requested(self.requests.popleft())
-            self._poll()
+            try:
+                while self.requests:
+                    self._requested(self.requests.popleft())
+                self._poll()
+            except Exception:  # noqa: BLE001 - the watcher outlives one bad look at the folder
+                log.exception("model-dir: a look at %s failed; watching on", self.folder, extra=fields("model_dir_failed"))
+                self.daemon.counters["model_dir_failures"] += 1
 
     def _requested(self, name: str) -> None:
         if not name or "/" in name or name.startswith(".") or not name.endswith(".onnx") or os.sep in name:
@@ -289,7 +384,6 @@ class ModelDir:
         self._try(path, "admin")
 
     def _poll(self) -> None:
-        serving = self.daemon.info
         fresh = []
         for p in self.folder.glob("*.onnx"):
             try:
@@ -298,27 +392,35 @@ class ModelDir:
                 continue
             if self.seen.get(p.name) != stamp:
                 fresh.append((stamp[1], p.name, stamp))
-        if not fresh:
-            return
-        for _, name, stamp in fresh:  # the newest new file is tried; older new ones are superseded
+        for _, name, stamp in sorted(fresh, reverse=True):  # newest first, until one is proposed
             self.seen[name] = stamp
-        newest = self.folder / max(fresh)[1]
-        if newest.resolve() != serving.path.resolve():
-            self._try(newest, "model-dir")
+            if self._try(self.folder / name, "model-dir"):
+                return
 
-    def _try(self, path: Path, source: str) -> None:
+    def _try(self, path: Path, source: str) -> bool:
+        """Gate `path`; True when it went to the daemon as a candidate (or a canary is busy)."""
         from edge_runtime.slot import ModelSlot
 
+        sha = file_sha256(path)
+        serving = self.daemon.info
+        if sha is None or (sha == serving.sha256 and path.resolve() == serving.path.resolve()):
+            return False  # gone, or the served file touched with its bytes unchanged
+        why = self.refused.reason(sha)
+        if why is not None:
+            self.daemon.swap_refused(path.name, source, f"refused before: {why}")
+            return False
         if self.daemon.busy_with_candidate():
             self.daemon.swap_refused(path.name, source, "a canary is running; try again after its decision")
             self.seen.pop(path.name, None)  # tried again at the next poll
-            return
+            return True
         serving = self.daemon.slot
         try:
             info, runner, err = gate(path, serving.info, self.threads)
         except CandidateRefused as e:
+            self.refused.add(sha, path.name, str(e))
             self.daemon.swap_refused(path.name, source, str(e))
-            return
+            return False
         slot = ModelSlot.build(info, serving.backend, serving.hop, self.threads, serving.assurance, runner,
                                anchor=serving.anchor)
         self.daemon.propose(slot, source, err)
+        return True

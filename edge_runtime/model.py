@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +48,10 @@ class ModelInfo:
     # `coeffs` [B, nx, P], and the range of values each had in training ({name: [low, high]})
     coeff_names: list[str] = field(default_factory=list)
     coeff_range: dict = field(default_factory=dict)
+    # the file's bytes as read once at load (issue 34): every session of this model is opened from
+    # them, so what runs is what `sha256` names, whatever happens to the file afterwards
+    model_bytes: bytes = field(default=b"", repr=False, compare=False)
+    sha256: str = ""
 
     @property
     def frame_width(self) -> int:
@@ -62,10 +65,6 @@ class ModelInfo:
     @property
     def measurements(self) -> int:
         return len(self.measurement_names)
-
-    @cached_property
-    def sha256(self) -> str:
-        return hashlib.sha256(self.path.read_bytes()).hexdigest()
 
     @property
     def horizon_frames(self) -> int:
@@ -141,23 +140,37 @@ def _shape(node_arg) -> list:
     return [d if isinstance(d, int) else None for d in node_arg.shape]
 
 
-def make_session(path, threads: int = 1):
-    """An onnxruntime CPU session with `threads` intra-op threads (one inter-op)."""
+def make_session(source, threads: int = 1):
+    """An onnxruntime CPU session with `threads` intra-op threads (one inter-op).  `source`: a
+    ModelInfo (opened from the bytes read at load: the weights its sha256 names), bytes or a path."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    if isinstance(source, ModelInfo):
+        source = source.model_bytes or source.path
+    model = source if isinstance(source, bytes) else str(source)
+    return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
 
 
 def read_model(name_or_path: str) -> ModelInfo:
     """The model's contract, checked (from a session opened to read it, then let go)."""
     path = resolve(name_or_path)
     try:
-        session = make_session(path)
+        data = path.read_bytes()
+    except OSError as e:
+        raise ModelError(f"{path}: cannot read it ({e.strerror})") from None
+    try:
+        # from the bytes, not the path: a model whose weights live in external data files beside
+        # it cannot load this way, and is refused: its identity would not name every weight
+        session = make_session(data)
     except Exception as e:  # noqa: BLE001 - onnxruntime raises several types for a bad file
-        raise ModelError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})") from None
+        why = str(e).splitlines()[0][:160]
+        if "external" in why.lower() or "model_path must not be empty" in why:
+            raise ModelError(f"{path}: its weights are in external data files; the runtime serves self-contained "
+                             f"models only (its sha256 must name every weight)") from None
+        raise ModelError(f"{path}: not a loadable ONNX model ({why})") from None
     meta = dict(session.get_modelmeta().custom_metadata_map)
     if meta.get("kind") == "gains":
         raise ModelError(f"{path}: a gains model (kind gains), not an observer: --backend neural-gains --gains takes it")
@@ -203,4 +216,5 @@ def read_model(name_or_path: str) -> ModelInfo:
                 raise ModelError(f"{path}: {label} {name} has shape {got[name]}, the contract wants {shape}")
     return ModelInfo(path, meta, meta["benchmark"], kind, nx, x, h, window, states, measurements, time_varying,
                      test_err, got_in, got_out, input_names, gain, coeff_names,
-                     {k: [float(v[0]), float(v[1])] for k, v in coeff_range.items()})
+                     {k: [float(v[0]), float(v[1])] for k, v in coeff_range.items()}, data,
+                     hashlib.sha256(data).hexdigest())

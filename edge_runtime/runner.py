@@ -38,7 +38,7 @@ class OnnxRunner:
         """`session`: an onnxruntime session (or a stand-in with `run`) to run as given; by
         default the runner opens its own with `threads` intra-op threads."""
         self.info = info
-        self.session = session or make_session(info.path, threads)
+        self.session = session or make_session(info, threads)
         try:
             self.t_max = np.float32((info.horizon_frames - 1) * info.h)
         except Exception:  # noqa: BLE001 - a model without horizon_frames: no clamp
