@@ -1,14 +1,16 @@
 """Model configurations and training profiles.
 
 `paper` reproduces the paper's models and recipe; `cpu` is the recipe for a 2-core
-machine (found by measurement, see docs/results.md); `smoke` runs in seconds for tests.
+machine (found by measurement, see docs/results.md); `cpu-long` is the same model trained for
+hours across sessions (resumed from its checkpoint, results/long-runs.md); `smoke` runs in
+seconds for tests.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
 KINDS = ("feedforward", "recurrent", "lstm")
-PROFILES = ("paper", "cpu", "smoke")
+PROFILES = ("paper", "cpu", "cpu-long", "smoke")
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,18 @@ _CPU_SHIPPED = {
 }
 
 
+# cpu-long (issue 38): the cpu models' curves (results/*-curve.png) were still falling when their
+# cosine schedules ended, with train loss equal to test error: under-fitted by the time budget, not
+# by the model's size.  So the same models, a schedule five times longer (no wall-time cap: the run
+# is resumed session after session), and feed-forward's first epochs on the half grid (a quarter
+# of the cost each; the curves' first half-hour is the coarse fit that needs no fine grid).
+_CPU_LONG_TRAIN = {
+    "feedforward": TrainConfig(epochs=240, batch=10, scheduler="cosine", coarse_epochs=40),
+    "recurrent": TrainConfig(epochs=150, batch=20, scheduler="cosine", rollout=1, rollout_growth=8),
+    "lstm": TrainConfig(epochs=120, batch=20, scheduler="cosine"),
+}
+
+
 def profile(name: str, kind: str, benchmark: str) -> Profile:
     if kind not in KINDS:
         raise ValueError(f"unknown model kind {kind!r} (choose from {', '.join(KINDS)})")
@@ -100,6 +114,8 @@ def profile(name: str, kind: str, benchmark: str) -> Profile:
     if name == "cpu":
         train = replace(_CPU_TRAIN[kind], **_CPU_SHIPPED.get((benchmark, kind), {}))
         return Profile(_CPU_MODEL[kind], train, "2-core CPU recipe")
+    if name == "cpu-long":
+        return Profile(_CPU_MODEL[kind], _CPU_LONG_TRAIN[kind], "2-core CPU, hours across sessions")
     if name == "smoke":
         tiny = ModelConfig(kind, modes=4, width=8, layers=2, head=16, padding=2, hidden=16, residual=kind == "recurrent")
         return Profile(tiny, TrainConfig(epochs=3, batch=4, lr=3e-3, max_train=16, rollout=2, max_batches=6), "seconds, for tests")
