@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from edge_runtime import logs, run_config
+from edge_runtime.daemon import ASSURANCE_FRAMES_MAX, DAY_S, LIMITS, RATIO_MAX
 from edge_runtime.keys import check_id, check_prefix
 from edge_runtime.logs import FORMATS
 from edge_runtime.model import ModelError, read_model, shipped_models
@@ -72,6 +73,12 @@ def _number(kind, low=None, high=None, low_open=False, high_open=False):
     return parse
 
 
+def _limited(name: str, zero: bool = False):
+    """The flag type of DaemonConfig field `name`, from its one range (daemon.LIMITS)."""
+    low, high, kind = LIMITS[name]
+    return _number(kind, low, high, low_open=kind is float and not zero)
+
+
 POSITIVE_INT = _number(int, 1)
 NONNEG_INT = _number(int, 0)
 POSITIVE = _number(float, 0, low_open=True)
@@ -117,23 +124,23 @@ def build_parser() -> argparse.ArgumentParser:
                    "name or .onnx path (default <benchmark>-gains)")
     r.add_argument("--anchor", action="store_true", help="onnx, a model conditioned on its plant's coefficients "
                    "(arz-var): anchor each step at the plant's equilibrium, so that it is a fixed point (a closed loop)")
-    r.add_argument("--hop", type=POSITIVE_INT, default=None, help="feed-forward: frames a window advances (default W)")
-    r.add_argument("--threads", type=_number(int, 1, 256), default=1, help="onnxruntime intra-op threads")
+    r.add_argument("--hop", type=_limited("hop"), default=None, help="feed-forward: frames a window advances (default W)")
+    r.add_argument("--threads", type=_limited("threads"), default=1, help="onnxruntime intra-op threads")
     r.add_argument("--rerun-save", default=None, metavar="FILE.rrd")
     r.add_argument("--rerun-connect", default=None, metavar="URL", help="e.g. rerun+http://127.0.0.1:9876/proxy")
-    r.add_argument("--max-plants", type=POSITIVE_INT, default=64)
-    r.add_argument("--queue", type=POSITIVE_INT, default=64, help="frames that may wait per plant")
-    r.add_argument("--max-batch", type=POSITIVE_INT, default=256, help="plants per batched observer step (default 256)")
-    r.add_argument("--frame-interval", type=POSITIVE, default=None, metavar="S",
+    r.add_argument("--max-plants", type=_limited("max_plants"), default=64)
+    r.add_argument("--queue", type=_limited("queue_limit"), default=64, help="frames that may wait per plant")
+    r.add_argument("--max-batch", type=_limited("max_batch"), default=256, help="plants per batched observer step (default 256)")
+    r.add_argument("--frame-interval", type=_limited("frame_interval"), default=None, metavar="S",
                    help="seconds between a plant's frames on the wire (default: the model's h); plants that send less "
                    "often (a slower plant on a field bus) let the worker batch more of them per call")
     r.add_argument("--id", default=None, type=_id("--id"), help="daemon id (default host-pid-random)")
-    r.add_argument("--log-every", type=POSITIVE, default=5.0, help="seconds between counter log lines")
+    r.add_argument("--log-every", type=_limited("log_every"), default=5.0, help="seconds between counter log lines")
     r.add_argument("--log-format", choices=FORMATS, default="text", help="text (default) or json: one JSON object "
                    "a line with time, level, event, plant and counters, for journald or a log shipper")
     r.add_argument("--metrics", default=None, metavar="HOST:PORT", help="serve Prometheus metrics on "
                    "http://HOST:PORT/metrics (PORT alone: 127.0.0.1; default: off)")
-    r.add_argument("--metrics-plants", type=POSITIVE_INT, default=PLANT_LIMIT, metavar="N",
+    r.add_argument("--metrics-plants", type=_number(int, 1, 1_000_000), default=PLANT_LIMIT, metavar="N",
                    help=f"per-plant metric series while at most N plants are served, daemon-wide sums only "
                    f"above (default {PLANT_LIMIT})")
     rl = r.add_argument_group("model lifecycle")
@@ -143,37 +150,37 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--state-dir", default=os.environ.get("STATE_DIRECTORY", "").split(":")[0] or None, metavar="DIR",
                     help="where the daemon keeps what must survive a restart (the models refused by the gate or "
                     "rolled back: refused-models.json; default systemd's $STATE_DIRECTORY, else none)")
-    rl.add_argument("--model-poll", type=_number(float, 0, 86400, low_open=True), default=5.0, metavar="S",
+    rl.add_argument("--model-poll", type=_number(float, 0, DAY_S, low_open=True), default=5.0, metavar="S",
                     help="seconds between two looks at --model-dir (default 5)")
-    rl.add_argument("--canary-frames", type=POSITIVE_INT, default=200, metavar="N",
+    rl.add_argument("--canary-frames", type=_limited("canary_frames"), default=200, metavar="N",
                     help="frames per sampled plant the candidate runs beside the serving model (default 200)")
-    rl.add_argument("--canary-margin", type=_number(float, 0), default=0.1, metavar="F",
+    rl.add_argument("--canary-margin", type=_limited("canary_margin", zero=True), default=0.1, metavar="F",
                     help="promote when the candidate's divergence from the PDE observer is at most the serving "
                     "model's x (1 + F) (default 0.1)")
-    rl.add_argument("--canary-plants", type=POSITIVE_INT, default=64, metavar="N",
+    rl.add_argument("--canary-plants", type=_limited("canary_plants"), default=64, metavar="N",
                     help="plants the canary samples (the first served; default 64)")
     rc = r.add_argument_group("cluster")
     rc.add_argument("--cluster", action="store_true", help="share the prefix's plants with the other --cluster "
                     "daemons on the zenoh network (liveliness membership, rendezvous hashing, warm takeover)")
-    rc.add_argument("--cluster-warmup", type=_number(float, 0), default=None, metavar="S",
+    rc.add_argument("--cluster-warmup", type=_limited("cluster_warmup", zero=True), default=None, metavar="S",
                     help="seconds a joining member only watches (standby records) before it serves (default 1.5 frame "
                     "intervals)")
     ra = r.add_argument_group("run-time assurance")
     ra.add_argument("--shadow", action="store_true", help="run the PDE observer beside the neural one, publish "
                     "<prefix>/<plant>/monitor frames [divergence, source]")
-    ra.add_argument("--fallback-threshold", type=POSITIVE, default=None, metavar="D",
+    ra.add_argument("--fallback-threshold", type=_number(float, 0, RATIO_MAX, low_open=True), default=None, metavar="D",
                     help="publish the PDE estimate when the divergence exceeds D (default: monitor only)")
-    ra.add_argument("--fallback-frames", type=POSITIVE_INT, default=3, metavar="K",
+    ra.add_argument("--fallback-frames", type=_number(int, 1, ASSURANCE_FRAMES_MAX), default=3, metavar="K",
                     help="consecutive frames over D before the switch (default 3)")
-    ra.add_argument("--fallback-dwell", type=POSITIVE_INT, default=20, metavar="N",
+    ra.add_argument("--fallback-dwell", type=_number(int, 1, ASSURANCE_FRAMES_MAX), default=20, metavar="N",
                     help="probation window: in fallback the neural observer is re-synced every N frames; a "
                     "window that stays under D/2 switches back (default 20)")
-    ra.add_argument("--monitor-warmup", type=NONNEG_INT, default=20, metavar="N",
+    ra.add_argument("--monitor-warmup", type=_number(int, 0, ASSURANCE_FRAMES_MAX), default=20, metavar="N",
                     help="frames after a (re)start without alarms (default 20)")
-    ra.add_argument("--innovation-gate", type=POSITIVE, default=None, metavar="G",
+    ra.add_argument("--innovation-gate", type=_number(float, 0, RATIO_MAX, low_open=True), default=None, metavar="G",
                     help="do not take a measurement G times (relative) off what the PDE observer predicts: both "
                     "observers carry the frame on the model (a sensor glitch; needs --shadow; default off)")
-    ra.add_argument("--gate-hold", type=POSITIVE_INT, default=20, metavar="N",
+    ra.add_argument("--gate-hold", type=_number(int, 1, ASSURANCE_FRAMES_MAX), default=20, metavar="N",
                     help="at most N frames in a row are gated, the next is taken (default 20)")
     ra.add_argument("--record-fallbacks", default=None, metavar="DIR",
                     help="write the frames around each fallback episode to DIR/<plant>-<seq>.mcap (training material "
@@ -182,12 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
     ct.add_argument("--control", action="store_true",
                     help="after each published estimate put U = gain . estimate on <prefix>/<plant>/u (a closed-loop "
                     "model: its control_gain); with --shadow the certified estimate while the neural one is out of range")
-    ct.add_argument("--u-max", type=POSITIVE, default=None, metavar="U",
+    ct.add_argument("--u-max", type=_number(float, 0, 1e12, low_open=True), default=None, metavar="U",
                     help="with --control: saturate |U| at U (default: none)")
-    ra.add_argument("--stale-after", type=POSITIVE, default=None, metavar="S",
+    ra.add_argument("--stale-after", type=_limited("stale_after"), default=None, metavar="S",
                     help="seconds without an accepted frame before a plant is stale (default 10 frame intervals, "
                     "at least 2 s)")
-    r.add_argument("--evict-after", type=POSITIVE, default=None, metavar="S",
+    r.add_argument("--evict-after", type=_limited("evict_after"), default=None, metavar="S",
                    help="drop a plant that has been stale for S more seconds (default: a stale plant is dropped "
                    "only when a new plant needs its slot under --max-plants)")
     _zenoh_flags(r)

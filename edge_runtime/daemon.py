@@ -37,11 +37,27 @@ from edge_runtime.supervision import Notifier
 BACKENDS = ("onnx", "classical", "neural-gains")
 UNSERVED_IDS_KEPT = 1024  # plant ids refused at the plant limit that the status lists (the count is exact)
 TICK_S = 0.5  # how often the worker lets time pass (stale states, eviction)
+WORKER_STUCK_S = 5.0  # one worker round longer than this: the daemon is degraded (a call that never returns)
+WORKER_FAILING_S = 2.0  # worker rounds failing for this long: degraded, and the watchdog pings stop
 
 log = logging.getLogger("edge-observer")
 
 
 STALE_MIN_S = 2.0  # the default `stale` time is 10 frame intervals, never less than this
+DAY_S = 86400.0
+# every numeric setting's range, its one home (issue 34): DaemonConfig checks these, the CLI's
+# flag types are built from them.  Upper bounds where a larger value makes no sense (a frame
+# interval of 1e305 s overflowed the batch cap; a 1e30 queue is no limit); (low, high, kind)
+LIMITS = {
+    "hop": (1, 100_000, int), "threads": (1, 256, int), "max_plants": (1, 1_000_000, int),
+    "queue_limit": (1, 100_000, int), "max_batch": (1, 100_000, int), "canary_frames": (1, 1_000_000, int),
+    "canary_plants": (1, 100_000, int),
+    "log_every": (0, DAY_S, float), "stale_after": (0, 30 * DAY_S, float), "frame_interval": (0, 3600.0, float),
+    "evict_after": (0, 30 * DAY_S, float), "cluster_warmup": (0, 3600.0, float), "lease_s": (0, 3600.0, float),
+    "canary_margin": (0, 100.0, float),
+}
+ASSURANCE_FRAMES_MAX = 1_000_000  # --fallback-frames, --fallback-dwell, --monitor-warmup, --gate-hold
+RATIO_MAX = 1e9  # --fallback-threshold, --innovation-gate (relative divergences)
 
 
 @dataclass
@@ -86,19 +102,22 @@ class DaemonConfig:
         def bad(name, flag, why):
             raise ValueError(f"{name} ({flag}) {why}")
 
-        def whole(name, flag, low, high=None, optional=False):
+        def whole(name, flag, low=None, high=None, optional=False):
             v = getattr(self, name)
             if v is None and optional:
                 return
-            if isinstance(v, bool) or not isinstance(v, int) or v < low or (high is not None and v > high):
-                bad(name, flag, f"must be a whole number in [{low}, {high if high is not None else 'inf'}], got {v!r}")
+            low, high = low if low is not None else LIMITS[name][0], high if high is not None else LIMITS[name][1]
+            if isinstance(v, bool) or not isinstance(v, int) or v < low or v > high:
+                bad(name, flag, f"must be a whole number in [{low}, {high}], got {v!r}")
 
         def positive(name, flag, optional=True, zero=False):
             v = getattr(self, name)
             if v is None and optional:
                 return
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (v == 0 and not zero):
-                bad(name, flag, f"must be a finite number {'>= 0' if zero else '> 0'}, got {v!r}")
+            high = LIMITS[name][1]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or \
+                    (v == 0 and not zero) or v > high:
+                bad(name, flag, f"must be a finite number {'>= 0' if zero else '> 0'} and <= {high:g}, got {v!r}")
 
         check_prefix(self.prefix)
         self.plants = [check_id(p, "plant id (--plant)") for p in self.plants]
@@ -106,30 +125,30 @@ class DaemonConfig:
             check_id(self.daemon_id, "daemon id (--id)")
         if self.backend not in BACKENDS:
             bad("backend", "--backend", f"must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
-        whole("hop", "--hop", 1, optional=True)
-        whole("threads", "--threads", 1, 256)
-        whole("max_plants", "--max-plants", 1)
-        whole("queue_limit", "--queue", 1)
-        whole("max_batch", "--max-batch", 1)
+        whole("hop", "--hop", optional=True)
+        whole("threads", "--threads")
+        whole("max_plants", "--max-plants")
+        whole("queue_limit", "--queue")
+        whole("max_batch", "--max-batch")
         positive("log_every", "--log-every", optional=False)
         positive("stale_after", "--stale-after")
         positive("frame_interval", "--frame-interval")
         positive("evict_after", "--evict-after")
         positive("cluster_warmup", "--cluster-warmup", zero=True)
         positive("lease_s", "-c transport/link/tx/lease", optional=False)
-        whole("canary_frames", "--canary-frames", 1)
-        whole("canary_plants", "--canary-plants", 1)
+        whole("canary_frames", "--canary-frames")
+        whole("canary_plants", "--canary-plants")
         positive("canary_margin", "--canary-margin", optional=False, zero=True)
         a = self.assurance
-        if a.threshold is not None and not (math.isfinite(a.threshold) and a.threshold > 0):
+        if a.threshold is not None and not (math.isfinite(a.threshold) and 0 < a.threshold <= RATIO_MAX):
             bad("assurance.threshold", "--fallback-threshold", f"must be a finite number > 0, got {a.threshold!r}")
-        if a.gate is not None and not (math.isfinite(a.gate) and a.gate > 0):
+        if a.gate is not None and not (math.isfinite(a.gate) and 0 < a.gate <= RATIO_MAX):
             bad("assurance.gate", "--innovation-gate", f"must be a finite number > 0, got {a.gate!r}")
         for name, flag, low in (("frames", "--fallback-frames", 1), ("dwell", "--fallback-dwell", 1),
                                 ("warmup", "--monitor-warmup", 0), ("gate_hold", "--gate-hold", 1)):
             v = getattr(a, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                bad(f"assurance.{name}", flag, f"must be a whole number >= {low}, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, int) or v < low or v > ASSURANCE_FRAMES_MAX:
+                bad(f"assurance.{name}", flag, f"must be a whole number in [{low}, {ASSURANCE_FRAMES_MAX}], got {v!r}")
         if a.threshold is not None and not self.shadow:
             raise ValueError("--fallback-threshold needs --shadow")
         if a.gate is not None and not self.shadow:
@@ -208,6 +227,8 @@ class Daemon:
         self.started = time.time()
         self._declared = []
         self.thread: threading.Thread | None = None  # the worker, from start()
+        self.worker_round_at: float | None = None  # monotonic start of the worker's current round (the worker's)
+        self.worker_failing_since: float | None = None  # first failure of an unbroken run of failing rounds
         self.member = ClusterMember(self, transport, self.keys, self.id, h=info.h, queue_limit=config.queue_limit,
                                     max_plants=config.max_plants, warmup=config.cluster_warmup,
                                     lease_s=config.lease_s) if config.cluster else None
@@ -218,6 +239,9 @@ class Daemon:
         # counters of the plants no longer served here (evicted, given up): the daemon-wide
         # sums (--metrics) include them, so they never go down (under self.lock)
         self.retired = collections.Counter()
+        self.sink_errors = collections.Counter()  # sink class -> calls that raised (the worker's)
+        # plants no longer served (evicted, given up; any thread appends): the worker tells the sinks
+        self.closed_plants: collections.deque[str] = collections.deque()
         self.notifier = notifier or Notifier(None)
         # model lifecycle: a proposal (any thread sets it) becomes the worker's canary
         self.models = None  # a lifecycle.ModelDir, when attached (--model-dir)
@@ -298,6 +322,7 @@ class Daemon:
         """(under self.lock)"""
         del self.channels[ch.plant]
         ch.closed = True
+        self.closed_plants.append(ch.plant)
         self.retired.update(counter_totals(ch.status()))
         self.counters["evicted"] += 1
         log.info("plant %r evicted after %.1f s of silence (%s); %d evicted so far", ch.plant,
@@ -317,6 +342,7 @@ class Daemon:
             if ch is None:
                 return None
             ch.closed = True
+            self.closed_plants.append(plant)
             self.retired.update(counter_totals(ch.status()))
             if ch.last_estimate is None:
                 return None
@@ -390,9 +416,8 @@ class Daemon:
             return  # a truth frame is for display only: a malformed one is simply not shown
         info = self.info
         if f.values.size == info.nx * info.states:
-            for sink in self.sinks:
-                if sink.wants_truth:
-                    sink.truth_frame(plant, f.seq, f.t, f.values.reshape(info.nx, info.states))
+            self._fan("truth_frame", plant, f.seq, f.t, f.values.reshape(info.nx, info.states),
+                      only=lambda sink: sink.wants_truth)
 
     def schedule(self, ch: PlantChannel) -> None:
         """A channel whose offer made it ready: into the worker's ready queue, and wake it."""
@@ -405,11 +430,17 @@ class Daemon:
         return None if ch is None else ch.coeffs
 
     def status(self) -> dict:
+        # the table is copied under the lock, the plants' statuses (percentiles) built outside it:
+        # a scrape of a thousand plants must not hold the lock that every frame takes
         with self.lock:
-            plants = {p: ch.status() for p, ch in self.channels.items()}
+            channels = list(self.channels.items())
             retired = dict(self.retired)
+        plants = {p: ch.status() for p, ch in channels}
         cfg, info, canary, by_gen = self.config, self.info, self.canary, dict(self.by_generation)
+        worker = self.worker_state()
         return {"daemon": self.id, "uptime_s": round(time.time() - self.started, 3), "backend": cfg.backend,
+                "health": worker["health"], "worker": worker,
+                "sink_errors": dict(self.sink_errors),
                 "model": {**info.identity(), "path": str(info.path), "window": info.window,
                           "hop": cfg.hop, "test_rel_l2": info.test_rel_l2},
                 "generation": self.generation, "candidate": self._candidate_status(canary),
@@ -526,18 +557,32 @@ class Daemon:
         if self._next_slot is not None:
             slot, self._next_slot = self._next_slot, None
             self._apply_swap(slot)
+        while self.closed_plants:
+            plant = self.closed_plants.popleft()
+            if plant not in self.channels:  # (not served again meanwhile)
+                self._fan("forget", plant)
         if self.canary is not None or self._proposed is not None:
-            self._canary_round()
+            try:
+                self._canary_round()
+            except Exception as e:  # noqa: BLE001 - a failing canary is a rolled-back candidate, never a dead worker
+                canary, self.canary, self._proposed = self.canary, None, None
+                if canary is not None:
+                    log.exception("the canary failed", extra=fields("canary_failed"))
+                    self._swap_outcome("rolled_back", canary.slot.info.path.name, canary.source,
+                                       f"the canary failed: {type(e).__name__}: {str(e)[:160]}")
         ready = []
         for _ in range(len(self.ready)):
             ch = self.ready.popleft()
             if ch.closed:  # given up to another cluster member
                 continue
-            m = ch.next_measurement()
+            try:
+                m = ch.next_measurement()
+            except Exception as e:  # noqa: BLE001 - this plant's failure is this plant's
+                self._plant_failed(ch, "intake", e)
+                m = None
             if m is not None:
                 ready.append((ch, m))
-                for sink in self.sinks:
-                    sink.measurement(ch.plant, m.frame.seq, m.frame.t, m.frame.values)
+                self._fan("measurement", ch.plant, m.frame.seq, m.frame.t, m.frame.values)
             if ch.still_ready():
                 self.ready.append(ch)
         if not ready:
@@ -588,31 +633,63 @@ class Daemon:
                             extra=fields("observer_failed", ch.plant))
                 ch.step_failed()
                 continue
-            released = ch.release(estimates)
-            if not released and estimates:  # withheld: both observers restarted, the shadow skips this frame too
-                log.warning("plant %r: non-finite or out-of-range estimate withheld, observer restarted", ch.plant,
-                            extra=fields("estimate_withheld", ch.plant))
+            try:
+                released = ch.release(estimates)
+                if not released and estimates:  # withheld: both observers restarted, the shadow skips this frame too
+                    log.warning("plant %r: non-finite or out-of-range estimate withheld, observer restarted", ch.plant,
+                                extra=fields("estimate_withheld", ch.plant))
+                    continue
+                if ch.shadow is None:
+                    for seq, t, est, arrival in released:
+                        self._emit(ch, seq, t, est, arrival)
+                else:
+                    self._assured(ch, v, released)
+            except Exception as e:  # noqa: BLE001 - this plant's failure is this plant's
+                self._plant_failed(ch, "release", e)
+
+    def _plant_failed(self, ch: PlantChannel, where: str, error: Exception) -> None:
+        """One plant's code raised (a defect, never its input: input is validated): the plant's
+        observers restart, the others are served on; counted (`internal`) and logged."""
+        self.counters["plant_errors"] += 1
+        log.error("plant %r: %s failed (%s: %s); its observer restarted", ch.plant, where, type(error).__name__,
+                  str(error)[:200], extra=fields("plant_failed", ch.plant))
+        try:
+            ch.step_failed()
+        except Exception:  # noqa: BLE001 - a channel that cannot restart is closed and made anew on its next frame
+            with self.lock:
+                if self.channels.get(ch.plant) is ch:
+                    self._evict(ch, "it failed to restart")
+
+    def _fan(self, method: str, *args, only=None) -> None:
+        """Call `method` on every sink in order; a sink that raises is counted (`sink_errors`,
+        by its class), logged at its first error and every 1000th, and the next sinks still get
+        the call: a broken recorder or viewer never stops the estimates."""
+        for sink in self.sinks:
+            fn = getattr(sink, method, None)  # (a sink of the protocol's first version lacks `forget`)
+            if fn is None or (only is not None and not only(sink)):
                 continue
-            if ch.shadow is None:
-                for seq, t, est, arrival in released:
-                    self._emit(ch, seq, t, est, arrival)
-            else:
-                self._assured(ch, v, released)
+            try:
+                fn(*args)
+            except Exception:  # noqa: BLE001 - one sink's failure is that sink's
+                name = type(sink).__name__
+                self.sink_errors[name] += 1
+                n = self.sink_errors[name]
+                if n == 1 or n % 1000 == 0:
+                    log.exception("sink %s failed in %s (%d so far); the other sinks go on", name, method, n,
+                                  extra=fields("sink_failed", counters={"sink_errors": n}))
 
     def _emit(self, ch, seq, t, est, arrival, flags=0):
         latency = time.perf_counter() - arrival
         self.latency.observe(latency)
         self.by_generation[self.generation] += 1
-        for sink in self.sinks:
-            sink.estimate(ch.plant, seq, t, est, latency, flags)
+        self._fan("estimate", ch.plant, seq, t, est, latency, flags)
         ch.published(arrival, seq, t, est)
 
     def _assured(self, ch, y, released):
         """Run-time assurance for one plant's frame: assurance.Shadow.release decides, this
         only emits (recurrent outside fallback: the neural estimate before the shadow steps)."""
         def monitor(seq, t, d, source, u_nn, u_pde):
-            for sink in self.sinks:
-                sink.monitor(ch.plant, seq, t, d, source, u_nn, u_pde)
+            self._fan("monitor", ch.plant, seq, t, d, source, u_nn, u_pde)
 
         resync_to, switches = ch.shadow.release(y, released, self.info.kind != "recurrent",
                                                 lambda seq, t, est, arrival, flags: self._emit(ch, seq, t, est, arrival,
@@ -645,18 +722,57 @@ class Daemon:
     def _worker(self):
         next_log = time.time() + self.config.log_every
         while True:
-            self.notifier.watchdog()  # here, not on a timer: a stuck worker stops the pings
-            if time.monotonic() >= self.next_tick:
-                self.next_tick = time.monotonic() + TICK_S
-                self.tick()
-            if not self.work_once() and not self.ready:
+            self.worker_round_at = time.monotonic()
+            # here, not on a timer: a stuck worker stops the pings; a worker that keeps failing does too
+            if self.worker_failing_since is None:
+                self.notifier.watchdog()
+            try:
+                if time.monotonic() >= self.next_tick:
+                    self.next_tick = time.monotonic() + TICK_S
+                    self.tick()
+                busy = self.work_once()
+                if time.time() >= next_log:
+                    next_log = time.time() + self.config.log_every
+                    self.log_counters()
+                self.worker_failing_since = None
+            except Exception:  # noqa: BLE001 - the worker outlives any one failure; counted, logged, in the status
+                self._worker_failed()
+                busy = False
+            if not busy and not self.ready:
                 if self.stopping.is_set():
                     return
                 self.wake.wait(0.05)
                 self.wake.clear()
-            if time.time() >= next_log:
-                next_log = time.time() + self.config.log_every
-                self.log_counters()
+
+    def _worker_failed(self) -> None:
+        """A round that raised past every per-plant guard: counted, logged (first of an episode
+        and every 1000th), the round's state dropped; after WORKER_FAILING_S of failing rounds
+        the daemon is `degraded` and stops the systemd watchdog's pings (a restart may help)."""
+        self.counters["worker_errors"] += 1
+        n = self.counters["worker_errors"]
+        now = time.monotonic()
+        if self.worker_failing_since is None:
+            self.worker_failing_since = now
+        if n == 1 or n % 1000 == 0:
+            log.exception("worker round failed (%d so far); serving on", n, extra=fields("worker_failed",
+                                                                                          counters={"worker_errors": n}))
+
+    def worker_state(self, now: float | None = None) -> dict:
+        """The worker's health, from any thread: `ok`, or `degraded` with the reason (dead,
+        stuck past WORKER_STUCK_S in one round, or failing for WORKER_FAILING_S)."""
+        now = time.monotonic() if now is None else now
+        thread = self.thread
+        age = None if self.worker_round_at is None else now - self.worker_round_at
+        state = {"alive": thread is not None and thread.is_alive(), "round_age_s": None if age is None else round(age, 3),
+                 "errors": self.counters["worker_errors"]}
+        reason = None
+        if thread is not None and not thread.is_alive() and not self.stopping.is_set():
+            reason = "the worker thread has died"
+        elif age is not None and age > WORKER_STUCK_S and not self.stopping.is_set():
+            reason = f"the worker has been in one round for {age:.1f} s"
+        elif self.worker_failing_since is not None and now - self.worker_failing_since > WORKER_FAILING_S:
+            reason = f"worker rounds have failed for {now - self.worker_failing_since:.1f} s"
+        return {**state, "health": "ok" if reason is None else "degraded", **({"reason": reason} if reason else {})}
 
     def log_counters(self):
         for plant, s in self.status()["plants"].items():
@@ -717,8 +833,7 @@ class Daemon:
         if self.thread is not None:  # (an in-process daemon driven by hand has no worker thread)
             self.thread.join(timeout)
         self.log_counters()
-        for sink in self.sinks:
-            sink.close()
+        self._fan("close")  # each sink closes even if one fails: nothing recorded is lost
         self.transport.close()
         self.notifier.close()
 

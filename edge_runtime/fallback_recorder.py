@@ -3,19 +3,25 @@ writes the frames around each fallback episode to a recording, as training mater
 the shadow found the neural observer out of its range, the measurements are what a
 fine-tune needs (`observer-sim label` makes a dataset of them, labelled by the PDE observer).
 
-One recording (`sim.recording`, MCAP) per episode, `DIR/<plant>-<seq>.mcap` (seq: the first
-frame published from the PDE observer): the plant's last `FRAMES_AROUND` measurements before
+One recording (`sim.recording`, MCAP) per episode, `DIR/<plant>-<hash>-<seq>.mcap` (the plant id
+made file-safe, the first 12 hex digits of its sha256, so that ids which sanitise alike never
+share a file; seq: the first frame published from the PDE observer; an existing file is never
+overwritten, a restart's episodes get `.1`, `.2`, ... before `.mcap`): the plant's last `FRAMES_AROUND` measurements before
 the switch, every frame (measurement, estimate, monitor) during the fallback, and
 `FRAMES_AROUND` more after the switch back (or until the daemon stops).  Frames are written
 as the wire carries them (`encode_frame` of the same seq, t, values and flags).  At most
 `MAX_OPEN` episodes are open at once (more are counted in `skipped`, not written): a fleet
 that falls back all together must not open thousands of files.  Like every sink it runs on
-the worker; it writes only while an episode is open.
+the worker; it writes only while an episode is open.  A file that cannot be written (the
+folder removed, a full disk) ends its episode, counted in `write_errors`; the daemon serves on.
+A plant the daemon stops serving (evicted, given up) is forgotten here too (`forget`).
 """
 from __future__ import annotations
 
 import collections
+import hashlib
 import json
+import logging
 import re
 import time
 from pathlib import Path
@@ -28,6 +34,7 @@ from sim.recording import RecordingWriter
 
 FRAMES_AROUND = 100
 MAX_OPEN = 64
+log = logging.getLogger("edge-observer")
 
 
 class _Episode:
@@ -47,8 +54,40 @@ class FallbackRecorder(SinkBase):
         self.files: list[Path] = []
 
     def _write(self, ep: _Episode, plant: str, suffix: str, seq: int, t: float, values, flags: int = 0) -> None:
-        ep.writer.write(self.keys.key(plant, suffix), plant, suffix, encode_frame(seq, t, values, flags),
-                        time.time_ns(), seq)
+        try:
+            ep.writer.write(self.keys.key(plant, suffix), plant, suffix, encode_frame(seq, t, values, flags),
+                            time.time_ns(), seq)
+        except (OSError, ValueError) as e:
+            self._failed(plant, e)
+
+    def _failed(self, plant: str, error: Exception) -> None:
+        """The episode's file cannot be written: the episode ends here (what was written stays)."""
+        self.counters["write_errors"] += 1
+        if self.counters["write_errors"] == 1 or self.counters["write_errors"] % 1000 == 0:
+            log.error("--record-fallbacks: cannot write plant %r's episode (%s); %d write errors so far", plant,
+                      error, self.counters["write_errors"])
+        ep = self.open.pop(plant, None)
+        if ep is not None:
+            try:
+                ep.writer.close()
+            except Exception:  # noqa: BLE001 - the file is already broken; the episode is over either way
+                pass
+
+    def forget(self, plant: str) -> None:
+        """The daemon no longer serves `plant`: its buffer goes, an open episode is closed."""
+        self.recent.pop(plant, None)
+        if plant in self.open:
+            self._close(plant)
+
+    def _path(self, plant: str, seq: int) -> Path:
+        name = re.sub(r"[^A-Za-z0-9._-]", "_", plant)[:80]
+        digest = hashlib.sha256(plant.encode()).hexdigest()[:12]
+        path = self.folder / f"{name}-{digest}-{seq}.mcap"
+        n = 0
+        while path.exists():  # a restart meets its earlier episodes: they are kept
+            n += 1
+            path = self.folder / f"{name}-{digest}-{seq}.{n}.mcap"
+        return path
 
     def measurement(self, plant, seq, t, values):
         ep = self.open.get(plant)
@@ -85,11 +124,15 @@ class FallbackRecorder(SinkBase):
         if len(self.open) >= MAX_OPEN:
             self.counters["skipped"] += 1
             return None
-        name = re.sub(r"[^A-Za-z0-9._-]", "_", plant)[:100]
-        path = self.folder / f"{name}-{seq}.mcap"
-        ep = self.open[plant] = _Episode(RecordingWriter(path, {
-            "prefix": self.keys.prefix, "plants": [plant], "episode": "fallback", "first_fallback_seq": seq,
-            "model": json.dumps(self.model) if self.model else ""}))
+        path = self._path(plant, seq)
+        try:
+            writer = RecordingWriter(path, {
+                "prefix": self.keys.prefix, "plants": [plant], "episode": "fallback", "first_fallback_seq": seq,
+                "model": json.dumps(self.model) if self.model else ""})
+        except (OSError, ValueError) as e:
+            self._failed(plant, e)
+            return None
+        ep = self.open[plant] = _Episode(writer)
         self.files.append(path)
         self.counters["episodes"] += 1
         # the sinks saw this frame's measurement before its monitor frame: it is the buffer's last
@@ -99,7 +142,11 @@ class FallbackRecorder(SinkBase):
 
     def _close(self, plant: str) -> None:
         ep = self.open.pop(plant)
-        ep.writer.close()
+        try:
+            ep.writer.close()
+        except (OSError, ValueError) as e:
+            self.open[plant] = ep
+            self._failed(plant, e)
 
     def close(self):
         for plant in list(self.open):

@@ -202,6 +202,8 @@ class Canary:
         if not self.plants or self.judged < self.frames * len(self.plants):
             return None
         d_s, d_c = self.means()
+        if d_s is None or d_c is None:  # the judged plants left the sample (evicted): wait for others
+            return None
         limit = d_s * (1 + self.margin)
         promote = bool(np.isfinite(d_c) and d_c <= limit + 1e-9)
         return promote, (f"divergence from the PDE observer over {self.judged} frames on {len(self.plants)} plants: "

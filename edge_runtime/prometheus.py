@@ -6,6 +6,11 @@ Served by `prometheus_client`'s own HTTP server on its own thread, on loopback u
 operator names another address; the registry is the daemon's own (with the standard
 `process_*` metrics), never the library's global one.
 
+A scrape never holds up the estimates: the status is built outside the lock frames take, at
+most once per `STATUS_MAX_AGE_S` (scrapes in between, or while one builds, share it), by at
+most `MAX_CONNECTIONS` request threads at a time (more are closed at once, counted), each
+request read within `HTTP_TIMEOUT_S` (a slow or partial request is dropped, not held).
+
 Cardinality: the per-plant families (`edge_observer_plant_*`) are exported while the daemon
 serves at most `plant_limit` plants (`--metrics-plants`, default 100); above it only the
 daemon-wide sums are, so a 5,000-plant daemon costs a Prometheus 64 series, not 300,000 (a scrape
@@ -17,9 +22,13 @@ from __future__ import annotations
 
 import collections
 import ipaddress
+import logging
 import threading
+import time
+from socketserver import ThreadingMixIn
+from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
-from prometheus_client import CollectorRegistry, ProcessCollector
+from prometheus_client import CollectorRegistry, ProcessCollector, make_wsgi_app
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
 from edge_runtime.plant import COUNTER_KEYS, HEALTH_STATES, MONITOR_COUNTER_KEYS, counter_totals
@@ -27,6 +36,10 @@ from edge_runtime.plant import COUNTER_KEYS, HEALTH_STATES, MONITOR_COUNTER_KEYS
 NS = "edge_observer"
 DEFAULT_HOST = "127.0.0.1"
 PLANT_LIMIT = 100
+STATUS_MAX_AGE_S = 0.5  # scrapes closer together than this share one status build
+MAX_CONNECTIONS = 8  # request threads at a time; more connections are closed at once
+HTTP_TIMEOUT_S = 5.0  # a request not read in full within this is dropped
+log = logging.getLogger("edge-observer")
 
 # plant.COUNTER_KEYS (the one list of a plant's counters) -> (metric name without namespace and _total, help)
 PLANT_COUNTERS = {
@@ -80,15 +93,25 @@ def parse_address(text: str) -> tuple[str, int]:
 
 
 class DaemonCollector:
-    def __init__(self, daemon, plant_limit: int = PLANT_LIMIT):
+    def __init__(self, daemon, plant_limit: int = PLANT_LIMIT, max_age_s: float = STATUS_MAX_AGE_S):
         self.daemon = daemon
         self.plant_limit = plant_limit
+        self.max_age_s = max_age_s
+        self._build = threading.Lock()  # one status build at a time; the others wait and share it
+        self._cached: tuple[float, dict] | None = None
 
     def describe(self):
         return []  # no describe-time scrape of the status (the registry would call collect)
 
+    def status(self) -> dict:
+        with self._build:
+            cached = self._cached
+            if cached is None or time.monotonic() - cached[0] > self.max_age_s:
+                self._cached = cached = (time.monotonic(), self.daemon.status())
+            return cached[1]
+
     def collect(self):
-        s = self.daemon.status()
+        s = self.status()
         plants, retired = s["plants"], s.get("retired", {})
         per_plant = len(plants) <= self.plant_limit
         yield from self._counters(plants, retired, per_plant)
@@ -214,20 +237,68 @@ class DaemonCollector:
         yield cold
 
 
+def beyond_loopback(host: str) -> bool:
+    """An address other machines may reach (0.0.0.0 among them): the daemon warns at start."""
+    return host != "localhost" and not ipaddress.ip_address(host).is_loopback
+
+
+class _Handler(WSGIRequestHandler):
+    timeout = HTTP_TIMEOUT_S  # the socket's: a request that trickles in is dropped, its thread freed
+
+    def log_message(self, *args):  # no line per scrape on stderr
+        pass
+
+
+class _Server(ThreadingMixIn, WSGIServer):
+    """prometheus_client's threading WSGI server, with a bound on the request threads."""
+
+    daemon_threads = True
+
+    def __init__(self, *args, **kwargs):
+        self.slots = threading.BoundedSemaphore(MAX_CONNECTIONS)
+        self.refused = self.errors = 0
+        super().__init__(*args, **kwargs)
+
+    def process_request(self, request, client_address):
+        if not self.slots.acquire(blocking=False):
+            self.refused += 1
+            self.shutdown_request(request)
+            return
+        super().process_request(request, client_address)
+
+    def handle_error(self, request, client_address):
+        self.errors += 1  # a timed-out or broken request: dropped, no traceback on stderr
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.slots.release()
+
+
 class MetricsServer:
     """The scrape endpoint of one daemon: `MetricsServer(daemon, "127.0.0.1:9464").close()`."""
 
     def __init__(self, daemon, address: str, plant_limit: int = PLANT_LIMIT):
-        from prometheus_client import start_http_server
+        import socket
 
         self.host, self.port = parse_address(address)
+        if beyond_loopback(self.host):
+            log.warning("--metrics %s: the metrics listen beyond this machine (%s is not a loopback address); "
+                        "every host that reaches it can read the fleet's status", address, self.host)
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(DaemonCollector(daemon, plant_limit))
         ProcessCollector(registry=self.registry)
+
+        class Server(_Server):
+            address_family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+
         try:
-            self.server, self.thread = start_http_server(self.port, self.host, self.registry)
+            self.server = make_server(self.host, self.port, make_wsgi_app(self.registry), Server, handler_class=_Handler)
         except OSError as e:
             raise ValueError(f"--metrics {address}: cannot listen there ({e.strerror or e})") from None
+        self.thread = threading.Thread(target=self.server.serve_forever, name="metrics", daemon=True)
+        self.thread.start()
         self.port = self.server.server_port
         self._closed = threading.Event()
 

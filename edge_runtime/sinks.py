@@ -21,6 +21,7 @@ class Sink(Protocol):
     def monitor(self, plant: str, seq: int, t: float, d: float, source: int, u_nn, u_pde) -> None: ...
     def truth_frame(self, plant: str, seq: int, t: float, state) -> None: ...
     def command(self, plant: str, seq: int, t: float, values) -> None: ...
+    def forget(self, plant: str) -> None: ...
     def close(self) -> None: ...
 
 
@@ -43,6 +44,9 @@ class SinkBase:
 
     def command(self, plant, seq, t, values):
         """The inputs the control sink (`--control`) sent this plant for this estimate."""
+
+    def forget(self, plant):
+        """The daemon no longer serves `plant` (evicted, given up): drop what is kept for it."""
 
     def close(self):
         pass
