@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     ra.add_argument("--gate-hold", type=_number(int, 1, ASSURANCE_FRAMES_MAX), default=20, metavar="N",
                     help="at most N frames in a row are gated, the next is taken (default 20)")
     ra.add_argument("--record-fallbacks", default=None, metavar="DIR",
-                    help="write the frames around each fallback episode to DIR/<plant>-<seq>.mcap (training material "
+                    help="write the frames around each fallback episode to DIR/<plant>-<id hash>-<seq>.mcap (training material "
                     "for observer-sim label; needs --fallback-threshold)")
     ct = r.add_argument_group("closed loop")
     ct.add_argument("--control", action="store_true",

@@ -44,7 +44,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from edge_runtime.protocol import Frame, FrameError, decode_frame
+from edge_runtime.protocol import Frame, FrameError, decode_frame, measurement_problem
 
 REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non_finite", "out_of_range",
                   "reserved_flags", "duplicate", "out_of_order", "time_backwards", "reset_shape", "reset_non_finite",
@@ -162,10 +162,6 @@ class Bounds:
         dev = np.abs(state - self._mid)
         dev *= self._inv_half
         return bool(dev.max() <= 1.0)  # NaN: False
-
-    def measurement_ok(self, y) -> bool:
-        """y [M], finite values only (checked before)."""
-        return all(lo <= v <= hi for v, (lo, hi) in zip(y, self.measurement_bounds))
 
 
 class PlantChannel:
@@ -352,13 +348,9 @@ class PlantChannel:
             return "count"
         if self.coeff_range is not None and self.observer.needs_coeffs:
             return "no_coeffs"
-        if frame.flags:
-            return "reserved_flags"
-        values = frame.values.tolist()  # a few floats: plain comparisons beat numpy's per-call cost
-        if not all(math.isfinite(v) for v in values) or not math.isfinite(frame.t):
-            return "non_finite"
-        if self.bounds is not None and not self.bounds.measurement_ok(values):
-            return "out_of_range"
+        problem = measurement_problem(frame, None, self.bounds.measurement_bounds if self.bounds is not None else None)
+        if problem is not None:
+            return problem
         if self.last_seq is not None:
             if frame.seq == self.last_seq:
                 return "duplicate"

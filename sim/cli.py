@@ -261,8 +261,13 @@ def _label(args) -> None:
                          _parse_overrides(bench, args.param))
     ds.meta["recording"] = str(args.recording)
     _save(ds, args.out)
+    skipped = ds.meta.get("skipped") or {}
+    damaged = ds.meta.get("damaged_parts") or []
     print(f"wrote {args.out}: {ds.n} x {bench} instances of {len(ds.t)} frames from "
-          f"{ds.meta['n_segments']} segments, sha256 {file_hash(args.out)}")
+          f"{ds.meta['n_segments']} segments, sha256 {file_hash(args.out)}"
+          + (f"; left out: {', '.join(f'{k} {v}' for k, v in sorted(skipped.items()))}" if skipped else "")
+          + (f"; {len(damaged)} damaged part(s) read to their last whole chunk "
+             f"({sum(d['messages_recovered'] for d in damaged)} messages recovered)" if damaged else ""))
 
 
 def info_text(ds) -> str:

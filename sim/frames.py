@@ -23,6 +23,7 @@ the values (NaN/Inf are the daemon's business).
 """
 from __future__ import annotations
 
+import math
 import struct
 import zlib
 from typing import NamedTuple
@@ -98,3 +99,21 @@ def decode_frame(data: bytes) -> Frame:
         raise FrameError("checksum", "frame checksum mismatch")
     values = np.frombuffer(data, dtype="<f4", count=n, offset=HEADER_SIZE).astype(np.float32)
     return Frame(int(seq), float(t), values, int(flags))
+
+
+def measurement_problem(frame: Frame, width: int | None = None, bounds=None) -> str | None:
+    """Why a decoded measurement frame cannot be used, or None: its one definition, asked by
+    the daemon's intake (`PlantChannel.validate`) and by `observer-sim label`.  `count`: not
+    `width` values; `reserved_flags`: a flag bit set (a measurement carries none);
+    `non_finite`: a NaN or Inf value or time; `out_of_range`: a value outside `bounds`
+    ([(low, high)] per value, the benchmark's measurement bounds)."""
+    if width is not None and frame.values.size != width:
+        return "count"
+    if frame.flags:
+        return "reserved_flags"
+    values = frame.values.tolist()  # a few floats: plain comparisons beat numpy's per-call cost
+    if not all(math.isfinite(v) for v in values) or not math.isfinite(frame.t):
+        return "non_finite"
+    if bounds is not None and not all(lo <= v <= hi for v, (lo, hi) in zip(values, bounds)):
+        return "out_of_range"
+    return None

@@ -106,6 +106,8 @@ class Recording:
     meta: dict
     # (log_time_ns, key, plant, suffix, payload) in the order written
     messages: list = field(default_factory=list)
+    # parts cut short: {"part", "messages_recovered", "problem"} (their messages are in `messages`)
+    damaged: list = field(default_factory=list)
 
     def frames(self, suffix: str) -> dict[str, list]:
         """plant -> [(log_time_ns, Frame)] of one suffix, as recorded (malformed frames skipped)."""
@@ -122,31 +124,52 @@ class Recording:
         return out
 
 
-def read(path) -> Recording:
-    """Every part of the recording at `path`, as one."""
-    from mcap.reader import make_reader
+def _read_part(p: Path, rec: Recording) -> tuple[int, str | None]:
+    """Append one part's messages to `rec`, streaming, to the last whole message: (messages
+    read, why the part ended early or None).  A part's chunks are CRC-checked; a crash or a cut
+    loses the chunk it was writing, not the chunks before it."""
+    from mcap.records import Channel, Header, Message, Metadata
+    from mcap.stream_reader import StreamReader
 
+    channels: dict[int, Channel] = {}
+    n = 0
+    try:
+        with open(p, "rb") as f:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Header) and record.profile != PROFILE:
+                    raise RecordingError(f"{p}: MCAP profile {record.profile!r}, expected {PROFILE!r}")
+                if isinstance(record, Metadata) and record.name == META_NAME and not rec.meta:
+                    rec.meta = dict(record.metadata)
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    ch = channels.get(record.channel_id)
+                    if ch is None:
+                        continue
+                    md = ch.metadata
+                    rec.messages.append((record.log_time, ch.topic, md.get("plant", ""), md.get("suffix", ""),
+                                         record.data))
+                    n += 1
+    except RecordingError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a damaged file raises whatever its bytes make the parser raise
+        why = f"{type(e).__name__}: {e}" if str(e) else f"{type(e).__name__} (the file ends inside a record)"
+        return n, why.splitlines()[0][:200]
+    return n, None
+
+
+def read(path) -> Recording:
+    """Every part of the recording at `path`, as one.  Each part is read on its own: a part
+    that is cut short (a recorder killed, a disk full) gives its messages up to the last whole
+    chunk and is listed in `Recording.damaged`; a part that is not a recording of ours at all
+    (no MCAP magic, another profile) is refused, with RecordingError."""
     rec = Recording(meta={})
     for p in parts(path):
         if not is_recording(p):
             raise RecordingError(f"{p}: not an MCAP recording (no MCAP magic)")
-        try:
-            with open(p, "rb") as f:
-                reader = make_reader(f)
-                header = reader.get_header()
-                if header.profile != PROFILE:
-                    raise RecordingError(f"{p}: MCAP profile {header.profile!r}, expected {PROFILE!r}")
-                for m in reader.iter_metadata():
-                    if m.name == META_NAME and not rec.meta:
-                        rec.meta = dict(m.metadata)
-                for _, channel, message in reader.iter_messages(log_time_order=False):
-                    md = channel.metadata
-                    rec.messages.append((message.log_time, channel.topic, md.get("plant", ""), md.get("suffix", ""),
-                                         message.data))
-        except RecordingError:
-            raise
-        except Exception as e:  # noqa: BLE001 - a damaged file raises whatever its bytes make the parser raise
-            raise RecordingError(f"{p}: not a readable recording ({type(e).__name__}: {e})".splitlines()[0]) from None
+        n, problem = _read_part(p, rec)
+        if problem is not None:
+            rec.damaged.append({"part": str(p), "messages_recovered": n, "problem": problem})
     return rec
 
 
@@ -164,6 +187,9 @@ def info_text(path) -> str:
              "model        " + (f"{model['name']} ({model['benchmark']}, {model['kind']}, sha256 {model['sha256'][:16]}...)"
                                  if model else "none answered at start"),
              f"messages     {len(rec.messages)}" + (f" over {(max(times) - min(times)) / 1e9:.3f} s" if times else "")]
+    for d in rec.damaged:
+        lines.append(f"damaged      {Path(d['part']).name}: {d['messages_recovered']} messages recovered, then "
+                     f"{d['problem']}")
     plants = sorted({p for p, _ in counts})
     for plant in plants[:50]:
         lines.append(f"  {plant:<20} " + "  ".join(f"{s} {counts[(plant, s)]}" for s in
@@ -174,20 +200,47 @@ def info_text(path) -> str:
     return "\n".join(lines)
 
 
-def segments(rec: Recording) -> list[tuple[str, list]]:
-    """(plant, frames) for every run of consecutive seqs of a plant's measurements (duplicates
-    dropped, a gap in the seqs starts a new segment), in the plant's order of seq."""
+def segments(rec: Recording, width: int | None = None, bounds=None, skipped: dict | None = None) -> list[tuple[str, list]]:
+    """(plant, frames) for every run of consecutive seqs of a plant's measurements, in the
+    plant's order of seq.  Each frame is judged as the daemon's intake judges it
+    (`sim.frames.measurement_problem`: its width, when given, flags, finite values, `bounds`);
+    of a seq recorded more than once the first usable frame is kept (as the daemon keeps the
+    first: a later duplicate is refused there).  What is left out is counted in `skipped` by
+    reason (`duplicate`, `conflicting_duplicate` for one whose values differ, the
+    intake's reasons); a gap in the seqs starts a new segment."""
+    from sim.frames import FrameError, decode_frame, measurement_problem
+
+    skipped = {} if skipped is None else skipped
+    by_plant: dict[str, dict] = {}
+    for _, _, plant, sfx, payload in rec.messages:
+        if sfx != "y":
+            continue
+        try:
+            f = decode_frame(payload)
+        except FrameError as e:
+            skipped[e.reason] = skipped.get(e.reason, 0) + 1
+            continue
+        problem = measurement_problem(f, width, bounds)
+        if problem is not None:
+            skipped[problem] = skipped.get(problem, 0) + 1
+            continue
+        kept = by_plant.setdefault(plant, {})
+        first = kept.get(f.seq)
+        if first is None:
+            kept[f.seq] = f
+        else:
+            why = "duplicate" if np.array_equal(first.values, f.values) and first.t == f.t else "conflicting_duplicate"
+            skipped[why] = skipped.get(why, 0) + 1
     out = []
-    for plant, items in sorted(rec.frames("y").items()):
-        frames = sorted({f.seq: f for _, f in items}.values(), key=lambda f: f.seq)
-        run = [frames[0]] if frames else []
+    for plant, kept in sorted(by_plant.items()):
+        frames = [kept[q] for q in sorted(kept)]
+        run = [frames[0]]
         for f in frames[1:]:
             if f.seq != run[-1].seq + 1:
                 out.append((plant, run))
                 run = []
             run.append(f)
-        if run:
-            out.append((plant, run))
+        out.append((plant, run))
     return out
 
 
@@ -198,18 +251,30 @@ def label(rec: Recording, benchmark: str, variant: str = "design", frames: int |
     shorter); an instance's frame 0 is its first measurement (held over the first interval,
     as a streaming observer does) and its estimate the benchmark's initial estimate.  The
     plant state `u` is the recorded truth where every frame of the instance has one, NaN
-    otherwise (meta `truth`)."""
+    otherwise (meta `truth`).  Frames are judged as the daemon judges them (`segments`);
+    segments too short for one instance are left out; both are counted in meta `skipped`
+    (frames by reason, `short_segments`)."""
     from sim import __version__, make_benchmark
     from sim.dataset import FORMAT, TRUTH_ABSENT, Dataset
     from sim.simulate import observe
 
     bench = make_benchmark(benchmark, variant, **(overrides or {}))
-    segs = segments(rec)
+    skipped: dict[str, int] = {}
+    width = len(bench.measurement_names)
+    segs = segments(rec, width, list(zip(*bench.measurement_bounds())), skipped)
     if not segs:
-        raise RecordingError("the recording has no measurement frames")
-    k = frames if frames is not None else min(bench.n_frames, min(len(f) for _, f in segs) - 1)
+        damaged = "; ".join(f"{d['part']}: {d['problem']}" for d in rec.damaged[:2])
+        raise RecordingError("the recording has no measurement frames that pass the checks"
+                             + (f" (left out: {skipped})" if skipped else "") + (f" (damaged: {damaged})" if damaged else ""))
+    # default: the benchmark's horizon, or the longest segment when none is that long (a stray
+    # frame on a new plant id is a segment of one: left out, not the measure of every instance)
+    k = frames if frames is not None else min(bench.n_frames, max(len(f) for _, f in segs) - 1)
     if k < 1:
         raise RecordingError(f"segments too short for an instance of {k} + 1 frames")
+    short = [s for s in segs if len(s[1]) < k + 1]
+    segs = [s for s in segs if len(s[1]) >= k + 1]
+    if short:
+        skipped["short_segments"] = len(short)
     truth = {p: {f.seq: f.values for _, f in items} for p, items in rec.frames("truth").items()}
     ys, us, sources = [], [], []
     for plant, run in segs:
@@ -233,5 +298,6 @@ def label(rec: Recording, benchmark: str, variant: str = "design", frames: int |
                        "cfl_max_observed": None},
             "package_version": __version__, "source": "label",
             "truth": "recorded" if all(a is not None for a in us) else TRUTH_ABSENT,
-            "n_segments": len(segs), "segments": [{"plant": p, "first_seq": q} for p, q in sources]}
+            "n_segments": len(segs), "segments": [{"plant": p, "first_seq": q} for p, q in sources],
+            "skipped": skipped, "damaged_parts": rec.damaged}
     return Dataset(bench.x.astype(np.float64), np.arange(k + 1) * bench.h, u, u_hat, y, meta)

@@ -1,6 +1,7 @@
 """Recording the field and labelling it: `edge-observer record` (MCAP) round-trips what went
 over the prefix bit for bit, rotates by size, and `observer-sim info` / `label` read it;
 the labels are the PDE observer's."""
+import hashlib
 import subprocess
 import sys
 import time
@@ -146,7 +147,8 @@ def test_fallback_episodes_are_recorded_for_labelling(tmp_path):
     for i, plant in enumerate("ab"):
         (path,) = [p for p in sink.files if p.name.startswith(plant)]
         first_fallback = int(out[plant]["seq"][np.argmax(out[plant]["flags"] & 1)])
-        assert path.name == f"{plant}-{first_fallback}.mcap"
+        digest = hashlib.sha256(plant.encode()).hexdigest()[:12]  # issue 34: ids that sanitise alike never share a file
+        assert path.name == f"{plant}-{digest}-{first_fallback}.mcap"
         rec = recording.read(path)
         y = [(f.seq, f.values) for _, f in rec.frames("y")[plant]]
         seqs = [s for s, _ in y]
