@@ -74,6 +74,8 @@ def _check(path: str, key: str, action: argparse.Action, value):
                 v = action.type(v if isinstance(v, str) else repr(v))
             except argparse.ArgumentTypeError as e:
                 refuse(str(e))
+            except ValueError:  # repr of a whole number past Python's digit limit (4,300 digits)
+                refuse("a number far out of range")
         if action.choices is not None and v not in action.choices:
             refuse(f"must be one of {', '.join(map(str, action.choices))}, got {v!r}")
         out.append(v)
@@ -92,6 +94,10 @@ def load(path: str, parser: argparse.ArgumentParser) -> dict:
         raise ConfigFileError(f"--config {path}: is a folder, not a TOML file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigFileError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    except RecursionError:  # tomllib recurses per level of nesting
+        raise ConfigFileError(f"{path}: nested too deeply to read (the keys are flat, one per flag)") from None
+    except (ValueError, OSError) as e:  # e.g. a number past Python's digit limit, an unreadable file
+        raise ConfigFileError(f"{path}: cannot be read as a config file ({str(e).splitlines()[0][:160]})") from None
     known = keys(parser)
     values = {}
     for key, value in raw.items():

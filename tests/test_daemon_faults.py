@@ -243,3 +243,17 @@ def test_numeric_flags_are_bounded(flag, value, capsys):
     with pytest.raises(SystemExit) as e:
         main(["run", "--model", "rd-exp-recurrent", flag, value, "--print-config"])
     assert e.value.code == 2 and flag in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text,words", [("a = " + "[" * 5000 + "]" * 5000 + "\n", "nested too deeply"),
+                                        ('model = "rd-exp-recurrent"\nqueue = ' + "9" * 5000 + "\n", "big.toml")])
+def test_a_pathological_config_file_is_one_line_and_exit_2(tmp_path, text, words):
+    import subprocess
+
+    from edge_runtime.launch import CLI
+
+    path = tmp_path / "big.toml"
+    path.write_text(text)
+    r = subprocess.run([*CLI, "run", "--config", str(path), "--print-config"], capture_output=True, text=True, timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and words in lines[0] and str(path) in lines[0], r.stderr[-300:]
