@@ -48,7 +48,8 @@ from edge_runtime.protocol import Frame, FrameError, decode_frame, measurement_p
 
 REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non_finite", "out_of_range",
                   "reserved_flags", "duplicate", "out_of_order", "time_backwards", "reset_shape", "reset_non_finite",
-                  "reset_out_of_range", "no_coeffs", "coeffs_shape", "coeffs_non_finite", "coeffs_out_of_range", "coeffs_failed")
+                  "reset_out_of_range", "no_coeffs", "coeffs_shape", "coeffs_non_finite", "coeffs_out_of_range", "coeffs_failed",
+                  "coeffs_superseded")
 # an accepted frame whose estimate is not published (the observer restarts, or assurance withholds it)
 ESTIMATE_FAILURES = ("non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded")
 HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale")
@@ -99,7 +100,18 @@ class Coefficients(NamedTuple):
     droppable = True
 
     def apply(self, ch: "PlantChannel") -> None:
-        ch._set_coeffs(self.values)
+        ch._coeffs_arrived(self.values)
+
+
+# A coefficient update can cost a kernel solve (--backend classical: ~37 ms on rd-var), on the
+# worker that serves every plant.  So each plant spends from a budget of solve time: it holds
+# COEFF_BURST_S (two updates in a row pass), and refills at COEFF_DUTY seconds per second, so a
+# plant that floods its coefficients takes at most that share of the worker.  An update that
+# finds the budget spent waits, and a newer one replaces it; the
+# one waiting applies at the first measurement the budget allows.  (A superseded update is
+# counted as a rejection, `coeffs_superseded`: received, never used.)
+COEFF_BURST_S = 0.5
+COEFF_DUTY = 0.2
 
 
 class CoeffRange:
@@ -172,6 +184,8 @@ class PlantChannel:
         self.coeff_range = coeff_range  # None: the model takes no coefficients (a coeffs frame is refused)
         self.coeff_last_ms: dict | None = None  # what the last update cost (the worker's)
         self.coeff_count = 0
+        self.coeff_pending: np.ndarray | None = None  # an update waiting for the budget (the worker's)
+        self.coeff_budget_s, self.coeff_budget_at = COEFF_BURST_S, time.monotonic()
         self.coeffs: np.ndarray | None = None  # [nx, P] in force (the worker's)
         self.shadow = shadow  # edge_runtime.assurance.Shadow, or None
         self.stale_after = stale_after  # seconds without an accepted frame before the plant is `stale`
@@ -245,6 +259,25 @@ class PlantChannel:
             self.rejected_intake[problem] += 1
             return None
         return frame.values.reshape(self.coeff_range.nx, -1).astype(np.float64)
+
+    def _coeffs_arrived(self, values: np.ndarray) -> None:
+        """Worker: an update in its place in the queue; applied now if the budget allows."""
+        if self.coeff_pending is not None:  # never applied: a frame not used, like a rejected one
+            self.rejected["coeffs_superseded"] += 1
+        self.coeff_pending = values
+        self._apply_pending_coeffs()
+
+    def _apply_pending_coeffs(self) -> None:
+        if self.coeff_pending is None:
+            return
+        now = time.monotonic()
+        self.coeff_budget_s = min(COEFF_BURST_S, self.coeff_budget_s + (now - self.coeff_budget_at) * COEFF_DUTY)
+        self.coeff_budget_at = now
+        if self.coeff_budget_s <= 0 and not self.observer.needs_coeffs:
+            return  # waits (the plant's first coefficients always pass: nothing can be served without)
+        values, self.coeff_pending = self.coeff_pending, None
+        self._set_coeffs(values)
+        self.coeff_budget_s -= time.monotonic() - now
 
     def _set_coeffs(self, values: np.ndarray) -> None:
         """Worker: the observer (and the shadow's PDE observer) take the new coefficients."""
@@ -328,6 +361,8 @@ class PlantChannel:
 
     def _accept(self, item: Measurement) -> bool:
         """Validate one measurement; a gap restarts the observer.  True when it is to be stepped."""
+        if self.coeff_pending is not None:
+            self._apply_pending_coeffs()
         reason = self.validate(item.frame)
         if reason:
             self.rejected[reason] += 1
@@ -441,7 +476,8 @@ class PlantChannel:
         """updates applied, and the last update's cost (ms): the kernel solve (classical), the
         gains prediction (neural-gains), the propagator build."""
         return {"updates": self.coeff_count, "last_ms": self.coeff_last_ms,
-                "waiting": bool(self.observer.needs_coeffs)}
+                "waiting": bool(self.observer.needs_coeffs), "superseded": self.rejected["coeffs_superseded"],
+                "pending": self.coeff_pending is not None}
 
     def silent_for(self, now: float) -> float:
         """Seconds since the last accepted frame (since the channel began, if none yet)."""

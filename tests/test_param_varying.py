@@ -4,6 +4,8 @@ intake and a coefficient update mid-stream."""
 import json
 import subprocess
 
+import time
+
 import numpy as np
 import pytest
 
@@ -236,3 +238,33 @@ def test_the_swap_gate_probes_a_conditioned_model_with_its_coefficients(rdvar):
     assert err is not None and np.isfinite(err)
     with pytest.raises(CandidateRefused, match="benchmark"):
         gate("rd-exp-recurrent", info)
+
+
+def test_a_coefficient_flood_is_rate_limited_and_the_newest_wins(rdvar):
+    """Issue 34 item 5: on 0.4 every coefficient frame was a kernel solve on the worker (--backend
+    classical: ~37 ms), so one plant flooding them starved every other plant.  Now each plant
+    spends from a budget of solve time: the flood's updates are superseded (counted), the newest
+    applies once the budget allows, and the other plant's frames are all served."""
+    info, gains, train, _ = rdvar
+    a, b = _inside(info, gains, train, 2)
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", backend="classical"))
+    for plant in ("flood", "quiet"):
+        d.put(d.keys.key(plant, "coeffs"), encode_frame(0, 0.0, train.coeffs[a].reshape(-1)))
+    for k in range(1, 41):
+        for i in range(10):  # ten updates a frame, alternating between two fields
+            d.put(d.keys.key("flood", "coeffs"), encode_frame(k, k * info.h, train.coeffs[(a, b)[i % 2]].reshape(-1)))
+        d.put(d.keys.key("flood", "y"), encode_frame(k, k * info.h, train.y[a, k]))
+        d.put(d.keys.key("quiet", "y"), encode_frame(k, k * info.h, train.y[a, k]))
+        d.drain()
+    flood, quiet = d.status()["plants"]["flood"], d.status()["plants"]["quiet"]
+    assert quiet["published"] == 40 and flood["published"] == 40
+    solves = flood["coeffs"]["updates"]
+    assert solves < 200, solves  # 401 updates were sent
+    assert flood["rejected"].get("coeffs_superseded", 0) >= 401 - solves - 1
+    assert flood["received"] == flood["accepted"] + flood["rejected_total"] + flood["coeffs"]["pending"]
+    # the newest wins: after a pause that refills the budget, the last update sent is the one in force
+    time.sleep(1.0)
+    d.put(d.keys.key("flood", "y"), encode_frame(41, 41 * info.h, train.y[a, 41]))
+    d.drain()
+    in_force = d.daemon.channels["flood"].coeffs
+    np.testing.assert_array_equal(in_force, train.coeffs[b].astype(np.float32).reshape(info.nx, -1))
