@@ -252,6 +252,13 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
     ro.add_argument("-l", "--listen", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
     ro.add_argument("-e", "--connect", action="append", default=[], help="another router to connect to")
+    ac = sub.add_parser("acl", help="print a daemon access-control config with one credential per sensor "
+                        "(edge_runtime/acl.py)")
+    ac.add_argument("--sensor", action="append", default=[], required=True, metavar="USER=PLANT[,PLANT...]",
+                    help="a sensor user and the plants whose keys it may put (repeatable)")
+    ac.add_argument("--prefix", default="edge-observer", type=_prefix, help="key prefix (default edge-observer)")
+    ac.add_argument("-l", "--listen", default="tcp/127.0.0.1:7447", help="the daemon's endpoint in the file")
+    ac.add_argument("--out", default=None, metavar="FILE.json5", help="write here (default: standard output)")
     dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
     dm.add_argument("--benchmark", choices=sorted(BENCHMARKS), default="rd-exp")
     dm.add_argument("--kind", choices=("recurrent", "feedforward"), default="recurrent")
@@ -285,6 +292,23 @@ def main(argv: list[str] | None = None) -> int:
             return _record(args)
         if args.command == "plant":
             return _plant(args)
+        if args.command == "acl":
+            from edge_runtime import acl
+
+            sensors = {}
+            for text in args.sensor:
+                user, plants = acl.parse_sensor(text)
+                if user in sensors:
+                    raise ValueError(f"--sensor {user}: given twice (list its plants once: {user}=P1,P2)")
+                sensors[user] = plants
+            text = acl.render(args.prefix, sensors, args.listen,
+                              " ".join(f"--sensor {t}" for t in args.sensor) +
+                              ("" if args.prefix == "edge-observer" else f" --prefix {args.prefix}"))
+            if args.out is None:
+                print(text, end="")
+            else:
+                Path(args.out).write_text(text)
+            return 0
         if args.command == "router":
             from edge_runtime.router import run_router
 

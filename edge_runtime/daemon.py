@@ -28,7 +28,7 @@ from edge_runtime.keys import KeySpace, check_id, check_prefix
 from edge_runtime.logs import fields
 from edge_runtime.model import ModelInfo
 from edge_runtime.observers import benchmark_problem, push_many, value_bounds
-from edge_runtime.plant import CoeffRange, PlantChannel, WarmStart, counter_totals
+from edge_runtime.plant import CONTEST_WINDOW_S, CoeffRange, PlantChannel, WarmStart, counter_totals
 from edge_runtime.protocol import decode_frame
 from edge_runtime.sinks import EstimatePublisher, Sink
 from edge_runtime.slot import ModelSlot
@@ -707,7 +707,12 @@ class Daemon:
         with self.lock:
             channels = list(self.channels.values())
         for ch in channels:
-            ch.tick(now)
+            began = ch.tick(now)
+            if began is not None:
+                log.warning("plant %r: two sources fight over its seqs (%d frames out of order, %d accepted in the "
+                            "last %.1f s): a second sensor or a forger on its key; health contested", ch.plant,
+                            began[0], began[1], CONTEST_WINDOW_S, extra=fields("plant_contested", ch.plant,
+                                                                     {"contested": ch.counters["contested"]}))
         stale = sorted((c for c in channels if c.silent_for(now) > self.stale_after), key=lambda c: c.silent_for(now))
         with self.lock:
             self.evictable = stale

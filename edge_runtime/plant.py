@@ -52,11 +52,18 @@ REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non
                   "coeffs_superseded")
 # an accepted frame whose estimate is not published (the observer restarts, or assurance withholds it)
 ESTIMATE_FAILURES = ("non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded")
-HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale")
+HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale", "contested")
+# Two sources on one plant's key (a forger with a sensor credential, two sensors misconfigured
+# onto one id) show as frames out of seq order among the accepted ones: an honest sensor's seqs
+# only grow.  Over each window of CONTEST_WINDOW_S (judged at the first tick after it), CONTEST_MIN
+# such frames that are at least CONTEST_SHARE of the plant's frames make the plant `contested`
+# until a window without one.
+CONTEST_REASONS = ("duplicate", "out_of_order", "time_backwards")
+CONTEST_MIN, CONTEST_SHARE, CONTEST_WINDOW_S = 5, 0.05, 0.5
 # the per-plant status fields that only grow (the daemon-wide sums keep them after a plant leaves)
 COUNTER_KEYS = ("received", "accepted", "published", "gaps", "dropped_overload", "resets", "resets_requested",
                 "non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded", "stale",
-                "takeovers_warm", "takeovers_cold")
+                "takeovers_warm", "takeovers_cold", "contested")
 MONITOR_COUNTER_KEYS = ("alarms", "returns", "fallback_frames", "shadow_failed", "gated", "gate_released")
 
 
@@ -192,6 +199,9 @@ class PlantChannel:
         self.last_accepted: float | None = None  # time.monotonic()
         self.created = time.monotonic()
         self.was_stale = False  # as of the last tick (the worker's)
+        self.contested = False  # as of the last tick (the worker's): two sources fight over the seqs
+        self.window_accepted = self.window_misordered = 0  # in the window that began at window_start
+        self.window_start = time.monotonic()
         self.state_shape = observer.state.shape
         self.queue: collections.deque = collections.deque()
         self.queue_limit = queue_limit
@@ -366,7 +376,10 @@ class PlantChannel:
         reason = self.validate(item.frame)
         if reason:
             self.rejected[reason] += 1
+            if reason in CONTEST_REASONS:
+                self.window_misordered += 1
             return False
+        self.window_accepted += 1
         frame = item.frame
         if self.last_seq is not None and frame.seq > self.last_seq + 1:
             self.counters["gaps"] += 1
@@ -463,14 +476,30 @@ class PlantChannel:
         self.window_frames = []
         self.counters["resets"] += 1
 
-    def tick(self, now: float) -> None:
+    def tick(self, now: float) -> tuple[int, int] | None:
         """Worker, about twice a second: where time passes.  A plant silent for `stale_after`
-        s turns `stale`, counted once per episode (however often anyone reads the status)."""
+        s turns `stale`, counted once per episode (however often anyone reads the status); one
+        whose frames arrive out of seq order turns `contested` (CONTEST_MIN, CONTEST_SHARE):
+        (misordered, accepted) of the window that began an episode, else None."""
         stale = self.stale_after is not None and self.last_accepted is not None and \
             now - self.last_accepted > self.stale_after
         if stale and not self.was_stale:
             self.counters["stale"] += 1
         self.was_stale = stale
+        if now - self.window_start < CONTEST_WINDOW_S:
+            return None
+        bad, good = self.window_misordered, self.window_accepted
+        self.window_misordered = self.window_accepted = 0
+        self.window_start = now
+        began = None
+        if bad >= CONTEST_MIN and bad >= CONTEST_SHARE * (bad + good):
+            if not self.contested:
+                self.counters["contested"] += 1
+                began = (bad, good)
+            self.contested = True
+        elif bad == 0:
+            self.contested = False
+        return began
 
     def _coeff_status(self) -> dict:
         """updates applied, and the last update's cost (ms): the kernel solve (classical), the
@@ -494,6 +523,8 @@ class PlantChannel:
             return "stale"
         if self.shadow is not None and self.shadow.failing:
             return "degraded"
+        if self.contested:
+            return "contested"
         return "fallback" if self.shadow is not None and self.shadow.in_fallback else "ok"
 
     def status(self) -> dict:
@@ -512,7 +543,7 @@ class PlantChannel:
             "withheld_degraded": self.shadow.counters["withheld"] if self.shadow is not None else 0,
             "queued": self.queued_frames + len(self.replay), "health": self.health(),
             **({"degraded_reason": self.shadow.failure} if self.shadow is not None and self.shadow.failing else {}),
-            "stale": self.counters["stale"],
+            "stale": self.counters["stale"], "contested": self.counters["contested"],
             "takeovers_warm": self.counters["takeovers_warm"], "takeovers_cold": self.counters["takeovers_cold"],
             **({"monitor": self.shadow.status()} if self.shadow is not None else {}),
             **({"coeffs": self._coeff_status()} if self.coeff_range is not None else {}),

@@ -10,7 +10,10 @@ and its constants on `<prefix>/<plant>/coeffs` before frame 1 and with every fra
 first U arrives (a U answers an estimate, which needed them).  It subscribes to `<prefix>/<plant>/u` and applies the latest U
 (zero-order hold) that answers a measurement it sent: a U whose seq is not one of its own y
 frames, or not newer than the one it holds, is counted (`u_refused`) and dropped; a U that is
-not finite or has the wrong size is counted and the last one held.
+not finite, has the wrong size, or is beyond any actuator (|U| > sim's VALUE_LIMIT,
+`u_out_of_range`: a forged 3e38 is not applied) is counted and the last one held.  The loop
+stops at sim's own divergence rule (the state norm grown `sim.closed_loop.DIVERGED`-fold)
+and the summary's `diverged` says so (never null on a diverged run).
 
 Threads: the zenoh callback only takes the newest accepted U under a lock; the loop (the
 caller's thread) owns the plant.
@@ -27,6 +30,8 @@ import numpy as np
 from edge_runtime.keys import KeySpace
 from edge_runtime.protocol import FrameError, decode_frame, encode_frame
 from edge_runtime.replay import COEFF_HEAD_START_S
+from sim.base import VALUE_LIMIT
+from sim.closed_loop import DIVERGED
 
 SENT_KEPT = 4096  # the y seqs a U may answer (older answers are stale)
 
@@ -62,6 +67,8 @@ class PlantNode:
                 self.counters["u_refused"] += 1
             elif not all(math.isfinite(v) for v in f.values.tolist()):
                 self.counters["u_non_finite"] += 1
+            elif not all(abs(v) <= VALUE_LIMIT for v in f.values.tolist()):
+                self.counters["u_out_of_range"] += 1
             else:
                 self.latest = (f.seq, f.values.astype(np.float64).reshape(1, self.p))
                 self.latencies.append(now - self.sent[f.seq])
@@ -112,7 +119,9 @@ class PlantNode:
             self.transport.put(self.keys.key(self.plant_id, "y"), encode_frame(k, k * b.h, frame))
             norms.append(float(self.plant.norm(held)[0]))
             inputs.append(float(held[0, 0]))
-            if not math.isfinite(norms[-1]):
+            if not math.isfinite(norms[-1]) or norms[-1] > DIVERGED * max(norms[0], 1e-300):
+                self.failure = (f"the state norm grew {norms[-1] / max(norms[0], 1e-300):.3g}-fold by frame {k} "
+                                f"(sim's rule: {DIVERGED:g}-fold)")
                 break
         seconds = time.perf_counter() - start
         time.sleep(0.2)  # the last answers
@@ -122,7 +131,7 @@ class PlantNode:
                 "horizon_s": (len(norms) - 1) * b.h, "seconds": seconds,
                 "norm_ratio": norms[-1] / norms[0], "norms": norms, "inputs": inputs,
                 "u_applied": len(applied_seqs), **{k: self.counters[k] for k in
-                                                   ("u_accepted", "u_refused", "u_non_finite", "u_bad")},
+                                                   ("u_accepted", "u_refused", "u_non_finite", "u_out_of_range", "u_bad")},
                 "latency_s": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                "max": float(lat.max())} if lat.size else None)}
 

@@ -57,6 +57,7 @@ PLANT_COUNTERS = {
     "stale": ("stale_episodes", "times a plant went stale"),
     "takeovers_warm": ("takeovers_warm", "plants taken over warm from another cluster member"),
     "takeovers_cold": ("takeovers_cold", "plants taken over cold"),
+    "contested": ("contested_episodes", "times a plant's frames came from two sources (out of seq order)"),
 }
 MONITOR_COUNTERS = {
     "alarms": ("assurance_alarms", "divergence alarms (switches to the PDE observer)"),
