@@ -247,6 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="unmodelled: an in-domain source, or lam +20 %% in the plant")
     pl.add_argument("--out", default=None, metavar="TRAJ.json", help="the closed-loop trajectory's summary")
     pl.add_argument("--wait", type=POSITIVE, default=10.0, help="seconds to wait for a daemon")
+    pl.add_argument("--u-max-age", type=_number(float, 0, 3600, low_open=True), default=None, metavar="S",
+                    help="refuse a U that answers a measurement sent more than S seconds ago (counted u_stale; "
+                    "default 10 frame intervals, at least 50 ms): a daemon stopped and resumed must not act late")
     _zenoh_flags(pl, default_mode="client")
     ro = sub.add_parser("router", help="a zenoh router where sensors, consumers and daemons meet (loopback default)")
     ro.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
@@ -527,7 +530,8 @@ def _plant(args) -> int:
         raise ValueError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
     transport = _transport(args)
     try:
-        node = PlantNode(transport, actuated, args.plant, args.prefix)
+        node = PlantNode(transport, actuated, args.plant, args.prefix,
+                         args.u_max_age if args.u_max_age is not None else max(10.0 / rate, 0.05))
         if not transport.wait_matched(node.keys.key(args.plant, "y"), args.wait):
             raise ConnectionError(f"no daemon subscribed to {node.keys.key(args.plant, 'y')} within {args.wait:g} s")
         traj = node.run(frames, rate)
@@ -538,7 +542,7 @@ def _plant(args) -> int:
         Path(args.out).write_text(json.dumps(traj, indent=1))
     lat = traj["latency_s"]
     print(f"plant {args.plant}: {traj['frames']} frames in {traj['seconds']:.1f} s, norm ratio {traj['norm_ratio']:.3g}, "
-          f"{traj['u_applied']} inputs applied, {traj['u_refused']} refused"
+          f"{traj['u_applied']} inputs applied, {traj['u_refused']} refused, {traj['u_stale']} too old"
           + (f", loop latency p50 {lat['p50'] * 1e3:.2f} ms p99 {lat['p99'] * 1e3:.2f} ms" if lat else ""))
     return 0
 

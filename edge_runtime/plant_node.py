@@ -9,7 +9,8 @@ and `<prefix>/<plant>/truth`; a metered road (`sim.arz_ramp.MeteredRoad`) publis
 and its constants on `<prefix>/<plant>/coeffs` before frame 1 and with every frame until its
 first U arrives (a U answers an estimate, which needed them).  It subscribes to `<prefix>/<plant>/u` and applies the latest U
 (zero-order hold) that answers a measurement it sent: a U whose seq is not one of its own y
-frames, or not newer than the one it holds, is counted (`u_refused`) and dropped; a U that is
+frames, or not newer than the one it holds, is counted (`u_refused`) and dropped, as is one
+that answers a measurement sent more than `u_max_age` s ago (`u_stale`); a U that is
 not finite, has the wrong size, or is beyond any actuator (|U| > sim's VALUE_LIMIT,
 `u_out_of_range`: a forged 3e38 is not applied) is counted and the last one held.  The loop
 stops at sim's own divergence rule (the state norm grown `sim.closed_loop.DIVERGED`-fold)
@@ -37,10 +38,12 @@ SENT_KEPT = 4096  # the y seqs a U may answer (older answers are stale)
 
 
 class PlantNode:
-    def __init__(self, transport, actuated, plant: str, prefix: str = "edge-observer"):
+    def __init__(self, transport, actuated, plant: str, prefix: str = "edge-observer", u_max_age: float | None = None):
         """`actuated`: the simulated plant, one instance (`sim.closed_loop.ActuatedPlant`, or
         `sim.arz_ramp.MeteredRoad`, whose frames carry no input and which publishes its
-        constants on `<prefix>/<plant>/coeffs`)."""
+        constants on `<prefix>/<plant>/coeffs`).  `u_max_age`: seconds after which a U that
+        answers a measurement is too old to apply (`u_stale`; None: no limit)."""
+        self.u_max_age = u_max_age
         self.transport, self.plant, self.plant_id = transport, actuated, plant
         self.bench = actuated.bench
         self.keys = KeySpace(prefix)
@@ -65,6 +68,8 @@ class PlantNode:
                 self.counters["u_bad"] += 1
             elif f.seq not in self.sent or (self.latest is not None and f.seq <= self.latest[0]):
                 self.counters["u_refused"] += 1
+            elif self.u_max_age is not None and now - self.sent[f.seq] > self.u_max_age:
+                self.counters["u_stale"] += 1  # e.g. a daemon stopped (SIGSTOP) and resumed: its U is history
             elif not all(math.isfinite(v) for v in f.values.tolist()):
                 self.counters["u_non_finite"] += 1
             elif not all(abs(v) <= VALUE_LIMIT for v in f.values.tolist()):
@@ -131,7 +136,7 @@ class PlantNode:
                 "horizon_s": (len(norms) - 1) * b.h, "seconds": seconds,
                 "norm_ratio": norms[-1] / norms[0], "norms": norms, "inputs": inputs,
                 "u_applied": len(applied_seqs), **{k: self.counters[k] for k in
-                                                   ("u_accepted", "u_refused", "u_non_finite", "u_out_of_range", "u_bad")},
+                                                   ("u_accepted", "u_refused", "u_stale", "u_non_finite", "u_out_of_range", "u_bad")},
                 "latency_s": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                "max": float(lat.max())} if lat.size else None)}
 
