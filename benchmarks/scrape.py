@@ -6,6 +6,15 @@ daemon's own collector (per-plant series up to `--metrics-plants` 100, sums abov
 
 One row per fleet size: the scrape's time (best of 5), the exposition's size and its series.
 The status read behind it is the same one `@status` answers.
+
+    python benchmarks/scrape.py --stall [--plants 1000] [--seconds 10]
+
+`--stall` (issue 34): what scrapes do to the estimates.  The daemon's worker thread in real
+time on the in-memory transport, N arz plants each sent a frame every 0.5 s (a fleet at its
+native rate), for `--seconds` per row: no scrape, one scraper back to back, four in parallel;
+each with the shipped collector (one status build per 0.5 s, shared) and with one that builds
+the status at every scrape (`max_age_s=0`).  Per row: arrival-to-publication latency p50/p99
+(the daemon's own histogram), estimates published of frames sent, scrapes done.
 """
 from __future__ import annotations
 
@@ -22,12 +31,88 @@ from edge_runtime.model import read_model
 from edge_runtime.prometheus import DaemonCollector
 
 
+def stall(n: int, seconds: float, out: str | None) -> None:
+    import threading
+
+    from edge_runtime.daemon import Daemon
+    from edge_runtime.keys import KeySpace
+    from edge_runtime.protocol import encode_frame
+    from edge_runtime.sinks import EstimatePublisher
+    from edge_runtime.transport import MemoryBus
+
+    info = read_model("arz-recurrent-fast")
+    rows = ["| scrapers | status build | latency p50 ms | latency p99 ms | published / sent | scrapes |",
+            "|---|---|---|---|---|---|"]
+    print("\n".join(rows), flush=True)
+    for scrapers, max_age in ((0, 0.5), (1, 0.5), (4, 0.5), (1, 0.0), (4, 0.0)):
+        bus, keys = MemoryBus(), KeySpace()
+        d = Daemon(bus.session(), info, DaemonConfig(daemon_id="s", max_plants=n, stale_after=3600.0),
+                   [EstimatePublisher(bus.session(), keys)])
+        d.start()
+        sensor = bus.session()
+        plant_keys = [keys.key(f"p{i}", "y") for i in range(n)]
+        for key in plant_keys:  # every plant known before the clock starts
+            sensor.put(key, encode_frame(1, info.h, [0.12, 10.0]))
+        time.sleep(1.0)
+        reg = CollectorRegistry(auto_describe=False)
+        reg.register(DaemonCollector(d, 100, max_age_s=max_age))
+        stop, done = threading.Event(), [0]
+
+        def scrape():
+            while not stop.is_set():
+                generate_latest(reg)
+                done[0] += 1
+
+        threads = [threading.Thread(target=scrape, daemon=True) for _ in range(scrapers)]
+        before = d.latency.snapshot()
+        for t in threads:
+            t.start()
+        sent, k, start = 0, 1, time.monotonic()
+        while time.monotonic() - start < seconds:
+            k += 1
+            t0 = time.monotonic()
+            for key in plant_keys:  # one frame per plant every 0.5 s, spread over the interval
+                sensor.put(key, encode_frame(k, k * info.h, [0.12, 10.0]))
+                sent += 1
+            time.sleep(max(0.0, 0.5 - (time.monotonic() - t0)))
+        time.sleep(1.0)
+        stop.set()
+        for t in threads:
+            t.join()
+        after = d.latency.snapshot()
+        d.stop()
+        counts = [a - b for a, b in zip(after["cumulative"], before["cumulative"])]
+        published = counts[-1]
+
+        def quantile(q):
+            want = q * published
+            for le, c in zip(after["le"], counts):
+                if c >= want:
+                    return float(le) * 1e3 if le != "+Inf" else float("inf")
+            return float("nan")
+
+        row = (f"| {scrapers} | {'shared, 0.5 s' if max_age else 'every scrape'} | <= {quantile(0.5):.3g} | "
+               f"<= {quantile(0.99):.3g} | {published:,} / {sent:,} | {done[0]:,} |")
+        rows.append(row)
+        print(row, flush=True)
+    if out:
+        Path(out).write_text(f"Scrapes against the estimates, {n:,} arz plants at one frame per 0.5 s, "
+                             f"{seconds:g} s a row (latency: the bucket edge of the daemon's own histogram):\n\n"
+                             + "\n".join(rows) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", type=int, nargs="+", default=[10, 100, 1000, 5000])
     ap.add_argument("--frames", type=int, default=3)
-    ap.add_argument("--out", default="results/scrape.md")
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--stall", action="store_true", help="what scrapes do to the estimates (one fleet size)")
+    ap.add_argument("--seconds", type=float, default=10.0)
     args = ap.parse_args()
+    if args.stall:
+        stall(args.plants[0] if args.plants != [10, 100, 1000, 5000] else 1000, args.seconds, args.out)
+        return
+    args.out = args.out or "results/scrape.md"
     info = read_model("arz-recurrent-fast")
     lines = ["`--metrics` scrape of an in-process daemon, arz-recurrent-fast, per-plant series up to 100 plants:", "",
              "| plants | scrape (ms, best of 5) | exposition (kB) | series |", "|---|---|---|---|"]

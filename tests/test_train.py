@@ -263,3 +263,30 @@ def test_a_time_varying_model_holds_its_time_at_the_horizons_last_step(kind):
     u, y = torch.randn(2, 51, 1), torch.randn(2, 1) if kind == "recurrent" else torch.randn(2, 5, 1)
     out = {t: model(u, y, torch.full((2,), t)) for t in (0.3, 0.7, 2.0)}
     assert torch.equal(out[0.7], out[2.0]) and not torch.allclose(out[0.3], out[0.7])
+
+
+def test_a_packed_run_resumes_on_another_machine_close_to_the_unbroken_one(data, tmp_path):
+    """train.portable (issue 38): a run packed (Adam's moments in bfloat16), unpacked into a
+    new run directory and resumed ends within float noise of the unbroken run; a data file
+    that is not the one trained on is refused."""
+    from train import portable
+
+    train, test = data["arz"]
+    fit("arz", "recurrent", "smoke", train, test, tmp_path / "full", progress=False)
+    fit("arz", "recurrent", "smoke", train, test, tmp_path / "cut", progress=False, stop_after=1)
+    portable.pack(tmp_path / "cut", tmp_path / "carried")
+    packed = (tmp_path / "carried" / portable.PACKED).stat().st_size
+    assert packed < (tmp_path / "cut" / "checkpoint.pt").stat().st_size  # (a smoke model: mostly overhead)
+    portable.unpack(tmp_path / "carried", tmp_path / "new")
+    fit("arz", "recurrent", "smoke", train, test, tmp_path / "new", progress=False, resume=True)
+    a = load_checkpoint(tmp_path / "full" / "model.pt")["model"]
+    b = load_checkpoint(tmp_path / "new" / "model.pt")["model"]
+    rel = max(float((a[k] - b[k]).norm() / (a[k].norm() + 1e-12)) for k in a if a[k].is_floating_point())
+    assert rel < 1e-2, rel
+    with pytest.raises(RunError, match="already holds"):
+        portable.unpack(tmp_path / "carried", tmp_path / "new")
+    info = json.loads((tmp_path / "carried" / portable.DATA).read_text())
+    info["train"]["sha256"] = "0" * 64
+    (tmp_path / "carried" / portable.DATA).write_text(json.dumps(info))
+    with pytest.raises(RunError, match="sha256 differs"):
+        portable.unpack(tmp_path / "carried", tmp_path / "other")
