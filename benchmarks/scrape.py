@@ -14,7 +14,7 @@ time on the in-memory transport, N arz plants each sent a frame every 0.5 s (a f
 native rate), for `--seconds` per row: no scrape, one scraper back to back, four in parallel;
 each with the shipped collector (one status build per 0.5 s, shared) and with one that builds
 the status at every scrape (`max_age_s=0`).  Per row: arrival-to-publication latency p50/p99
-(the daemon's own histogram), estimates published of frames sent, scrapes done.
+(sensor put to the consumer's callback), estimates received of frames sent, scrapes done.
 """
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def stall(n: int, seconds: float, out: str | None) -> None:
 
     from edge_runtime.daemon import Daemon
     from edge_runtime.keys import KeySpace
-    from edge_runtime.protocol import encode_frame
+    from edge_runtime.protocol import encode_frame, frame_seq
     from edge_runtime.sinks import EstimatePublisher
     from edge_runtime.transport import MemoryBus
 
@@ -52,7 +52,7 @@ def stall(n: int, seconds: float, out: str | None) -> None:
         sensor = bus.session()
         plant_keys = [keys.key(f"p{i}", "y") for i in range(n)]
         for key in plant_keys:  # every plant known before the clock starts
-            sensor.put(key, encode_frame(1, info.h, [0.12, 10.0]))
+            sensor.put(key, encode_frame(1, info.h, [1.35, 11.3, 1.35]))
         time.sleep(1.0)
         reg = CollectorRegistry(auto_describe=False)
         reg.register(DaemonCollector(d, 100, max_age_s=max_age))
@@ -64,40 +64,42 @@ def stall(n: int, seconds: float, out: str | None) -> None:
                 done[0] += 1
 
         threads = [threading.Thread(target=scrape, daemon=True) for _ in range(scrapers)]
-        before = d.latency.snapshot()
+        sent_at, lat = {}, []
+
+        def on_estimate(key, payload):
+            t = sent_at.pop((key.split("/")[1], frame_seq(payload)), None)
+            if t is not None:
+                lat.append(time.perf_counter() - t)
+
+        consumer = bus.session()
+        consumer.subscribe("edge-observer/*/estimate", on_estimate)
         for t in threads:
             t.start()
-        sent, k, start = 0, 1, time.monotonic()
-        while time.monotonic() - start < seconds:
+        sent, k, start = 0, 1, time.perf_counter()
+        spacing = 0.5 / n
+        while time.perf_counter() - start < seconds:
             k += 1
-            t0 = time.monotonic()
-            for key in plant_keys:  # one frame per plant every 0.5 s, spread over the interval
-                sensor.put(key, encode_frame(k, k * info.h, [0.12, 10.0]))
+            for i, key in enumerate(plant_keys):  # one frame per plant every 0.5 s, evenly spread
+                due = start + (k - 2) * 0.5 + i * spacing
+                while time.perf_counter() < due:
+                    time.sleep(spacing / 4)
+                sent_at[(f"p{i}", k)] = time.perf_counter()
+                sensor.put(key, encode_frame(k, k * info.h, [1.35, 11.3, 1.35]))
                 sent += 1
-            time.sleep(max(0.0, 0.5 - (time.monotonic() - t0)))
         time.sleep(1.0)
         stop.set()
         for t in threads:
             t.join()
-        after = d.latency.snapshot()
         d.stop()
-        counts = [a - b for a, b in zip(after["cumulative"], before["cumulative"])]
-        published = counts[-1]
-
-        def quantile(q):
-            want = q * published
-            for le, c in zip(after["le"], counts):
-                if c >= want:
-                    return float(le) * 1e3 if le != "+Inf" else float("inf")
-            return float("nan")
-
-        row = (f"| {scrapers} | {'shared, 0.5 s' if max_age else 'every scrape'} | <= {quantile(0.5):.3g} | "
-               f"<= {quantile(0.99):.3g} | {published:,} / {sent:,} | {done[0]:,} |")
+        published = len(lat)
+        p50, p99 = (np.percentile(lat, 50) * 1e3, np.percentile(lat, 99) * 1e3) if lat else (float("nan"),) * 2
+        row = (f"| {scrapers} | {'shared, 0.5 s' if max_age else 'every scrape'} | {p50:.2f} | {p99:.2f} | "
+               f"{published:,} / {sent:,} | {done[0]:,} |")
         rows.append(row)
         print(row, flush=True)
     if out:
         Path(out).write_text(f"Scrapes against the estimates, {n:,} arz plants at one frame per 0.5 s, "
-                             f"{seconds:g} s a row (latency: the bucket edge of the daemon's own histogram):\n\n"
+                             f"{seconds:g} s a row (latency: the sensor's put to the consumer's callback, ms):\n\n"
                              + "\n".join(rows) + "\n")
 
 
