@@ -18,7 +18,7 @@ from edge_runtime.logs import FORMATS
 from edge_runtime.model import ModelError, read_model, shipped_models
 from edge_runtime.prometheus import PLANT_LIMIT, MetricsServer, parse_address
 from edge_runtime.zenoh_transport import ConfigError, build_config, lease_seconds, open_transport
-from sim import BENCHMARKS
+from sim import BENCHMARKS, __version__
 from sim.dataset import DatasetError
 
 PROG = "edge-observer"
@@ -103,6 +103,7 @@ def _prefix(text: str):
 def build_parser() -> argparse.ArgumentParser:
     """Every subcommand and flag (the `run` subparser also defines the --config file's keys)."""
     ap = _Parser(prog=PROG, description=__doc__)
+    ap.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     i = sub.add_parser("info", help="a model's metadata and I/O")
     i.add_argument("model", help="shipped name (<benchmark>-<kind>) or path to an .onnx file")

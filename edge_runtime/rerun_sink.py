@@ -7,12 +7,18 @@ full, entries are dropped and counted (`dropped`), never the estimates themselve
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import threading
+import time
 
 import numpy as np
 
 from edge_runtime.metrics import rel_l2_global
+
+
+CLOSE_TIMEOUT_S = 5.0  # a stop waits at most this long for Rerun (a viewer that is not there never answers)
+log = logging.getLogger("edge-observer")
 
 
 class RerunSink:
@@ -68,6 +74,8 @@ class RerunSink:
         if save:
             self.rec.save(save)
         if connect:
+            log.info("Rerun: streaming to %s (a viewer must listen there: rerun --serve-web --bind 127.0.0.1; the "
+                     "SDK waits a few seconds for it at start and at stop)", connect)
             self.rec.connect_grpc(connect)
         self.rec.log("model", rr.TextDocument(json.dumps(info.meta, indent=1)), static=True)
         self.rec.log("grid", rr.AnyValues(x=info.x.tolist()), static=True)
@@ -147,9 +155,26 @@ class RerunSink:
         if len(self.truth) > 4096:  # keep the lookup bounded
             self.truth.pop(next(iter(self.truth)))
 
-    def close(self):
-        """Log everything still queued, then flush and write the footer."""
-        self.pending.put(None)
-        self.thread.join()
-        self.rec.flush()
-        self.rec.disconnect()
+    def close(self, timeout: float = CLOSE_TIMEOUT_S):
+        """Log what is still queued, then flush and write the footer, within `timeout` s in
+        all: a viewer that never connected (--rerun-connect to nobody) costs a stop that
+        much, not forever; what could not be delivered is logged, never raised."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.pending.put(None, timeout=0.1)
+                break
+            except queue.Full:
+                if time.monotonic() > deadline:
+                    break
+        self.thread.join(max(0.0, deadline - time.monotonic()))
+        left = self.pending.qsize()
+        try:
+            self.rec.flush(timeout_sec=max(0.1, deadline - time.monotonic()))
+        except Exception as e:  # noqa: BLE001 - rerun raises RuntimeError for a sink that never connected
+            log.warning("Rerun: not everything was delivered at stop (%s); %d entries were still queued",
+                        str(e).splitlines()[0][:160], left)
+        try:
+            self.rec.disconnect()
+        except Exception:  # noqa: BLE001 - already reported above
+            pass

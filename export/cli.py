@@ -7,11 +7,14 @@ from __future__ import annotations
 import argparse
 import sys
 
+from sim import __version__
+
 PROG = "export-onnx"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__)
+    ap.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     ap.add_argument("run_dir")
     ap.add_argument("--out", required=True)
     ap.add_argument("--verify", default=None, help="dataset whose instances drive the parity check")

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from sim import BENCHMARKS, CflError
+from sim import BENCHMARKS, CflError, __version__
 from sim.dataset import DatasetError, file_hash, load, save
 from sim.generate import IC_FAMILIES, generate
 
@@ -36,6 +36,7 @@ def _parse_overrides(name: str, items: list[str], flag: str = "--param") -> dict
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__)
+    ap.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     g = sub.add_parser("generate", help="simulate plant + PDE observer and write a dataset")
     g.add_argument("benchmark", choices=list(BENCHMARKS))

@@ -158,3 +158,4 @@ def register() -> None:
             gym.register(f"edge_observer/{name}", entry_point=BoundaryControlEnv, kwargs={"benchmark": name})
     if "edge_observer/arz-ramp" not in gym.registry:
         gym.register("edge_observer/arz-ramp", entry_point=RampMeteringEnv)
+register()  # on import: gym.make("edge_observer/rd-exp") after `import sim.gym_env`, or gym.make("sim.gym_env:edge_observer/rd-exp")

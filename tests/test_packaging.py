@@ -42,6 +42,15 @@ def test_the_wheel_holds_the_shipped_models_and_configs(wheel):
     assert not any(n.startswith(("tests/", "benchmarks/", "results/")) for n in names)
 
 
+def test_the_license_is_an_spdx_expression(wheel):
+    """Issue 37: `project.license` as a table is deprecated and stops building in setuptools
+    from February 2027; the wheel's metadata carries the SPDX expression instead."""
+    z = zipfile.ZipFile(wheel)
+    (meta,) = [n for n in z.namelist() if n.endswith(".dist-info/METADATA")]
+    text = z.read(meta).decode()
+    assert "License-Expression: MIT" in text, text[:600]
+
+
 def test_the_wheel_runs_in_a_fresh_venv_without_torch(wheel, tmp_path):
     from sim.dataset import load, save
     from sim.generate import generate

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sim import BENCHMARKS
+from sim import BENCHMARKS, __version__
 from sim.dataset import DatasetError
 from train.config import KINDS, PROFILES
 
@@ -13,6 +13,7 @@ PROG = "observer-train"
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__)
+    ap.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     f = sub.add_parser("fit", help="train one observer")
     f.add_argument("benchmark", choices=list(BENCHMARKS))

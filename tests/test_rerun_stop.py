@@ -1,0 +1,27 @@
+"""Issue 37 (the stop hang): with --rerun-connect to a viewer that is not there, the daemon
+logs that it streams there, and SIGTERM ends it (exit 0) within the sink's bounded close.  On
+0.4 the stop never returned (a flush without a bound; a second SIGTERM ignored)."""
+import subprocess
+import time
+
+from helpers import wait_for
+
+from edge_runtime.launch import Process, free_port, loopback_endpoint
+
+
+def test_a_stop_with_no_viewer_listening_ends_in_bounded_time():
+    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"
+    endpoint = loopback_endpoint()
+    proc = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "nv", "--rerun-connect", url,
+                   stderr=subprocess.PIPE)
+    client = proc.client(endpoint, timeout=60)
+    try:
+        assert wait_for(lambda: client.get("edge-observer/@status/nv"), 60)  # serving (the SDK waited at start)
+    finally:
+        client.close()
+    t0 = time.monotonic()
+    rc = proc.stop(timeout=30)
+    took = time.monotonic() - t0
+    err = proc.stderr_text()
+    assert rc == 0 and took < 30, (rc, took, err[-500:])
+    assert "Rerun: streaming to" in err and url in err
