@@ -12,8 +12,10 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
-# two workers (pytest-xdist): the suite is CPU-bound on one core per test; 2 cores here
+# lint first (ruff, the small rule set in pyproject.toml), then two workers (pytest-xdist): the
+# suite is CPU-bound on one core per test; 2 cores here
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -n 2
 
 # sdist and wheel (the wheel holds the shipped models and configs) in dist/

@@ -55,7 +55,7 @@ def field(minutes: float, out: str | None) -> None:
     from edge_runtime.prometheus import DaemonCollector
     from edge_runtime.sinks import EstimatePublisher
     from edge_runtime.slot import ModelSlot
-    from edge_runtime.transport import MemoryBus
+    from edge_runtime.transport import MemoryBus, intersects
 
     info = read_model("rd-var-recurrent")
     ds = generate("rd-var", 8, seed=61, progress=False)
@@ -117,6 +117,9 @@ def field(minutes: float, out: str | None) -> None:
             daemon.propose(ModelSlot.build(cand, runner=runner), "soak", err)
             swapped = "proposed"
         if now >= next_row:
+            # the in-memory bus's match cache (a test harness's, bounded at 65,536 pairs) fills with
+            # the churned ids' keys: emptied before each reading, so RSS measures the daemon's path
+            intersects.cache_clear()
             gc.collect()
             s = daemon.status()
             if swapped == "proposed" and s["last_swap"]:

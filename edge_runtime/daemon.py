@@ -564,7 +564,7 @@ class Daemon:
         if self.canary is not None or self._proposed is not None:
             try:
                 self._canary_round()
-            except Exception as e:  # noqa: BLE001 - a failing canary is a rolled-back candidate, never a dead worker
+            except Exception as e:
                 canary, self.canary, self._proposed = self.canary, None, None
                 if canary is not None:
                     log.exception("the canary failed", extra=fields("canary_failed"))
@@ -619,7 +619,7 @@ class Daemon:
             per_plant = spent * 1e6 / len(ready)
             prev = self.step_us_per_plant
             self.step_us_per_plant = per_plant if prev is None else 0.8 * prev + 0.2 * per_plant
-        except Exception:  # noqa: BLE001 - a failing step must not stop the daemon
+        except Exception:
             log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready][:20],
                           extra=fields("observer_failed"))
             for ch, _ in ready:
@@ -670,7 +670,7 @@ class Daemon:
                 continue
             try:
                 fn(*args)
-            except Exception:  # noqa: BLE001 - one sink's failure is that sink's
+            except Exception:
                 name = type(sink).__name__
                 self.sink_errors[name] += 1
                 n = self.sink_errors[name]

@@ -370,7 +370,7 @@ class ModelDir:
                 while self.requests:
                     self._requested(self.requests.popleft())
                 self._poll()
-            except Exception:  # noqa: BLE001 - the watcher outlives one bad look at the folder
+            except Exception:
                 log.exception("model-dir: a look at %s failed; watching on", self.folder, extra=fields("model_dir_failed"))
                 self.daemon.counters["model_dir_failures"] += 1
 

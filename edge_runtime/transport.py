@@ -53,7 +53,7 @@ def call_safely(fn, *args) -> None:
     """A transport callback: what it raises is logged (zenoh would only log it too)."""
     try:
         fn(*args)
-    except Exception:  # noqa: BLE001
+    except Exception:
         log.exception("transport callback failed")
 
 
@@ -187,7 +187,7 @@ class MemoryTransport:
         for key, reply in targets:
             try:
                 out.append((key, reply()))
-            except Exception:  # noqa: BLE001 - a failing queryable sends no reply
+            except Exception:
                 log.exception("queryable failed")
         return out
 

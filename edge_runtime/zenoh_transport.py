@@ -100,7 +100,7 @@ class ZenohTransport:
         def on_sample(s):  # every sample of a fleet passes here: one Python frame, no more
             try:
                 handler(str(s.key_expr), s.payload.to_bytes())
-            except Exception:  # noqa: BLE001 - zenoh would only log it
+            except Exception:
                 log.exception("transport callback failed")
 
         return self.session.declare_subscriber(key_expr, on_sample)

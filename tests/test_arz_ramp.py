@@ -107,7 +107,6 @@ def test_metered_road_data_are_closed_loops_labelled_by_the_pde_observer(tmp_pat
         assert r.returncode == 0, r.stderr
     assert out[0].read_bytes() == out[1].read_bytes()
     from sim.dataset import load
-    from sim.simulate import StreamingObserver
 
     ds = load(out[0])
     assert ds.coeffs.shape == (2, 101, 3) and ds.meta["closed_loop"]["feedback"] == "pde" and ds.inputs is None

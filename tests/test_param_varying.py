@@ -15,7 +15,7 @@ from edge_runtime.inprocess import InProcessDaemon
 from edge_runtime.launch import CLI
 from edge_runtime.model import ModelError, read_model
 from edge_runtime.observers import make_observer, push_many
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.protocol import encode_frame
 from edge_runtime.runner import OnnxRunner
 from sim.dataset import load
 from sim.kernels import observer_gains

@@ -21,7 +21,7 @@ from train.evaluate import evaluate
 from train.fit import fit
 
 sys.path.insert(0, str(Path(__file__).parent / "plugins"))  # the plug-in's own "installed" module
-from heat_benchmark import Heat  # noqa: E402
+from heat_benchmark import Heat
 
 
 @pytest.fixture(scope="module")

@@ -95,7 +95,7 @@ def load_tensors(path) -> dict:
         return torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise RunError(f"{path}: no such checkpoint") from None
-    except Exception as e:  # a truncated or foreign file: zip, pickle and storage errors
+    except Exception as e:  # noqa: BLE001 - a truncated or foreign file: zip, pickle and storage errors
         raise RunError(f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})") \
             from None
 
