@@ -68,3 +68,18 @@ def test_the_manuals_home_page_is_the_readme():
     home = (ROOT / "docs" / "index.md").read_text()
     cut = "\n## The "  # the README's "## The manual", the home page's "## The pages"
     assert home[:home.rindex(cut)] == readme[:readme.rindex(cut)]
+
+
+def test_the_architecture_page_names_every_module():
+    """Issue 35: docs/architecture.md's layout lists every module of the packages, the
+    benchmarks and the scripts (it omitted eleven at 0.4)."""
+    import re
+
+    doc = (ROOT / "docs" / "architecture.md").read_text()
+    layout = doc[doc.index("## Layout"):doc.index("Who owns what")]
+    missing = []
+    for folder in ("sim", "train", "export", "edge_runtime", "benchmarks", "scripts"):
+        for path in sorted((ROOT / folder).glob("*.py")) + sorted((ROOT / folder).glob("*.sh")):
+            if path.name != "__init__.py" and not re.search(r"(?<![\w.])" + re.escape(path.name) + r"(?!\w)", layout):
+                missing.append(f"{folder}/{path.name}")
+    assert not missing, f"not in docs/architecture.md's layout: {missing}"
