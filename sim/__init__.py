@@ -1,4 +1,5 @@
-"""Simulation layer: the three benchmark plants with their backstepping PDE observers,
+"""Simulation layer: the benchmark plants (the paper's three, two parameter-varying ones, and plug-ins)
+with their backstepping PDE observers,
 batched and streaming solvers, initial-condition samplers and dataset files.
 
 numpy and scipy only; the equations, the corrections to the paper and the checks with known

@@ -83,3 +83,14 @@ def test_the_architecture_page_names_every_module():
             if path.name != "__init__.py" and not re.search(r"(?<![\w.])" + re.escape(path.name) + r"(?!\w)", layout):
                 missing.append(f"{folder}/{path.name}")
     assert not missing, f"not in docs/architecture.md's layout: {missing}"
+
+
+def test_the_readme_counts_the_shipped_models():
+    """Issue 37: the README said "nine models" while 13 shipped."""
+    import re
+
+    from edge_runtime.model import shipped_models
+
+    words = {"nine": 9, "ten": 10, "eleven": 11, "twelve": 12, "thirteen": 13, "fourteen": 14, "fifteen": 15}
+    said = re.search(r"model zoo \((\w+) models\)", (ROOT / "README.md").read_text()).group(1)
+    assert words[said] == len(shipped_models()), (said, len(shipped_models()))
