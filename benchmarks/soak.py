@@ -114,7 +114,7 @@ def field(minutes: float, out: str | None) -> None:
             next_scrape += 1.0
         if swapped == "none" and now > start + 30 * minutes:
             cand, runner, err = gate(info.path, info)
-            daemon.propose(ModelSlot.build(cand, runner=runner), "soak", err)
+            daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "soak", err)
             swapped = "proposed"
         if now >= next_row:
             # the in-memory bus's match cache (a test harness's, bounded at 65,536 pairs) fills with

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from edge_runtime import logs, run_config
-from edge_runtime.daemon import ASSURANCE_FRAMES_MAX, DAY_S, LIMITS, RATIO_MAX
+from edge_runtime.daemon_config import ASSURANCE_FRAMES_MAX, DAY_S, LIMITS, RATIO_MAX
 from edge_runtime.keys import check_id, check_prefix
 from edge_runtime.logs import FORMATS
 from edge_runtime.model import ModelError, read_model, shipped_models
@@ -458,7 +458,7 @@ def _run(args, parser) -> int:
             control.coeffs_of = daemon.coeffs_of
             control.downstream = sinks[sinks.index(control) + 1:]
         if models_dir is not None:
-            daemon.attach_models(ModelDir(daemon, models_dir, args.model_poll, args.threads, refused))
+            daemon.swaps.attach(ModelDir(daemon, models_dir, args.model_poll, args.threads, refused))
         metrics = MetricsServer(daemon, args.metrics, args.metrics_plants) if args.metrics else None
     except ValueError:
         for sink in sinks[1:]:

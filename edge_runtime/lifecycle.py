@@ -304,7 +304,7 @@ class ModelDir:
     """`--model-dir DIR`: the newest valid model of the serving model's benchmark and kind
     in DIR, polled every `poll_s` seconds on its own thread; `request(name)` (an admin's put)
     asks for one file by name.  A candidate passes `gate` here, then goes to the daemon
-    (`Daemon.propose`), which runs the canary.  A file is a candidate when its bytes differ from
+    (`Daemon.swaps.propose`), whose worker runs the canary.  A file is a candidate when its bytes differ from
     the serving model's (a new file, or the served file overwritten in place); a refused or
     rolled-back file (`refused`, by sha256) is not tried again until its bytes change.  Of the
     new files of one poll, the newest that passes the gate is proposed: newer junk does not
@@ -346,7 +346,7 @@ class ModelDir:
         """(any thread, never blocks) An admin's swap to `name`, a file in the folder; beyond
         REQUESTS_KEPT waiting, a request is refused (counted and logged by the daemon)."""
         if len(self.requests) >= self.REQUESTS_KEPT:
-            self.daemon.swap_refused(name[:80], "admin", f"{self.REQUESTS_KEPT} requests are already waiting")
+            self.daemon.swaps.refused(name[:80], "admin", f"{self.REQUESTS_KEPT} requests are already waiting")
             return
         self.requests.append(name)
         self.wake.set()
@@ -372,15 +372,15 @@ class ModelDir:
                 self._poll()
             except Exception:
                 log.exception("model-dir: a look at %s failed; watching on", self.folder, extra=fields("model_dir_failed"))
-                self.daemon.counters["model_dir_failures"] += 1
+                self.daemon.swaps.counters["model_dir_failures"] += 1
 
     def _requested(self, name: str) -> None:
         if not name or "/" in name or name.startswith(".") or not name.endswith(".onnx") or os.sep in name:
-            self.daemon.swap_refused(name[:80], "admin", "the name must be a .onnx file name in --model-dir")
+            self.daemon.swaps.refused(name[:80], "admin", "the name must be a .onnx file name in --model-dir")
             return
         path = self.folder / name
         if not path.is_file():
-            self.daemon.swap_refused(name, "admin", f"no such file in {self.folder}")
+            self.daemon.swaps.refused(name, "admin", f"no such file in {self.folder}")
             return
         self.seen[name] = self._stamp(path)
         self._try(path, "admin")
@@ -409,10 +409,10 @@ class ModelDir:
             return False  # gone, or the served file touched with its bytes unchanged
         why = self.refused.reason(sha)
         if why is not None:
-            self.daemon.swap_refused(path.name, source, f"refused before: {why}")
+            self.daemon.swaps.refused(path.name, source, f"refused before: {why}")
             return False
-        if self.daemon.busy_with_candidate():
-            self.daemon.swap_refused(path.name, source, "a canary is running; try again after its decision")
+        if self.daemon.swaps.busy():
+            self.daemon.swaps.refused(path.name, source, "a canary is running; try again after its decision")
             self.seen.pop(path.name, None)  # tried again at the next poll
             return True
         serving = self.daemon.slot
@@ -420,9 +420,9 @@ class ModelDir:
             info, runner, err = gate(path, serving.info, self.threads)
         except CandidateRefused as e:
             self.refused.add(sha, path.name, str(e))
-            self.daemon.swap_refused(path.name, source, str(e))
+            self.daemon.swaps.refused(path.name, source, str(e))
             return False
         slot = ModelSlot.build(info, serving.backend, serving.hop, self.threads, serving.assurance, runner,
                                anchor=serving.anchor)
-        self.daemon.propose(slot, source, err)
+        self.daemon.swaps.propose(slot, source, err)
         return True

@@ -78,3 +78,50 @@ class Notifier:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+
+
+WORKER_STUCK_S = 5.0  # one worker round longer than this: the daemon is degraded (a call that never returns)
+WORKER_FAILING_S = 2.0  # worker rounds failing for this long: degraded, and the watchdog pings stop
+
+
+class WorkerHealth:
+    """The daemon's worker as systemd and an operator see it (issue 34): `round()` at the start
+    of each round (True: send the watchdog ping), `failed()` when a round raised past every
+    per-plant guard, `ok()` when one completed; `state(thread, stopping)` from any thread:
+    `ok`, or `degraded` with the reason (dead, stuck in one round past WORKER_STUCK_S, failing
+    for WORKER_FAILING_S).  Its times are the worker's to write; a reader sees plain floats."""
+
+    def __init__(self):
+        self.round_at: float | None = None  # monotonic start of the current round
+        self.failing_since: float | None = None  # first failure of an unbroken run of failing rounds
+        self.errors = 0
+
+    def round(self) -> bool:
+        self.round_at = time.monotonic()
+        return self.failing_since is None
+
+    def ok(self) -> None:
+        self.failing_since = None
+
+    def failed(self) -> int:
+        """Counts the failure; returns the count (the caller logs the first and every 1000th)."""
+        self.errors += 1
+        if self.failing_since is None:
+            self.failing_since = time.monotonic()
+        return self.errors
+
+    def state(self, thread, stopping: bool, now: float | None = None) -> dict:
+        from edge_runtime import supervision  # the limits as they are now (a test may lower them)
+
+        now = time.monotonic() if now is None else now
+        age = None if self.round_at is None else now - self.round_at
+        out = {"alive": thread is not None and thread.is_alive(), "round_age_s": None if age is None else round(age, 3),
+               "errors": self.errors}
+        reason = None
+        if thread is not None and not thread.is_alive() and not stopping:
+            reason = "the worker thread has died"
+        elif age is not None and age > supervision.WORKER_STUCK_S and not stopping:
+            reason = f"the worker has been in one round for {age:.1f} s"
+        elif self.failing_since is not None and now - self.failing_since > supervision.WORKER_FAILING_S:
+            reason = f"worker rounds have failed for {now - self.failing_since:.1f} s"
+        return {**out, "health": "ok" if reason is None else "degraded", **({"reason": reason} if reason else {})}

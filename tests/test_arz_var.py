@@ -256,7 +256,7 @@ def test_a_takeover_applies_the_coefficients_the_cluster_kept_before_its_frames(
     coeffs = encode_frame(0, 0.0, ds.coeffs[1].reshape(-1))
     d = InProcessDaemon(info)
     replay = [(encode_frame(k, k * info.h, ds.y[1, k]), 0.0) for k in (11, 12)]
-    d.daemon.take_over("road", WarmStart(states[9], 10, 10 * info.h, 10, replay, False, coeffs))
+    d.daemon.table.take_over("road", WarmStart(states[9], 10, 10 * info.h, 10, replay, False, coeffs))
     d.drain()
     out = d.frames("road")
     assert [f.seq for f in out] == [11, 12]
@@ -265,7 +265,7 @@ def test_a_takeover_applies_the_coefficients_the_cluster_kept_before_its_frames(
     assert s["takeovers_warm"] == 1 and s["coeffs"]["updates"] == 1 and not s["coeffs"]["waiting"]
     bad = ds.coeffs[1].copy()
     bad[:, 2] = info.coeff_range["tau"][1] * 2
-    d.daemon.take_over("other", WarmStart(None, None, None, 0, [], False, encode_frame(0, 0.0, bad.reshape(-1))))
+    d.daemon.table.take_over("other", WarmStart(None, None, None, 0, [], False, encode_frame(0, 0.0, bad.reshape(-1))))
     d.drain()
     s = d.daemon.status()["plants"]["other"]
     assert s["rejected"] == {"coeffs_out_of_range": 1} and s["coeffs"]["waiting"]

@@ -80,7 +80,7 @@ def test_a_standby_buffer_that_overflowed_makes_a_cold_takeover():
 
     d = InProcessDaemon(info)
     payloads = [(encode_frame(k, k * info.h, [0.2]), 0.0) for k in range(10, 13)]
-    d.daemon.take_over("a", WarmStart(np.ones(info.nx, np.float32), 9, 9 * info.h, 9, payloads, overflowed=True))
+    d.daemon.table.take_over("a", WarmStart(np.ones(info.nx, np.float32), 9, 9 * info.h, 9, payloads, overflowed=True))
     d.drain()
     s = d.daemon.status()["plants"]["a"]
     assert s["takeovers_cold"] == 1 and s["takeovers_warm"] == 0 and s["gaps"] == 1 and s["published"] == 3
@@ -99,7 +99,7 @@ def test_a_takeover_is_applied_by_the_worker_before_any_newer_frame():
     states = [ref.push(y)[0] for y in ys]
     d = InProcessDaemon(info)
     replay = [(encode_frame(k + 1, (k + 1) * info.h, ys[k]), 0.0) for k in (10, 11)]
-    d.daemon.take_over("a", WarmStart(states[9], 10, 10 * info.h, 10, replay))
+    d.daemon.table.take_over("a", WarmStart(states[9], 10, 10 * info.h, 10, replay))
     d.put("edge-observer/a/y", encode_frame(13, 13 * info.h, ys[12]))  # newer, queued behind the takeover
     ch = d.daemon.channels["a"]
     assert ch.observer.frame == 0  # nothing applied off the worker

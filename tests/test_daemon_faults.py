@@ -95,7 +95,7 @@ def test_a_worker_that_keeps_failing_is_degraded_stops_the_watchdog_and_recovers
         return real()
 
     monkeypatch.setattr(d.daemon, "work_once", work_once)
-    monkeypatch.setattr("edge_runtime.daemon.WORKER_FAILING_S", 0.2)
+    monkeypatch.setattr("edge_runtime.supervision.WORKER_FAILING_S", 0.2)
     d.daemon.start()
     try:
         assert wait_for(lambda: d.status()["health"] == "degraded", 10)
@@ -121,7 +121,7 @@ def test_a_dead_or_stuck_worker_is_reported(info):
     d.daemon.thread = dead
     assert d.status()["health"] == "degraded" and "died" in d.status()["worker"]["reason"]
     d.daemon.thread = threading.current_thread()
-    d.daemon.worker_round_at = time.monotonic() - 60
+    d.daemon.health.round_at = time.monotonic() - 60
     assert "one round" in d.status()["worker"]["reason"]
 
 

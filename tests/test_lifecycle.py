@@ -82,8 +82,8 @@ def test_the_same_model_is_promoted_and_every_plant_continues(tmp_path, streams)
     same = shutil.copy(info.path, tmp_path / "same.onnx")
     _feed(d, info, streams, 0, 10)
     cand, runner, err = gate(same, info)
-    d.daemon.propose(ModelSlot.build(cand, runner=runner), "test", err)
-    assert d.daemon.busy_with_candidate()
+    d.daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "test", err)
+    assert d.daemon.swaps.busy()
     _feed(d, info, streams, 10, 60)
     s = d.status()
     assert s["last_swap"]["outcome"] == "promoted", s["last_swap"]
@@ -105,7 +105,7 @@ def test_a_worse_candidate_is_rolled_back_and_a_better_one_promoted(tmp_path, st
     worse = perturbed(info.path, tmp_path / "worse.onnx", 0.01)
     _, d = _daemon(canary_frames=30)
     cand, runner, err = gate(worse, info)  # inside the probe's bound: only the canary can tell
-    d.daemon.propose(ModelSlot.build(cand, runner=runner), "test", err)
+    d.daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "test", err)
     _feed(d, info, streams, 0, 60)
     s = d.status()
     assert s["last_swap"]["outcome"] == "rolled_back" and s["generation"] == 1 and s["model"]["name"] == SERVING
@@ -114,7 +114,7 @@ def test_a_worse_candidate_is_rolled_back_and_a_better_one_promoted(tmp_path, st
     worse_info = read_model(str(worse))
     d2 = InProcessDaemon(worse_info, DaemonConfig(daemon_id="t2", stale_after=60.0, canary_frames=30))
     cand, runner, err = gate(info.path, worse_info)
-    d2.daemon.propose(ModelSlot.build(cand, runner=runner), "test", err)
+    d2.daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "test", err)
     _feed(d2, worse_info, streams, 0, 60)
     s2 = d2.status()
     assert s2["last_swap"]["outcome"] == "promoted" and s2["model"]["name"] == SERVING, s2["last_swap"]
@@ -134,7 +134,7 @@ def test_the_canary_judges_the_serving_model_on_a_free_copy_during_fallback(tmp_
     _feed(d, info, loud, 0, 30)
     assert all(p["health"] == "fallback" for p in d.status()["plants"].values())
     cand, runner, err = gate(shutil.copy(info.path, tmp_path / "same.onnx"), info)
-    d.daemon.propose(ModelSlot.build(cand, runner=runner), "test", err)
+    d.daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "test", err)
     _feed(d, info, loud, 30, 90)
     s = d.status()
     assert s["last_swap"]["outcome"] == "promoted", s["last_swap"]
@@ -149,7 +149,7 @@ def test_the_model_folder_is_watched_and_a_bad_file_leaves_the_model_serving(tmp
     folder.mkdir()
     shutil.copy(info.path, folder / "v1.onnx")
     watcher = ModelDir(d.daemon, folder, poll_s=0.05)
-    d.daemon.attach_models(watcher)
+    d.daemon.swaps.attach(watcher)
     watcher.start()
     try:
         _feed(d, info, streams, 0, 5)
@@ -264,7 +264,7 @@ def test_a_feed_forward_canary_joins_at_window_boundaries(tmp_path):
     d = InProcessDaemon(info, DaemonConfig(daemon_id="t", stale_after=600.0, canary_frames=50))
     _feed(d, info, ys, 0, 130, plants=("a", "b"))
     cand, runner, err = gate(shutil.copy(info.path, tmp_path / "same.onnx"), info)
-    d.daemon.propose(ModelSlot.build(cand, runner=runner), "test", err)
+    d.daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "test", err)
     _feed(d, info, ys, 130, 200, plants=("a", "b"))
     assert d.status()["candidate"]["frames_judged"] == 0  # still inside the second window
     _feed(d, info, ys, 200, 300, plants=("a", "b"))

@@ -54,9 +54,9 @@ def test_a_rolled_back_candidate_is_not_served_after_a_restart(tmp_path, streams
     worse = perturbed(info.path, folder / "v2.onnx", 0.01)  # passes the gate, loses the canary
     _, d = _daemon(canary_frames=30)
     watcher = ModelDir(d.daemon, folder, poll_s=0.05, refused=RefusedModels(state))
-    d.daemon.attach_models(watcher)
+    d.daemon.swaps.attach(watcher)
     cand, runner, err = gate(worse, info)
-    d.daemon.propose(ModelSlot.build(cand, runner=runner), "test", err)
+    d.daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "test", err)
     _feed(d, info, streams, 0, 60)
     assert d.status()["last_swap"]["outcome"] == "rolled_back"
     # the restart: a fresh process reads the state directory
@@ -96,7 +96,7 @@ def test_the_served_file_overwritten_in_place_is_a_candidate(tmp_path, streams):
     _, d = _daemon(canary_frames=10)
     d.daemon.slot = ModelSlot.build(read_model(str(served)))
     watcher = ModelDir(d.daemon, folder, poll_s=0.05)
-    d.daemon.attach_models(watcher)
+    d.daemon.swaps.attach(watcher)
     watcher.start()
     try:
         _feed(d, info, streams, 0, 3)
@@ -114,10 +114,10 @@ def test_newer_junk_does_not_hide_a_valid_candidate(tmp_path, streams):  # noqa:
     folder.mkdir()
     _, d = _daemon(canary_frames=10)
     watcher = ModelDir(d.daemon, folder, poll_s=3600)  # polled by hand below
-    d.daemon.attach_models(watcher)
+    d.daemon.swaps.attach(watcher)
     shutil.copy(info.path, folder / "good.onnx")
     _aged(folder / "good.onnx", 30)
     (folder / "junk.onnx").write_bytes(b"not a model")
     watcher._poll()
     assert d.status()["candidate"] is not None and d.status()["candidate"]["name"] == "good"
-    assert d.counters["swaps_refused"] == 1
+    assert d.daemon.swaps.counters["swaps_refused"] == 1

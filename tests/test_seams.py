@@ -80,7 +80,7 @@ def test_a_model_swap_between_rounds_loses_no_frame_and_continues_every_plant():
         for key in keys:
             d.put(key, encode_frame(k + 1, (k + 1) * info.h, ys[k]))
         d.drain()
-    d.daemon.swap_model(ModelSlot.build(info))  # the same model in a new slot: estimates continue to float noise
+    d.daemon.swaps.swap_model(ModelSlot.build(info))  # the same model in a new slot: estimates continue to float noise
     for k in range(6, 12):
         for key in keys:
             d.put(key, encode_frame(k + 1, (k + 1) * info.h, ys[k]))

@@ -1,0 +1,65 @@
+"""Where a daemon's estimates go out: the list of sinks, called in order, each one's failure
+its own; the latency histogram (arrival to publication); and run-time assurance's emission
+(`assurance.Shadow.release` decides what goes out with which flag; this only emits).
+
+Threads: the worker's, except `fan("truth_frame", ...)` from the transport's (display only).
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import time
+
+from edge_runtime.logs import fields
+
+log = logging.getLogger("edge-observer")
+
+
+class Emitter:
+    """`Emitter(sinks, latency, published)`: `latency` a Histogram, `published()` called once per
+    estimate that went out (the swapper counts them per model generation)."""
+
+    def __init__(self, sinks: list, latency, published):
+        self.sinks, self.latency, self.published = sinks, latency, published
+        self.sink_errors = collections.Counter()  # sink class -> calls that raised
+
+    def fan(self, method: str, *args, only=None) -> None:
+        """Call `method` on every sink in order; a sink that raises is counted (`sink_errors`,
+        by its class), logged at its first error and every 1000th, and the next sinks still get
+        the call: a broken recorder or viewer never stops the estimates."""
+        for sink in self.sinks:
+            fn = getattr(sink, method, None)  # (a sink of the protocol's first version lacks `forget`)
+            if fn is None or (only is not None and not only(sink)):
+                continue
+            try:
+                fn(*args)
+            except Exception:  # (logged) one sink's failure is that sink's
+                name = type(sink).__name__
+                self.sink_errors[name] += 1
+                n = self.sink_errors[name]
+                if n == 1 or n % 1000 == 0:
+                    log.exception("sink %s failed in %s (%d so far); the other sinks go on", name, method, n,
+                                  extra=fields("sink_failed", counters={"sink_errors": n}))
+
+    def emit(self, ch, seq, t, est, arrival, flags=0) -> None:
+        latency = time.perf_counter() - arrival
+        self.latency.observe(latency)
+        self.published()
+        self.fan("estimate", ch.plant, seq, t, est, latency, flags)
+        ch.published(arrival, seq, t, est)
+
+    def assured(self, ch, y, released, feedforward: bool) -> None:
+        """Run-time assurance for one plant's frame (recurrent outside fallback: the neural
+        estimate goes out before the shadow steps)."""
+        def monitor(seq, t, d, source, u_nn, u_pde):
+            self.fan("monitor", ch.plant, seq, t, d, source, u_nn, u_pde)
+
+        resync_to, switches = ch.shadow.release(y, released, feedforward,
+                                                lambda seq, t, est, arrival, flags: self.emit(ch, seq, t, est, arrival,
+                                                                                             flags), monitor)
+        for seq, d, fallback in switches:
+            log.warning("plant %r: %s at seq %d (divergence %.3g)", ch.plant,
+                        "fallback to the PDE observer" if fallback else "back to the neural observer", seq, d,
+                        extra=fields("fallback" if fallback else "fallback_return", ch.plant))
+        if resync_to is not None:
+            ch.observer.resync(resync_to)
