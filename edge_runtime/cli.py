@@ -109,6 +109,14 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("model", help="shipped name (<benchmark>-<kind>) or path to an .onnx file")
     i.add_argument("--json", action="store_true", help="the raw metadata as JSON")
     sub.add_parser("models", help="list the shipped models with their test errors")
+    ap.run_parser = _run_parser(sub)  # the one definition of the run flags and the config file's keys
+    _sensor_parsers(sub)
+    _tool_parsers(sub)
+    return ap
+
+
+def _run_parser(sub) -> argparse.ArgumentParser:
+    """`run`: every flag of the daemon (the --config file's keys are these)."""
     r = sub.add_parser("run", help="the daemon: measurements in over zenoh, estimates out")
     r.add_argument("--config", default=None, metavar="FILE.toml", help="the flags as a TOML file: one key per flag, "
                    "dashes as underscores (edge_runtime/configs/daemon.example.toml); flags given here override it")
@@ -144,6 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--metrics-plants", type=_number(int, 1, 1_000_000), default=PLANT_LIMIT, metavar="N",
                    help=f"per-plant metric series while at most N plants are served, daemon-wide sums only "
                    f"above (default {PLANT_LIMIT})")
+    _run_group_flags(r)
+    _zenoh_flags(r)
+    return r
+
+
+def _run_group_flags(r) -> None:
+    """`run`'s flag groups: model lifecycle, cluster, run-time assurance, closed loop, eviction."""
     rl = r.add_argument_group("model lifecycle")
     rl.add_argument("--model-dir", default=None, metavar="DIR", help="serve the newest valid model in DIR (of "
                     "--model's benchmark and kind, when given) and swap to a newer one through the gate and the "
@@ -198,7 +213,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--evict-after", type=_limited("evict_after"), default=None, metavar="S",
                    help="drop a plant that has been stale for S more seconds (default: a stale plant is dropped "
                    "only when a new plant needs its slot under --max-plants)")
-    _zenoh_flags(r)
+
+
+def _sensor_parsers(sub) -> None:
+    """What a plant's side runs: `replay`, `record`, `plant`."""
     p = sub.add_parser("replay", help="publish one dataset instance as a sensor would")
     p.add_argument("file")
     p.add_argument("--instance", type=NONNEG_INT, required=True)
@@ -252,6 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="refuse a U that answers a measurement sent more than S seconds ago (counted u_stale; "
                     "default 10 frame intervals, at least 50 ms): a daemon stopped and resumed must not act late")
     _zenoh_flags(pl, default_mode="client")
+
+
+def _tool_parsers(sub) -> None:
+    """`router`, `acl`, `demo`."""
     ro = sub.add_parser("router", help="a zenoh router where sensors, consumers and daemons meet (loopback default)")
     ro.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
     ro.add_argument("-l", "--listen", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
@@ -278,8 +300,6 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--control", action="store_true",
                     help="the closed loop: a plant node and the daemon with --control (model <benchmark>-recurrent-control); "
                     "writes control-demo.png and control-demo.rrd")
-    ap.run_parser = r  # the one definition of the run flags and the config file's keys
-    return ap
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -366,49 +386,13 @@ def _transport(args):
 
 
 def _run(args, parser) -> int:
-    from edge_runtime.assurance import AssuranceConfig
     from edge_runtime.daemon import Daemon, DaemonConfig, run_until_signal
     from edge_runtime.keys import KeySpace
-    from edge_runtime.sinks import EstimatePublisher
+    from edge_runtime.lifecycle import ModelDir
     from edge_runtime.supervision import Notifier
 
-    from edge_runtime.lifecycle import ModelDir, RefusedModels, start_model
-
-    info = read_model(args.model) if args.model is not None else None
-    models_dir = refused = None
-    if args.state_dir is not None and not Path(args.state_dir).is_dir():
-        raise ValueError(f"--state-dir {args.state_dir}: not a folder")
-    if args.model_dir is not None:
-        models_dir = ModelDir.check_folder(args.model_dir)
-        if args.backend != "onnx":
-            raise ValueError(f"--model-dir swaps neural models: not with --backend {args.backend}")
-        refused = RefusedModels(args.state_dir)
-        # the same gate as a swap: a file refused once (or rolled back) never serves after a restart
-        chosen = start_model(models_dir, info, refused, args.threads)
-        if chosen is None:
-            raise ValueError(f"--model-dir {args.model_dir}: no model there passes the gate (and no --model)")
-        info = chosen
-        args.model = str(info.path)
-    if info is None:
-        raise ValueError("--model is required (a flag, or the key model in the --config file)")
-    if args.metrics is not None:
-        parse_address(args.metrics)
-    if args.record_fallbacks is not None and args.fallback_threshold is None:
-        raise ValueError("--record-fallbacks records fallback episodes: it needs --shadow --fallback-threshold")
-    if args.record_fallbacks is not None and not Path(args.record_fallbacks).is_dir():
-        raise ValueError(f"--record-fallbacks {args.record_fallbacks}: not a folder")
-    if args.u_max is not None and not args.control:
-        raise ValueError("--u-max saturates the control input: it needs --control")
-    if args.control:
-        from edge_runtime.control import control_problem
-
-        problem = control_problem(info)
-        if problem:
-            raise ValueError(f"--control: {problem}")
-    if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
-        raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
-    assurance = AssuranceConfig(args.fallback_threshold, args.fallback_frames, args.fallback_dwell, args.monitor_warmup,
-                                gate=args.innovation_gate, gate_hold=args.gate_hold)
+    info, models_dir, refused = _serving_model(args)
+    _check_run_flags(args, info)
     if args.cluster:
         # members meet through a router: in peer mode (zenoh's default) a member connected to
         # a router never sees the others, owns every plant and every estimate goes out N times
@@ -417,14 +401,7 @@ def _run(args, parser) -> int:
                              f"--cluster): not -m {args.mode}")
         args.mode = "client"
     conf = build_config(args.zenoh_config, args.listen, args.connect, args.mode)
-    config = DaemonConfig(prefix=args.prefix, plants=args.plant, backend=args.backend, gains=args.gains, anchor=args.anchor, hop=args.hop,
-                          threads=args.threads, max_plants=args.max_plants, queue_limit=args.queue,
-                          max_batch=args.max_batch, frame_interval=args.frame_interval,
-                          daemon_id=args.id, log_every=args.log_every, shadow=args.shadow, assurance=assurance,
-                          stale_after=args.stale_after, evict_after=args.evict_after, cluster=args.cluster,
-                          cluster_warmup=args.cluster_warmup, lease_s=lease_seconds(conf),
-                          canary_frames=args.canary_frames, canary_margin=args.canary_margin,
-                          canary_plants=args.canary_plants)
+    config = DaemonConfig.from_args(args, lease_seconds(conf))
     config.check_model(info)
     if args.print_config:  # checked as far as it goes without opening a socket
         print(run_config.to_toml(parser, args), end="")
@@ -432,27 +409,9 @@ def _run(args, parser) -> int:
     notifier = Notifier.from_environment()
     logs.setup(args.log_format)
     transport = open_transport(conf)
-    keys = KeySpace(config.prefix)
-    # the estimate goes out on zenoh first: visualisation never delays it
-    sinks = [EstimatePublisher(transport, keys)]
-    control = None
+    sinks = []
     try:
-        if args.control:  # after the publisher: U follows the estimate that went out
-            from edge_runtime.control import ControlSink
-
-            control = ControlSink(transport, keys, info, args.u_max)
-            sinks.append(control)
-        if args.record_fallbacks is not None:
-            from edge_runtime.fallback_recorder import FallbackRecorder
-
-            sinks.append(FallbackRecorder(args.record_fallbacks, keys, info.identity()))
-        if args.rerun_save or args.rerun_connect:
-            from edge_runtime.rerun_sink import RerunSink
-
-            try:
-                sinks.append(RerunSink(info, args.rerun_save, args.rerun_connect, control=args.control))
-            except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
-                raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
+        sinks, control = _run_sinks(args, transport, KeySpace(config.prefix), info)
         daemon = Daemon(transport, info, config, sinks, notifier=notifier)
         if control is not None:  # a road's law takes the road's constants in force
             control.coeffs_of = daemon.coeffs_of
@@ -470,6 +429,78 @@ def _run(args, parser) -> int:
     finally:
         if metrics is not None:
             metrics.close()
+
+
+def _serving_model(args):
+    """(ModelInfo, --model-dir folder or None, RefusedModels or None): --model, or with
+    --model-dir the newest file there that passes the gate (a file refused once, or rolled back,
+    never serves after a restart)."""
+    from edge_runtime.lifecycle import ModelDir, RefusedModels, start_model
+
+    info = read_model(args.model) if args.model is not None else None
+    models_dir = refused = None
+    if args.state_dir is not None and not Path(args.state_dir).is_dir():
+        raise ValueError(f"--state-dir {args.state_dir}: not a folder")
+    if args.model_dir is not None:
+        models_dir = ModelDir.check_folder(args.model_dir)
+        if args.backend != "onnx":
+            raise ValueError(f"--model-dir swaps neural models: not with --backend {args.backend}")
+        refused = RefusedModels(args.state_dir)
+        chosen = start_model(models_dir, info, refused, args.threads)
+        if chosen is None:
+            raise ValueError(f"--model-dir {args.model_dir}: no model there passes the gate (and no --model)")
+        info = chosen
+        args.model = str(info.path)
+    if info is None:
+        raise ValueError("--model is required (a flag, or the key model in the --config file)")
+    return info, models_dir, refused
+
+
+def _check_run_flags(args, info) -> None:
+    """The run flags that name files, addresses or each other (DaemonConfig checks the rest)."""
+    if args.metrics is not None:
+        parse_address(args.metrics)
+    if args.record_fallbacks is not None and args.fallback_threshold is None:
+        raise ValueError("--record-fallbacks records fallback episodes: it needs --shadow --fallback-threshold")
+    if args.record_fallbacks is not None and not Path(args.record_fallbacks).is_dir():
+        raise ValueError(f"--record-fallbacks {args.record_fallbacks}: not a folder")
+    if args.u_max is not None and not args.control:
+        raise ValueError("--u-max saturates the control input: it needs --control")
+    if args.control:
+        from edge_runtime.control import control_problem
+
+        problem = control_problem(info)
+        if problem:
+            raise ValueError(f"--control: {problem}")
+    if args.rerun_save and not Path(args.rerun_save).resolve().parent.is_dir():
+        raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
+
+
+def _run_sinks(args, transport, keys, info):
+    """(sinks, the control sink or None): the estimate publisher first (the estimate goes out on
+    zenoh before visualisation sees it), then --control's U, --record-fallbacks, Rerun."""
+    from edge_runtime.sinks import EstimatePublisher
+
+    sinks, control = [EstimatePublisher(transport, keys)], None
+    if args.control:  # after the publisher: U follows the estimate that went out
+        from edge_runtime.control import ControlSink
+
+        control = ControlSink(transport, keys, info, args.u_max)
+        sinks.append(control)
+    if args.record_fallbacks is not None:
+        from edge_runtime.fallback_recorder import FallbackRecorder
+
+        sinks.append(FallbackRecorder(args.record_fallbacks, keys, info.identity()))
+    if args.rerun_save or args.rerun_connect:
+        from edge_runtime.rerun_sink import RerunSink
+
+        try:
+            sinks.append(RerunSink(info, args.rerun_save, args.rerun_connect, control=args.control))
+        except Exception as e:  # noqa: BLE001 - rerun raises its own types for a bad sink
+            for sink in sinks[1:]:
+                sink.close()
+            raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
+    return sinks, control
 
 
 def _replay(args) -> int:

@@ -131,6 +131,28 @@ class DaemonConfig:
         if self.shadow and self.backend == "classical":
             raise ValueError("--shadow runs the classical observer beside a neural one: not with --backend classical")
 
+    # the run flags whose DaemonConfig field is spelled otherwise (every other field is its flag's dest)
+    RENAMED = {"plants": "plant", "queue_limit": "queue", "daemon_id": "id"}
+    # the run flags of AssuranceConfig's fields
+    ASSURANCE_FLAGS = {"threshold": "fallback_threshold", "frames": "fallback_frames", "dwell": "fallback_dwell",
+                       "warmup": "monitor_warmup", "gate": "innovation_gate", "gate_hold": "gate_hold"}
+
+    @classmethod
+    def from_args(cls, args, lease_s: float = 10.0) -> "DaemonConfig":
+        """The configuration of `edge-observer run`'s parsed flags (the command line and the
+        --config file alike): each field from its flag, checked here (`__post_init__`)."""
+        import dataclasses
+
+        values = {}
+        for f in dataclasses.fields(cls):
+            if f.name == "assurance":
+                values["assurance"] = AssuranceConfig(**{k: getattr(args, v) for k, v in cls.ASSURANCE_FLAGS.items()})
+            elif f.name == "lease_s":
+                values["lease_s"] = lease_s  # zenoh's own setting (-c transport/link/tx/lease)
+            else:
+                values[f.name] = getattr(args, cls.RENAMED.get(f.name, f.name))
+        return cls(**values)
+
     def check_model(self, info: ModelInfo) -> None:
         """What this configuration cannot do with this model (ValueError, one line): checked by
         the daemon and by `run --print-config`, before any socket."""

@@ -33,31 +33,19 @@ def _status(client, daemon_id=DAEMON_ID):
     return None
 
 
-def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", hop: int | None = None,
-         rate: float | None = None, shadow: bool = False, threshold: float | None = None, scale: float = 1.0) -> dict:
-    """The daemon runs in its own process (`edge-observer run`, stopped by its PID), as it is
-    deployed: sharing a process and its GIL with the simulator and the replay made the
-    latency look 4x worse than it is."""
+def _through_the_daemon(info, ds, out: Path, backend, hop, rate, shadow, threshold, scale):
+    """The daemon in its own process on loopback, the instance replayed to it: (estimate frames,
+    {seq: monitor values}, the plant's status, the replay's counts, wall seconds)."""
+    import subprocess
+
     from edge_runtime.launch import Process, loopback_endpoint
     from edge_runtime.replay import Faults, replay
-    from sim.dataset import load, save
-    from sim.figure import observer_figure
-    from sim.generate import generate
 
-    info = read_model(model)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ds = generate(info.benchmark, 1, seed=seed, variant=info.meta["variant"], progress=False)
-    with tempfile.TemporaryDirectory() as tmp:  # the dataset round trip the sensor side would use
-        save(ds, Path(tmp) / "instance.npz")
-        ds = load(Path(tmp) / "instance.npz")
     endpoint = loopback_endpoint()
     args = ["run", "--model", str(info.path), "-l", endpoint, "--id", DAEMON_ID,
             "--backend", backend, "--rerun-save", str(out / "demo.rrd"), "--log-every", "3600", "--stale-after", "60"]
     args += (["--hop", str(hop)] if hop else []) + (["--shadow"] if shadow else [])
     args += ["--fallback-threshold", str(threshold)] if threshold is not None else []
-    import subprocess
-
     proc = Process(*args, stderr=subprocess.PIPE)
     client = None
     try:
@@ -102,6 +90,26 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
         if client is not None:
             client.close()
         proc.stop(timeout=15)
+    return got, monitor, status, sent, wall
+
+
+def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", hop: int | None = None,
+         rate: float | None = None, shadow: bool = False, threshold: float | None = None, scale: float = 1.0) -> dict:
+    """The daemon runs in its own process (`edge-observer run`, stopped by its PID), as it is
+    deployed: sharing a process and its GIL with the simulator and the replay made the
+    latency look 4x worse than it is."""
+    from sim.dataset import load, save
+    from sim.figure import observer_figure
+    from sim.generate import generate
+
+    info = read_model(model)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = generate(info.benchmark, 1, seed=seed, variant=info.meta["variant"], progress=False)
+    with tempfile.TemporaryDirectory() as tmp:  # the dataset round trip the sensor side would use
+        save(ds, Path(tmp) / "instance.npz")
+        ds = load(Path(tmp) / "instance.npz")
+    got, monitor, status, sent, wall = _through_the_daemon(info, ds, out, backend, hop, rate, shadow, threshold, scale)
     got.sort(key=lambda f: f.seq)
     seqs = np.array([f.seq for f in got])  # frames that got an estimate (a dropped frame has none)
     est = np.stack([f.values.reshape(info.nx, info.states) for f in got])

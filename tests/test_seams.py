@@ -122,3 +122,20 @@ def test_the_runtime_has_no_import_circle_and_imports_zenoh_in_one_module():
     zenoh_users = sorted(p.stem for p in root.glob("*.py") if any(m.split(".")[0] == "zenoh" for m in _imports(p)))
     assert zenoh_users == ["zenoh_transport"]
     assert not any(m.split(".")[0] in ("torch", "train", "export") for p in root.glob("*.py") for m in _imports(p))
+
+
+def test_no_function_in_the_runtime_is_longer_than_80_lines_and_the_daemon_only_wires():
+    """Issue 35: `cli.build_parser` (166 lines), `cli._run` (101) and `demo.demo` (102) were
+    past it, and `Daemon` had 41 methods; each piece now has a home of its own."""
+    import ast
+    from pathlib import Path
+
+    long = []
+    for path in sorted((Path(__file__).parents[1] / "edge_runtime").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno >= 80:
+                long.append(f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")
+            if isinstance(node, ast.ClassDef) and node.name == "Daemon" and path.name == "daemon.py":
+                methods = [m for m in node.body if isinstance(m, ast.FunctionDef)]
+                assert len(methods) <= 20, [m.name for m in methods]
+    assert not long, long
