@@ -46,7 +46,7 @@ from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
 from edge_runtime.launch import Process, loopback_endpoint
-from edge_runtime.metrics import rel_l2_paper
+from edge_runtime.errors import rel_l2_paper
 from edge_runtime.model import read_model
 from edge_runtime.replay import Faults, replay
 from monitor import pde_reference  # a sibling module: the PDE observer fed the same streams

@@ -25,7 +25,7 @@ from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
 from edge_runtime.model import read_model, shipped_models
-from edge_runtime.metrics import rel_l2_paper
+from edge_runtime.errors import rel_l2_paper
 from edge_runtime.observers import Classical
 from edge_runtime.replay import Faults
 from sim.generate import generate

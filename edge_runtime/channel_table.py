@@ -20,7 +20,7 @@ import threading
 import time
 
 from edge_runtime.logs import fields
-from edge_runtime.plant import CoeffRange, PlantChannel, WarmStart, counter_totals
+from edge_runtime.channel import CoeffRange, PlantChannel, WarmStart, counter_totals
 
 UNSERVED_IDS_KEPT = 1024  # plant ids refused at the plant limit that the status lists (the count is exact)
 log = logging.getLogger("edge-observer")

@@ -30,7 +30,7 @@ import time
 from typing import Protocol
 
 
-from edge_runtime.plant import WarmStart
+from edge_runtime.channel import WarmStart
 from edge_runtime.protocol import FrameError, decode_frame, encode_frame, frame_seq, frame_values_unchecked
 
 log = logging.getLogger("edge-observer")

@@ -31,7 +31,7 @@ from edge_runtime.keys import KeySpace, check_id
 from edge_runtime.logs import fields
 from edge_runtime.model import ModelInfo
 from edge_runtime.observers import benchmark_problem, push_many, value_bounds
-from edge_runtime.plant import CONTEST_WINDOW_S, PlantChannel, counter_totals
+from edge_runtime.channel import CONTEST_WINDOW_S, PlantChannel, counter_totals
 from edge_runtime.protocol import decode_frame
 from edge_runtime.sinks import EstimatePublisher, Sink
 from edge_runtime.slot import ModelSlot

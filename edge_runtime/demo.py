@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.keys import KeySpace
-from edge_runtime.metrics import rel_l2_global
+from edge_runtime.errors import rel_l2_global
 from edge_runtime.model import read_model
 from edge_runtime.protocol import decode_frame
 

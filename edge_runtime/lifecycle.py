@@ -36,7 +36,7 @@ import numpy as np
 
 from edge_runtime.assurance import divergence
 from edge_runtime.logs import fields
-from edge_runtime.metrics import rel_l2_whole_state
+from edge_runtime.errors import rel_l2_whole_state
 from edge_runtime.model import ModelError, ModelInfo, contract_io, read_model
 from edge_runtime.observers import push_many
 

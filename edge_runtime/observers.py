@@ -182,7 +182,7 @@ def _shared_benchmark(name: str, variant: str):
 def value_bounds(info: ModelInfo):
     """The plausible states and measurements of the model's benchmark (sim's bounds; sim's
     generic limit for a benchmark this install does not have)."""
-    from edge_runtime.plant import Bounds
+    from edge_runtime.channel import Bounds
     from sim.base import VALUE_LIMIT
 
     try:

@@ -31,7 +31,7 @@ from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 from prometheus_client import CollectorRegistry, ProcessCollector, make_wsgi_app
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
-from edge_runtime.plant import COUNTER_KEYS, HEALTH_STATES, MONITOR_COUNTER_KEYS, counter_totals
+from edge_runtime.channel import COUNTER_KEYS, HEALTH_STATES, MONITOR_COUNTER_KEYS, counter_totals
 
 NS = "edge_observer"
 DEFAULT_HOST = "127.0.0.1"

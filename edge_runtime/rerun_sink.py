@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from edge_runtime.metrics import rel_l2_global
+from edge_runtime.errors import rel_l2_global
 
 
 CLOSE_TIMEOUT_S = 5.0  # a stop waits at most this long for Rerun (a viewer that is not there never answers)

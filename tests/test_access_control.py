@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from helpers import wait_for
 
-from edge_runtime.metrics import rel_l2_global
+from edge_runtime.errors import rel_l2_global
 from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.protocol import decode_frame, encode_frame
 

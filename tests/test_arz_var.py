@@ -246,7 +246,7 @@ def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_r
 def test_a_takeover_applies_the_coefficients_the_cluster_kept_before_its_frames(arzvar):
     from edge_runtime.inprocess import InProcessDaemon
     from edge_runtime.observers import make_observer
-    from edge_runtime.plant import WarmStart
+    from edge_runtime.channel import WarmStart
     from edge_runtime.protocol import encode_frame
 
     info, ds = arzvar

@@ -8,7 +8,7 @@ from helpers import send_frames
 
 from edge_runtime.cluster import Membership, StandbyRecord
 from edge_runtime.localnet import LocalNet, owners
-from edge_runtime.metrics import rel_l2_global as rel_error
+from edge_runtime.errors import rel_l2_global as rel_error
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
@@ -76,7 +76,7 @@ def test_a_standby_buffer_that_overflowed_makes_a_cold_takeover():
     assert not rec.take()[3]
     info = read_model("rd-exp-recurrent")
     from edge_runtime.inprocess import InProcessDaemon
-    from edge_runtime.plant import WarmStart
+    from edge_runtime.channel import WarmStart
 
     d = InProcessDaemon(info)
     payloads = [(encode_frame(k, k * info.h, [0.2]), 0.0) for k in range(10, 13)]
@@ -92,7 +92,7 @@ def test_a_takeover_is_applied_by_the_worker_before_any_newer_frame():
     # stepping it, and a frame arriving in between started the plant cold
     info = read_model("rd-exp-recurrent")
     from edge_runtime.inprocess import InProcessDaemon
-    from edge_runtime.plant import WarmStart
+    from edge_runtime.channel import WarmStart
 
     ys = [np.array([0.1 + 0.01 * k], np.float32) for k in range(20)]
     ref = make_observer(info)

@@ -22,7 +22,7 @@ from edge_runtime.keys import KeySpace
 from edge_runtime.launch import free_port
 from edge_runtime.lifecycle import Canary, _Judged
 from edge_runtime.model import read_model
-from edge_runtime.plant import PlantChannel
+from edge_runtime.channel import PlantChannel
 from edge_runtime.protocol import encode_frame
 from edge_runtime.sinks import SinkBase
 from edge_runtime.slot import ModelSlot
@@ -106,9 +106,10 @@ def test_a_worker_that_keeps_failing_is_degraded_stops_the_watchdog_and_recovers
         assert notifier.pings == pings  # no watchdog pings while failing: systemd restarts a daemon stuck like this
         broken.clear()
         assert wait_for(lambda: d.status()["health"] == "ok", 10)
-        _feed(d, "p", 1, 5)
-        assert wait_for(lambda: d.status()["plants"]["p"]["published"] == 5)
-        assert notifier.pings > pings
+        for k in range(1, 6):  # the worker serves them (no drain on this thread: one thread steps observers)
+            d.put(d.daemon.keys.key("p", "y"), encode_frame(k, k * 1.25e-3, [0.3 + 0.01 * k]))
+        assert wait_for(lambda: d.status()["plants"].get("p", {}).get("published") == 5)
+        assert wait_for(lambda: notifier.pings > pings, 5)
     finally:
         d.daemon.stop()
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import sim
-from edge_runtime.metrics import rel_l2_global
+from edge_runtime.errors import rel_l2_global
 from edge_runtime.assurance import AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon

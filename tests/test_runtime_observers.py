@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from edge_runtime.metrics import rel_l2_global
+from edge_runtime.errors import rel_l2_global
 from edge_runtime.model import read_model
 from edge_runtime.observers import Classical, make_observer
 from edge_runtime.model import make_session
@@ -65,7 +65,7 @@ def test_reset_checks_the_shape(models):
 
 
 def test_resets_count_against_the_queue_bound(models):
-    from edge_runtime.plant import PlantChannel, Reset
+    from edge_runtime.channel import PlantChannel, Reset
     from edge_runtime.protocol import encode_frame
 
     infos, _ = models

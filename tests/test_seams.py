@@ -9,7 +9,7 @@ import pytest
 
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.inprocess import InProcessDaemon
-from edge_runtime.metrics import rel_l2_global
+from edge_runtime.errors import rel_l2_global
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import encode_frame

@@ -6,7 +6,7 @@ import pytest
 
 from edge_runtime.gains import GAINS_DIR, GainsRunner, read_gains
 from edge_runtime.model import REQUIRED_KEYS, read_model, shipped_models
-from edge_runtime.metrics import rel_l2_paper
+from edge_runtime.errors import rel_l2_paper
 from edge_runtime.runner import OnnxRunner
 from sim.generate import generate
 
