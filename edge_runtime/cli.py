@@ -411,11 +411,8 @@ def _run(args, parser) -> int:
     transport = open_transport(conf)
     sinks = []
     try:
-        sinks, control = _run_sinks(args, transport, KeySpace(config.prefix), info)
+        sinks = _run_sinks(args, transport, KeySpace(config.prefix), info)
         daemon = Daemon(transport, info, config, sinks, notifier=notifier)
-        if control is not None:  # a road's law takes the road's constants in force
-            control.coeffs_of = daemon.coeffs_of
-            control.downstream = sinks[sinks.index(control) + 1:]
         if models_dir is not None:
             daemon.swaps.attach(ModelDir(daemon, models_dir, args.model_poll, args.threads, refused))
         metrics = MetricsServer(daemon, args.metrics, args.metrics_plants) if args.metrics else None
@@ -476,17 +473,16 @@ def _check_run_flags(args, info) -> None:
         raise ValueError(f"--rerun-save {args.rerun_save}: the folder {Path(args.rerun_save).parent} does not exist")
 
 
-def _run_sinks(args, transport, keys, info):
-    """(sinks, the control sink or None): the estimate publisher first (the estimate goes out on
-    zenoh before visualisation sees it), then --control's U, --record-fallbacks, Rerun."""
+def _run_sinks(args, transport, keys, info) -> list:
+    """The estimate publisher first (the estimate goes out on zenoh before visualisation sees
+    it), then --control's U (the sinks after it are told each U), --record-fallbacks, Rerun."""
     from edge_runtime.sinks import EstimatePublisher
 
-    sinks, control = [EstimatePublisher(transport, keys)], None
+    sinks = [EstimatePublisher(transport, keys)]
     if args.control:  # after the publisher: U follows the estimate that went out
         from edge_runtime.control import ControlSink
 
-        control = ControlSink(transport, keys, info, args.u_max)
-        sinks.append(control)
+        sinks.append(ControlSink(transport, keys, info, args.u_max))
     if args.record_fallbacks is not None:
         from edge_runtime.fallback_recorder import FallbackRecorder
 
@@ -500,7 +496,7 @@ def _run_sinks(args, transport, keys, info):
             for sink in sinks[1:]:
                 sink.close()
             raise ValueError(f"cannot open the Rerun sink ({str(e).splitlines()[0][:160]})") from None
-    return sinks, control
+    return sinks
 
 
 def _replay(args) -> int:

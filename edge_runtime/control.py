@@ -87,10 +87,13 @@ class ControlSink(SinkBase):
             raise ValueError(problem)
         self.transport, self.keys, self.u_max = transport, keys, u_max
         self.road_law = RoadLaw() if is_road_model(info) else None
-        self.coeffs_of = coeffs_of  # may be set once the daemon exists (the CLI builds the sinks first)
+        self.coeffs_of = coeffs_of  # else the daemon's, given at `attached`
         self.gain = None if self.road_law is not None else np.asarray(info.control_gain, np.float64)
         self.counters = collections.Counter()
-        self.downstream: list = []  # the sinks after this one, told each U sent (set by the CLI)
+
+    def attached(self, daemon) -> None:
+        if self.coeffs_of is None:
+            self.coeffs_of = daemon.coeffs_of
 
     def _u(self, plant, estimate) -> float:
         if self.road_law is not None:
@@ -110,8 +113,7 @@ class ControlSink(SinkBase):
             u = math.copysign(self.u_max, u)
         self.transport.put(self.keys.key(plant, "u"), encode_frame(seq, t, [u]))
         self.counters["published"] += 1
-        for sink in self.downstream:
-            sink.command(plant, seq, t, [u])
+        return [u]  # the daemon tells the sinks after this one (Sink.command)
 
     def status(self) -> dict:
         return {"u_max": self.u_max, **{k: self.counters[k] for k in ("published", "saturated", "non_finite")},

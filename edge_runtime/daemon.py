@@ -85,6 +85,7 @@ class Daemon:
         self.emitter = Emitter(list(sinks) if sinks is not None else [EstimatePublisher(transport, self.keys)],
                                self.latency, lambda: self.swaps.by_generation.update((self.swaps.generation,)))
         self.sinks = self.emitter.sinks
+        self.emitter.fan("attached", self)  # a sink that reads the daemon's state gets its face once
         self.step_us_per_plant: float | None = None  # running mean of the observer call's cost per plant
         self.step_seconds = 0.0  # seconds spent in observer calls in all (the worker's)
         self.next_tick = 0.0

@@ -23,16 +23,20 @@ class Emitter:
         self.sinks, self.latency, self.published = sinks, latency, published
         self.sink_errors = collections.Counter()  # sink class -> calls that raised
 
-    def fan(self, method: str, *args, only=None) -> None:
-        """Call `method` on every sink in order; a sink that raises is counted (`sink_errors`,
-        by its class), logged at its first error and every 1000th, and the next sinks still get
-        the call: a broken recorder or viewer never stops the estimates."""
-        for sink in self.sinks:
+    def fan(self, method: str, *args, only=None, start: int = 0) -> None:
+        """Call `method` on every sink in order (from `start`); a sink that raises is counted
+        (`sink_errors`, by its class), logged at its first error and every 1000th, and the next
+        sinks still get the call: a broken recorder or viewer never stops the estimates.  An
+        `estimate` that returns the inputs its sink commanded (--control's) is followed by a
+        `command` to the sinks after it."""
+        for i, sink in enumerate(self.sinks[start:], start):
             fn = getattr(sink, method, None)  # (a sink of the protocol's first version lacks `forget`)
             if fn is None or (only is not None and not only(sink)):
                 continue
             try:
-                fn(*args)
+                commanded = fn(*args)
+                if commanded is not None and method == "estimate":
+                    self.fan("command", *args[:3], commanded, start=i + 1)
             except Exception:  # (logged) one sink's failure is that sink's
                 name = type(sink).__name__
                 self.sink_errors[name] += 1

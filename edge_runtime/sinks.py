@@ -3,7 +3,10 @@ positional meaning.  The zenoh publisher is the first in the list the CLI builds
 estimate goes out before visualisation sees it); Rerun is another; a test adds its own.
 
 Every call comes from the worker thread.  A sink must not block it: `RerunSink` queues
-and logs on its own thread.
+and logs on its own thread.  A sink that needs the daemon's read face (the coefficients a
+plant has in force) gets it once, at construction (`attached(daemon)`); a sink whose
+`estimate` commands the plant (`--control`'s) returns the inputs it sent, and the daemon
+hands them to the sinks after it (`command`).
 """
 from __future__ import annotations
 
@@ -16,8 +19,10 @@ from edge_runtime.protocol import encode_frame
 class Sink(Protocol):
     wants_truth: bool  # give it the `truth` frames (the daemon subscribes to them only if some sink wants them)
 
+    def attached(self, daemon) -> None: ...
     def measurement(self, plant: str, seq: int, t: float, values) -> None: ...
-    def estimate(self, plant: str, seq: int, t: float, estimate, latency_s: float, flags: int = 0) -> None: ...
+    # -> None, or the inputs this sink commanded the plant for this estimate (told to the sinks after it)
+    def estimate(self, plant: str, seq: int, t: float, estimate, latency_s: float, flags: int = 0): ...
     def monitor(self, plant: str, seq: int, t: float, d: float, source: int, u_nn, u_pde) -> None: ...
     def truth_frame(self, plant: str, seq: int, t: float, state) -> None: ...
     def command(self, plant: str, seq: int, t: float, values) -> None: ...
@@ -29,6 +34,9 @@ class SinkBase:
     """A sink that ignores everything: subclasses override what they use."""
 
     wants_truth = False
+
+    def attached(self, daemon):
+        """Once, by the daemon this sink serves (it may keep `daemon.coeffs_of`)."""
 
     def measurement(self, plant, seq, t, values):
         pass
@@ -43,7 +51,7 @@ class SinkBase:
         pass
 
     def command(self, plant, seq, t, values):
-        """The inputs the control sink (`--control`) sent this plant for this estimate."""
+        """The inputs a sink before this one (`--control`'s) sent this plant for this estimate."""
 
     def forget(self, plant):
         """The daemon no longer serves `plant` (evicted, given up): drop what is kept for it."""
