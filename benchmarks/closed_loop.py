@@ -9,7 +9,7 @@ onnxruntime) and no feedback, on fresh instances.
    closed-loop horizon;
 3. disturbances: the in-domain source and the +-20 % lam mismatch;
 4. a 10x sensor fault from frame 50, through the daemon's own path in process
-   (`edge_runtime.inprocess`, the control sink, the plant stepped frame by frame with the U
+   (`edge_runtime.testing.inprocess`, the control sink, the plant stepped frame by frame with the U
    the daemon put): the bare neural loop against `--shadow --fallback-threshold D`, without
    and with `--innovation-gate G`, for a permanent fault and for bursts of 3 and 10 frames (a
    glitch, after which the sensor reads right again); `fault_pde`: the PDE observer alone
@@ -40,7 +40,7 @@ import numpy as np
 from edge_runtime.assurance import AssuranceConfig
 from edge_runtime.control import ControlSink, LoopObserver
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.launch import CLI, Process, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame

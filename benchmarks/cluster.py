@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from edge_runtime.localnet import LocalNet, owners
+from edge_runtime.testing.localnet import LocalNet, owners
 from edge_runtime.errors import rel_l2_global as rel_error
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer

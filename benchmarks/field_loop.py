@@ -23,7 +23,7 @@ Stages:
  4. swap (loopback): a daemon with `--model-dir` serves the shipped model while fresh family
     streams flow; the fine-tuned file is moved into the folder; the canary (judged by its own
     PDE observer) decides; a second pass of fresh streams runs on what then serves;
- 5. before / after, through the daemon's own path in process (`edge_runtime.inprocess`):
+ 5. before / after, through the daemon's own path in process (`edge_runtime.testing.inprocess`):
     error against the PDE observer fed the same stream (neural estimates only), fallback
     frames per frame with fallback at D, on --n-eval fresh family streams and on the 100
     original test instances.
@@ -44,7 +44,7 @@ import numpy as np
 
 from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.errors import rel_l2_paper
 from edge_runtime.model import read_model

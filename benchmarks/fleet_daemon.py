@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.keys import KeySpace
 from edge_runtime.sinks import EstimatePublisher, SinkBase
 from edge_runtime.protocol import encode_frame, frame_seq

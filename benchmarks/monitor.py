@@ -1,5 +1,5 @@
 """Run-time assurance study: the shipped models under faults, through the daemon's own path
-(`edge_runtime.inprocess`: intake, observers, shadow, monitor, fallback), frame by frame.
+(`edge_runtime.testing.inprocess`: intake, observers, shadow, monitor, fallback), frame by frame.
 
     python benchmarks/monitor.py [--models rd-exp-recurrent,...] [--n-clean 100] [--n 20]
 
@@ -23,7 +23,7 @@ import numpy as np
 import per_model_results  # a sibling module (python puts benchmarks/ first on sys.path)
 from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.model import read_model, shipped_models
 from edge_runtime.errors import rel_l2_paper
 from edge_runtime.observers import Classical

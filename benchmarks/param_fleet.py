@@ -1,5 +1,5 @@
 """The heterogeneous fleet (issue 22): one daemon, 1,000 rd-var plants, each with its own lam,
-through the daemon's own path in process (`edge_runtime.inprocess`: intake, validation, the
+through the daemon's own path in process (`edge_runtime.testing.inprocess`: intake, validation, the
 backend's observers, the estimate publisher; no sockets, so the numbers are the daemon's
 compute, which one worker thread must fit into one core).
 
@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame
 from sim.dataset import load

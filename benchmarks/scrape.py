@@ -26,7 +26,7 @@ import numpy as np
 from prometheus_client import CollectorRegistry, generate_latest
 
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.model import read_model
 from edge_runtime.prometheus import DaemonCollector
 
@@ -38,7 +38,7 @@ def stall(n: int, seconds: float, out: str | None) -> None:
     from edge_runtime.keys import KeySpace
     from edge_runtime.protocol import encode_frame, frame_seq
     from edge_runtime.sinks import EstimatePublisher
-    from edge_runtime.transport import MemoryBus
+    from edge_runtime.testing.memory_bus import MemoryBus
 
     info = read_model("arz-recurrent-fast")
     rows = ["| scrapers | status build | latency p50 ms | latency p99 ms | published / sent | scrapes |",

@@ -1,4 +1,4 @@
-"""Soak: resident memory of the daemon's own path (`edge_runtime.inprocess`: intake, observers,
+"""Soak: resident memory of the daemon's own path (`edge_runtime.testing.inprocess`: intake, observers,
 shadow, sinks) over a long stream, for the time-varying rd-pt model, well past its horizon.
 
     python benchmarks/soak.py [--frames 12000] [--plants 4] [--every 1000]
@@ -27,7 +27,7 @@ import gc
 import numpy as np
 
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.model import read_model
 from edge_runtime.observers import _shared_benchmark
 from edge_runtime.protocol import encode_frame
@@ -55,7 +55,7 @@ def field(minutes: float, out: str | None) -> None:
     from edge_runtime.prometheus import DaemonCollector
     from edge_runtime.sinks import EstimatePublisher
     from edge_runtime.slot import ModelSlot
-    from edge_runtime.transport import MemoryBus, intersects
+    from edge_runtime.testing.memory_bus import MemoryBus, intersects
 
     info = read_model("rd-var-recurrent")
     ds = generate("rd-var", 8, seed=61, progress=False)

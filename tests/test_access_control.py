@@ -72,7 +72,7 @@ def test_only_the_daemon_publishes_estimates(tmp_path):
 def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(tmp_path):
     # defect: a standby took the latest estimate from anyone who put on <prefix>/<plant>/estimate;
     # behind the shipped cluster router only daemons put estimates and hold @cluster tokens
-    from edge_runtime.localnet import owners
+    from edge_runtime.testing.localnet import owners
     from edge_runtime.model import read_model
     from edge_runtime.observers import make_observer
     from sim.generate import generate

@@ -250,7 +250,7 @@ def test_the_daemons_anchored_road_observer_is_the_loops():
     is not conditioned on its plant's coefficients is refused in one line."""
     from edge_runtime.control import RoadObserver
     from edge_runtime.daemon import DaemonConfig
-    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.testing.inprocess import InProcessDaemon
     from edge_runtime.model import read_model
     from edge_runtime.protocol import encode_frame
     from sim.arz_ramp import metered_road

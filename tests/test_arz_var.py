@@ -162,7 +162,7 @@ def test_the_classical_backend_is_each_plants_own_pde_observer_alone_and_in_a_ba
 @pytest.mark.parametrize("backend", ["onnx", "classical"])
 def test_a_new_roads_constants_mid_stream_change_the_estimate_without_a_gap(arzvar, backend):
     from edge_runtime.daemon import DaemonConfig
-    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.testing.inprocess import InProcessDaemon
     from edge_runtime.protocol import encode_frame
 
     info, ds = arzvar
@@ -189,7 +189,7 @@ def test_bad_constants_are_refused_and_counted_and_neural_gains_is_refused(arzva
     import subprocess
 
     from edge_runtime.daemon import DaemonConfig
-    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.testing.inprocess import InProcessDaemon
     from edge_runtime.launch import CLI
     from edge_runtime.protocol import encode_frame
 
@@ -244,7 +244,7 @@ def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_r
 # --- a cluster of daemons serving roads with their own constants -------------------------------
 
 def test_a_takeover_applies_the_coefficients_the_cluster_kept_before_its_frames(arzvar):
-    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.testing.inprocess import InProcessDaemon
     from edge_runtime.observers import make_observer
     from edge_runtime.channel import WarmStart
     from edge_runtime.protocol import encode_frame
@@ -277,7 +277,7 @@ def test_cluster_failover_keeps_each_roads_constants(arzvar):
     so they go on without waiting and without a cold start."""
     import time
 
-    from edge_runtime.localnet import LocalNet, owners
+    from edge_runtime.testing.localnet import LocalNet, owners
     from edge_runtime.protocol import encode_frame
     from helpers import send_frames
 

@@ -7,7 +7,7 @@ import pytest
 
 from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig, divergence
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.model import read_model
 from edge_runtime.observers import Classical
 from edge_runtime.protocol import encode_frame

@@ -7,7 +7,7 @@ import pytest
 from helpers import send_frames
 
 from edge_runtime.cluster import Membership, StandbyRecord
-from edge_runtime.localnet import LocalNet, owners
+from edge_runtime.testing.localnet import LocalNet, owners
 from edge_runtime.errors import rel_l2_global as rel_error
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
@@ -75,7 +75,7 @@ def test_a_standby_buffer_that_overflowed_makes_a_cold_takeover():
     rec.published(encode_frame(8, 0.8, np.zeros(3)))  # a newer estimate covers the loss again
     assert not rec.take()[3]
     info = read_model("rd-exp-recurrent")
-    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.testing.inprocess import InProcessDaemon
     from edge_runtime.channel import WarmStart
 
     d = InProcessDaemon(info)
@@ -91,7 +91,7 @@ def test_a_takeover_is_applied_by_the_worker_before_any_newer_frame():
     # defect: the takeover reset the observer on the liveliness thread while the worker could be
     # stepping it, and a frame arriving in between started the plant cold
     info = read_model("rd-exp-recurrent")
-    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.testing.inprocess import InProcessDaemon
     from edge_runtime.channel import WarmStart
 
     ys = [np.array([0.1 + 0.01 * k], np.float32) for k in range(20)]

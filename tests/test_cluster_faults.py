@@ -10,7 +10,7 @@ import pytest
 from helpers import send_frames
 
 from edge_runtime.cli import main
-from edge_runtime.localnet import LocalNet, owners
+from edge_runtime.testing.localnet import LocalNet, owners
 
 pytest.importorskip("zenoh")
 

@@ -11,7 +11,7 @@ import pytest
 
 from edge_runtime.control import ControlSink
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.launch import CLI, Process, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.observers import Classical
@@ -94,7 +94,7 @@ def test_the_plant_node_applies_only_answers_to_its_own_frames():
     """Intake rules: the U of a seq it sent and newer than the one it holds; a forged seq, an
     old one, a wrong size or a non-finite value is counted and the last U held."""
     from edge_runtime.plant_node import PlantNode
-    from edge_runtime.transport import MemoryBus
+    from edge_runtime.testing.memory_bus import MemoryBus
 
     bus = MemoryBus()
     b = make_benchmark("rd-exp", "design")

@@ -17,7 +17,7 @@ from edge_runtime import prometheus
 from edge_runtime.cli import main
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.fallback_recorder import FallbackRecorder
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.keys import KeySpace
 from edge_runtime.launch import free_port
 from edge_runtime.lifecycle import Canary, _Judged

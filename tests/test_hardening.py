@@ -9,9 +9,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.sinks import SinkBase
-from edge_runtime.transport import intersects
+from edge_runtime.testing.memory_bus import intersects
 from edge_runtime.keys import MAX_ID_BYTES, KeySpace, id_problem
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer

@@ -12,7 +12,7 @@ from helpers import wait_for
 from onnx import numpy_helper
 
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.lifecycle import CandidateRefused, ModelDir, gate
 from edge_runtime.errors import rel_l2_global
 from edge_runtime.model import read_model, shipped_models

@@ -19,7 +19,7 @@ from helpers import wait_for
 from edge_runtime import cli, run_config
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.histogram import Histogram, latency_buckets
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.launch import Process, free_port, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.prometheus import DaemonCollector, parse_address

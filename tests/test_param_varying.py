@@ -11,7 +11,7 @@ import pytest
 
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.gains import GainsRunner, read_gains
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.launch import CLI
 from edge_runtime.model import ModelError, read_model
 from edge_runtime.observers import make_observer, push_many

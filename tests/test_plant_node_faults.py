@@ -8,7 +8,7 @@ import numpy as np
 
 from edge_runtime.plant_node import PlantNode
 from edge_runtime.protocol import encode_frame
-from edge_runtime.transport import MemoryBus
+from edge_runtime.testing.memory_bus import MemoryBus
 from sim import make_benchmark
 from sim.closed_loop import ActuatedPlant
 

@@ -11,7 +11,7 @@ import sim
 from edge_runtime.errors import rel_l2_global
 from edge_runtime.assurance import AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from export.onnx_export import export

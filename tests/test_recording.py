@@ -12,7 +12,7 @@ import pytest
 from edge_runtime.launch import CLI, Process, loopback_endpoint
 from edge_runtime.protocol import encode_frame
 from edge_runtime.record import Recorder
-from edge_runtime.transport import MemoryBus
+from edge_runtime.testing.memory_bus import MemoryBus
 from sim import make_benchmark, recording
 from sim.dataset import TRUTH_ABSENT, load, save
 from sim.generate import generate
@@ -130,7 +130,7 @@ def test_fallback_episodes_are_recorded_for_labelling(tmp_path):
     from edge_runtime.assurance import AssuranceConfig
     from edge_runtime.daemon import DaemonConfig
     from edge_runtime.fallback_recorder import FallbackRecorder
-    from edge_runtime.inprocess import InProcessDaemon
+    from edge_runtime.testing.inprocess import InProcessDaemon
     from edge_runtime.keys import KeySpace
     from edge_runtime.model import read_model
 

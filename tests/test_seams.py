@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.errors import rel_l2_global
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import encode_frame
 from edge_runtime.sinks import SinkBase
 from edge_runtime.slot import ModelSlot
-from edge_runtime.transport import MemoryBus, intersects
+from edge_runtime.testing.memory_bus import MemoryBus, intersects
 
 
 @pytest.mark.parametrize("a, b, want", [("p/*/y", "p/a/y", True), ("p/*/y", "p/@status/y", False),

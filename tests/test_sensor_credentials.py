@@ -14,7 +14,7 @@ from test_access_control import CONFIGS, _password, client
 
 from edge_runtime.cli import main
 from edge_runtime.daemon import DaemonConfig
-from edge_runtime.inprocess import InProcessDaemon
+from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame

@@ -1,5 +1,5 @@
 """The daemon without a network: the real intake, observers, run-time assurance and sinks
-on an in-memory transport (`edge_runtime.transport.MemoryBus`), with a recorder session that
+on an in-memory transport (`edge_runtime.testing.memory_bus.MemoryBus`), with a recorder session that
 keeps every put by key, in order.  Used by the hostile-input tests, the run-time assurance
 study and the soak benchmark, so each exercises the daemon's own path frame by frame,
 deterministically, without sockets."""
@@ -11,7 +11,7 @@ import numpy as np
 
 from edge_runtime.daemon import Daemon, DaemonConfig
 from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.transport import MemoryBus
+from edge_runtime.testing.memory_bus import MemoryBus
 
 
 class Recorder:
