@@ -52,7 +52,11 @@ REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non
                   "coeffs_superseded")
 # an accepted frame whose estimate is not published (the observer restarts, or assurance withholds it)
 ESTIMATE_FAILURES = ("non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded")
-HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale", "contested")
+HEALTH_STATES = ("waiting", "ok", "fallback", "degraded", "stale", "contested", "late")
+# Timing assurance (issue 36): an estimate published more than the plant's deadline after its
+# measurement arrived is `late` (counted); the plant's health is `late` while the late share
+# of its estimates over a LATE_WINDOW_S window exceeds its late threshold.
+LATE_WINDOW_S = 1.0
 # Two sources on one plant's key (a forger with a sensor credential, two sensors misconfigured
 # onto one id) show as frames out of seq order among the accepted ones: an honest sensor's seqs
 # only grow.  Over each window of CONTEST_WINDOW_S (judged at the first tick after it), CONTEST_MIN
@@ -63,7 +67,7 @@ CONTEST_MIN, CONTEST_SHARE, CONTEST_WINDOW_S = 5, 0.05, 0.5
 # the per-plant status fields that only grow (the daemon-wide sums keep them after a plant leaves)
 COUNTER_KEYS = ("received", "accepted", "published", "gaps", "dropped_overload", "resets", "resets_requested",
                 "non_finite_estimate", "out_of_range_estimate", "internal", "withheld_degraded", "stale",
-                "takeovers_warm", "takeovers_cold", "contested")
+                "takeovers_warm", "takeovers_cold", "contested", "late")
 MONITOR_COUNTER_KEYS = ("alarms", "returns", "fallback_frames", "shadow_failed", "gated", "gate_released")
 
 
@@ -185,8 +189,13 @@ class Bounds:
 
 class PlantChannel:
     def __init__(self, plant: str, observer, measurements: int, queue_limit: int = 64, shadow=None,
-                 stale_after: float | None = None, bounds: Bounds | None = None, coeff_range: CoeffRange | None = None):
+                 stale_after: float | None = None, bounds: Bounds | None = None, coeff_range: CoeffRange | None = None,
+                 deadline: float | None = None, late_threshold: float = 0.1):
         self.plant, self.observer, self.measurements = plant, observer, measurements
+        self.deadline, self.late_threshold = deadline, late_threshold  # seconds; share (timing assurance)
+        self.late_now = False  # as of the last judged window (the worker's)
+        self.late_window = [0, 0]  # [published, late] in the window that began at late_window_start
+        self.late_window_start = time.monotonic()
         self.bounds = bounds
         self.coeff_range = coeff_range  # None: the model takes no coefficients (a coeffs frame is refused)
         self.coeff_last_ms: dict | None = None  # what the last update cost (the worker's)
@@ -467,7 +476,12 @@ class PlantChannel:
         self.last_estimate = (seq, t, estimate)
         self.published_frame = self.observer.frame
         self.counters["published"] += 1
-        self.latencies.append(time.perf_counter() - arrival)
+        latency = time.perf_counter() - arrival
+        self.latencies.append(latency)
+        self.late_window[0] += 1
+        if self.deadline is not None and latency > self.deadline:
+            self.counters["late"] += 1
+            self.late_window[1] += 1
 
     def _restart(self, state) -> None:
         self.observer.reset(state)
@@ -476,16 +490,20 @@ class PlantChannel:
         self.window_frames = []
         self.counters["resets"] += 1
 
-    def tick(self, now: float) -> tuple[int, int] | None:
+    def tick(self, now: float) -> list[tuple[str, str]]:
         """Worker, about twice a second: where time passes.  A plant silent for `stale_after`
         s turns `stale`, counted once per episode (however often anyone reads the status); one
-        whose frames arrive out of seq order turns `contested` (CONTEST_MIN, CONTEST_SHARE):
-        (misordered, accepted) of the window that began an episode, else None."""
+        whose frames arrive out of seq order turns `contested` (CONTEST_MIN, CONTEST_SHARE);
+        one whose estimates miss their deadline turns `late` (LATE_WINDOW_S, its threshold).
+        Returns (event, message) for each episode that began here (the daemon logs them)."""
         stale = self.stale_after is not None and self.last_accepted is not None and \
             now - self.last_accepted > self.stale_after
         if stale and not self.was_stale:
             self.counters["stale"] += 1
         self.was_stale = stale
+        return [e for e in (self._judge_order(now), self._judge_timing(now)) if e is not None]
+
+    def _judge_order(self, now: float):
         if now - self.window_start < CONTEST_WINDOW_S:
             return None
         bad, good = self.window_misordered, self.window_accepted
@@ -495,11 +513,28 @@ class PlantChannel:
         if bad >= CONTEST_MIN and bad >= CONTEST_SHARE * (bad + good):
             if not self.contested:
                 self.counters["contested"] += 1
-                began = (bad, good)
+                began = ("plant_contested", f"two sources fight over its seqs ({bad} frames out of order, {good} "
+                                            f"accepted in the last {CONTEST_WINDOW_S:g} s): a second sensor or a forger "
+                                            f"on its key; health contested")
             self.contested = True
         elif bad == 0:
             self.contested = False
         return began
+
+    def _judge_timing(self, now: float):
+        if now - self.late_window_start < LATE_WINDOW_S:
+            return None
+        span = now - self.late_window_start
+        published, late = self.late_window
+        self.late_window, self.late_window_start = [0, 0], now
+        was = self.late_now
+        self.late_now = published > 0 and late > self.late_threshold * published
+        if self.late_now and not was:
+            p50 = float(np.percentile(np.array(self.latencies), 50)) if self.latencies else float("nan")
+            return ("plant_late", f"{late} of {published} estimates in the last {span:.1f} s came after the "
+                                  f"{self.deadline * 1e3:.3g} ms deadline (latency p50 {p50 * 1e3:.3g} ms): the loop "
+                                  f"does not keep up; health late")
+        return None
 
     def _coeff_status(self) -> dict:
         """updates applied, and the last update's cost (ms): the kernel solve (classical), the
@@ -525,6 +560,8 @@ class PlantChannel:
             return "degraded"
         if self.contested:
             return "contested"
+        if self.late_now:
+            return "late"
         return "fallback" if self.shadow is not None and self.shadow.in_fallback else "ok"
 
     def status(self) -> dict:
@@ -543,7 +580,7 @@ class PlantChannel:
             "withheld_degraded": self.shadow.counters["withheld"] if self.shadow is not None else 0,
             "queued": self.queued_frames + len(self.replay), "health": self.health(),
             **({"degraded_reason": self.shadow.failure} if self.shadow is not None and self.shadow.failing else {}),
-            "stale": self.counters["stale"], "contested": self.counters["contested"],
+            "stale": self.counters["stale"], "contested": self.counters["contested"], "late": self.counters["late"],
             "takeovers_warm": self.counters["takeovers_warm"], "takeovers_cold": self.counters["takeovers_cold"],
             **({"monitor": self.shadow.status()} if self.shadow is not None else {}),
             **({"coeffs": self._coeff_status()} if self.coeff_range is not None else {}),

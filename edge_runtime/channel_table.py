@@ -31,8 +31,9 @@ class ChannelTable:
     ModelSlot at the moment a channel is made; `schedule(ch)` queues a channel for the worker;
     `member` (set by the daemon with --cluster) decides which plants are this daemon's."""
 
-    def __init__(self, config, slot, stale_after: float, bounds, schedule):
+    def __init__(self, config, slot, stale_after: float, bounds, schedule, deadline: float | None = None):
         self.config, self.slot, self.stale_after, self.bounds, self.schedule = config, slot, stale_after, bounds, schedule
+        self.deadline = deadline
         self.channels: dict[str, PlantChannel] = {}
         self.lock = threading.RLock()
         self.member = None
@@ -72,7 +73,7 @@ class ChannelTable:
         coeffs = CoeffRange(slot.info.nx, slot.info.coeff_names, slot.coeff_ranges()) if slot.info.coeff_names else None
         ch = self.channels[plant] = PlantChannel(plant, slot.observer(), slot.info.frame_width,
                                                  self.config.queue_limit, slot.shadow(), self.stale_after, self.bounds,
-                                                 coeffs)
+                                                 coeffs, self.deadline, self.config.late_threshold)
         self.unserved.pop(plant, None)
         log.info("new plant %r", plant, extra=fields("plant_new", plant))
         return ch
@@ -135,7 +136,8 @@ class ChannelTable:
         with self.lock:
             return {"retired": dict(self.retired), "plants_refused_frames": self.counters["plants_refused_frames"],
                     "plants_unserved": len(self.unserved), "unserved": list(self.unserved)[-20:],
-                    "evicted": self.counters["evicted"], "stale_after_s": self.stale_after}
+                    "evicted": self.counters["evicted"], "stale_after_s": self.stale_after, "deadline_s": self.deadline,
+                    "late_threshold": self.config.late_threshold}
 
     # --- the narrow face a ClusterMember uses (cluster.ClusterHost) ---------------------------
     def owned(self) -> list[str]:

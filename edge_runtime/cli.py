@@ -210,6 +210,16 @@ def _run_group_flags(r) -> None:
     ra.add_argument("--stale-after", type=_limited("stale_after"), default=None, metavar="S",
                     help="seconds without an accepted frame before a plant is stale (default 10 frame intervals, "
                     "at least 2 s)")
+    ta = r.add_argument_group("timing assurance")
+    ta.add_argument("--deadline", type=_limited("deadline"), default=None, metavar="S",
+                    help="seconds from a measurement's arrival within which its estimate is due; later ones are "
+                    "counted late (default: the frame interval)")
+    ta.add_argument("--late-threshold", type=_limited("late_threshold", zero=True), default=0.1, metavar="F",
+                    help="a plant's health is late while more than this share of its estimates over a second came "
+                    "late; a WARNING at the start of each episode (default 0.1)")
+    ta.add_argument("--control-max-age", type=_number(float, 0, 1e6, low_open=True), default=10.0, metavar="N",
+                    help="with --control: no U from an estimate whose measurement arrived more than N frame intervals "
+                    "ago (counted u_stale; default 10)")
     r.add_argument("--evict-after", type=_limited("evict_after"), default=None, metavar="S",
                    help="drop a plant that has been stale for S more seconds (default: a stale plant is dropped "
                    "only when a new plant needs its slot under --max-plants)")
@@ -482,7 +492,8 @@ def _run_sinks(args, transport, keys, info) -> list:
     if args.control:  # after the publisher: U follows the estimate that went out
         from edge_runtime.control import ControlSink
 
-        sinks.append(ControlSink(transport, keys, info, args.u_max))
+        interval = args.frame_interval or info.h
+        sinks.append(ControlSink(transport, keys, info, args.u_max, max_age_s=args.control_max_age * interval))
     if args.record_fallbacks is not None:
         from edge_runtime.fallback_recorder import FallbackRecorder
 

@@ -79,9 +79,13 @@ class RoadLaw:
 class ControlSink(SinkBase):
     status_key = "control"  # the daemon's status shows `status()` under this key
 
-    def __init__(self, transport, keys: KeySpace, info: ModelInfo, u_max: float | None = None, coeffs_of=None):
+    def __init__(self, transport, keys: KeySpace, info: ModelInfo, u_max: float | None = None, coeffs_of=None,
+                 max_age_s: float | None = None):
         """`coeffs_of(plant)`: the plant's coefficients in force ([nx, P], the daemon's
-        `coeffs_of`), which a road model's law needs (its U is the road's outlet-speed target)."""
+        `coeffs_of`), which a road model's law needs (its U is the road's outlet-speed target).
+        `max_age_s`: no U from an estimate whose measurement arrived longer ago than this
+        (`u_stale`: a loop that fell behind must not act on the past; None: no limit)."""
+        self.max_age_s = max_age_s
         problem = control_problem(info)
         if problem:
             raise ValueError(problem)
@@ -104,6 +108,9 @@ class ControlSink(SinkBase):
         return float(self.gain @ np.asarray(estimate, np.float64).reshape(len(self.gain), -1)[:, 0])
 
     def estimate(self, plant, seq, t, estimate, latency_s, flags=0):
+        if self.max_age_s is not None and latency_s > self.max_age_s:
+            self.counters["u_stale"] += 1
+            return None
         u = self._u(plant, estimate)
         if not math.isfinite(u):
             self.counters["non_finite"] += 1
@@ -116,7 +123,8 @@ class ControlSink(SinkBase):
         return [u]  # the daemon tells the sinks after this one (Sink.command)
 
     def status(self) -> dict:
-        return {"u_max": self.u_max, **{k: self.counters[k] for k in ("published", "saturated", "non_finite")},
+        return {"u_max": self.u_max, "max_age_s": self.max_age_s,
+                **{k: self.counters[k] for k in ("published", "saturated", "non_finite", "u_stale")},
                 **({"laws_built": self.road_law.built} if self.road_law is not None else {})}
 
 

@@ -31,7 +31,7 @@ from edge_runtime.keys import KeySpace, check_id
 from edge_runtime.logs import fields
 from edge_runtime.model import ModelInfo
 from edge_runtime.observers import benchmark_problem, push_many, value_bounds
-from edge_runtime.channel import CONTEST_WINDOW_S, PlantChannel, counter_totals
+from edge_runtime.channel import PlantChannel, counter_totals
 from edge_runtime.protocol import decode_frame
 from edge_runtime.sinks import EstimatePublisher, Sink
 from edge_runtime.slot import ModelSlot
@@ -76,7 +76,8 @@ class Daemon:
         # channels with queued work, each once (PlantChannel.scheduled): the worker visits
         # these, not every plant, so a quiet fleet of thousands costs nothing per frame
         self.ready: collections.deque[PlantChannel] = collections.deque()
-        self.table = ChannelTable(config, lambda: self.slot, stale_after, value_bounds(info), self.schedule)
+        self.table = ChannelTable(config, lambda: self.slot, stale_after, value_bounds(info), self.schedule,
+                                  config.deadline if config.deadline is not None else self.frame_interval)
         self.channels, self.lock = self.table.channels, self.table.lock  # (the table's, under their old names)
         self.counters = collections.Counter()  # daemon-wide: bad keys, plant errors
         self.swaps = Swapper(self)
@@ -266,17 +267,14 @@ class Daemon:
             self.table.drop(ch, "it failed to restart")
 
     def tick(self, now: float | None = None) -> None:
-        """Where time passes (the worker, every TICK_S): stale and contested states, eviction
+        """Where time passes (the worker, every TICK_S): stale, contested and late states, eviction
         by --evict-after, a cluster member's hang check."""
         now = time.monotonic() if now is None else now
         channels = self.table.values()
         for ch in channels:
-            began = ch.tick(now)
-            if began is not None:
-                log.warning("plant %r: two sources fight over its seqs (%d frames out of order, %d accepted in the "
-                            "last %.1f s): a second sensor or a forger on its key; health contested", ch.plant,
-                            began[0], began[1], CONTEST_WINDOW_S, extra=fields("plant_contested", ch.plant,
-                                                                               {"contested": ch.counters["contested"]}))
+            for event, message in ch.tick(now):
+                log.warning("plant %r: %s", ch.plant, message,
+                            extra=fields(event, ch.plant, {k: ch.counters[k] for k in ("contested", "late")}))
         self.table.tick(now, channels)
         if self.member is not None:
             self.member.tick(now)

@@ -23,7 +23,7 @@ LIMITS = {
     "canary_plants": (1, 100_000, int),
     "log_every": (0, DAY_S, float), "stale_after": (0, 30 * DAY_S, float), "frame_interval": (0, 3600.0, float),
     "evict_after": (0, 30 * DAY_S, float), "cluster_warmup": (0, 3600.0, float), "lease_s": (0, 3600.0, float),
-    "canary_margin": (0, 100.0, float),
+    "canary_margin": (0, 100.0, float), "deadline": (0, 3600.0, float), "late_threshold": (0, 1.0, float),
 }
 ASSURANCE_FRAMES_MAX = 1_000_000  # --fallback-frames, --fallback-dwell, --monitor-warmup, --gate-hold
 RATIO_MAX = 1e9  # --fallback-threshold, --innovation-gate (relative divergences)
@@ -66,6 +66,11 @@ class DaemonConfig:
     canary_frames: int = 200
     canary_margin: float = 0.1
     canary_plants: int = 64
+    # timing assurance (issue 36): seconds from a measurement's arrival within which its estimate
+    # is due (default: the frame interval), and the share of late estimates over a second above
+    # which a plant's health is `late`
+    deadline: float | None = None
+    late_threshold: float = 0.1
 
     def __post_init__(self):
         def bad(name, flag, why):
@@ -108,6 +113,8 @@ class DaemonConfig:
         whole("canary_frames", "--canary-frames")
         whole("canary_plants", "--canary-plants")
         positive("canary_margin", "--canary-margin", optional=False, zero=True)
+        positive("deadline", "--deadline")
+        positive("late_threshold", "--late-threshold", optional=False, zero=True)
         a = self.assurance
         if a.threshold is not None and not (math.isfinite(a.threshold) and 0 < a.threshold <= RATIO_MAX):
             bad("assurance.threshold", "--fallback-threshold", f"must be a finite number > 0, got {a.threshold!r}")

@@ -58,6 +58,7 @@ PLANT_COUNTERS = {
     "takeovers_warm": ("takeovers_warm", "plants taken over warm from another cluster member"),
     "takeovers_cold": ("takeovers_cold", "plants taken over cold"),
     "contested": ("contested_episodes", "times a plant's frames came from two sources (out of seq order)"),
+    "late": ("estimates_late", "estimates published after their deadline (--deadline)"),
 }
 MONITOR_COUNTERS = {
     "alarms": ("assurance_alarms", "divergence alarms (switches to the PDE observer)"),

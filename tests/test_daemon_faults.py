@@ -96,7 +96,7 @@ def test_a_worker_that_keeps_failing_is_degraded_stops_the_watchdog_and_recovers
 
     monkeypatch.setattr(d.daemon, "work_once", work_once)
     monkeypatch.setattr("edge_runtime.supervision.WORKER_FAILING_S", 0.2)
-    d.daemon.start()
+    d.start_worker()
     try:
         assert wait_for(lambda: d.status()["health"] == "degraded", 10)
         s = d.status()

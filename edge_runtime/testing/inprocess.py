@@ -1,15 +1,17 @@
 """The daemon without a network: the real intake, observers, run-time assurance and sinks
 on an in-memory transport (`edge_runtime.testing.memory_bus.MemoryBus`), with a recorder session that
-keeps every put by key, in order.  Used by the hostile-input tests, the run-time assurance
+keeps every put by key, in order.  Timing assurance is off unless the config sets `deadline`
+(the test drives the worker by hand: arrival-to-publication times are the harness's).  Used by the hostile-input tests, the run-time assurance
 study and the soak benchmark, so each exercises the daemon's own path frame by frame,
 deterministically, without sockets."""
 from __future__ import annotations
 
 import collections
+import dataclasses
 
 import numpy as np
 
-from edge_runtime.daemon import Daemon, DaemonConfig
+from edge_runtime.daemon import LIMITS, Daemon, DaemonConfig
 from edge_runtime.protocol import decode_frame, encode_frame
 from edge_runtime.testing.memory_bus import MemoryBus
 
@@ -45,6 +47,8 @@ class InProcessDaemon:
         self.bus = MemoryBus()
         self.recorder = Recorder(self.bus)
         config = config or DaemonConfig(daemon_id="inprocess")
+        if config.deadline is None:  # the test drives the worker: its latencies are the harness's, not the daemon's
+            config = dataclasses.replace(config, deadline=LIMITS["deadline"][1])
         transport = self.bus.session()
         sinks = [(publisher or EstimatePublisher)(transport, KeySpace(config.prefix)), *extra_sinks]
         self.daemon = Daemon(transport, info, config, sinks, runner, notifier)
@@ -67,6 +71,16 @@ class InProcessDaemon:
             self.sensor.put(key, payload)
         finally:
             self.recorder.paused = False
+
+    def start_worker(self) -> None:
+        """The daemon's own worker thread, in real time (its subscriptions are this harness's,
+        declared once: `daemon.start()` would declare them again and every frame would arrive
+        twice).  Stop it with `daemon.stop()`."""
+        import threading
+
+        d = self.daemon
+        d.thread = threading.Thread(target=d._worker, name="observer-worker", daemon=True)
+        d.thread.start()
 
     def drain(self) -> None:
         """The worker's work until nothing is queued, then its clock (`tick`)."""
