@@ -279,6 +279,9 @@ def _sensor_parsers(sub) -> None:
     pl.add_argument("--u-max-age", type=_number(float, 0, 3600, low_open=True), default=None, metavar="S",
                     help="refuse a U that answers a measurement sent more than S seconds ago (counted u_stale; "
                     "default 10 frame intervals, at least 50 ms): a daemon stopped and resumed must not act late")
+    pl.add_argument("--hold-timeout", type=_number(float, 0, 3600, low_open=True), default=None, metavar="S",
+                    help="the actuator watchdog: after S seconds without a fresh U apply the safe input (0) until U "
+                    "comes back (default 20 frame intervals, at least 0.1 s)")
     _zenoh_flags(pl, default_mode="client")
 
 
@@ -569,8 +572,12 @@ def _plant(args) -> int:
         raise ValueError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
     transport = _transport(args)
     try:
-        node = PlantNode(transport, actuated, args.plant, args.prefix,
-                         args.u_max_age if args.u_max_age is not None else max(10.0 / rate, 0.05))
+        u_max_age = args.u_max_age if args.u_max_age is not None else max(10.0 / rate, 0.05)
+        hold = args.hold_timeout if args.hold_timeout is not None else max(20.0 / rate, 0.1)
+        node = PlantNode(transport, actuated, args.plant, args.prefix, u_max_age, hold)
+        print(f"plant {args.plant}: {bench.name} at {rate:g} frames/s ({1e3 / rate:.3g} ms a frame) for {frames} frames; "
+              f"a U older than {u_max_age * 1e3:.3g} ms is refused, {hold * 1e3:.3g} ms without one holds the safe input",
+              flush=True)
         if not transport.wait_matched(node.keys.key(args.plant, "y"), args.wait):
             raise ConnectionError(f"no daemon subscribed to {node.keys.key(args.plant, 'y')} within {args.wait:g} s")
         traj = node.run(frames, rate)
@@ -581,7 +588,9 @@ def _plant(args) -> int:
         Path(args.out).write_text(json.dumps(traj, indent=1))
     lat = traj["latency_s"]
     print(f"plant {args.plant}: {traj['frames']} frames in {traj['seconds']:.1f} s, norm ratio {traj['norm_ratio']:.3g}, "
-          f"{traj['u_applied']} inputs applied, {traj['u_refused']} refused, {traj['u_stale']} too old"
+          f"{traj['u_applied']} inputs applied, {traj['u_refused']} refused, {traj['u_stale']} too old, "
+          f"{traj['hold_episodes']} safe holds ({traj['frames_held_safe']} frames); "
+          f"{'the loop kept up' if traj['kept_up'] else 'the loop did NOT keep up'}"
           + (f", loop latency p50 {lat['p50'] * 1e3:.2f} ms p99 {lat['p99'] * 1e3:.2f} ms" if lat else ""))
     return 0
 

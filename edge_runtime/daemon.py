@@ -348,9 +348,10 @@ class Daemon:
         self.notifier.ready()  # subscribed, warmed up: systemd may start what depends on it
         self.thread = threading.Thread(target=self._worker, name="observer-worker", daemon=True)
         self.thread.start()
-        log.info("serving %s (%s, %s backend) as %s under %s/%s (warm-up step %.1f ms)", self.info.path.name,
-                 self.info.kind, self.config.backend, self.id, self.keys.prefix, ",".join(self.config.plants) or "*",
-                 warm_up_s * 1e3, extra=fields("serving"))
+        log.info("serving %s (%s, %s backend) as %s under %s/%s (warm-up step %.1f ms); a frame every %.4g ms "
+                 "expected per plant, each estimate due within %.4g ms", self.info.path.name, self.info.kind,
+                 self.config.backend, self.id, self.keys.prefix, ",".join(self.config.plants) or "*", warm_up_s * 1e3,
+                 self.frame_interval * 1e3, self.table.deadline * 1e3, extra=fields("serving"))
 
     def stop(self, timeout: float = 5.0):
         """Stop taking input, finish what is queued, flush the sinks, close the transport."""
@@ -367,6 +368,12 @@ class Daemon:
         if self.thread is not None:  # (an in-process daemon driven by hand has no worker thread)
             self.thread.join(timeout)
         self.log_counters()
+        plants = [ch.status() for ch in self.table.values()]
+        late, published = sum(p["late"] for p in plants), sum(p["published"] for p in plants)
+        kept_up = late <= self.config.late_threshold * max(published, 1)
+        log.info("stopping: %d of %d estimates came after their %.4g ms deadline: the daemon %s", late, published,
+                 self.table.deadline * 1e3, "kept up" if kept_up else "did NOT keep up",
+                 extra=fields("stopped", counters={"late": late, "published": published}))
         self.emitter.fan("close")  # each sink closes even if one fails: nothing recorded is lost
         self.transport.close()
         self.notifier.close()

@@ -14,7 +14,10 @@ that answers a measurement sent more than `u_max_age` s ago (`u_stale`); a U tha
 not finite, has the wrong size, or is beyond any actuator (|U| > sim's VALUE_LIMIT,
 `u_out_of_range`: a forged 3e38 is not applied) is counted and the last one held.  The loop
 stops at sim's own divergence rule (the state norm grown `sim.closed_loop.DIVERGED`-fold)
-and the summary's `diverged` says so (never null on a diverged run).
+and the summary's `diverged` says so (never null on a diverged run).  An actuator watchdog:
+after `hold_timeout` s without a fresh U the node applies the safe input (what it holds before
+the first U: 0, at which a metered road's meter holds v*), counted (`hold_episodes`,
+`frames_held_safe`) and logged, and returns to the loop when a U comes back.
 
 Threads: the zenoh callback only takes the newest accepted U under a lock; the loop (the
 caller's thread) owns the plant.
@@ -22,6 +25,7 @@ caller's thread) owns the plant.
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import threading
 import time
@@ -35,15 +39,19 @@ from sim.base import VALUE_LIMIT
 from sim.closed_loop import DIVERGED
 
 SENT_KEPT = 4096  # the y seqs a U may answer (older answers are stale)
+log = logging.getLogger("edge-observer")
 
 
 class PlantNode:
-    def __init__(self, transport, actuated, plant: str, prefix: str = "edge-observer", u_max_age: float | None = None):
+    def __init__(self, transport, actuated, plant: str, prefix: str = "edge-observer", u_max_age: float | None = None,
+                 hold_timeout: float | None = None):
         """`actuated`: the simulated plant, one instance (`sim.closed_loop.ActuatedPlant`, or
         `sim.arz_ramp.MeteredRoad`, whose frames carry no input and which publishes its
         constants on `<prefix>/<plant>/coeffs`).  `u_max_age`: seconds after which a U that
         answers a measurement is too old to apply (`u_stale`; None: no limit)."""
-        self.u_max_age = u_max_age
+        self.u_max_age, self.hold_timeout = u_max_age, hold_timeout
+        self.last_u_at: float | None = None  # perf_counter of the last accepted U
+        self.holding_safe = False
         self.transport, self.plant, self.plant_id = transport, actuated, plant
         self.bench = actuated.bench
         self.keys = KeySpace(prefix)
@@ -76,12 +84,28 @@ class PlantNode:
                 self.counters["u_out_of_range"] += 1
             else:
                 self.latest = (f.seq, f.values.astype(np.float64).reshape(1, self.p))
+                self.last_u_at = now
                 self.latencies.append(now - self.sent[f.seq])
                 self.counters["u_accepted"] += 1
 
     def _held(self) -> np.ndarray:
+        """The input to apply now: the latest U, or the safe input before the first and while
+        the watchdog holds (no fresh U for `hold_timeout` s)."""
         with self.lock:
-            return np.zeros((1, self.p)) if self.latest is None else self.latest[1]
+            latest, last = self.latest, self.last_u_at
+        timed_out = self.hold_timeout is not None and last is not None and \
+            time.perf_counter() - last > self.hold_timeout
+        if timed_out != self.holding_safe:
+            self.holding_safe = timed_out
+            if timed_out:
+                self.counters["hold_episodes"] += 1
+                log.warning("plant %s: no fresh U for %.3g s: holding the safe input", self.plant_id,
+                            self.hold_timeout)
+            else:
+                log.info("plant %s: U is back: the loop is closed again", self.plant_id)
+        if timed_out:
+            self.counters["substeps_held_safe"] += 1
+        return np.zeros((1, self.p)) if latest is None or timed_out else latest[1]
 
     def run(self, frames: int, rate: float) -> dict:
         """Frames 1..frames in real time; the trajectory's summary."""
@@ -101,7 +125,7 @@ class PlantNode:
                     time.sleep(min(delay, 0.002))
                 held = self._held()
                 with self.lock:
-                    if self.latest is not None:
+                    if self.latest is not None and not self.holding_safe:
                         applied_seqs.add(self.latest[0])
                 try:
                     self.plant.substep(held)
@@ -136,7 +160,10 @@ class PlantNode:
                 "horizon_s": (len(norms) - 1) * b.h, "seconds": seconds,
                 "norm_ratio": norms[-1] / norms[0], "norms": norms, "inputs": inputs,
                 "u_applied": len(applied_seqs), **{k: self.counters[k] for k in
-                                                   ("u_accepted", "u_refused", "u_stale", "u_non_finite", "u_out_of_range", "u_bad")},
+                                                   ("u_accepted", "u_refused", "u_stale", "u_non_finite", "u_out_of_range", "u_bad",
+                                                    "hold_episodes")},
+                "frames_held_safe": self.counters["substeps_held_safe"] // max(1, b.steps_per_frame),
+                "kept_up": self.failure is None and not self.counters["u_stale"] and not self.counters["hold_episodes"],
                 "latency_s": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                "max": float(lat.max())} if lat.size else None)}
 

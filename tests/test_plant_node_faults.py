@@ -40,3 +40,40 @@ def test_a_diverging_loop_is_reported_by_sims_rule():
     traj = node.run(frames=4000, rate=1e6)  # open loop: x3,000 in 0.5 s, 1e12-fold by about 2 s
     assert traj["diverged"] is not None and "fold" in traj["diverged"], traj["diverged"]
     assert traj["frames"] < 4000
+
+
+def test_the_watchdog_holds_the_safe_input_when_the_daemon_dies():
+    """Issue 36: the daemon killed by its PID mid-loop; the plant node applies the safe input
+    (0), not the last U, counts the hold and says the loop did not keep up."""
+    import json
+    import signal
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    from helpers import wait_for
+
+    from edge_runtime.launch import CLI, Process, loopback_endpoint
+
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", "rd-exp-recurrent-control", "--control", "-l", endpoint, "--id", "wd",
+                     "--stale-after", "60", stderr=subprocess.PIPE)
+    out = Path(tempfile.mkdtemp()) / "traj.json"
+    try:
+        client = daemon.client(endpoint)
+        assert wait_for(lambda: client.get("edge-observer/@status/wd"), 30)
+        client.close()
+        plant = subprocess.Popen([*CLI, "plant", "--benchmark", "rd-exp", "--plant", "p", "--rate", "200",
+                                  "--horizon", "0.75", "--hold-timeout", "0.05", "-e", endpoint, "--out", str(out)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(1.5)  # the loop runs (600 frames over 3 s)
+        daemon.send_signal(signal.SIGKILL)
+        stdout, stderr = plant.communicate(timeout=60)
+    finally:
+        if daemon.alive():
+            daemon.stop()
+    assert plant.returncode == 0, stderr[-500:]
+    traj = json.loads(out.read_text())
+    assert traj["hold_episodes"] >= 1 and traj["frames_held_safe"] > 100 and not traj["kept_up"], traj["hold_episodes"]
+    assert traj["inputs"][-1] == 0.0 and any(u != 0.0 for u in traj["inputs"])  # it had been closed, then held 0
+    assert "did NOT keep up" in stdout and "at 200 frames/s" in stdout
