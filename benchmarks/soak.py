@@ -9,8 +9,9 @@ time, for rd-var (a parameter-varying plant: coefficient frames), on the in-memo
 4 steady plants at 100 Hz, a new plant id every 0.2 s (each with its coefficients and 20
 frames, then silent: `--max-plants 16 --evict-after 1` churns them), a coefficient update on a
 steady plant every second, a metrics scrape (the Prometheus exposition, as `--metrics` serves
-it) every second, the fallback recorder as a sink (its per-plant buffers), and one model swap
-through the gate and the canary at half time.  One row a minute: RSS, plants served, evicted,
+it) every second, the fallback recorder as a sink (its per-plant buffers), and two model swaps
+through the gate and the canary: at 30 s (the first gate loads its probe's machinery once) and
+at half time.  One row a minute: RSS, plants served, evicted,
 the steady plants' frames sent and estimates received.  Pass: RSS flat within 5 MB after the
 first minute, every steady plant's frame answered.
 
@@ -112,10 +113,12 @@ def field(minutes: float, out: str | None) -> None:
             generate_latest(registry)
             scrapes += 1
             next_scrape += 1.0
-        if swapped == "none" and now > start + 30 * minutes:
+        # two swaps: one in the first minute (the first gate loads the probe's machinery, sim's
+        # generator and a second session: ~34 MB once, not per swap), one at half time (does a swap leak?)
+        if (swapped == "none" and now > start + 30) or (swapped == "first" and now > start + 30 * minutes):
             cand, runner, err = gate(info.path, info)
             daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "soak", err)
-            swapped = "proposed"
+            swapped = "proposed" if swapped == "none" else "proposed again"
         if now >= next_row:
             # the in-memory bus's match cache (a test harness's, bounded at 65,536 pairs) fills with
             # the churned ids' keys: emptied before each reading, so RSS measures the daemon's path
@@ -123,7 +126,9 @@ def field(minutes: float, out: str | None) -> None:
             gc.collect()
             s = daemon.status()
             if swapped == "proposed" and s["last_swap"]:
-                swapped = s["last_swap"]["outcome"]
+                swapped = "first"
+            elif swapped == "proposed again" and s["generation"] == 3:
+                swapped = s["last_swap"]["outcome"] + f" (generation {s['generation']})"
             with lock:
                 back = sum(got.values())
             row = (len(rows) + 1, rss_mb(), len(s["plants"]), s["evicted"], sum(sent.values()), back, scrapes, swapped)

@@ -217,9 +217,10 @@ def _run_group_flags(r) -> None:
     ta.add_argument("--late-threshold", type=_limited("late_threshold", zero=True), default=0.1, metavar="F",
                     help="a plant's health is late while more than this share of its estimates over a second came "
                     "late; a WARNING at the start of each episode (default 0.1)")
-    ta.add_argument("--control-max-age", type=_number(float, 0, 1e6, low_open=True), default=10.0, metavar="N",
+    ta.add_argument("--control-max-age", type=_number(float, 0, 1e6, low_open=True), default=None, metavar="N",
                     help="with --control: no U from an estimate whose measurement arrived more than N frame intervals "
-                    "ago (counted u_stale; default 10)")
+                    "ago (counted u_stale; default: off, every estimate's U is sent; the plant node refuses a U "
+                    "older than its own --u-max-age)")
     r.add_argument("--evict-after", type=_limited("evict_after"), default=None, metavar="S",
                    help="drop a plant that has been stale for S more seconds (default: a stale plant is dropped "
                    "only when a new plant needs its slot under --max-plants)")
@@ -496,7 +497,8 @@ def _run_sinks(args, transport, keys, info) -> list:
         from edge_runtime.control import ControlSink
 
         interval = args.frame_interval or info.h
-        sinks.append(ControlSink(transport, keys, info, args.u_max, max_age_s=args.control_max_age * interval))
+        max_age = None if args.control_max_age is None else args.control_max_age * interval
+        sinks.append(ControlSink(transport, keys, info, args.u_max, max_age_s=max_age))
     if args.record_fallbacks is not None:
         from edge_runtime.fallback_recorder import FallbackRecorder
 

@@ -20,7 +20,7 @@ class Slow(SinkBase):
     """A sink that holds the worker (the public seam a slow recorder or viewer would be)."""
 
     def __init__(self):
-        self.delay = 0.006
+        self.delay = 0.02
 
     def estimate(self, plant, seq, t, estimate, latency_s, flags=0):
         time.sleep(self.delay)
@@ -29,11 +29,11 @@ class Slow(SinkBase):
 def test_a_worker_that_falls_behind_makes_the_plant_late_once_and_it_recovers(caplog):
     info = read_model("rd-exp-recurrent")
     slow = Slow()
-    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", deadline=0.004, stale_after=60.0), [slow])
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", deadline=0.05, stale_after=60.0), [slow])
     d.start_worker()
     stop = threading.Event()
 
-    def sensor():  # 200 Hz: each estimate costs the worker 6 ms, so the queue grows and estimates come late
+    def sensor():  # 200 Hz: each estimate costs the worker 20 ms, so the queue grows and estimates come late
         k = 0
         while not stop.is_set():
             k += 1
@@ -45,7 +45,7 @@ def test_a_worker_that_falls_behind_makes_the_plant_late_once_and_it_recovers(ca
     try:
         assert wait_for(lambda: d.status()["plants"].get("p", {}).get("health") == "late", 10)
         p = d.status()["plants"]["p"]
-        assert p["late"] > 0 and d.status()["deadline_s"] == 0.004
+        assert p["late"] > 0 and d.status()["deadline_s"] == 0.05
         assert sum("does not keep up" in r.message for r in caplog.records) == 1
         slow.delay = 0.0
         assert wait_for(lambda: d.status()["plants"]["p"]["health"] == "ok", 10)
