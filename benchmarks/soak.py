@@ -9,9 +9,9 @@ time, for rd-var (a parameter-varying plant: coefficient frames), on the in-memo
 4 steady plants at 100 Hz, a new plant id every 0.2 s (each with its coefficients and 20
 frames, then silent: `--max-plants 16 --evict-after 1` churns them), a coefficient update on a
 steady plant every second, a metrics scrape (the Prometheus exposition, as `--metrics` serves
-it) every second, the fallback recorder as a sink (its per-plant buffers), and two model swaps
-through the gate and the canary: at 30 s (the first gate loads its probe's machinery once) and
-at half time.  One row a minute: RSS, plants served, evicted,
+it) every second, the fallback recorder as a sink (its per-plant buffers), and `--swaps` model
+swaps through the gate and the canary (default 2): the first at 30 s (the first gate loads its
+probe's machinery once), the others spread over the run.  One row a minute: RSS, plants served, evicted,
 the steady plants' frames sent and estimates received.  Pass: RSS flat within 5 MB after the
 first minute, every steady plant's frame answered.
 
@@ -40,7 +40,7 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * 4096 / 1e6
 
 
-def field(minutes: float, out: str | None) -> None:
+def field(minutes: float, out: str | None, swaps: int = 2) -> None:
     import shutil
     import tempfile
     import threading
@@ -89,6 +89,8 @@ def field(minutes: float, out: str | None) -> None:
     print("| minute | RSS MB | plants served | evicted | steady frames sent | steady estimates back | scrapes | swap |")
     print("|---|---|---|---|---|---|---|---|")
     rows, start, k, churn, scrapes, swapped = [], time.monotonic(), 0, 0, 0, "none"
+    swaps_done = 0
+    swap_at = [start + 30] + [start + 60 * minutes * (i + 1) / swaps for i in range(swaps - 1)]
     next_churn = next_scrape = next_coeff = start
     next_row = start + 60
     end = start + 60 * minutes
@@ -113,22 +115,21 @@ def field(minutes: float, out: str | None) -> None:
             generate_latest(registry)
             scrapes += 1
             next_scrape += 1.0
-        # two swaps: one in the first minute (the first gate loads the probe's machinery, sim's
-        # generator and a second session: ~34 MB once, not per swap), one at half time (does a swap leak?)
-        if (swapped == "none" and now > start + 30) or (swapped == "first" and now > start + 30 * minutes):
+        # swaps: one in the first minute (the first gate loads the probe's machinery, sim's
+        # generator and a second session: ~34 MB once, not per swap), the others spread over the
+        # rest (does a swap leak?)
+        if swaps_done < swaps and now > swap_at[swaps_done] and not daemon.swaps.busy():
             cand, runner, err = gate(info.path, info)
             daemon.swaps.propose(ModelSlot.build(cand, runner=runner), "soak", err)
-            swapped = "proposed" if swapped == "none" else "proposed again"
+            del cand, runner
+            swaps_done += 1
         if now >= next_row:
             # the in-memory bus's match cache (a test harness's, bounded at 65,536 pairs) fills with
             # the churned ids' keys: emptied before each reading, so RSS measures the daemon's path
             intersects.cache_clear()
             gc.collect()
             s = daemon.status()
-            if swapped == "proposed" and s["last_swap"]:
-                swapped = "first"
-            elif swapped == "proposed again" and s["generation"] == 3:
-                swapped = s["last_swap"]["outcome"] + f" (generation {s['generation']})"
+            swapped = f"{s['swaps']['promoted']} promoted, generation {s['generation']}"
             with lock:
                 back = sum(got.values())
             row = (len(rows) + 1, rss_mb(), len(s["plants"]), s["evicted"], sum(sent.values()), back, scrapes, swapped)
@@ -161,9 +162,10 @@ def main() -> None:
     ap.add_argument("--field", type=float, default=None, metavar="MINUTES",
                     help="the field soak (churn, coefficients, scrapes, a swap) for MINUTES")
     ap.add_argument("--out", default=None, help="--field: write the table here")
+    ap.add_argument("--swaps", type=int, default=2, help="--field: model swaps (the first at 30 s, the rest spread)")
     args = ap.parse_args()
     if args.field is not None:
-        field(args.field, args.out)
+        field(args.field, args.out, args.swaps)
         return
     info = read_model("rd-pt-recurrent")
     ys = generate("rd-pt", args.plants, seed=31, progress=False).y[:, 1:].astype(np.float32)
