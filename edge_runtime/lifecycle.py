@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import collections
 import functools
-import hashlib
 import json
 import logging
 import os
@@ -36,6 +35,7 @@ import numpy as np
 
 from edge_runtime.assurance import divergence
 from edge_runtime.logs import fields
+from sim.dataset import file_hash
 from edge_runtime.errors import rel_l2_whole_state
 from edge_runtime.model import ModelError, ModelInfo, contract_io, read_model
 from edge_runtime.observers import push_many
@@ -256,8 +256,9 @@ class RefusedModels:
 
 
 def file_sha256(path: Path) -> str | None:
+    """The file's sha256 (sim's one hashing of files, read in blocks), or None when it is gone."""
     try:
-        return hashlib.sha256(path.read_bytes()).hexdigest()
+        return file_hash(path)
     except OSError:
         return None
 
