@@ -185,8 +185,9 @@ def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: fl
             traj = json.loads(out.read_text())
     finally:
         daemon.stop()
-    return {k: traj[k] for k in ("frames", "rate_hz", "seconds", "norm_ratio", "u_applied", "u_refused",
-                                 "latency_s")}, traj["norms"]
+    return {k: traj.get(k) for k in ("frames", "rate_hz", "seconds", "norm_ratio", "u_applied", "u_refused",
+                                     "latency_s", "diverged", "frames_held_safe", "hold_episodes", "kept_up")}, \
+        traj["norms"]
 
 
 def figure(path: Path, curves: dict) -> None:

@@ -39,13 +39,14 @@ VARIANTS = {"": [], "+shadow": ["--shadow"], "+fallback": ["--shadow", "--fallba
 
 
 class Bench:
-    def __init__(self, model, extra=(), max_plants=256, open_one=None):
-        """`open_one(endpoint)`: how the load generator opens its client (default: plain)."""
+    def __init__(self, model, extra=(), max_plants=256, open_one=None, cwd=None):
+        """`open_one(endpoint)`: how the load generator opens its client (default: plain);
+        `cwd`: run the daemon of the checkout there (`python -m` takes its code from there)."""
         self.info = read_model(model)
         self.endpoint = loopback_endpoint()
         self.t_start = time.perf_counter()
         self.proc = Process("run", "--model", model, "-l", self.endpoint, "--id", "bench", "--max-plants", str(max_plants),
-                            "--log-every", "3600", *extra)
+                            "--log-every", "3600", *extra, cwd=cwd)
         self.session = self.proc.client(self.endpoint, open_one=open_one).session  # raw zenoh: the load generator measures the wire itself
         self.arrivals = {}
         self.lat = []

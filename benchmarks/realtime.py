@@ -41,6 +41,7 @@ from edge_runtime.runner import OnnxRunner
 CONFIGS = Path(__file__).parent.parent / "edge_runtime" / "configs"
 LOWLATENCY, CLIENT_LOWLATENCY = CONFIGS / "lowlatency.json5", CONFIGS / "sensor-lowlatency.json5"
 ECHO_ARGV = [sys.executable, __file__, "--echo-peer"]
+BEFORE_NAME = "--before"  # set from the flag: what the before rows ran
 
 
 def echo_peer(endpoint: str, lowlatency: bool) -> None:
@@ -88,10 +89,10 @@ def client(endpoint: str, lowlatency: bool):
 class Daemon(Bench):
     """`Bench` (benchmarks/daemon.py) on either transport."""
 
-    def __init__(self, model, extra=(), max_plants=256, lowlatency=False):
+    def __init__(self, model, extra=(), max_plants=256, lowlatency=False, cwd=None):
         self.lowlatency = lowlatency
         super().__init__(model, [*(["-c", str(LOWLATENCY)] if lowlatency else []), *extra], max_plants,
-                         open_one=lambda ep: client(ep, lowlatency))
+                         open_one=lambda ep: client(ep, lowlatency), cwd=cwd)
 
     def status(self) -> dict:
         for reply in self.session.get(self.keys.status("bench"), timeout=5.0):
@@ -142,13 +143,16 @@ HEADER = ("| path | plants | estimates back | e2e p50 (us) | e2e p99 (us) | p50 
           "|---|---|---|---|---|---|---|---|---|")
 
 
-def floors_and_daemon(seconds: float, counts, out: list, parts: set) -> dict:
+def floors_and_daemon(seconds: float, counts, out: list, parts: set, transports=("default", "low-latency"),
+                      before: str | None = None) -> dict:
+    """The echo floor, then the daemon (and, with `before`, the daemon of the checkout there,
+    in the same run), for each transport and plant count."""
     info = read_model("rd-exp-recurrent")
     ys, _ = measurements(info)
     found = {}
     out += ["## rd-exp at 800 Hz: the daemon beside the echo floor", "", HEADER]
-    for lowlatency in (False, True):
-        tag = "low-latency" if lowlatency else "default"
+    for tag in transports:
+        lowlatency = tag == "low-latency"
         echo = Echo(info, lowlatency)
         for plants in counts:
             r = found["echo", tag, plants] = fleet_row(echo, plants, seconds, ys, f"echo floor ({tag} transport)")
@@ -157,14 +161,18 @@ def floors_and_daemon(seconds: float, counts, out: list, parts: set) -> dict:
         echo.stop()
         if "daemon" not in parts:
             continue
-        d = Daemon("rd-exp-recurrent", max_plants=max(counts) + 2, lowlatency=lowlatency)
-        d.first_estimate_s(ys[0, 1])
-        d.sub.undeclare()
-        for plants in counts:
-            r = found["daemon", tag, plants] = fleet_row(d, plants, seconds, ys, f"daemon ({tag} transport)")
-            out.append(row(r, found["echo", tag, plants], own_latency(d, plants)))
-            print(out[-1], flush=True)
-        d.stop()
+        for who, cwd in (("daemon", None), ("before", before)):
+            if who == "before" and before is None:
+                continue
+            d = Daemon("rd-exp-recurrent", max_plants=max(counts) + 2, lowlatency=lowlatency, cwd=cwd)
+            d.first_estimate_s(ys[0, 1])
+            d.sub.undeclare()
+            label = f"daemon ({tag} transport)" if who == "daemon" else f"daemon before ({tag} transport, {BEFORE_NAME})"
+            for plants in counts:
+                r = found[who, tag, plants] = fleet_row(d, plants, seconds, ys, label)
+                out.append(row(r, found["echo", tag, plants], own_latency(d, plants)))
+                print(out[-1], flush=True)
+            d.stop()
     steps = {b: onnx_step_us(info, b) for b in (1, 8, 64)}
     found["step"] = steps
     out += ["", "ONNX step alone (rd-exp-recurrent, this process, one thread): " +
@@ -221,7 +229,7 @@ def stages(out: list) -> None:
         def close(self):
             pass
 
-    d = RuntimeDaemon(Null(), info, DaemonConfig())
+    d = RuntimeDaemon(Null(), info, DaemonConfig(inline=False))  # each stage timed on its own
     key, n = d.keys.key("p", "y"), 4000
     frames = [encode_frame(k + 1, (k + 1) * info.h, ys[0, 1 + k % (ys.shape[1] - 1)]) for k in range(n)]
     timers: dict[str, list] = {k: [] for k in ("decode", "intake (decode + validate cheap + queue)", "queue hand-off",
@@ -268,27 +276,33 @@ def stages(out: list) -> None:
 
 
 def loops(seeds: int, out: list) -> None:
-    from closed_loop import inprocess_fault_loop, model_name, zenoh_loop
+    """Each loop over zenoh beside the same plants' in-process neural loop (sim's loop with the
+    same model and initial states: the plant node's for each --seed)."""
+    from closed_loop import loop, model_name, zenoh_loop
     from sim import make_benchmark
 
     out += ["## Closed loops over zenoh at the native rate (`edge-observer plant` + `run --control`)", "",
-            "| loop | seed | rate (Hz) | final norm ratio | inputs applied / frames | held (safe input) | "
-            "plant-seen latency p50 / p99 (ms) | diverged |", "|---|---|---|---|---|---|---|---|"]
+            "| loop | seed | rate (Hz) | final norm ratio | in process (same state) | inputs applied / frames | "
+            "held (safe input) | plant-seen latency p50 / p99 (ms) | kept up | diverged |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for bench_name, n in (("rd-exp", seeds), ("rd-pt", 1), ("arz", 1)):
-        info = read_model(model_name(bench_name))
-        for seed in range(1, n + 1):
-            r, _ = zenoh_loop(bench_name, info, seed)
-            lat = r.get("latency_s") or {}
-            out.append(f"| {bench_name} | {seed} | {r['rate_hz']:.0f} | {r['norm_ratio']:.3g} | {r['u_applied']}/{r['frames']} | "
-                       f"{r.get('frames_held_safe', '-')} | {lat.get('p50', float('nan')) * 1e3:.2f} / "
-                       f"{lat.get('p99', float('nan')) * 1e3:.2f} | {r.get('diverged')} |")
-            print(out[-1], flush=True)
+        # the arz ramp: its road-conditioned model anchored, seed 2101 (benchmarks/ramp_metering.py),
+        # at 25x its 0.5 Hz (the native 300 s row is in results/ramp-metering.md)
+        info = read_model("arz-var-recurrent" if bench_name == "arz" else model_name(bench_name))
+        ref = [float("nan")] * n
         if bench_name != "arz":
-            bench = make_benchmark(bench_name)
-            u0 = bench.sample_initial_state(np.random.default_rng(1), 4)
-            ref = inprocess_fault_loop(bench, info, u0, shadow=False)
-            out.append(f"| {bench_name} in process (neural loop, 4 initial states) | - | - | "
-                       f"{ref['norm_ratio_median']:.3g} (max {ref['norm_ratio_max']:.3g}) | - | - | - | - |")
+            bench = make_benchmark(bench_name, "design")
+            u0 = np.concatenate([bench.sample_initial_state(np.random.default_rng(s), 1, "paper") for s in range(1, n + 1)])
+            ref = [r["norm_ratio"] for r in loop(bench, u0.reshape(n, bench.nx, 1), "neural", info).summary()]
+        for seed in range(1, n + 1):
+            r, _ = zenoh_loop(bench_name, info, seed) if bench_name != "arz" else \
+                zenoh_loop("arz", info, 2101, rate=25 / info.h, daemon_args=("--anchor",))
+            lat = r.get("latency_s") or {}
+            out.append(f"| {bench_name} | {seed} | {r['rate_hz']:.0f} | {r['norm_ratio']:.3g} | {ref[seed - 1]:.3g} | "
+                       f"{r['u_applied']}/{r['frames']} | {r.get('frames_held_safe')} | "
+                       f"{lat.get('p50', float('nan')) * 1e3:.2f} / {lat.get('p99', float('nan')) * 1e3:.2f} | "
+                       f"{r.get('kept_up')} | {r.get('diverged') or 'no'} |")
+            print(out[-1], flush=True)
     out.append("")
 
 
@@ -298,6 +312,9 @@ def main() -> None:
     ap.add_argument("--parts", default="floors,daemon,fleet,stages,loops")
     ap.add_argument("--plants", default="1,8,64", help="rd-exp plant counts")
     ap.add_argument("--arz-plants", default="1000,5000")
+    ap.add_argument("--transports", default="default,low-latency", help="zenoh transports of the rd-exp rows")
+    ap.add_argument("--before", default=None, metavar="DIR",
+                    help="also run the daemon rows from the checkout in DIR (e.g. a git worktree of the last release)")
     ap.add_argument("--seeds", type=int, default=5, help="rd-exp closed-loop seeds")
     ap.add_argument("--out", default=None, help="write the tables here (markdown)")
     ap.add_argument("--echo-peer", default=None, help=argparse.SUPPRESS)
@@ -310,7 +327,14 @@ def main() -> None:
     out = [f"# Real time at the native rate ({time.strftime('%Y-%m-%d')}, `benchmarks/realtime.py --seconds "
            f"{args.seconds:g}`)", ""]
     if parts & {"floors", "daemon"}:
-        found = floors_and_daemon(args.seconds, [int(p) for p in args.plants.split(",")], out, parts)
+        global BEFORE_NAME
+        if args.before:
+            import subprocess
+
+            BEFORE_NAME = subprocess.run(["git", "-C", args.before, "log", "-1", "--format=%h"], capture_output=True,
+                                         text=True).stdout.strip() or args.before
+        found = floors_and_daemon(args.seconds, [int(p) for p in args.plants.split(",")], out, parts,
+                                  args.transports.split(","), args.before)
         goals(found, out)
     if "fleet" in parts:
         arz_fleet(8.0, [int(p) for p in args.arz_plants.split(",")], out)

@@ -46,7 +46,7 @@ def stall(n: int, seconds: float, out: str | None) -> None:
     print("\n".join(rows), flush=True)
     for scrapers, max_age in ((0, 0.5), (1, 0.5), (4, 0.5), (1, 0.0), (4, 0.0)):
         bus, keys = MemoryBus(), KeySpace()
-        d = Daemon(bus.session(), info, DaemonConfig(daemon_id="s", max_plants=n, stale_after=3600.0),
+        d = Daemon(bus.session(), info, DaemonConfig(daemon_id="s", max_plants=n, stale_after=3600.0, inline=False),
                    [EstimatePublisher(bus.session(), keys)])
         d.start()
         sensor = bus.session()

@@ -64,7 +64,8 @@ def field(minutes: float, out: str | None, swaps: int = 2) -> None:
     folder = Path(tempfile.mkdtemp(prefix="soak-"))
     bus = MemoryBus()
     keys = KeySpace()
-    config = DaemonConfig(daemon_id="soak", max_plants=16, stale_after=0.5, evict_after=1.0, frame_interval=0.01)
+    config = DaemonConfig(daemon_id="soak", max_plants=16, stale_after=0.5, evict_after=1.0, frame_interval=0.01,
+                          inline=False)  # (its figures since 0.4 are the worker thread's)
     daemon = Daemon(bus.session(), info, config, [EstimatePublisher(bus.session(), keys), FallbackRecorder(folder, keys)])
     got = {}
     lock = threading.Lock()

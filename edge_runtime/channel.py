@@ -225,6 +225,7 @@ class PlantChannel:
         self.rejected = collections.Counter()
         self.latencies: collections.deque = collections.deque(maxlen=2000)
         self.scheduled = False  # in the daemon's ready queue (guarded by self.lock)
+        self.last_arrival = -math.inf  # perf_counter of the plant's last measurement (the daemon's inline pacing)
         self.closed = False  # given up (cluster: another member owns the plant now)
         self.last_estimate: tuple[int, float, np.ndarray] | None = None  # (seq, t, estimate) last published
         self.replay: collections.deque = collections.deque()  # a takeover's frames, before the queue's

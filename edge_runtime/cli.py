@@ -135,6 +135,9 @@ def _run_parser(sub) -> argparse.ArgumentParser:
                    "(arz-var): anchor each step at the plant's equilibrium, so that it is a fixed point (a closed loop)")
     r.add_argument("--hop", type=_limited("hop"), default=None, help="feed-forward: frames a window advances (default W)")
     r.add_argument("--threads", type=_limited("threads"), default=1, help="onnxruntime intra-op threads")
+    r.add_argument("--no-inline", dest="inline", action="store_false", default=True,
+                   help="step every frame on the worker thread (default: a frame that finds the worker idle and "
+                   "no other plant waiting is stepped on zenoh's receive thread at once, without a thread hand-off)")
     r.add_argument("--rerun-save", default=None, metavar="FILE.rrd")
     r.add_argument("--rerun-connect", default=None, metavar="URL", help="e.g. rerun+http://127.0.0.1:9876/proxy")
     r.add_argument("--max-plants", type=_limited("max_plants"), default=64)

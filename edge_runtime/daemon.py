@@ -7,8 +7,9 @@ served: admission, eviction, retired counts; the cluster's host), each plant's `
 its runner, the observer and shadow factories), the `Swapper` (proposals, canaries,
 promotions), the `Emitter` (the sinks, in order), the status (edge_runtime.status) as a
 queryable and a liveliness token, and with `--cluster` a `ClusterMember` (edge_runtime.cluster)
-that decides which plants are this daemon's.  Threads: see docs/architecture.md (who may touch
-what); only the worker touches observers.
+that decides which plants are this daemon's.  The `Worker` (edge_runtime.worker) runs the
+rounds that step the observers.  Threads: see docs/architecture.md (who may touch what); only
+the worker (the baton's holder) touches observers.
 """
 from __future__ import annotations
 
@@ -26,20 +27,20 @@ from edge_runtime.cluster import ClusterMember
 from edge_runtime.daemon_config import (ASSURANCE_FRAMES_MAX, BACKENDS, DAY_S, LIMITS, RATIO_MAX,  # noqa: F401 - re-exported
                                         STALE_MIN_S, DaemonConfig)
 from edge_runtime.emitter import Emitter
-from edge_runtime.histogram import Histogram, batch_buckets, latency_buckets
+from edge_runtime.histogram import Histogram, latency_buckets
 from edge_runtime.keys import KeySpace, check_id
 from edge_runtime.logs import fields
 from edge_runtime.model import ModelInfo
-from edge_runtime.observers import benchmark_problem, push_many, value_bounds
-from edge_runtime.channel import PlantChannel, counter_totals
+from edge_runtime.observers import value_bounds
+from edge_runtime.channel import counter_totals
 from edge_runtime.protocol import decode_frame
 from edge_runtime.sinks import EstimatePublisher, Sink
 from edge_runtime.slot import ModelSlot
 from edge_runtime.status import daemon_status
-from edge_runtime.supervision import Notifier, WorkerHealth
+from edge_runtime.supervision import Notifier
 from edge_runtime.swapper import Swapper
+from edge_runtime.worker import Worker
 
-TICK_S = 0.5  # how often the worker lets time pass (stale states, eviction)
 log = logging.getLogger("edge-observer")
 
 
@@ -57,49 +58,43 @@ class Daemon:
         self.keys = KeySpace(config.prefix)
         self.id = check_id(config.daemon_id or f"{os.uname().nodename}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
                            "daemon id")
-        if config.backend in ("classical", "neural-gains") or config.shadow:  # refuse at start, not at every frame
-            problem = benchmark_problem(info)
-            if problem:
-                raise ValueError(f"{'--backend classical' if config.backend == 'classical' else '--shadow'} needs "
-                                 f"the PDE observer, and {problem}")
-        config.check_model(info)
-        if info.kind == "recurrent" and config.hop is not None:
-            raise ValueError("--hop applies to feed-forward models only")
-        if info.window is not None and config.hop is not None and config.hop > info.window:
-            raise ValueError(f"--hop must be in 1..{info.window} for this model, got {config.hop}")
+        config.check_model(info)  # refused at start, not at every frame
         # one runner (one onnxruntime session) for every plant: their frames are stepped together
         self.slot = ModelSlot.build(info, config.backend, config.hop, config.threads,
                                     config.assurance if config.shadow else None, runner, config.gains, config.anchor)
         self.frame_interval = config.frame_interval or info.h
         stale_after = config.stale_after if config.stale_after is not None else max(10 * self.frame_interval,
                                                                                    STALE_MIN_S)
-        # channels with queued work, each once (PlantChannel.scheduled): the worker visits
-        # these, not every plant, so a quiet fleet of thousands costs nothing per frame
-        self.ready: collections.deque[PlantChannel] = collections.deque()
-        self.table = ChannelTable(config, lambda: self.slot, stale_after, value_bounds(info), self.schedule,
+        self.table = ChannelTable(config, lambda: self.slot, stale_after, value_bounds(info),
+                                  lambda ch: self.worker.schedule(ch),
                                   config.deadline if config.deadline is not None else self.frame_interval)
         self.channels, self.lock = self.table.channels, self.table.lock  # (the table's, under their old names)
         self.counters = collections.Counter()  # daemon-wide: bad keys, plant errors
         self.swaps = Swapper(self)
         self.latency = Histogram(latency_buckets(info.h))  # arrival -> publication (the worker's)
-        self.batch_sizes = Histogram(batch_buckets(config.max_batch))  # plants per observer call (the worker's)
         self.emitter = Emitter(list(sinks) if sinks is not None else [EstimatePublisher(transport, self.keys)],
                                self.latency, lambda: self.swaps.by_generation.update((self.swaps.generation,)))
         self.sinks = self.emitter.sinks
         self.emitter.fan("attached", self)  # a sink that reads the daemon's state gets its face once
-        self.step_us_per_plant: float | None = None  # running mean of the observer call's cost per plant
-        self.step_seconds = 0.0  # seconds spent in observer calls in all (the worker's)
-        self.next_tick = 0.0
-        self.wake, self.stopping = threading.Event(), threading.Event()
+        self.stopping = threading.Event()
         self.started = time.time()
         self._declared = []
-        self.thread: threading.Thread | None = None  # the worker, from start()
-        self.health = WorkerHealth()
         self.notifier = notifier or Notifier(None)
+        self.worker = Worker(self)
         self.member = ClusterMember(self.table, transport, self.keys, self.id, h=info.h,
                                     queue_limit=config.queue_limit, max_plants=config.max_plants,
                                     warmup=config.cluster_warmup, lease_s=config.lease_s) if config.cluster else None
         self.table.member = self.member
+
+    # the worker's face on the daemon, as callers since 0.4 use it (d.work_once(), d.tick(),
+    # d.ready, d.health, d.thread, the step statistics, ...): edge_runtime.worker owns them
+    WORKER_FACE = frozenset({"work_once", "tick", "batch_cap", "schedule", "ready", "wake", "baton", "health", "thread",
+                             "step_seconds", "step_us_per_plant", "batch_sizes", "run"})
+
+    def __getattr__(self, name):
+        if name in Daemon.WORKER_FACE and "worker" in self.__dict__:
+            return getattr(self.__dict__["worker"], name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def info(self) -> ModelInfo:
@@ -140,7 +135,7 @@ class Daemon:
         ready = ch.offer(payload, arrival) if suffix == "y" else \
             ch.offer_reset(payload) if suffix == "reset" else ch.offer_coeffs(payload)
         if ready:
-            self.schedule(ch)
+            self.worker.arrived(ch, arrival if suffix == "y" else None)
 
     def _on_truth(self, key: str, payload: bytes) -> None:
         plant = self._plant(key, "truth")
@@ -155,11 +150,6 @@ class Daemon:
             self.emitter.fan("truth_frame", plant, f.seq, f.t, f.values.reshape(info.nx, info.states),
                              only=lambda sink: sink.wants_truth)
 
-    def schedule(self, ch: PlantChannel) -> None:
-        """A channel whose offer made it ready: into the worker's ready queue, and wake it."""
-        self.ready.append(ch)
-        self.wake.set()
-
     def coeffs_of(self, plant: str):
         """Worker (a sink's call): the plant's coefficients in force [nx, P], or None."""
         ch = self.table.get(plant)
@@ -167,143 +157,6 @@ class Daemon:
 
     def status(self) -> dict:
         return daemon_status(self)
-
-    # --- worker ----------------------------------------------------------------------
-    def work_once(self) -> bool:
-        """One frame from every plant that had work when the round began: validated per plant,
-        stepped together.  False when no plant had work."""
-        self.swaps.round()
-        while self.table.closed:
-            plant = self.table.closed.popleft()
-            if self.table.get(plant) is None:  # (not served again meanwhile)
-                self.emitter.fan("forget", plant)
-        ready = []
-        for _ in range(len(self.ready)):
-            ch = self.ready.popleft()
-            if ch.closed:  # given up to another cluster member
-                continue
-            try:
-                m = ch.next_measurement()
-            except Exception as e:  # noqa: BLE001 - this plant's failure is this plant's
-                self._plant_failed(ch, "intake", e)
-                m = None
-            if m is not None:
-                ready.append((ch, m))
-                self.emitter.fan("measurement", ch.plant, m.frame.seq, m.frame.t, m.frame.values)
-            if ch.still_ready():
-                self.ready.append(ch)
-        if not ready:
-            return bool(self.ready)
-        start = 0
-        while start < len(ready):  # step and publish batch by batch: the first plants need not wait
-            cap = self.batch_cap()
-            self._step_batch(ready[start:start + cap])
-            start += cap
-        return True
-
-    def batch_cap(self) -> int:
-        """Plants per observer call: at most --max-batch, and no more than the last calls'
-        cost per plant lets finish within half a frame interval (`frame_interval`: the model's h
-        unless the plants send less often; the worker is never held
-        longer than that by one call, whatever the fleet's size)."""
-        if self.step_us_per_plant is None:
-            return self.config.max_batch
-        return max(1, min(self.config.max_batch, int(0.5 * self.frame_interval * 1e6 / self.step_us_per_plant)))
-
-    def _step_batch(self, ready):
-        canary = self.swaps.canary
-        if canary is not None:
-            for ch, _ in ready:
-                canary.before_step(ch)
-        # what the observers take: a plant with a shadow may gate a measurement (assurance.Shadow.gate)
-        values = [m.frame.values if ch.shadow is None else ch.shadow.gate(m.frame.values) for ch, m in ready]
-        try:
-            t0 = time.perf_counter()
-            results = push_many([ch.observer for ch, _ in ready], values)
-            spent = time.perf_counter() - t0
-            self.batch_sizes.observe(len(ready))
-            self.step_seconds += spent
-            per_plant = spent * 1e6 / len(ready)
-            prev = self.step_us_per_plant
-            self.step_us_per_plant = per_plant if prev is None else 0.8 * prev + 0.2 * per_plant
-        except Exception:  # (logged) a failing step must not stop the daemon
-            log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready][:20],
-                          extra=fields("observer_failed"))
-            for ch, _ in ready:
-                ch.step_failed()
-            return
-        if canary is not None:
-            canary.step([(ch, v) for (ch, _), v, est in zip(ready, values, results) if not isinstance(est, Exception)])
-        feedforward = self.info.kind != "recurrent"
-        for (ch, m), v, estimates in zip(ready, values, results):
-            if isinstance(estimates, Exception):  # this plant's own step failed: it restarts alone
-                log.warning("plant %r: observer step failed (%s); observer restarted", ch.plant, estimates,
-                            extra=fields("observer_failed", ch.plant))
-                ch.step_failed()
-                continue
-            try:
-                released = ch.release(estimates)
-                if not released and estimates:  # withheld: both observers restarted, the shadow skips this frame too
-                    log.warning("plant %r: non-finite or out-of-range estimate withheld, observer restarted", ch.plant,
-                                extra=fields("estimate_withheld", ch.plant))
-                    continue
-                if ch.shadow is None:
-                    for seq, t, est, arrival in released:
-                        self.emitter.emit(ch, seq, t, est, arrival)
-                else:
-                    self.emitter.assured(ch, v, released, feedforward)
-            except Exception as e:  # noqa: BLE001 - this plant's failure is this plant's
-                self._plant_failed(ch, "release", e)
-
-    def _plant_failed(self, ch: PlantChannel, where: str, error: Exception) -> None:
-        """One plant's code raised (a defect, never its input: input is validated): the plant's
-        observers restart, the others are served on; counted (`plant_errors`) and logged."""
-        self.counters["plant_errors"] += 1
-        log.error("plant %r: %s failed (%s: %s); its observer restarted", ch.plant, where, type(error).__name__,
-                  str(error)[:200], extra=fields("plant_failed", ch.plant))
-        try:
-            ch.step_failed()
-        except Exception:  # noqa: BLE001 - a channel that cannot restart is closed and made anew on its next frame
-            self.table.drop(ch, "it failed to restart")
-
-    def tick(self, now: float | None = None) -> None:
-        """Where time passes (the worker, every TICK_S): stale, contested and late states, eviction
-        by --evict-after, a cluster member's hang check."""
-        now = time.monotonic() if now is None else now
-        channels = self.table.values()
-        for ch in channels:
-            for event, message in ch.tick(now):
-                log.warning("plant %r: %s", ch.plant, message,
-                            extra=fields(event, ch.plant, {k: ch.counters[k] for k in ("contested", "late")}))
-        self.table.tick(now, channels)
-        if self.member is not None:
-            self.member.tick(now)
-
-    def _worker(self):
-        next_log = time.time() + self.config.log_every
-        while True:
-            if self.health.round():  # a ping per healthy round, not on a timer: a stuck or failing worker stops them
-                self.notifier.watchdog()
-            try:
-                if time.monotonic() >= self.next_tick:
-                    self.next_tick = time.monotonic() + TICK_S
-                    self.tick()
-                busy = self.work_once()
-                if time.time() >= next_log:
-                    next_log = time.time() + self.config.log_every
-                    self.log_counters()
-                self.health.ok()
-            except Exception:  # (logged) the worker outlives any one failure; counted, logged, in the status
-                n = self.health.failed()
-                if n == 1 or n % 1000 == 0:
-                    log.exception("worker round failed (%d so far); serving on", n,
-                                  extra=fields("worker_failed", counters={"worker_errors": n}))
-                busy = False
-            if not busy and not self.ready:
-                if self.stopping.is_set():
-                    return
-                self.wake.wait(0.05)
-                self.wake.clear()
 
     def log_counters(self):
         for plant, s in self.status()["plants"].items():
@@ -346,8 +199,7 @@ class Daemon:
             self.swaps.models.start()
         warm_up_s = self.slot.warm_up()  # the first call of a session is the slowest: not on a plant's frame
         self.notifier.ready()  # subscribed, warmed up: systemd may start what depends on it
-        self.thread = threading.Thread(target=self._worker, name="observer-worker", daemon=True)
-        self.thread.start()
+        self.worker.start()
         log.info("serving %s (%s, %s backend) as %s under %s/%s (warm-up step %.1f ms); a frame every %.4g ms "
                  "expected per plant, each estimate due within %.4g ms", self.info.path.name, self.info.kind,
                  self.config.backend, self.id, self.keys.prefix, ",".join(self.config.plants) or "*", warm_up_s * 1e3,
@@ -364,9 +216,7 @@ class Daemon:
         for d in reversed(self._declared):
             d.undeclare()
         self._declared = []
-        self.wake.set()
-        if self.thread is not None:  # (an in-process daemon driven by hand has no worker thread)
-            self.thread.join(timeout)
+        self.worker.stop(timeout)
         self.log_counters()
         plants = [ch.status() for ch in self.table.values()]
         late, published = sum(p["late"] for p in plants), sum(p["published"] for p in plants)

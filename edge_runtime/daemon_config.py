@@ -71,6 +71,9 @@ class DaemonConfig:
     # which a plant's health is `late`
     deadline: float | None = None
     late_threshold: float = 0.1
+    # step a frame on the transport's thread when the worker is idle and no other plant waits
+    # (Daemon.schedule); off (--no-inline): every frame goes through the worker thread
+    inline: bool = True
 
     def __post_init__(self):
         def bad(name, flag, why):
@@ -163,6 +166,17 @@ class DaemonConfig:
     def check_model(self, info: ModelInfo) -> None:
         """What this configuration cannot do with this model (ValueError, one line): checked by
         the daemon and by `run --print-config`, before any socket."""
+        if self.backend in ("classical", "neural-gains") or self.shadow:
+            from edge_runtime.observers import benchmark_problem
+
+            problem = benchmark_problem(info)
+            if problem:
+                raise ValueError(f"{'--backend classical' if self.backend == 'classical' else '--shadow'} needs "
+                                 f"the PDE observer, and {problem}")
+        if info.kind == "recurrent" and self.hop is not None:
+            raise ValueError("--hop applies to feed-forward models only")
+        if info.window is not None and self.hop is not None and self.hop > info.window:
+            raise ValueError(f"--hop must be in 1..{info.window} for this model, got {self.hop}")
         if self.backend == "neural-gains":
             from edge_runtime.slot import ModelSlot
 

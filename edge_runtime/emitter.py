@@ -11,6 +11,7 @@ import logging
 import time
 
 from edge_runtime.logs import fields
+from edge_runtime.sinks import SinkBase
 
 log = logging.getLogger("edge-observer")
 
@@ -22,6 +23,21 @@ class Emitter:
     def __init__(self, sinks: list, latency, published):
         self.sinks, self.latency, self.published = sinks, latency, published
         self.sink_errors = collections.Counter()  # sink class -> calls that raised
+        self._callers: dict = {}  # (method, number of sinks) -> [(index, bound method)] worth calling
+
+    def _calls(self, method: str) -> list:
+        """[(index, bound method)] of the sinks whose `method` does something: a sink that keeps
+        SinkBase's empty one (or lacks it: a sink of the protocol's first version lacks `forget`)
+        is skipped, on the worker's path of every frame.  Keyed by the list's length as well: a
+        sink appended later (a test's) is seen."""
+        key = (method, len(self.sinks))
+        calls = self._callers.get(key)
+        if calls is None:
+            empty = getattr(SinkBase, method, None)
+            calls = self._callers[key] = [(i, fn) for i, fn in ((i, getattr(s, method, None)) for i, s in
+                                                                enumerate(self.sinks))
+                                          if fn is not None and getattr(fn, "__func__", None) is not empty]
+        return calls
 
     def fan(self, method: str, *args, only=None, start: int = 0) -> None:
         """Call `method` on every sink in order (from `start`); a sink that raises is counted
@@ -29,9 +45,11 @@ class Emitter:
         sinks still get the call: a broken recorder or viewer never stops the estimates.  An
         `estimate` that returns the inputs its sink commanded (--control's) is followed by a
         `command` to the sinks after it."""
-        for i, sink in enumerate(self.sinks[start:], start):
-            fn = getattr(sink, method, None)  # (a sink of the protocol's first version lacks `forget`)
-            if fn is None or (only is not None and not only(sink)):
+        for i, fn in self._calls(method):
+            if i < start:
+                continue
+            sink = self.sinks[i]
+            if only is not None and not only(sink):
                 continue
             try:
                 commanded = fn(*args)

@@ -135,10 +135,10 @@ class RecurrentOnnx(_Base):
             if not idx:
                 continue
             group = [observers[i] for i in idx]
-            runner, h = group[0].runner, group[0].info.h
-            coeffs = np.stack([o.coeffs for o in group]) if group[0].info.coeff_names else None
-            states = runner.step(np.stack([o.state for o in group]), np.stack([ys[i] for i in idx]),
-                                 np.array([o.frame * h for o in group]), coeffs)
+            runner, info = group[0].runner, group[0].info
+            coeffs = _stacked([o.coeffs for o in group]) if info.coeff_names else None
+            t = np.array([o.frame * info.h for o in group]) if info.time_varying else None
+            states = runner.step(_stacked([o.state for o in group]), _stacked([ys[i] for i in idx]), t, coeffs)
             for i, o, state in zip(idx, group, states):
                 o.state, o.frame = o._anchor(state), o.frame + 1
                 out[i] = [o.state]
@@ -369,6 +369,11 @@ class NeuralGains(Classical):
 
     def _gains(self, kw: dict, coeffs: np.ndarray):
         return "predict_ms", self.gains_runner.predict(coeffs[None])
+
+
+def _stacked(arrays: list) -> np.ndarray:
+    """np.stack, without its cost for the one-plant batch of a plant at its own pace."""
+    return np.asarray(arrays[0])[None] if len(arrays) == 1 else np.stack(arrays)
 
 
 def _captured(fn, *args):

@@ -85,7 +85,7 @@ class FakeNotifier:
 def test_a_worker_that_keeps_failing_is_degraded_stops_the_watchdog_and_recovers(info, monkeypatch):
     notifier = FakeNotifier()
     d = InProcessDaemon(info, DaemonConfig(daemon_id="t"), notifier=notifier)
-    real = d.daemon.work_once
+    real = d.daemon.worker.work_once
     broken = threading.Event()
     broken.set()
 
@@ -94,7 +94,7 @@ def test_a_worker_that_keeps_failing_is_degraded_stops_the_watchdog_and_recovers
             raise RuntimeError("a defect")
         return real()
 
-    monkeypatch.setattr(d.daemon, "work_once", work_once)
+    monkeypatch.setattr(d.daemon.worker, "work_once", work_once)
     monkeypatch.setattr("edge_runtime.supervision.WORKER_FAILING_S", 0.2)
     d.start_worker()
     try:
@@ -119,9 +119,9 @@ def test_a_dead_or_stuck_worker_is_reported(info):
     dead = threading.Thread(target=lambda: None)
     dead.start()
     dead.join()
-    d.daemon.thread = dead
+    d.daemon.worker.thread = dead
     assert d.status()["health"] == "degraded" and "died" in d.status()["worker"]["reason"]
-    d.daemon.thread = threading.current_thread()
+    d.daemon.worker.thread = threading.current_thread()
     d.daemon.health.round_at = time.monotonic() - 60
     assert "one round" in d.status()["worker"]["reason"]
 

@@ -223,7 +223,7 @@ def test_intake_never_raises_counts_add_up_and_publishes_only_finite(info, messa
 
 
 def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
-    import edge_runtime.daemon as daemon_module
+    import edge_runtime.worker as daemon_module  # (the worker steps the observers since issue 35)
 
     sizes = []
     real = daemon_module.push_many
@@ -238,13 +238,13 @@ def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
 
 def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
     """One observer call never holds the worker for more than h/2 at the measured cost per plant."""
-    import edge_runtime.daemon as daemon_module
+    import edge_runtime.worker as daemon_module  # (the worker steps the observers since issue 35)
 
     sizes = []
     real = daemon_module.push_many
     monkeypatch.setattr(daemon_module, "push_many", lambda obs, ys: sizes.append(len(obs)) or real(obs, ys))
     d = make_daemon(info, max_batch=256, max_plants=300)
-    d.daemon.step_us_per_plant = 0.5 * info.h * 1e6 / 4  # as if a plant's step took h/8: 4 plants fit in h/2
+    d.daemon.worker.step_us_per_plant = 0.5 * info.h * 1e6 / 4  # as if a plant's step took h/8: 4 plants fit in h/2
     for p in range(10):
         d.put(f"edge-observer/p{p}/y", y_frames(1)[0])
     d.work_once()

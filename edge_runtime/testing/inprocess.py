@@ -1,7 +1,8 @@
 """The daemon without a network: the real intake, observers, run-time assurance and sinks
 on an in-memory transport (`edge_runtime.testing.memory_bus.MemoryBus`), with a recorder session that
 keeps every put by key, in order.  Timing assurance is off unless the config sets `deadline`
-(the test drives the worker by hand: arrival-to-publication times are the harness's).  Used by the hostile-input tests, the run-time assurance
+(the test drives the worker by hand: arrival-to-publication times are the harness's), and so
+is inline stepping unless `inline=True` (a put then only queues, as the tests expect).  Used by the hostile-input tests, the run-time assurance
 study and the soak benchmark, so each exercises the daemon's own path frame by frame,
 deterministically, without sockets."""
 from __future__ import annotations
@@ -17,18 +18,21 @@ from edge_runtime.testing.memory_bus import MemoryBus
 
 
 class Recorder:
-    """A session on the bus that keeps every put it sees (`puts`: [(key, payload)]), except
-    while `paused` (the test's own sensor puts)."""
+    """A session on the bus that keeps every put it sees (`puts`: [(key, payload)]), except the
+    one put `skip` names (the test's own sensor put, however the bus orders its deliveries; an
+    inline daemon publishes while that put is delivered)."""
 
     def __init__(self, bus: MemoryBus, key_expr: str = "**"):
         self.session = bus.session()
         self.puts: list[tuple[str, bytes]] = []
-        self.paused = False
+        self.skip: tuple[str, bytes] | None = None
         self.session.subscribe(key_expr, self._on)
 
     def _on(self, key: str, payload: bytes) -> None:
-        if not self.paused:
-            self.puts.append((key, payload))
+        if self.skip is not None and self.skip[0] == key and self.skip[1] is payload:
+            self.skip = None
+            return
+        self.puts.append((key, payload))
 
 
 class InProcessDaemon:
@@ -40,7 +44,7 @@ class InProcessDaemon:
     subscriptions are declared here, so `daemon.start()` (the worker thread) is optional."""
 
     def __init__(self, info, config: DaemonConfig | None = None, extra_sinks=(), runner=None, publisher=None,
-                 notifier=None):
+                 notifier=None, inline: bool = False):
         from edge_runtime.keys import KeySpace
         from edge_runtime.sinks import EstimatePublisher
 
@@ -49,6 +53,7 @@ class InProcessDaemon:
         config = config or DaemonConfig(daemon_id="inprocess")
         if config.deadline is None:  # the test drives the worker: its latencies are the harness's, not the daemon's
             config = dataclasses.replace(config, deadline=LIMITS["deadline"][1])
+        config = dataclasses.replace(config, inline=inline)
         transport = self.bus.session()
         sinks = [(publisher or EstimatePublisher)(transport, KeySpace(config.prefix)), *extra_sinks]
         self.daemon = Daemon(transport, info, config, sinks, runner, notifier)
@@ -66,21 +71,17 @@ class InProcessDaemon:
         return self.recorder.puts
 
     def put(self, key: str, payload: bytes) -> None:
-        self.recorder.paused = True  # (delivery is synchronous: the daemon only queues here)
+        self.recorder.skip = (key, payload)  # (delivery is synchronous: not the sensor's own put)
         try:
             self.sensor.put(key, payload)
         finally:
-            self.recorder.paused = False
+            self.recorder.skip = None
 
     def start_worker(self) -> None:
         """The daemon's own worker thread, in real time (its subscriptions are this harness's,
         declared once: `daemon.start()` would declare them again and every frame would arrive
         twice).  Stop it with `daemon.stop()`."""
-        import threading
-
-        d = self.daemon
-        d.thread = threading.Thread(target=d._worker, name="observer-worker", daemon=True)
-        d.thread.start()
+        self.daemon.worker.start()
 
     def drain(self) -> None:
         """The worker's work until nothing is queued, then its clock (`tick`)."""
