@@ -167,7 +167,7 @@ def inprocess_fault_loop(bench, info, u0, shadow: bool, length: int | None = Non
 
 
 def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: float | None = None,
-               daemon_args: tuple = ()) -> dict:
+               daemon_args: tuple = (), plant_args: tuple = ()) -> dict:
     """Daemon and plant node as processes on loopback, at the benchmark's native rate (or
     `rate` frames per second); `benchmarks/ramp_metering.py` runs arz's through it too."""
     endpoint = loopback_endpoint()
@@ -178,7 +178,8 @@ def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: fl
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "traj.json"
             r = subprocess.run([*CLI, "plant", "--benchmark", bench_name, "--plant", "p", "--seed", str(seed),
-                                *(["--rate", str(rate)] if rate else []), "-e", endpoint, "--out", str(out)],
+                                *(["--rate", str(rate)] if rate else []), "-e", endpoint, "--out", str(out),
+                                *plant_args],
                                capture_output=True, text=True, timeout=900)
             if r.returncode:
                 raise SystemExit(f"plant node failed: {r.stderr[-400:]}")

@@ -117,12 +117,15 @@ def own_latency(target, plants: int) -> tuple[float, float]:
     return float(np.median([x["p50"] for x in lat])), float(max(x["p99"] for x in lat))
 
 
-def onnx_step_us(info, batch: int, n: int = 3000) -> tuple[float, float]:
+def onnx_step_us(info, batch: int, n: int = 3000, pace: float = 0.0) -> tuple[float, float]:
+    """p50, p99 of one step, back to back or `pace` s apart (a sleep between: the core idles)."""
     runner = OnnxRunner(info)
     state = np.repeat(info.initial_estimate()[None], batch, 0)
     y = np.zeros((batch, info.frame_width), np.float32)
     times = []
     for i in range(n + 200):
+        if pace:
+            time.sleep(pace)
         t = time.perf_counter()
         runner.step(state, y, 0.0)
         if i >= 200:
@@ -161,22 +164,31 @@ def floors_and_daemon(seconds: float, counts, out: list, parts: set, transports=
         echo.stop()
         if "daemon" not in parts:
             continue
-        for who, cwd in (("daemon", None), ("before", before)):
+        runs = [("daemon", None, "rd-exp-recurrent"), ("before", before, "rd-exp-recurrent"),
+                ("fast", None, "rd-exp-recurrent-fast")]
+        for who, cwd, model in runs:
             if who == "before" and before is None:
                 continue
-            d = Daemon("rd-exp-recurrent", max_plants=max(counts) + 2, lowlatency=lowlatency, cwd=cwd)
+            d = Daemon(model, max_plants=max(counts) + 2, lowlatency=lowlatency, cwd=cwd)
             d.first_estimate_s(ys[0, 1])
             d.sub.undeclare()
-            label = f"daemon ({tag} transport)" if who == "daemon" else f"daemon before ({tag} transport, {BEFORE_NAME})"
+            label = {"daemon": f"daemon ({tag} transport)", "fast": f"daemon, the -fast model ({tag} transport)",
+                     "before": f"daemon before ({tag} transport, {BEFORE_NAME})"}[who]
             for plants in counts:
                 r = found[who, tag, plants] = fleet_row(d, plants, seconds, ys, label)
                 out.append(row(r, found["echo", tag, plants], own_latency(d, plants)))
                 print(out[-1], flush=True)
             d.stop()
-    steps = {b: onnx_step_us(info, b) for b in (1, 8, 64)}
-    found["step"] = steps
-    out += ["", "ONNX step alone (rd-exp-recurrent, this process, one thread): " +
-            ", ".join(f"batch {b} p50 {s[0]:.0f} us, p99 {s[1]:.0f} us" for b, s in steps.items()), ""]
+    for model in ("rd-exp-recurrent", "rd-exp-recurrent-fast"):
+        steps = {b: onnx_step_us(read_model(model), b) for b in (1, 8, 64)}
+        paced = onnx_step_us(read_model(model), 1, 1500, pace=info.h)
+        found["step" if model == "rd-exp-recurrent" else "step fast"] = steps
+        found["paced step" if model == "rd-exp-recurrent" else "paced step fast"] = paced
+        out += ["", f"ONNX step alone ({model}, this process, one thread, back to back): " +
+                ", ".join(f"batch {b} p50 {s[0]:.0f} us, p99 {s[1]:.0f} us" for b, s in steps.items()) +
+                f"; batch 1 paced at 1/h (the step as a daemon meets it, after a frame interval's idle): p50 "
+                f"{paced[0]:.0f} us, p99 {paced[1]:.0f} us"]
+    out.append("")
     return found
 
 
@@ -191,6 +203,12 @@ def goals(found: dict, out: list) -> None:
                          f"{(e1['p50_ms'] + 2 * step) * 1e3:.0f} us: {'met' if d1['p50_ms'] <= e1['p50_ms'] + 2 * step else 'NOT met'}; "
                          f"p99 {d1['p99_ms'] * 1e3:.0f} us against echo p99 + 0.5 ms = {(e1['p99_ms'] + 0.5) * 1e3:.0f} us: "
                          f"{'met' if d1['p99_ms'] <= e1['p99_ms'] + 0.5 else 'NOT met'}")
+        for who in ("before", "fast"):
+            x = found.get((who, tag, 8))
+            if x and d8:
+                lines.append(f"- {tag}, 8 plants, CPU per estimate: this tree {d8['cpu_us_per_estimate']:.0f} us, "
+                             f"{'before' if who == 'before' else 'the -fast model'} {x['cpu_us_per_estimate']:.0f} us "
+                             f"({x['received']}/{x['expected']} back, p99 {x['p99_ms'] * 1e3:.0f} us)")
         if d8:
             every = d8["received"] == d8["expected"]
             lines.append(f"- {tag}, 8 plants: {d8['received']}/{d8['expected']} back ({'met' if every else 'NOT met'}); "

@@ -286,6 +286,10 @@ def _sensor_parsers(sub) -> None:
     pl.add_argument("--hold-timeout", type=_number(float, 0, 3600, low_open=True), default=None, metavar="S",
                     help="the actuator watchdog: after S seconds without a fresh U apply the safe input (0) until U "
                     "comes back (default 20 frame intervals, at least 0.1 s)")
+    pl.add_argument("--actuate", choices=("frame", "substep"), default="frame",
+                    help="frame (default): a fresh U is taken at a frame's start and held over the whole frame (a "
+                    "sampled controller's hold: each frame's input is the one its measurement was made under); "
+                    "substep: at any internal step, as soon as it arrives")
     _zenoh_flags(pl, default_mode="client")
 
 
@@ -579,9 +583,10 @@ def _plant(args) -> int:
     try:
         u_max_age = args.u_max_age if args.u_max_age is not None else max(10.0 / rate, 0.05)
         hold = args.hold_timeout if args.hold_timeout is not None else max(20.0 / rate, 0.1)
-        node = PlantNode(transport, actuated, args.plant, args.prefix, u_max_age, hold)
+        node = PlantNode(transport, actuated, args.plant, args.prefix, u_max_age, hold, args.actuate)
         print(f"plant {args.plant}: {bench.name} at {rate:g} frames/s ({1e3 / rate:.3g} ms a frame) for {frames} frames; "
-              f"a U older than {u_max_age * 1e3:.3g} ms is refused, {hold * 1e3:.3g} ms without one holds the safe input",
+              f"a U older than {u_max_age * 1e3:.3g} ms is refused, {hold * 1e3:.3g} ms without one holds the safe input; "
+              f"a fresh U is applied {'from the next frame' if args.actuate == 'frame' else 'at the next internal step'}",
               flush=True)
         if not transport.wait_matched(node.keys.key(args.plant, "y"), args.wait):
             raise ConnectionError(f"no daemon subscribed to {node.keys.key(args.plant, 'y')} within {args.wait:g} s")

@@ -2,9 +2,16 @@
 hardware (issue 21).
 
 It steps the true plant (`sim.closed_loop.ActuatedPlant`) in wall-clock time at `rate` frames
-per second, each internal step with the input it holds at that moment, so the loop's delay is
-the real latency of daemon and network.  At every frame it publishes `<prefix>/<plant>/y` (the
-measurement followed by the input it held over the last internal step, the closed-loop frame)
+per second.  Actuation (`actuate`): `frame` (the default) is a digital controller's
+sample-and-hold clocked by the sensor: the input taken at a frame's start is held over all of
+its internal steps, so a U that arrives during frame k + 1 applies from frame k + 2, and each
+frame's input is exactly the one its measurement was made under, as the closed-loop model's
+contract says and as the in-process loop (sim.closed_loop) steps (results/realtime.md: the loop
+over zenoh then ends where the in-process one does; on 0.4 U switched in mid-frame and the
+final norm was 2-2.7x it).  `substep`: each internal step takes the input held at that moment
+(0.4's behaviour: the lowest delay, a frame whose input changed part-way).  At every frame it
+publishes `<prefix>/<plant>/y` (the measurement followed by the input it held over the last
+internal step, the closed-loop frame)
 and `<prefix>/<plant>/truth`; a metered road (`sim.arz_ramp.MeteredRoad`) publishes y alone,
 and its constants on `<prefix>/<plant>/coeffs` before frame 1 and with every frame until its
 first U arrives (a U answers an estimate, which needed them).  It subscribes to `<prefix>/<plant>/u` and applies the latest U
@@ -39,17 +46,21 @@ from sim.base import VALUE_LIMIT
 from sim.closed_loop import DIVERGED
 
 SENT_KEPT = 4096  # the y seqs a U may answer (older answers are stale)
+ACTUATIONS = ("frame", "substep")  # when a fresh U is taken: at a frame's start, or at any internal step
 log = logging.getLogger("edge-observer")
 
 
 class PlantNode:
     def __init__(self, transport, actuated, plant: str, prefix: str = "edge-observer", u_max_age: float | None = None,
-                 hold_timeout: float | None = None):
+                 hold_timeout: float | None = None, actuate: str = "frame"):
         """`actuated`: the simulated plant, one instance (`sim.closed_loop.ActuatedPlant`, or
         `sim.arz_ramp.MeteredRoad`, whose frames carry no input and which publishes its
         constants on `<prefix>/<plant>/coeffs`).  `u_max_age`: seconds after which a U that
-        answers a measurement is too old to apply (`u_stale`; None: no limit)."""
-        self.u_max_age, self.hold_timeout = u_max_age, hold_timeout
+        answers a measurement is too old to apply (`u_stale`; None: no limit).  `actuate`:
+        `frame` or `substep` (ACTUATIONS; the module's text)."""
+        if actuate not in ACTUATIONS:
+            raise ValueError(f"actuate must be one of {', '.join(ACTUATIONS)}, got {actuate!r}")
+        self.u_max_age, self.hold_timeout, self.actuate = u_max_age, hold_timeout, actuate
         self.last_u_at: float | None = None  # perf_counter of the last accepted U
         self.holding_safe = False
         self.transport, self.plant, self.plant_id = transport, actuated, plant
@@ -88,9 +99,9 @@ class PlantNode:
                 self.latencies.append(now - self.sent[f.seq])
                 self.counters["u_accepted"] += 1
 
-    def _held(self) -> np.ndarray:
-        """The input to apply now: the latest U, or the safe input before the first and while
-        the watchdog holds (no fresh U for `hold_timeout` s)."""
+    def _held(self, substeps: int = 1) -> np.ndarray:
+        """The input to apply for the next `substeps` internal steps: the latest U, or the safe
+        input before the first and while the watchdog holds (no fresh U for `hold_timeout` s)."""
         with self.lock:
             latest, last = self.latest, self.last_u_at
         timed_out = self.hold_timeout is not None and last is not None and \
@@ -104,7 +115,7 @@ class PlantNode:
             else:
                 log.info("plant %s: U is back: the loop is closed again", self.plant_id)
         if timed_out:
-            self.counters["substeps_held_safe"] += 1
+            self.counters["substeps_held_safe"] += substeps
         return np.zeros((1, self.p)) if latest is None or timed_out else latest[1]
 
     def run(self, frames: int, rate: float) -> dict:
@@ -123,7 +134,8 @@ class PlantNode:
                 due = start + ((k - 1) * spf + j) / (rate * spf)
                 while (delay := due - time.perf_counter()) > 0:
                     time.sleep(min(delay, 0.002))
-                held = self._held()
+                if self.actuate == "substep" or j == 0:
+                    held = self._held(1 if self.actuate == "substep" else spf)
                 with self.lock:
                     if self.latest is not None and not self.holding_safe:
                         applied_seqs.add(self.latest[0])
@@ -143,9 +155,10 @@ class PlantNode:
                 self.sent[k] = time.perf_counter()
                 while len(self.sent) > SENT_KEPT:
                     self.sent.popitem(last=False)
+            # the measurement first: the loop waits for its U; the true state is for display only
+            self.transport.put(self.keys.key(self.plant_id, "y"), encode_frame(k, k * b.h, frame))
             self.transport.put(self.keys.key(self.plant_id, "truth"),
                                encode_frame(k, k * b.h, self.plant.frame(held).reshape(-1)))
-            self.transport.put(self.keys.key(self.plant_id, "y"), encode_frame(k, k * b.h, frame))
             norms.append(float(self.plant.norm(held)[0]))
             inputs.append(float(held[0, 0]))
             if not math.isfinite(norms[-1]) or norms[-1] > DIVERGED * max(norms[0], 1e-300):
@@ -156,6 +169,7 @@ class PlantNode:
         time.sleep(0.2)  # the last answers
         lat = np.asarray(self.latencies)
         return {"benchmark": b.name, "plant": self.plant_id, "frames": len(norms) - 1, "rate_hz": rate,
+                "actuate": self.actuate,
                 "diverged": self.failure,
                 "horizon_s": (len(norms) - 1) * b.h, "seconds": seconds,
                 "norm_ratio": norms[-1] / norms[0], "norms": norms, "inputs": inputs,

@@ -77,3 +77,47 @@ def test_the_watchdog_holds_the_safe_input_when_the_daemon_dies():
     assert traj["hold_episodes"] >= 1 and traj["frames_held_safe"] > 100 and not traj["kept_up"], traj["hold_episodes"]
     assert traj["inputs"][-1] == 0.0 and any(u != 0.0 for u in traj["inputs"])  # it had been closed, then held 0
     assert "did NOT keep up" in stdout and "at 200 frames/s" in stdout
+
+
+class _Recorded(ActuatedPlant):
+    """The true plant, keeping the input of every internal step (frame by frame)."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.applied: list[list[float]] = [[]]
+
+    def substep(self, w):
+        self.applied[-1].append(float(np.asarray(w).reshape(-1)[0]))
+        super().substep(w)
+
+    def measure(self, w):
+        self.applied.append([])
+        return super().measure(w)
+
+
+def _actuated_run(actuate: str) -> list[list[float]]:
+    """A daemon stand-in that answers each y with U = seq half a frame later (mid-frame)."""
+    import threading
+
+    bus = MemoryBus()
+    b = make_benchmark("rd-exp", "design")
+    plant = _Recorded(b, b.sample_initial_state(np.random.default_rng(0), 1, "paper"))
+    node = PlantNode(bus.session(), plant, "p", u_max_age=None, hold_timeout=None, actuate=actuate)
+    daemon, rate = bus.session(), 40.0
+
+    def answer(key, payload):
+        seq = int.from_bytes(payload[8:16], "little")
+        threading.Timer(0.5 / rate, lambda: daemon.put("edge-observer/p/u", encode_frame(seq, seq * b.h, [float(seq)]))).start()
+
+    daemon.subscribe("edge-observer/p/y", answer)
+    node.run(frames=12, rate=rate)
+    return [f for f in plant.applied if f]
+
+
+def test_frame_actuation_holds_one_input_over_each_frame_and_substep_does_not():
+    per_frame = _actuated_run("frame")
+    assert all(len(set(f)) == 1 for f in per_frame)  # each frame under the one input taken at its start
+    # U(k) came mid-frame k + 1: it is applied from frame k + 2 on
+    assert [f[0] for f in per_frame[2:8]] == [float(k) for k in range(1, 7)]
+    mixed = _actuated_run("substep")
+    assert any(len(set(f)) > 1 for f in mixed)  # 0.4: the input changed part-way through a frame
