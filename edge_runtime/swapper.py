@@ -12,6 +12,7 @@ import collections
 import logging
 import time
 
+from edge_runtime import heap
 from edge_runtime.lifecycle import Canary
 from edge_runtime.logs import fields
 
@@ -142,18 +143,4 @@ class Swapper:
         self.generation += 1
         log.info("serving %s from now on (generation %d)", slot.info.path.name, self.generation,
                  extra=fields("model_swapped"))
-        _return_freed_memory()
-
-
-def _return_freed_memory() -> None:
-    """After a swap the old model's session is freed, but glibc keeps the pages in its arenas (a
-    long-running daemon grew 8 MB a swap for the first few, measured in benchmarks/soak.py):
-    `malloc_trim(0)` hands them back.  Rare (once per swap), and a no-op where there is no glibc."""
-    import ctypes
-    import gc
-
-    gc.collect()
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
+        heap.return_freed()  # the old session's pages back to the OS (edge_runtime.heap)
