@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.assurance import AssuranceConfig
-from edge_runtime.control import ControlSink, LoopObserver
+from edge_runtime.control import ControlSink
+from edge_runtime.loop_observers import LoopObserver
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
 from edge_runtime.launch import CLI, Process, loopback_endpoint

@@ -22,7 +22,6 @@ import threading
 import time
 import uuid
 
-from edge_runtime import heap
 from edge_runtime.channel_table import ChannelTable
 from edge_runtime.cluster import ClusterMember
 from edge_runtime.daemon_config import (ASSURANCE_FRAMES_MAX, BACKENDS, DAY_S, LIMITS, RATIO_MAX,  # noqa: F401 - re-exported
@@ -199,7 +198,6 @@ class Daemon:
         if self.swaps.models is not None:
             self.swaps.models.start()
         warm_up_s = self.slot.warm_up()  # the first call of a session is the slowest: not on a plant's frame
-        heap.settle()  # a daemon runs for months: fixed malloc thresholds, no creep (edge_runtime.heap)
         self.notifier.ready()  # subscribed, warmed up: systemd may start what depends on it
         self.worker.start()
         log.info("serving %s (%s, %s backend) as %s under %s/%s (warm-up step %.1f ms); a frame every %.4g ms "

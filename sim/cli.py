@@ -14,6 +14,7 @@ from sim.dataset import DatasetError, file_hash, load, save
 from sim.generate import IC_FAMILIES, generate
 
 PROG = "observer-sim"
+LOOP_OBSERVERS = "edge_observer.loop_observers"  # who turns --model into a loop's neural observer
 
 
 def _parse_overrides(name: str, items: list[str], flag: str = "--param") -> dict:
@@ -95,24 +96,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _loop_observer(benchmark: str, feedback: str | None, model: str | None, flag: str):
-    """The neural observer of a loop (`flag` neural needs --model, and only it takes one).  The one
-    place sim reaches into the runtime: the ONNX model's runner (the runtime's own, so the loop
-    runs the file as the daemon does); the sim library takes any observer object."""
+    """The neural observer of a loop (`flag` neural needs --model, and only it takes one), from
+    the package registered under the entry-point group LOOP_OBSERVERS (edge_runtime's
+    `loop_observers.load`: the runtime's own runner, so the loop runs the file as the daemon
+    does).  sim imports nothing above it; the sim library takes any observer object."""
     if (feedback == "neural") != (model is not None):
         raise ValueError(f"--model goes with {flag} neural, and {flag} neural needs --model")
     if model is None:
         return None
-    from edge_runtime.control import LoopObserver, RoadObserver
-    from edge_runtime.model import read_model
+    from importlib.metadata import entry_points
 
-    info = read_model(model)
-    if benchmark in ("arz", "arz-var"):  # the ramp-metered road: a model conditioned on its constants
-        if info.benchmark != "arz-var":
-            raise ValueError(f"--model {model}: a {info.benchmark} model; the metered road takes an arz-var model")
-        return RoadObserver(info)
-    if info.benchmark != benchmark:
-        raise ValueError(f"--model {model}: a {info.benchmark} model, not {benchmark}")
-    return LoopObserver(info)
+    loaders = list(entry_points(group=LOOP_OBSERVERS))
+    if not loaders:
+        raise ValueError(f"{flag} neural: no installed package runs models in loops (entry-point group "
+                         f"{LOOP_OBSERVERS}; edge-observer's runtime registers one: pip install the project)")
+    return loaders[0].load()(model, benchmark)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -311,7 +311,7 @@ def test_cluster_failover_keeps_each_roads_constants(arzvar):
 
 
 def test_an_anchored_road_observer_keeps_the_roads_equilibrium_a_fixed_point(arzvar):
-    from edge_runtime.control import RoadObserver
+    from edge_runtime.loop_observers import RoadObserver
 
     info, ds = arzvar
     road = ArzVar(**{k: ds.params[k][:1] for k in ("rho_star", "v_star", "tau")})

@@ -124,6 +124,20 @@ def test_the_runtime_has_no_import_circle_and_imports_zenoh_in_one_module():
     assert not any(m.split(".")[0] in ("torch", "train", "export") for p in root.glob("*.py") for m in _imports(p))
 
 
+def test_sim_imports_nothing_above_it():
+    """Issue 35: sim's command imported `edge_runtime.control` for `--control neural`; the layer
+    below now finds the runtime's loop observer by its entry point, and imports none of it."""
+    root = Path(__file__).parents[1] / "sim"
+    upward = sorted(f"{p.name}: {m}" for p in root.glob("*.py") for m in _imports(p)
+                    if m.split(".")[0] in ("edge_runtime", "train", "export"))
+    assert upward == []
+    from importlib.metadata import entry_points
+
+    from sim.cli import LOOP_OBSERVERS
+
+    assert [ep.value for ep in entry_points(group=LOOP_OBSERVERS)] == ["edge_runtime.loop_observers:load"]
+
+
 def test_no_function_in_the_runtime_is_longer_than_80_lines_and_the_daemon_only_wires():
     """Issue 35: `cli.build_parser` (166 lines), `cli._run` (101) and `demo.demo` (102) were
     past it, and `Daemon` had 41 methods; each piece now has a home of its own."""

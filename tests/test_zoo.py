@@ -97,7 +97,7 @@ def test_the_shipped_loop_ends_within_1_5x_of_the_pde_observers_loop(name):
     norm at the horizon.  rd-exp's fitted on PDE-loop data alone ended 12.7x above; rd-pt's
     before its corrective-label round ended 1e14x above, its error decaying at 2.8/s where the
     PDE observer's frozen gain makes its loop's 10.8/s, down to 1e-22 of the initial norm."""
-    from edge_runtime.control import LoopObserver
+    from edge_runtime.loop_observers import LoopObserver
     from sim import make_benchmark
     from sim.closed_loop import simulate_loop
 
