@@ -37,6 +37,7 @@ frames count as received when the takeover is queued).
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import threading
 import time
@@ -44,7 +45,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from edge_runtime.logs import fields
 from edge_runtime.protocol import Frame, FrameError, decode_frame, measurement_problem
+
+log = logging.getLogger("edge-observer")
 
 REJECT_REASONS = ("short", "long", "magic", "version", "checksum", "count", "non_finite", "out_of_range",
                   "reserved_flags", "duplicate", "out_of_order", "time_backwards", "reset_shape", "reset_non_finite",
@@ -386,6 +390,11 @@ class PlantChannel:
         reason = self.validate(item.frame)
         if reason:
             self.rejected[reason] += 1
+            if reason == "count" and self.rejected["count"] == 1:  # once per plant: a wrong dataset or model
+                log.warning("plant %r: a frame of %d values, the model wants %d per frame; such frames are rejected "
+                            "(counted rejected.count): a sensor, dataset or model of another layout?", self.plant,
+                            item.frame.values.size, self.measurements,
+                            extra=fields("frame_wrong_width", self.plant, {"rejected:count": 1}))
             if reason in CONTEST_REASONS:
                 self.window_misordered += 1
             return False

@@ -191,7 +191,7 @@ class Daemon:
         for key, handler in self.subscriptions():
             self._declared.append(self.transport.subscribe(key, handler))
         self._declared.append(self.transport.serve(self.keys.status(self.id),
-                                                   lambda: json.dumps(self.status()).encode()))
+                                                   lambda: json.dumps(self.status()).encode(), "application/json"))
         self._declared.append(self.transport.declare_token(self.keys.alive(self.id)))
         if self.member is not None:
             self.member.join()

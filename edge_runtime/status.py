@@ -8,13 +8,20 @@ from __future__ import annotations
 
 import time
 
+from sim import __version__
+
+# the status schema's version (docs/daemon.md, "Status"): raised when a field changes meaning or
+# goes; a new field alone does not raise it.  1: the schema of 0.4 and before (unversioned).
+STATUS_VERSION = 2
+
 
 def daemon_status(d) -> dict:
     channels = d.table.items()
     plants = {p: ch.status() for p, ch in channels}
     cfg, info, a = d.config, d.info, d.config.assurance
     worker = d.health.state(d.thread, d.stopping.is_set())
-    return {"daemon": d.id, "uptime_s": round(time.time() - d.started, 3), "backend": cfg.backend,
+    return {"status_version": STATUS_VERSION, "package_version": __version__,
+            "daemon": d.id, "uptime_s": round(time.time() - d.started, 3), "backend": cfg.backend,
             "health": worker["health"], "worker": worker, "sink_errors": dict(d.emitter.sink_errors),
             "model": {**info.identity(), "path": str(info.path), "window": info.window, "hop": cfg.hop,
                       "test_rel_l2": info.test_rel_l2},

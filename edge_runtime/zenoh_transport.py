@@ -113,10 +113,11 @@ class ZenohTransport:
     def put(self, key, payload):
         self.session.put(key, payload)
 
-    def serve(self, key, reply):
+    def serve(self, key, reply, encoding=None):
         # the reply goes out on this queryable's own key: a wildcard query of several
         # daemons then gets one reply per daemon (zenoh consolidates replies per key)
-        return self.session.declare_queryable(key, lambda q: call_safely(lambda: q.reply(key, reply())))
+        kw = {"encoding": encoding} if encoding else {}
+        return self.session.declare_queryable(key, lambda q: call_safely(lambda: q.reply(key, reply(), **kw)))
 
     def declare_token(self, key):
         return self.session.liveliness().declare_token(key)

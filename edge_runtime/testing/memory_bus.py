@@ -122,7 +122,7 @@ class MemoryTransport:
         for h in handlers:
             call_safely(h, key, bytes(payload))
 
-    def serve(self, key: str, reply: Callable[[], bytes]):
+    def serve(self, key: str, reply: Callable[[], bytes], encoding: str | None = None):  # (bytes only here)
         with self.bus.lock:
             entry = (key, reply)
             self.bus.queryables.append(entry)

@@ -1,0 +1,57 @@
+"""Issue 37, the wire contract and the first hour: the status is replied as application/json with
+its schema's version and the package's; the frame checksum is the one docs/protocol's vector
+names; a frame of the wrong width is logged once per plant as a WARNING (0.4: rejected frame by
+frame at INFO, nothing said)."""
+import json
+import re
+import zlib
+from pathlib import Path
+
+from edge_runtime.daemon import DaemonConfig
+from edge_runtime.model import read_model
+from edge_runtime.protocol import encode_frame
+from edge_runtime.status import STATUS_VERSION
+from edge_runtime.testing.inprocess import InProcessDaemon
+from sim import __version__
+
+
+def test_the_status_over_zenoh_is_json_with_its_versions():
+    from edge_runtime.daemon import Daemon
+    from edge_runtime.launch import loopback_endpoint
+    from edge_runtime.zenoh_transport import build_config, open_client, open_transport
+
+    endpoint = loopback_endpoint()
+    d = Daemon(open_transport(build_config(None, [endpoint])), read_model("rd-exp-recurrent"),
+               DaemonConfig(daemon_id="wire"))
+    d.start()
+    try:
+        with open_client(endpoint) as client:
+            replies = list(client.session.get("edge-observer/@status/wire", timeout=5.0))
+        ok = [r.ok for r in replies if r.ok is not None]
+        assert len(ok) == 1 and str(ok[0].encoding) == "application/json"
+        status = json.loads(ok[0].payload.to_bytes())
+        assert status["status_version"] == STATUS_VERSION >= 2 and status["package_version"] == __version__
+    finally:
+        d.stop()
+
+
+def test_the_checksum_is_the_documented_crc32_with_its_test_vector():
+    doc = (Path(__file__).parents[1] / "docs" / "daemon.md").read_text()
+    vector = re.search(r"CRC-32 test vector: `([0-9a-f ]+)` -> `0x([0-9a-f]{8})`", doc)
+    assert vector, "docs/daemon.md lacks the CRC-32 test vector"
+    body, crc = bytes.fromhex(vector.group(1)), int(vector.group(2), 16)
+    assert zlib.crc32(body) == crc
+    frame = encode_frame(1, 0.5, [1.0])  # the frame the vector is made of: its body, then its CRC
+    assert frame[:-4] == body and int.from_bytes(frame[-4:], "little") == crc
+
+
+def test_a_frame_of_the_wrong_width_is_a_warning_once_per_plant(caplog):
+    info = read_model("rd-exp-recurrent")
+    d = InProcessDaemon(info, DaemonConfig(daemon_id="t", stale_after=60.0))
+    for k in range(1, 6):
+        d.put(d.daemon.keys.key("p", "y"), encode_frame(k, k * info.h, [0.1, 0.2, 0.3]))
+        d.put(d.daemon.keys.key("q", "y"), encode_frame(k, k * info.h, [0.1, 0.2]))
+    d.drain()
+    warned = [r for r in caplog.records if r.levelname == "WARNING" and "values, the model wants" in r.message]
+    assert sorted(r.plant for r in warned) == ["p", "q"]
+    assert d.status()["plants"]["p"]["rejected"]["count"] == 5
