@@ -5,6 +5,7 @@ import edge_runtime.one_blas_thread  # noqa: F401 - before numpy loads
 
 import argparse
 import json
+import logging
 import math
 import os
 import sys
@@ -442,11 +443,24 @@ def _run(args, parser) -> int:
             sink.close()
         transport.close()
         raise
+    logging.getLogger("edge-observer").info(
+        "zenoh: %s mode, listening on %s, connecting to %s%s", _conf_value(conf, "mode", "peer"),
+        _conf_value(conf, "listen/endpoints", []) or "nothing", _conf_value(conf, "connect/endpoints", []) or "nothing",
+        f"; metrics on http://{metrics.host}:{metrics.port}/metrics" if metrics is not None else "",
+        extra=logs.fields("endpoints"))
     try:
         return run_until_signal(daemon)
     finally:
         if metrics is not None:
             metrics.close()
+
+
+def _conf_value(conf, key: str, default):
+    """A zenoh config value as JSON (the default when the config lacks it)."""
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # noqa: BLE001 - zenoh raises its own error for a key it does not have
+        return default
 
 
 def _serving_model(args):

@@ -204,6 +204,11 @@ class Daemon:
                  "expected per plant, each estimate due within %.4g ms", self.info.path.name, self.info.kind,
                  self.config.backend, self.id, self.keys.prefix, ",".join(self.config.plants) or "*", warm_up_s * 1e3,
                  self.frame_interval * 1e3, self.table.deadline * 1e3, extra=fields("serving"))
+        info, plant = self.info, (self.config.plants or ["<plant>"])[0]
+        log.info("a sensor puts %d float32 values per frame (%s) on %s (docs/daemon.md, the frame protocol); the "
+                 "estimates come on %s, the status answers a get on %s", info.frame_width,
+                 ", ".join(info.measurement_names + info.input_names), self.keys.key(plant, "y"),
+                 self.keys.key(plant, "estimate"), self.keys.status(self.id), extra=fields("serving_keys"))
 
     def stop(self, timeout: float = 5.0):
         """Stop taking input, finish what is queued, flush the sinks, close the transport."""

@@ -55,3 +55,29 @@ def test_a_frame_of_the_wrong_width_is_a_warning_once_per_plant(caplog):
     warned = [r for r in caplog.records if r.levelname == "WARNING" and "values, the model wants" in r.message]
     assert sorted(r.plant for r in warned) == ["p", "q"]
     assert d.status()["plants"]["p"]["rejected"]["count"] == 5
+
+
+def test_run_says_where_it_listens_and_what_a_sensor_puts_where(tmp_path):
+    """0.4's `run` printed one line: no endpoints, no key, no frame width."""
+    import subprocess
+
+    from edge_runtime.launch import Process, free_port, loopback_endpoint
+
+    endpoint, port = loopback_endpoint(), free_port()
+    p = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "hello", "--plant", "tank",
+                "--metrics", f"127.0.0.1:{port}", stderr=subprocess.PIPE)
+    try:
+        import time
+
+        from helpers import wait_for
+
+        client = p.client(endpoint)
+        assert wait_for(lambda: client.get("edge-observer/@status/hello", timeout=1.0), 30)  # started
+        time.sleep(0.5)  # (its start lines follow the status's declaration by the warm-up step)
+        client.close()
+    finally:
+        p.stop()
+    text = p.stderr_text()
+    assert endpoint in text and f"http://127.0.0.1:{port}/metrics" in text
+    assert "puts 1 float32 values per frame" in text and "edge-observer/tank/y" in text
+    assert "edge-observer/tank/estimate" in text and "edge-observer/@status/hello" in text
