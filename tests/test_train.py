@@ -290,3 +290,13 @@ def test_a_packed_run_resumes_on_another_machine_close_to_the_unbroken_one(data,
     (tmp_path / "carried" / portable.DATA).write_text(json.dumps(info))
     with pytest.raises(RunError, match="sha256 differs"):
         portable.unpack(tmp_path / "carried", tmp_path / "other")
+
+
+def test_a_fit_without_a_terminal_logs_a_line_per_epoch(data, tmp_path, capsys):
+    """Issue 37: `observer-train fit` in a log file or under nohup printed nothing for an hour."""
+    train, test = data["rd-pt"]
+    fit("rd-pt", "recurrent", "smoke", train, test, tmp_path / "run")  # progress None, stderr is not a terminal
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if x.startswith("rd-pt recurrent: epoch ")]
+    assert lines and lines[-1].startswith("rd-pt recurrent: epoch ") and "test rel. L2 (20)" in lines[-1]
+    assert len(lines) == len((tmp_path / "run" / "metrics.jsonl").read_text().splitlines())

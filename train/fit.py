@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import resource
+import sys
 import time
 from pathlib import Path
 
@@ -262,9 +263,12 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
         run.write("config", meta)
 
     ran = 0
+    started = time.perf_counter()
     bar = tqdm(range(start_epoch, cfg.epochs), desc=f"{benchmark} {kind}", unit="epoch",
                disable=progress_disabled(progress, lead))
     status = "done"
+    # no terminal (a log file, nohup, CI) and no --progress/--no-progress: a line per epoch instead of the bar
+    lines = lead and progress is None and bool(bar.disable)
     for epoch in bar:
         t0 = time.perf_counter()
         losses = []
@@ -297,6 +301,12 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
                                             "scheduler": sched.state_dict(), "generator": gen.get_state(),
                                             "epoch": epoch, "elapsed": elapsed})
         bar.set_postfix(loss=f"{line['train_loss']:.3e}", test=f"{test_err:.3e}")
+        if lines:
+            done = epoch + 1 - start_epoch
+            left = (time.perf_counter() - started) / done * (cfg.epochs - epoch - 1)
+            print(f"{benchmark} {kind}: epoch {epoch + 1}/{cfg.epochs}, train loss {line['train_loss']:.3e}, "
+                  f"test rel. L2 (20) {test_err:.3e}, lr {line['lr']:.2e}, about {left / 60:.0f} min left",
+                  file=sys.stderr, flush=True)
         ran += 1
         if stop_after is not None and ran >= stop_after and epoch + 1 < cfg.epochs:
             return {"status": "stopped", "epochs": epoch + 1}
