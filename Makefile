@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: test install bench-solvers clean dist docs
+.PHONY: test install promtool bench-solvers clean dist docs
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -13,10 +13,20 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 # lint first (ruff, the small rule set in pyproject.toml), then two workers (pytest-xdist): the
-# suite is CPU-bound on one core per test; 2 cores here
-test: $(STAMP)
+# suite is CPU-bound on one core per test; 2 cores here.  promtool (Debian's prometheus package)
+# checks the shipped alert rules; installed where apt-get can as root, else those tests skip.
+test: $(STAMP) promtool
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -n 2
+
+# promtool alone, taken out of Debian's prometheus package into the venv (no service installed or
+# started, nothing listening); where apt-get cannot fetch it, the rules tests skip
+promtool:
+	@command -v promtool >/dev/null 2>&1 || [ -x $(VENV)/bin/promtool ] || { command -v apt-get >/dev/null 2>&1 && \
+	  d=$$(mktemp -d) && cd $$d && { timeout 300 apt-get download -qq prometheus >/dev/null 2>&1 || \
+	  { timeout 300 apt-get update -qq >/dev/null 2>&1 && timeout 300 apt-get download -qq prometheus >/dev/null 2>&1; }; } && \
+	  dpkg-deb -x prometheus_*.deb x && cp x/usr/bin/promtool $(CURDIR)/$(VENV)/bin/promtool; rm -rf $$d; } || \
+	  echo "promtool not available: the rules tests skip"
 
 # sdist and wheel (the wheel holds the shipped models and configs) in dist/
 dist: $(STAMP)

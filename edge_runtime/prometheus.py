@@ -31,7 +31,7 @@ from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 from prometheus_client import CollectorRegistry, ProcessCollector, make_wsgi_app
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
-from edge_runtime.channel import COUNTER_KEYS, HEALTH_STATES, MONITOR_COUNTER_KEYS, counter_totals
+from edge_runtime.channel import COUNTER_KEYS, HEALTH_STATES, MONITOR_COUNTER_KEYS, REJECT_REASONS, counter_totals
 
 NS = "edge_observer"
 DEFAULT_HOST = "127.0.0.1"
@@ -142,9 +142,10 @@ class DaemonCollector:
                 for plant, f in flat.items():
                     one.add_metric([plant], f[key])
                 yield one
+        # every reason from the start, at 0: a rate() over it works before the first rejection
         rejected = self._counter("frames_rejected", "measurement frames rejected, per reason, all plants", ["reason"])
-        for key in sorted(k for k in totals if k.startswith("rejected:")):
-            rejected.add_metric([key.split(":", 1)[1]], totals[key])
+        for reason in sorted(set(REJECT_REASONS) | {k.split(":", 1)[1] for k in totals if k.startswith("rejected:")}):
+            rejected.add_metric([reason], totals[f"rejected:{reason}"])
         yield rejected
         if per_plant:
             one = self._counter("plant_frames_rejected", "measurement frames rejected, per plant and reason",
@@ -222,6 +223,16 @@ class DaemonCollector:
         up = GaugeMetricFamily(f"{NS}_uptime_seconds", "seconds since the daemon started")
         up.add_metric([], s["uptime_s"])
         yield up
+        build = GaugeMetricFamily(f"{NS}_build_info", "the daemon's release (1)", labels=["version", "status_version"])
+        build.add_metric([s["package_version"], str(s["status_version"])], 1.0)
+        yield build
+        for key, name, doc in (("frame_interval_s", "frame_interval_seconds", "seconds between a plant's frames "
+                                "(the model's h, or --frame-interval)"),
+                               ("deadline_s", "deadline_seconds", "seconds from a measurement's arrival within which "
+                                "its estimate is due (--deadline)")):
+            g = GaugeMetricFamily(f"{NS}_{name}", doc)
+            g.add_metric([], s[key])
+            yield g
 
     def _cluster(self, s):
         c = s["cluster"]

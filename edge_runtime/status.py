@@ -26,6 +26,7 @@ def daemon_status(d) -> dict:
             "model": {**info.identity(), "path": str(info.path), "window": info.window, "hop": cfg.hop,
                       "test_rel_l2": info.test_rel_l2},
             **d.swaps.status(),
+            "frame_interval_s": d.frame_interval,
             "observer_step_s_total": round(d.step_seconds, 6), "observer_step_us_per_plant": d.step_us_per_plant,
             "histograms": {"latency_s": d.latency.snapshot(), "batch_size": d.batch_sizes.snapshot()},
             **d.table.status(), "plants": plants, "batch_cap": d.batch_cap(),
