@@ -9,10 +9,16 @@ plants the observers are trained on.  Optional: `pip install edge-observer[gym]`
 
 - observation: the boundary measurements y [M] (what an output-feedback controller has);
   `info["state"]` is the plant frame, `info["state_norm"]` its L2 norm;
-- action: U [P], held over one frame (zero-order hold), clipped to +-`u_max`;
-- reward: -(||u||^2 + `effort_weight` U^2) h, the LQ cost of the frame;
-- terminated when the state norm has grown `sim.closed_loop.DIVERGED`-fold; truncated at
-  `horizon` seconds (default the benchmark's closed-loop horizon).
+- action: U [P], held over one frame (zero-order hold), clipped to +-`u_max`; with
+  `normalize_actions` the action space is [-1, 1] and U = action x u_max (what PPO's Gaussian
+  policy expects);
+- reward: -(||u||^2 + `effort_weight` U^2) h, the LQ cost of the frame; with `relative_reward`
+  -(min(||u||^2 / ||u_0||^2, REWARD_CAP) + `effort_weight` (U / u_max)^2) h: of order h per frame
+  whatever the initial state, bounded on a diverging episode (the absolute cost reached 1e24 and
+  PPO's value loss overflowed);
+- terminated when the state norm has grown `sim.closed_loop.DIVERGED`-fold or the plant's state
+  stops being finite (the episode ends on the last finite observation: an observation is never
+  NaN or Inf); truncated at `horizon` seconds (default the benchmark's closed-loop horizon).
 The plant is `sim.closed_loop.ActuatedPlant` (with its disturbances), so the environment and
 the closed-loop simulation are one plant.
 """
@@ -25,12 +31,16 @@ from gymnasium import spaces
 from sim import make_benchmark
 from sim.closed_loop import DIVERGED, ActuatedPlant
 
+REWARD_CAP = 1e4  # relative_reward: the state term's bound (a plant 100x its initial norm)
+NON_FINITE_PENALTY = -1e6  # the reward of the step that ends an episode on a non-finite state
+
 
 class BoundaryControlEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, benchmark: str = "rd-exp", u_max: float = 1e4, horizon: float | None = None,
-                 disturbance: str = "none", ic: str = "paper", effort_weight: float = 1e-3):
+                 disturbance: str = "none", ic: str = "paper", effort_weight: float = 1e-3,
+                 normalize_actions: bool = False, relative_reward: bool = False):
         """
         Parameters
         ----------
@@ -40,14 +50,18 @@ class BoundaryControlEnv(gym.Env):
         disturbance : "none", "source" or "mismatch" (`sim.closed_loop`)
         ic : the initial-state family of the benchmark
         effort_weight : weight of U^2 against ||u||^2 in the reward
+        normalize_actions : actions in [-1, 1], U = action x u_max
+        relative_reward : the cost relative to the initial state's norm and the actuator's bound
         """
         self.bench = make_benchmark(benchmark, "design")
+        self.u_max, self.normalize_actions, self.relative_reward = u_max, normalize_actions, relative_reward
         if not self.bench.input_names:
             raise ValueError(f"{benchmark} has no actuated input")
         self.disturbance, self.ic, self.effort_weight = disturbance, ic, effort_weight
         self.frames = int(round((horizon or self.bench.closed_loop_horizon) / self.bench.h))
         p, m = len(self.bench.input_names), len(self.bench.measurement_names)
-        self.action_space = spaces.Box(-u_max, u_max, (p,), np.float32)
+        bound = 1.0 if normalize_actions else u_max
+        self.action_space = spaces.Box(-bound, bound, (p,), np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, (m,), np.float32)
         self.plant = None
 
@@ -63,19 +77,29 @@ class BoundaryControlEnv(gym.Env):
         self.held = np.zeros((1, self.action_space.shape[0]))
         self.k = 0
         y, info = self._observe()
-        self.norm0 = info["state_norm"]
+        self.norm0, self.last = info["state_norm"], (y, info)
         return y, info
 
     def step(self, action):
-        u = np.clip(np.asarray(action, np.float64).reshape(1, -1), self.action_space.low, self.action_space.high)
+        a = np.clip(np.asarray(action, np.float64).reshape(1, -1), self.action_space.low, self.action_space.high)
+        u = a * self.u_max if self.normalize_actions else a
         self.held = u
-        self.plant.step(u)
+        with np.errstate(over="ignore", invalid="ignore"):
+            self.plant.step(u)
+            y, info = self._observe()
         self.k += 1
-        y, info = self._observe()
-        reward = -(info["state_norm"] ** 2 + self.effort_weight * float(np.sum(u**2))) * self.bench.h
-        terminated = not np.isfinite(info["state_norm"]) or info["state_norm"] > DIVERGED * self.norm0
+        if not (np.all(np.isfinite(y)) and np.isfinite(info["state_norm"])):  # the last finite observation ends it
+            y, info = self.last
+            return y, NON_FINITE_PENALTY, True, False, {**info, "non_finite": True}
+        self.last = (y, info)
+        if self.relative_reward:
+            state = min(info["state_norm"] ** 2 / max(self.norm0, 1e-300) ** 2, REWARD_CAP)
+            reward = -(state + self.effort_weight * float(np.sum((u / self.u_max) ** 2))) * self.bench.h
+        else:
+            reward = -(info["state_norm"] ** 2 + self.effort_weight * float(np.sum(u**2))) * self.bench.h
+        terminated = info["state_norm"] > DIVERGED * self.norm0
         truncated = self.k >= self.frames
-        return y, float(reward) if np.isfinite(reward) else -np.inf, bool(terminated), bool(truncated), info
+        return y, float(reward) if np.isfinite(reward) else NON_FINITE_PENALTY, bool(terminated), bool(truncated), info
 
 
 class RampMeteringEnv(gym.Env):
@@ -129,21 +153,26 @@ class RampMeteringEnv(gym.Env):
         self.road = RampMeteredArz(**{k: [v] for k, v in self.constants.items()})
         self.x = self.road.from_frame(self.road.sample_initial_state(self.np_random, 1, self.ic))
         self.y, self.n, self.k = self.road.measure(self.x), 0, 0
-        return self._observe()
+        self.last = self._observe()
+        return self.last
 
     def step(self, action):
         from sim.arz_ramp import meter_frame
 
         target = np.clip(np.asarray(action, np.float64).reshape(1), self.action_space.low, self.action_space.high)
         try:
-            self.x, self.n, self.y, _, flows = meter_frame(self.road, self.road, self.x, self.n, self.y, target,
-                                                           self.u_max)
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # (a blow-up ends the episode below)
+                self.x, self.n, self.y, _, flows = meter_frame(self.road, self.road, self.x, self.n, self.y, target,
+                                                               self.u_max)
             self.road.check_state(self.x, self.n, "plant")
         except (ValueError, FloatingPointError, ArithmeticError):
             self.k += 1
-            return self.y.astype(np.float32)[0], -1e6, True, False, {"t": self.k * self.road.h, "road": dict(self.constants)}
+            return self.last[0], NON_FINITE_PENALTY, True, False, {**self.last[1], "left_range": True}
         self.k += 1
         y, info = self._observe()
+        if not (np.all(np.isfinite(y)) and np.isfinite(info["state_norm"])):  # the last finite observation ends it
+            return self.last[0], NON_FINITE_PENALTY, True, False, {**self.last[1], "non_finite": True}
+        self.last = (y, info)
         q = float(self.road.q_star[0, 0])
         effort = float(np.mean((flows / q) ** 2))
         reward = -(info["state_norm"] ** 2 + self.effort_weight * effort) * self.road.h

@@ -171,3 +171,31 @@ def test_the_studys_erred_observer_is_exact_at_zero_and_moves_the_loop_by_its_si
     ends = {eps: simulate_loop(b, u0, "neural", 300, neural=study.ErredObserver(b, u0, eps, phi)).norms[:, -1]
             for eps in (-1e-2, 0.0, 1e-2)}
     assert np.all(ends[-1e-2] > 1.2 * ends[0.0]) and np.all(ends[1e-2] < ends[0.0] / 1.2), ends
+
+
+def test_the_environments_never_observe_a_non_finite_value_and_scale_for_ppo():
+    """Issue 37: arz-ramp returned a NaN observation on 2 of 8 random-policy seeds; rd-exp's actions
+    were +-1e4 and its cost reached 1e24 on a diverging episode (PPO's value loss overflowed)."""
+    from sim.gym_env import REWARD_CAP, BoundaryControlEnv, RampMeteringEnv
+
+    env = RampMeteringEnv()
+    for seed in range(8):
+        y, info = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        done = False
+        while not done:
+            y, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            assert np.all(np.isfinite(y)) and np.isfinite(reward)
+            done = terminated or truncated
+    env = BoundaryControlEnv("rd-exp", normalize_actions=True, relative_reward=True, horizon=0.5)
+    assert tuple(env.action_space.low) == (-1.0,) and tuple(env.action_space.high) == (1.0,)
+    env.reset(seed=3)
+    env.step(np.array([0.5], np.float32))
+    assert env.held[0, 0] == 0.5 * env.u_max
+    rewards, done = [], False
+    while not done:  # the largest input all along: the plant runs away
+        y, reward, terminated, truncated, info = env.step(np.array([1.0], np.float32))
+        assert np.all(np.isfinite(y))
+        rewards.append(reward)
+        done = terminated or truncated
+    assert min(rewards) >= -(REWARD_CAP + env.effort_weight) * env.bench.h and info["state_norm"] > 10 * env.norm0
