@@ -139,9 +139,11 @@ def _run_parser(sub) -> argparse.ArgumentParser:
     r.add_argument("--no-inline", dest="inline", action="store_false", default=True,
                    help="step every frame on the worker thread (default: a frame that finds the worker idle and "
                    "no other plant waiting is stepped on zenoh's receive thread at once, without a thread hand-off)")
-    r.add_argument("--rerun-save", default=None, metavar="FILE.rrd")
+    r.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="also record the estimates to a Rerun file")
     r.add_argument("--rerun-connect", default=None, metavar="URL", help="e.g. rerun+http://127.0.0.1:9876/proxy")
-    r.add_argument("--max-plants", type=_limited("max_plants"), default=64)
+    r.add_argument("--max-plants", type=_limited("max_plants"), default=64,
+                   help="plants served at once; a new plant beyond it takes a stale one's place or is refused "
+                   "(counted, listed as unserved; default 64)")
     r.add_argument("--queue", type=_limited("queue_limit"), default=64, help="frames that may wait per plant")
     r.add_argument("--max-batch", type=_limited("max_batch"), default=256, help="plants per batched observer step (default 256)")
     r.add_argument("--frame-interval", type=_limited("frame_interval"), default=None, metavar="S",
@@ -234,14 +236,14 @@ def _sensor_parsers(sub) -> None:
     """What a plant's side runs: `replay`, `record`, `plant`."""
     p = sub.add_parser("replay", help="publish one dataset instance as a sensor would")
     p.add_argument("file")
-    p.add_argument("--instance", type=NONNEG_INT, required=True)
-    p.add_argument("--plant", required=True, type=_id("--plant"))
+    p.add_argument("--instance", type=NONNEG_INT, required=True, help="which instance of the dataset to play (0-based)")
+    p.add_argument("--plant", required=True, type=_id("--plant"), help="the plant id to publish as (<prefix>/<id>/y)")
     p.add_argument("--rate", type=POSITIVE, default=None, help="frames per second (default 1/h, real time)")
     p.add_argument("--truth", action="store_true", help="also publish the true state")
     p.add_argument("--noise", type=_number(float, 0), default=0.0, help="Gaussian noise sigma on the measurements")
     p.add_argument("--drop", type=_number(float, 0, 1, high_open=True), default=0.0,
                    help="probability of dropping a measurement frame, in [0, 1)")
-    p.add_argument("--seed", type=_number(int, 0, 2**63), default=0)
+    p.add_argument("--seed", type=_number(int, 0, 2**63), default=0, help="seed of --noise, --drop and --drift (default 0)")
     p.add_argument("--scale", type=_number(float), default=1.0, help="fault: measurements and truth times S")
     p.add_argument("--bias", type=_number(float), default=0.0, help="fault: added to the measurements")
     p.add_argument("--stuck-after", type=POSITIVE_INT, default=None, metavar="K",
@@ -257,7 +259,7 @@ def _sensor_parsers(sub) -> None:
     _zenoh_flags(p, default_mode="client")
     rec = sub.add_parser("record", help="a plain consumer writing measurements, estimates, monitor frames, resets "
                          "and true states to an MCAP recording (observer-sim info / label read it)")
-    rec.add_argument("--out", required=True, metavar="FILE.mcap")
+    rec.add_argument("--out", required=True, metavar="FILE.mcap", help="the recording to write (MCAP)")
     rec.add_argument("--plants", nargs="+", default=[], type=_id("--plants"), metavar="ID",
                      help="record only these plants (default: every plant under the prefix)")
     rec.add_argument("--max-mb", type=POSITIVE, default=None, metavar="MB",
@@ -268,12 +270,13 @@ def _sensor_parsers(sub) -> None:
     pl = sub.add_parser("plant", help="a real-time plant simulator: publishes y and truth, applies the U it is sent")
     pl.add_argument("--benchmark", required=True, choices=[*sorted(n for n, b in BENCHMARKS.items() if b.input_names), "arz"],
                     help="arz: a ramp-metered road of arz-var's family (its U: the outlet-speed target)")
-    pl.add_argument("--plant", required=True, type=_id("--plant"))
+    pl.add_argument("--plant", required=True, type=_id("--plant"), help="the plant id to publish as (<prefix>/<id>/y)")
     src = pl.add_mutually_exclusive_group()
     src.add_argument("--seed", type=_number(int, 0, 2**63), default=None,
                      help="initial state drawn from the benchmark's family (default seed 0)")
     src.add_argument("--data", default=None, help="a dataset: the initial state of --instance")
-    pl.add_argument("--instance", type=NONNEG_INT, default=0)
+    pl.add_argument("--instance", type=NONNEG_INT, default=0, help="with --data: the instance whose state starts the "
+                    "plant (0-based, default 0)")
     pl.add_argument("--rate", type=POSITIVE, default=None, help="frames per second (default 1/h, real time)")
     pl.add_argument("--horizon", type=POSITIVE, default=None, help="seconds of plant time (default the benchmark's "
                     "closed-loop horizon)")
@@ -308,11 +311,13 @@ def _tool_parsers(sub) -> None:
     ac.add_argument("-l", "--listen", default="tcp/127.0.0.1:7447", help="the daemon's endpoint in the file")
     ac.add_argument("--out", default=None, metavar="FILE.json5", help="write here (default: standard output)")
     dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
-    dm.add_argument("--benchmark", choices=sorted(BENCHMARKS), default="rd-exp")
-    dm.add_argument("--kind", choices=("recurrent", "feedforward"), default="recurrent")
+    dm.add_argument("--benchmark", choices=sorted(BENCHMARKS), default="rd-exp", help="the simulated plant (default rd-exp)")
+    dm.add_argument("--kind", choices=("recurrent", "feedforward"), default="recurrent",
+                    help="the shipped model <benchmark>-<kind> (default recurrent)")
     dm.add_argument("--model", default=None, help="a model path or name instead of <benchmark>-<kind>")
-    dm.add_argument("--backend", choices=("onnx", "classical"), default="onnx")
-    dm.add_argument("--hop", type=POSITIVE_INT, default=None)
+    dm.add_argument("--backend", choices=("onnx", "classical"), default="onnx",
+                    help="the neural observer, or the PDE observer it was trained on (default onnx)")
+    dm.add_argument("--hop", type=POSITIVE_INT, default=None, help="feed-forward: frames a window advances (default W)")
     dm.add_argument("--rate", type=POSITIVE, default=None, help="replay rate in Hz (default real time)")
     dm.add_argument("--seed", type=_number(int, 0, 2**63), default=7, help="seed of the simulated instance")
     dm.add_argument("--out", default=".", help="folder for demo.rrd and demo.png")
@@ -400,7 +405,8 @@ def _zenoh_flags(p, default_mode=None):
     p.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
     p.add_argument("-l", "--listen", action="append", default=[], help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("-e", "--connect", action="append", default=[], help="endpoint to connect to")
-    p.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=default_mode)
+    p.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=default_mode,
+                   help=f"zenoh session mode (default {default_mode})")
 
 
 def _transport(args):

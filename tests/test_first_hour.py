@@ -24,3 +24,26 @@ def test_the_environments_are_registered_on_import(how):
     code += "obs, _ = env.reset(seed=0)\nprint(obs.shape)\n"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip().startswith("("), r.stderr[-500:]
+
+
+def test_every_option_of_every_command_says_what_it_does():
+    """Issue 37: `--seed`, `--excitation`, `--instance`, `--plant`, `--max-plants`, ... had no help."""
+    import argparse
+
+    from edge_runtime.cli import build_parser as runtime
+    from sim.cli import build_parser as simulation
+    from train.cli import build_parser as training
+
+    missing = []
+
+    def walk(parser, name):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for sub, p in a.choices.items():
+                    walk(p, f"{name} {sub}")
+            elif a.option_strings and not a.help and not isinstance(a, (argparse._HelpAction, argparse._VersionAction)):
+                missing.append(f"{name} {a.option_strings[-1]}")
+
+    for build, name in ((runtime, "edge-observer"), (simulation, "observer-sim"), (training, "observer-train")):
+        walk(build(), name)
+    assert missing == []
