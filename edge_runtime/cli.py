@@ -298,7 +298,14 @@ def _sensor_parsers(sub) -> None:
 
 
 def _tool_parsers(sub) -> None:
-    """`router`, `acl`, `demo`."""
+    """`router`, `acl`, `watch`, `demo`."""
+    wa = sub.add_parser("watch", help="the daemons of a prefix and their plants in the terminal: health, estimates "
+                        "per second, late, rejected, latency (edge_runtime/watch.py)")
+    wa.add_argument("--plant", default=None, type=_id("--plant"), help="one plant only (default: every plant)")
+    wa.add_argument("--every", type=_number(float, 0.1, 3600), default=1.0, metavar="S",
+                    help="seconds between screens (default 1)")
+    wa.add_argument("--once", action="store_true", help="one screen, then exit (1 when no daemon answered)")
+    _zenoh_flags(wa, default_mode="client")
     ro = sub.add_parser("router", help="a zenoh router where sensors, consumers and daemons meet (loopback default)")
     ro.add_argument("-c", "--zenoh-config", default=None, help="zenoh JSON5 config file, applied as given")
     ro.add_argument("-l", "--listen", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
@@ -360,6 +367,16 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 Path(args.out).write_text(text)
             return 0
+        if args.command == "watch":
+            from edge_runtime.watch import watch
+
+            if not args.connect and not args.zenoh_config:
+                raise ValueError("watch: -e ENDPOINT (the daemon's or a router's, e.g. tcp/127.0.0.1:7447)")
+            transport = _transport(args)
+            try:
+                return watch(transport, args.prefix, args.plant, args.every, args.once)
+            finally:
+                transport.close()
         if args.command == "router":
             from edge_runtime.router import run_router
 

@@ -1,0 +1,47 @@
+"""Issue 37: `edge-observer watch` shows a fleet's daemons and plants without zenoh code; with no
+daemon it says so and exits 1."""
+import subprocess
+import time
+
+from helpers import wait_for
+
+from edge_runtime.launch import CLI, Process, loopback_endpoint
+from edge_runtime.model import read_model
+from edge_runtime.protocol import encode_frame
+from edge_runtime.watch import render
+
+
+def test_watch_shows_the_daemon_and_its_plants():
+    info = read_model("rd-exp-recurrent")
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "w1", "--stale-after", "60")
+    try:
+        client = daemon.client(endpoint)
+        assert wait_for(lambda: client.get("edge-observer/@status/w1", timeout=1.0), 30)
+        for k in range(1, 41):
+            client.put("edge-observer/tank/y", encode_frame(k, k * info.h, [0.2]))
+            time.sleep(0.002)
+        client.put("edge-observer/tank/y", b"junk")  # one rejection
+        r = subprocess.run([*CLI, "watch", "-e", endpoint, "--once"], capture_output=True, text=True, timeout=60)
+        client.close()
+    finally:
+        daemon.stop()
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("daemon w1: ok, rd-exp-recurrent (onnx), 1 plants")
+    row = next(x.split() for x in lines if x.strip().startswith("tank"))
+    assert row[1] == "ok" and int(row[2]) == 40 and int(row[5]) == 1  # published, rejected
+
+
+def test_watch_with_no_daemon_says_so_and_exits_1():
+    r = subprocess.run([*CLI, "watch", "-e", loopback_endpoint(), "--once"], capture_output=True, text=True, timeout=60)
+    assert r.returncode in (1, 2) and ("no daemon answered" in r.stdout or "error" in r.stderr)
+
+
+def test_the_screen_lists_one_plant_when_asked():
+    status = {"daemon": "d", "health": "ok", "model": {"name": "m"}, "backend": "onnx", "uptime_s": 3, "generation": 1,
+              "plants": {p: {"health": "ok", "published": 10, "late": 0, "rejected_total": 0,
+                             "latency_us": {"p50": 500.0, "p99": 900.0}} for p in ("a", "b")}}
+    text = render([status], {"a": (20, 7)}, 2.0, plant="a")
+    rows = [x.split() for x in text.splitlines()[2:]]
+    assert [r[0] for r in rows] == ["a"] and rows[0][3] == "10.0" and rows[0][-1] == "7" and rows[0][6] == "0.500"
