@@ -28,6 +28,7 @@ nav:
   - Home: index.md
   - Install and deploy: install.md
   - The daemon: daemon.md
+  - Use it in your own loop: own-loop.md
   - Run-time assurance: assurance.md
   - Fleets and clusters: fleets.md
   - Model lifecycle: lifecycle.md

@@ -2,3 +2,23 @@
 
 Never imports torch, `train` or `export` (the tests run the CLI with them made unimportable).
 """
+
+
+def open_observer(model: str = "rd-exp-recurrent", backend: str = "onnx", hop: int | None = None, threads: int = 1):
+    """One plant's observer in your own Python loop (docs/own-loop.md), the daemon's own class:
+
+        obs = open_observer("rd-exp-recurrent")    # a shipped name or an .onnx path
+        for y in measurements:                     # y: the frame's values [M] (+ inputs, closed loop)
+            for estimate in obs.push(y):           # [nx, S]; a feed-forward model releases a window's
+                ...                                #   worth at once, a recurrent one every frame
+        obs.reset()                                # a new run (or obs.reset(state [nx, S]))
+        obs.info                                   # the model's contract: nx, x, h, state_names, ...
+
+    `backend`: "onnx", or "classical" (sim's PDE observer of the model's benchmark); `hop`:
+    feed-forward, frames a window advances.  Public and stable from 0.5 on.  (Imports here, not
+    at the top: `import edge_runtime` must stay light, and one_blas_thread must come before numpy.)
+    """
+    from edge_runtime.model import read_model
+    from edge_runtime.observers import make_observer
+
+    return make_observer(read_model(model), backend, hop, threads=threads)

@@ -1,0 +1,47 @@
+"""Issue 37: the scripts in examples/ run as docs/own-loop.md says: the observer in your own loop,
+your own sensor feeding a daemon, your own consumer decoding its estimates from the documented
+frame layout alone."""
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from helpers import wait_for
+
+from edge_runtime.launch import Process, loopback_endpoint
+
+EXAMPLES = Path(__file__).parents[1] / "examples"
+
+
+def script(name, *args, **kw):
+    return subprocess.Popen([sys.executable, str(EXAMPLES / name), *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_the_observer_in_your_own_loop():
+    p = script("in_process.py", "--seed", "5")
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    pde = float(re.search(r"against the PDE observer ([0-9.e+-]+)", out).group(1))
+    assert 100 == int(re.search(r": (\d+) estimates", out).group(1)) and pde < 0.05
+
+
+def test_your_own_sensor_and_consumer_around_a_daemon():
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "ex", "--stale-after", "60")
+    try:
+        client = daemon.client(endpoint)
+        assert wait_for(lambda: client.get("edge-observer/@status/ex", timeout=1.0), 30)
+        client.close()
+        consumer = script("own_consumer.py", "-e", endpoint, "--plant", "tank", "--count", "50")
+        sensor = script("own_sensor.py", "-e", endpoint, "--plant", "tank", "--frames", "400")
+        s_out, s_err = sensor.communicate(timeout=120)
+        c_out, c_err = consumer.communicate(timeout=60)
+    finally:
+        daemon.stop()
+    assert sensor.returncode == 0 and "sent 400 frames" in s_out, s_err
+    assert consumer.returncode == 0, c_err
+    lines = [x for x in c_out.splitlines() if x.startswith("edge-observer/tank/estimate seq ")]
+    assert len(lines) == 50 and "101 values" in lines[0] and "(neural observer)" in lines[0]
+    seqs = [int(x.split()[2]) for x in lines]
+    assert seqs == sorted(seqs)
