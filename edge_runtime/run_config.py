@@ -19,11 +19,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tomllib
 from pathlib import Path
 
 NOT_KEYS = {"help", "config", "print_config"}  # flags about the file itself, not keys in it
 PATH_KEYS = ("zenoh_config", "rerun_save", "model_dir", "record_fallbacks")
+# what the daemon writes: a relative path goes under the service's state directory when systemd
+# gives one ($STATE_DIRECTORY, the unit's StateDirectory=: the one writable folder under
+# ProtectSystem=strict), else beside the file like the others
+OUTPUT_KEYS = ("rerun_save", "record_fallbacks")
 
 
 class ConfigFileError(ValueError):
@@ -107,9 +112,11 @@ def load(path: str, parser: argparse.ArgumentParser) -> dict:
                                   f"with - as _ (see edge_runtime/configs/daemon.example.toml)")
         values[key] = _check(path, key, known[key], value)
     here = p.resolve().parent
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]  # (systemd lists several with ':')
     for key in PATH_KEYS:
         if isinstance(values.get(key), str):
-            values[key] = str(here / values[key])
+            base = Path(state) if key in OUTPUT_KEYS and state else here
+            values[key] = str(base / values[key])
     if isinstance(values.get("model"), str) and values["model"].endswith(".onnx"):
         values["model"] = str(here / values["model"])
     return values

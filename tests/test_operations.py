@@ -296,3 +296,21 @@ def test_one_daemon_under_a_fake_systemd_with_metrics_and_json_logs(tmp_path):
     assert {"time", "level", "event", "message"} <= set(events[0])
     counters = [e for e in events if e["event"] == "plant_counters" and e.get("plant") == "p1"]
     assert counters and counters[-1]["counters"]["published"] == p["published"]
+
+
+def test_what_the_daemon_writes_goes_under_the_units_state_directory(tmp_path, monkeypatch):
+    """Issue 37: the example's /var/lib/edge-observer/run.rrd and any relative rerun_save resolved
+    into folders ProtectSystem=strict makes read-only: the unit restart-looped (exit 2)."""
+    conf = tmp_path / "etc" / "line-a.toml"
+    conf.parent.mkdir()
+    conf.write_text('model = "rd-exp-recurrent"\nrerun_save = "run.rrd"\nrecord_fallbacks = "fallbacks"\n'
+                    'zenoh_config = "zenoh.json5"\n')
+    state = tmp_path / "var" / "lib" / "edge-observer" / "line-a"
+    monkeypatch.setenv("STATE_DIRECTORY", str(state))
+    values = run_config.load(str(conf), run_parser())
+    assert values["rerun_save"] == str(state / "run.rrd") and values["record_fallbacks"] == str(state / "fallbacks")
+    assert values["zenoh_config"] == str(conf.parent / "zenoh.json5")  # what it reads stays beside the file
+    monkeypatch.delenv("STATE_DIRECTORY")
+    assert run_config.load(str(conf), run_parser())["rerun_save"] == str(conf.parent / "run.rrd")
+    example = EXAMPLE.read_text()
+    assert "/var/lib/edge-observer/run.rrd" not in example and '# rerun_save = "run.rrd"' in example

@@ -3,6 +3,7 @@ installs into a fresh venv without torch, and runs `edge-observer models` and a 
 loopback replay from there; the systemd unit passes `systemd-analyze verify`."""
 import dataclasses
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -69,6 +70,10 @@ def test_the_wheel_runs_in_a_fresh_venv_without_torch(wheel, tmp_path):
     assert r.returncode == 0 and len(r.stdout.splitlines()) == len(shipped_models()), r.stderr
     assert str(venv) in subprocess.run([str(cli), "info", "rd-exp-recurrent"], capture_output=True, text=True,
                                        cwd=tmp_path, env=env, timeout=120).stdout  # its own copy of the model
+    # the systemd unit's Documentation= names <venv>/share/doc/edge-observer/install.md (issue 37)
+    unit = (ROOT / "packaging" / "edge-observer@.service").read_text()
+    named = re.search(r"^Documentation=file:///opt/edge-observer/(\S+)$", unit, re.M).group(1)
+    assert (venv / named).is_file(), named
 
     ds = generate("rd-exp", 1, seed=3, progress=False)
     short = dataclasses.replace(ds, t=ds.t[:21], u=ds.u[:, :21], u_hat=ds.u_hat[:, :21], y=ds.y[:, :21])
