@@ -466,13 +466,16 @@ def _run(args, parser) -> int:
             sink.close()
         transport.close()
         raise
-    logging.getLogger("edge-observer").info(
-        "zenoh: %s mode, listening on %s, connecting to %s%s", _conf_value(conf, "mode", "peer"),
-        _conf_value(conf, "listen/endpoints", []) or "nothing", _conf_value(conf, "connect/endpoints", []) or "nothing",
-        f"; metrics on http://{metrics.host}:{metrics.port}/metrics" if metrics is not None else "",
-        extra=logs.fields("endpoints"))
+    def started():
+        logging.getLogger("edge-observer").info(
+            "zenoh: %s mode, listening on %s, connecting to %s%s", _conf_value(conf, "mode", "peer"),
+            _conf_value(conf, "listen/endpoints", []) or "nothing",
+            _conf_value(conf, "connect/endpoints", []) or "nothing",
+            f"; metrics on http://{metrics.host}:{metrics.port}/metrics" if metrics is not None else "",
+            extra=logs.fields("endpoints"))
+
     try:
-        return run_until_signal(daemon)
+        return run_until_signal(daemon, started)
     finally:
         if metrics is not None:
             metrics.close()

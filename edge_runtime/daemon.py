@@ -234,7 +234,9 @@ class Daemon:
         self.notifier.close()
 
 
-def run_until_signal(daemon: Daemon) -> int:
+def run_until_signal(daemon: Daemon, started=None) -> int:
+    """Start, serve until SIGTERM or SIGINT, stop.  `started()`: called once serving (the CLI's
+    where-to-reach-me line: after a refused start there is nothing to reach)."""
     done = threading.Event()
 
     def handler(signum, _frame):
@@ -244,6 +246,8 @@ def run_until_signal(daemon: Daemon) -> int:
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
     daemon.start()
+    if started is not None:
+        started()
     while not done.wait(0.2):
         pass
     daemon.stop()

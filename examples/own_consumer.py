@@ -39,16 +39,20 @@ conf = zenoh.Config()
 conf.insert_json5("mode", '"client"')
 conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
 conf.insert_json5("scouting/multicast/enabled", "false")
-done, seen = threading.Event(), [0]
+done, seen, lock = threading.Event(), [0], threading.Lock()
 
 
-def on_estimate(sample):
+def on_estimate(sample):  # (zenoh's threads: the count under a lock, nothing printed past it)
     seq, t, flags, values = decode(sample.payload.to_bytes())
     source = "PDE observer (fallback)" if flags & 1 else "neural observer"
-    print(f"{sample.key_expr} seq {seq} t {t:.6f} s: {len(values)} values, first {values[0]:.6g} ({source})", flush=True)
-    seen[0] += 1
-    if seen[0] >= args.count:
-        done.set()
+    with lock:
+        if seen[0] >= args.count:
+            return
+        seen[0] += 1
+        print(f"{sample.key_expr} seq {seq} t {t:.6f} s: {len(values)} values, first {values[0]:.6g} ({source})",
+              flush=True)
+        if seen[0] == args.count:
+            done.set()
 
 
 with zenoh.open(conf) as session:
