@@ -15,8 +15,8 @@ PROG = "export-onnx"
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__)
     ap.add_argument("--version", action="version", version=f"{PROG} {__version__}")
-    ap.add_argument("run_dir")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("run_dir", help="an evaluated run folder (observer-train fit --out, then evaluate)")
+    ap.add_argument("--out", required=True, help="the .onnx file to write")
     ap.add_argument("--verify", default=None, help="dataset whose instances drive the parity check")
     ap.add_argument("--opset", type=int, default=None, help="ONNX opset, 18 and up (default 20)")
     args = ap.parse_args(argv)
@@ -26,6 +26,10 @@ def main(argv: list[str] | None = None) -> int:
     from train.run import RunError
 
     try:
+        from pathlib import Path
+
+        if not Path(args.run_dir).is_dir():
+            raise ValueError(f"{args.run_dir}: no such run folder (observer-train fit --out writes one)")
         from train.gains import is_gains_run
 
         if is_gains_run(args.run_dir):

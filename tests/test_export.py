@@ -94,6 +94,8 @@ def test_bad_inputs_exit_2(smoke, tmp_path):
         assert r.returncode == 2, (args, r.stderr[-400:])
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("export-onnx: error:"), (args, r.stderr[-400:])
+    r = _cli(str(tmp_path / "missing"), "--out", str(tmp_path / "e.onnx"))  # issue 37: was "no eval.json"
+    assert r.returncode == 2 and "no such run folder" in r.stderr
 
 
 def test_runtime_loader_refuses_bad_models(smoke, tmp_path):
