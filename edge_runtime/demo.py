@@ -131,7 +131,8 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
                 mon[k - 1] = v
     title = f"{info.path.stem} served by the daemon ({backend}{', shadow' if shadow else ''}" + \
         (f", fallback at {threshold:g}" if threshold is not None else "") + \
-        (f", measurements x{scale:g}" if scale != 1.0 else "") + f"), fresh instance seed {seed}"
+        (f", measurements x{scale:g}" if scale != 1.0 else "") + f"), fresh instance seed {seed}" + \
+        (f"; {sent['sent'] - n} frames without an estimate (dropped: see the summary)" if sent["sent"] > n else "")
     observer_figure(out / "demo.png", ds.x, ds.t, true_full, pde_full, published_full, info.state_names, title,
                     monitor=None if mon is None else (ds.t[1:], mon, threshold),
                     neural_label="published estimate" if shadow else "neural observer")
@@ -158,6 +159,19 @@ def summary_text(r: dict) -> str:
         m = r["monitor"]
         lines.append(f"  run-time assurance: divergence p50 {m['divergence_p50']:.3g}, max {m['divergence_max']:.3g}; "
                      f"alarms {m['alarms']}, returns {m['returns']}, estimates from the PDE observer {r['classical_frames']}")
+    lines += missing_text(r)
     lines += [
               f"  wrote {r['recording']} (open with: rerun {r['recording']}) and {r['figure']}"]
     return "\n".join(lines)
+
+
+def missing_text(r: dict) -> list[str]:
+    """What a figure with a white band and a jump means, said (issue 37): frames that got no
+    estimate, and why (the daemon's own counters)."""
+    c, missing = r["counters"], r["frames_sent"] - r["estimates"]
+    if missing <= 0:
+        return []
+    return [f"  NOTE: {missing} of {r['frames_sent']} frames got no estimate: {c.get('dropped_overload', 0)} dropped "
+            f"by overload (the daemon fell behind), {c.get('rejected_total', 0)} rejected, {c.get('gaps', 0)} gaps "
+            f"(each restarts the observer from its initial estimate: the band and the jump in the figure); a slower "
+            f"--rate or a quieter machine avoids them"]

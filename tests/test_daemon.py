@@ -369,3 +369,13 @@ def test_shadow_over_zenoh_clean_return_and_stale(tmp_path):
         assert s["stale"] == 1 and s["monitor"]["alarms"] == 1 and s["monitor"]["fallback_frames"] > 0
     finally:
         assert d.stop() == 0
+
+
+def test_the_demo_summary_says_what_got_no_estimate():
+    """Issue 37: under load the demo's figure showed a white band and a jump with nothing said."""
+    from edge_runtime.demo import missing_text
+
+    r = {"frames_sent": 100, "estimates": 88, "counters": {"dropped_overload": 10, "rejected_total": 0, "gaps": 2}}
+    (line,) = missing_text(r)
+    assert "12 of 100 frames got no estimate: 10 dropped by overload" in line and "2 gaps" in line
+    assert missing_text({**r, "estimates": 100}) == []
