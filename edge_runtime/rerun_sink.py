@@ -86,7 +86,7 @@ class RerunSink:
     def _blueprint(self):
         """The layout first: per plant (the first 8; then one view over all), the profiles of
         truth, published estimate, neural and PDE observer, and over time the divergence,
-        the health (0 neural, 1 classical) and the errors; in a closed loop, U: as applied (the
+        the estimate's source (0 neural, 1 PDE observer) and the errors; in a closed loop, U: as applied (the
         frame's inputs, a closed-loop model's) and as commanded (`--control`'s)."""
         import rerun.blueprint as rrb
 
@@ -94,8 +94,8 @@ class RerunSink:
             return rrb.Vertical(rrb.Spatial2DView(origin=origin, name=f"{name}: profiles",
                                                   contents=["$origin/truth/**", "$origin/estimate/**",
                                                             "$origin/neural/**", "$origin/pde/**"]),
-                                rrb.TimeSeriesView(origin=origin, name=f"{name}: divergence, health, errors",
-                                                   contents=["$origin/divergence", "$origin/health",
+                                rrb.TimeSeriesView(origin=origin, name=f"{name}: divergence, source, errors",
+                                                   contents=["$origin/divergence", "$origin/source",
                                                              "$origin/error_vs_truth"]),
                                 *([rrb.TimeSeriesView(origin=origin, name=f"{name}: boundary input U",
                                                       contents=["$origin/input/**", "$origin/command/**"])]
@@ -142,7 +142,8 @@ class RerunSink:
     def _monitor(self, plant: str, seq: int, t: float, d: float, source: int, u_nn, u_pde):
         self._time(seq, t)
         self.rec.log(f"plants/{plant}/divergence", self.rr.Scalars(float(d)))
-        self.rec.log(f"plants/{plant}/health", self.rr.Scalars(float(source)))
+        # which observer the published estimate came from (0 neural, 1 PDE): its source, not the plant's health
+        self.rec.log(f"plants/{plant}/source", self.rr.Scalars(float(source)))
         if source:  # outside fallback the neural profile is the published estimate: logged once
             self._profiles(f"plants/{plant}/neural", u_nn)
         if u_pde is not None:

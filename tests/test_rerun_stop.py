@@ -25,3 +25,26 @@ def test_a_stop_with_no_viewer_listening_ends_in_bounded_time():
     err = proc.stderr_text()
     assert rc == 0 and took < 30, (rc, took, err[-500:])
     assert "Rerun: streaming to" in err and url in err
+
+
+def test_the_estimates_source_is_logged_as_source_not_health(tmp_path):
+    """Issue 37: the entity `health` held which observer an estimate came from (0 neural, 1 PDE)."""
+    import collections
+
+    import numpy as np
+    from rerun.chunk import RrdReader
+
+    from edge_runtime.model import read_model
+    from edge_runtime.rerun_sink import RerunSink
+
+    info = read_model("rd-exp-recurrent")
+    sink = RerunSink(info, str(tmp_path / "s.rrd"))
+    state = info.initial_estimate()
+    for k in range(1, 6):
+        sink.estimate("p", k, k * info.h, state, 1e-4, k % 2)
+        sink.monitor("p", k, k * info.h, 0.01, k % 2, state, state)
+    sink.close()
+    rows = collections.Counter()
+    for chunk in RrdReader(str(tmp_path / "s.rrd")).stream().collect().stream():
+        rows[str(chunk.entity_path)] += chunk.num_rows
+    assert rows["/plants/p/source"] == 5 and "/plants/p/health" not in rows
