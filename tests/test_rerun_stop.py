@@ -31,7 +31,6 @@ def test_the_estimates_source_is_logged_as_source_not_health(tmp_path):
     """Issue 37: the entity `health` held which observer an estimate came from (0 neural, 1 PDE)."""
     import collections
 
-    import numpy as np
     from rerun.chunk import RrdReader
 
     from edge_runtime.model import read_model
