@@ -107,13 +107,17 @@ class Bench:
         expected = steps * plants
         return lat, expected
 
+    def status(self) -> dict:
+        """The daemon's status reply ({} when none came)."""
+        for reply in self.session.get(self.keys.status("bench"), timeout=5.0):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return {}
+
     def daemon_latency_us(self, plant):
         """The daemon's own arrival-to-publication latency for one plant (its status reply)."""
-        for reply in self.session.get(self.keys.status("bench"), timeout=5.0):
-            lat = json.loads(reply.ok.payload.to_bytes())["plants"].get(plant, {}).get("latency_us")
-            if lat:
-                return lat["p50"], lat["p99"]
-        return float("nan"), float("nan")
+        lat = self.status().get("plants", {}).get(plant, {}).get("latency_us")
+        return (lat["p50"], lat["p99"]) if lat else (float("nan"), float("nan"))
 
     def stop(self):
         self.session.close()

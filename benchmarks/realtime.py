@@ -21,7 +21,6 @@ Ratios are against the floors of the same run; say what else ran on the machine.
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import threading
@@ -93,11 +92,6 @@ class Daemon(Bench):
         self.lowlatency = lowlatency
         super().__init__(model, [*(["-c", str(LOWLATENCY)] if lowlatency else []), *extra], max_plants,
                          open_one=lambda ep: client(ep, lowlatency), cwd=cwd)
-
-    def status(self) -> dict:
-        for reply in self.session.get(self.keys.status("bench"), timeout=5.0):
-            return json.loads(reply.ok.payload.to_bytes())
-        return {}
 
 
 def fleet_row(target, plants: int, seconds: float, ys, label: str) -> dict:

@@ -18,7 +18,7 @@ from edge_runtime.keys import check_id, check_prefix
 from edge_runtime.logs import FORMATS
 from edge_runtime.model import ModelError, read_model, shipped_models
 from edge_runtime.prometheus import PLANT_LIMIT, MetricsServer, parse_address
-from edge_runtime.zenoh_transport import ConfigError, build_config, lease_seconds, open_transport
+from edge_runtime.zenoh_transport import ConfigError, build_config, config_value, lease_seconds, open_transport
 from sim import BENCHMARKS, __version__
 from sim.dataset import DatasetError
 
@@ -468,9 +468,9 @@ def _run(args, parser) -> int:
         raise
     def started():
         logging.getLogger("edge-observer").info(
-            "zenoh: %s mode, listening on %s, connecting to %s%s", _conf_value(conf, "mode", "peer"),
-            _conf_value(conf, "listen/endpoints", []) or "nothing",
-            _conf_value(conf, "connect/endpoints", []) or "nothing",
+            "zenoh: %s mode, listening on %s, connecting to %s%s", config_value(conf, "mode", "peer"),
+            config_value(conf, "listen/endpoints", []) or "nothing",
+            config_value(conf, "connect/endpoints", []) or "nothing",
             f"; metrics on http://{metrics.host}:{metrics.port}/metrics" if metrics is not None else "",
             extra=logs.fields("endpoints"))
 
@@ -480,13 +480,6 @@ def _run(args, parser) -> int:
         if metrics is not None:
             metrics.close()
 
-
-def _conf_value(conf, key: str, default):
-    """A zenoh config value as JSON (the default when the config lacks it)."""
-    try:
-        return json.loads(conf.get_json(key))
-    except Exception:  # noqa: BLE001 - zenoh raises its own error for a key it does not have
-        return default
 
 
 def _serving_model(args):

@@ -43,13 +43,20 @@ def build_config(config_file: str | None = None, listen=(), connect=(), mode: st
     return conf
 
 
+def config_value(conf, key: str, default):
+    """A zenoh config value (`key` as zenoh's path, e.g. `listen/endpoints`), or `default`
+    where the config lacks it."""
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # noqa: BLE001 - zenoh raises its own error for a key it does not have
+        return default
+
+
 def lease_seconds(conf) -> float:
     """The session's transport lease (`transport/link/tx/lease`, ms): how long the others
-    keep this session's declarations (liveliness tokens) after it stops answering."""
-    try:
-        return float(json.loads(conf.get_json("transport/link/tx/lease"))) / 1000.0
-    except Exception:  # noqa: BLE001 - a zenoh without the key: its documented default
-        return 10.0
+    keep this session's declarations (liveliness tokens) after it stops answering (zenoh's
+    documented default, 10 s, without the key)."""
+    return float(config_value(conf, "transport/link/tx/lease", 10_000)) / 1000.0
 
 
 def open_client(endpoint: str, timeout: float = 20.0) -> "ZenohTransport":

@@ -14,7 +14,9 @@ from edge_runtime.watch import render
 def test_watch_shows_the_daemon_and_its_plants():
     info = read_model("rd-exp-recurrent")
     endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "w1", "--stale-after", "60")
+    # a deadline no loaded machine misses: the health shown is the daemon's, not the machine's load
+    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "w1", "--stale-after", "60",
+                     "--deadline", "5")
     try:
         client = daemon.client(endpoint)
         assert wait_for(lambda: client.get("edge-observer/@status/w1", timeout=1.0), 30)
