@@ -4,7 +4,7 @@ Never imports torch, `train` or `export` (the tests run the CLI with them made u
 """
 
 
-def open_observer(model: str = "rd-exp-recurrent", backend: str = "onnx", hop: int | None = None, threads: int = 1):
+def open_observer(model: str | None = None, backend: str = "onnx", hop: int | None = None, threads: int = 1):
     """One plant's observer in your own Python loop (docs/own-loop.md), the daemon's own class:
 
         obs = open_observer("rd-exp-recurrent")    # a shipped name or an .onnx path
@@ -14,11 +14,13 @@ def open_observer(model: str = "rd-exp-recurrent", backend: str = "onnx", hop: i
         obs.reset()                                # a new run (or obs.reset(state [nx, S]))
         obs.info                                   # the model's contract: nx, x, h, state_names, ...
 
+    `model` defaults to the recurrent model of `sim.DEFAULT_BENCHMARK` (rd-exp-recurrent).
     `backend`: "onnx", or "classical" (sim's PDE observer of the model's benchmark); `hop`:
     feed-forward, frames a window advances.  Public and stable from 0.5 on.  (Imports here, not
     at the top: `import edge_runtime` must stay light, and one_blas_thread must come before numpy.)
     """
     from edge_runtime.model import read_model
     from edge_runtime.observers import make_observer
+    from sim import DEFAULT_BENCHMARK
 
-    return make_observer(read_model(model), backend, hop, threads=threads)
+    return make_observer(read_model(model or f"{DEFAULT_BENCHMARK}-recurrent"), backend, hop, threads=threads)

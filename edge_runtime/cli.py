@@ -19,7 +19,7 @@ from edge_runtime.logs import FORMATS
 from edge_runtime.model import ModelError, read_model, shipped_models
 from edge_runtime.prometheus import PLANT_LIMIT, MetricsServer, parse_address
 from edge_runtime.zenoh_transport import ConfigError, build_config, config_value, lease_seconds, open_transport
-from sim import BENCHMARKS, __version__
+from sim import BENCHMARKS, DEFAULT_BENCHMARK, __version__
 from sim.dataset import DatasetError
 
 PROG = "edge-observer"
@@ -268,8 +268,9 @@ def _sensor_parsers(sub) -> None:
     rec.add_argument("--queue", type=POSITIVE_INT, default=100_000, help="frames that may wait for the writer")
     _zenoh_flags(rec, default_mode="client")
     pl = sub.add_parser("plant", help="a real-time plant simulator: publishes y and truth, applies the U it is sent")
-    pl.add_argument("--benchmark", required=True, choices=[*sorted(n for n, b in BENCHMARKS.items() if b.input_names), "arz"],
-                    help="arz: a ramp-metered road of arz-var's family (its U: the outlet-speed target)")
+    pl.add_argument("--benchmark", required=True, choices=sorted(n for n, b in BENCHMARKS.items() if b.closes_loop()),
+                    help="a benchmark whose plant closes a loop (`Benchmark.actuated_plant`; arz: a ramp-metered road "
+                    "of arz-var's family, its U the outlet-speed target)")
     pl.add_argument("--plant", required=True, type=_id("--plant"), help="the plant id to publish as (<prefix>/<id>/y)")
     src = pl.add_mutually_exclusive_group()
     src.add_argument("--seed", type=_number(int, 0, 2**63), default=None,
@@ -318,7 +319,8 @@ def _tool_parsers(sub) -> None:
     ac.add_argument("-l", "--listen", default="tcp/127.0.0.1:7447", help="the daemon's endpoint in the file")
     ac.add_argument("--out", default=None, metavar="FILE.json5", help="write here (default: standard output)")
     dm = sub.add_parser("demo", help="daemon + replay + recording + figure on loopback, in one process")
-    dm.add_argument("--benchmark", choices=sorted(BENCHMARKS), default="rd-exp", help="the simulated plant (default rd-exp)")
+    dm.add_argument("--benchmark", choices=sorted(BENCHMARKS), default=DEFAULT_BENCHMARK,
+                    help=f"the simulated plant (default {DEFAULT_BENCHMARK})")
     dm.add_argument("--kind", choices=("recurrent", "feedforward"), default="recurrent",
                     help="the shipped model <benchmark>-<kind> (default recurrent)")
     dm.add_argument("--model", default=None, help="a model path or name instead of <benchmark>-<kind>")
@@ -383,22 +385,7 @@ def main(argv: list[str] | None = None) -> int:
             logs.setup("text")
             return run_router(args.zenoh_config, args.listen, args.connect)
         if args.command == "demo":
-            from edge_runtime.demo import demo, summary_text
-
-            if args.fallback_threshold is not None and not args.shadow:
-                raise ValueError("--fallback-threshold needs --shadow")
-            if args.control:
-                from edge_runtime import control_demo
-
-                if args.benchmark not in ("rd-exp", "rd-pt") or args.scale != 1.0 or args.hop or args.backend != "onnx":
-                    raise ValueError("demo --control: rd-exp or rd-pt, a closed-loop model, no --scale/--hop/--backend")
-                print(control_demo.summary_text(control_demo.control_demo(
-                    args.model or f"{args.benchmark}-recurrent-control", args.seed, args.out, args.rate, args.shadow,
-                    args.fallback_threshold)))
-                return 0
-            print(summary_text(demo(args.model or f"{args.benchmark}-{args.kind}", args.seed, args.out, args.backend,
-                                    args.hop, args.rate, args.shadow, args.fallback_threshold, args.scale)))
-            return 0
+            return _demo(args)
         if args.command == "info":
             m = read_model(args.model)
             print(json.dumps(m.meta, indent=1) if args.json else info_text(m))
@@ -579,34 +566,41 @@ def _replay(args) -> int:
     return 0
 
 
-def _plant(args) -> int:
-    import numpy as np
+def _demo(args) -> int:
+    from edge_runtime.demo import demo, summary_text
 
+    if args.fallback_threshold is not None and not args.shadow:
+        raise ValueError("--fallback-threshold needs --shadow")
+    if args.control:
+        from edge_runtime import control_demo
+
+        actuated = sorted(n for n, b in BENCHMARKS.items() if b.input_names)  # sim.closed_loop's plants
+        if args.benchmark not in actuated or args.scale != 1.0 or args.hop or args.backend != "onnx":
+            raise ValueError(f"demo --control: {' or '.join(actuated)}, a closed-loop model, no --scale/--hop/--backend")
+        print(control_demo.summary_text(control_demo.control_demo(
+            args.model or f"{args.benchmark}-recurrent-control", args.seed, args.out, args.rate, args.shadow,
+            args.fallback_threshold)))
+        return 0
+    print(summary_text(demo(args.model or f"{args.benchmark}-{args.kind}", args.seed, args.out, args.backend,
+                            args.hop, args.rate, args.shadow, args.fallback_threshold, args.scale)))
+    return 0
+
+
+def _plant(args) -> int:
     from edge_runtime.plant_node import PlantNode
-    from sim import make_benchmark
-    from sim.closed_loop import ActuatedPlant
 
     ds = None
     if args.data is not None:
         from sim.dataset import load
 
         ds = load(args.data)
-        if ds.benchmark != ("arz-var" if args.benchmark == "arz" else args.benchmark):
-            raise ValueError(f"--data {args.data}: holds {ds.benchmark} data, not {args.benchmark}")
         if args.instance >= ds.n:
             raise ValueError(f"--instance {args.instance} is out of range: the file holds {ds.n} instances")
-    if args.benchmark == "arz":  # a metered road: its constants and initial state
-        from sim.arz_ramp import metered_road
-
-        if args.disturbance == "source":
-            raise ValueError("--disturbance source: not modelled on the metered road (choose none or mismatch)")
-        actuated = metered_road(args.seed, ds, args.instance, args.disturbance)
-        bench = actuated.bench
-    else:
-        bench = make_benchmark(args.benchmark, "design")
-        u0 = ds.u[args.instance, 0] if ds is not None else \
-            bench.sample_initial_state(np.random.default_rng(args.seed or 0), 1, "paper")[0]
-        actuated = ActuatedPlant(bench, np.asarray(u0, np.float64).reshape(1, bench.nx, 1), args.disturbance)
+    try:  # the benchmark's own plant in a loop (`Benchmark.actuated_plant`)
+        actuated = BENCHMARKS[args.benchmark].actuated_plant(args.seed, ds, args.instance, args.disturbance)
+    except ValueError as e:  # data of another benchmark, a disturbance it does not model
+        raise ValueError(f"--benchmark {args.benchmark}{f' --data {args.data}' if ds is not None else ''}: {e}") from None
+    bench = actuated.bench
     horizon = args.horizon or bench.closed_loop_horizon
     frames = max(1, int(round(horizon / bench.h)))
     rate = args.rate or 1.0 / bench.h

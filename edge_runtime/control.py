@@ -1,11 +1,11 @@
-"""The closed loop at the edge (issue 21): the state feedback as a sink of the daemon, and a
-closed-loop model as the observer of `sim.closed_loop`.
+"""The closed loop at the edge (issue 21): the state feedback as a sink of the daemon.
 
 `ControlSink` (`edge-observer run --control`): after each published estimate, U = gain . u_hat
 (the model's `control_gain` metadata: the discretised backstepping kernel row, so nothing
 from sim is needed), saturated at `--u-max`, put on `<prefix>/<plant>/u` with the estimate's
-seq and t.  A road model's (arz-var) U is the road's outlet-speed target v~_L, by the ramp
-meter's law of the road's own constants (`RoadLaw`; the meter turns it into a flow locally).  It follows the publisher in the sink list, so with `--shadow` it acts on the
+seq and t.  A coefficient-conditioned model whose benchmark has a law of the plant's own
+coefficients (`Benchmark.coefficient_law`: arz-var's ramp meter, whose U is the road's
+outlet-speed target) takes U from that law instead (`CoefficientLaws`).  It follows the publisher in the sink list, so with `--shadow` it acts on the
 published estimate: the PDE observer's while the neural one is out of range.  A non-finite U
 is never sent (counted).  Each U sent is handed to the sinks after it (`command`): Rerun draws
 the commanded U even where a plant's frame carries no input (a metered road's).  Worker thread
@@ -20,56 +20,57 @@ import math
 
 import numpy as np
 
+import sim
 from edge_runtime.keys import KeySpace
 from edge_runtime.model import ModelInfo
 from edge_runtime.protocol import encode_frame
 from edge_runtime.sinks import SinkBase
-from sim.arz_var import ArzVar
+
+LAWS_KEPT = 10_000  # plants whose laws the sink keeps (least recently used go first)
 
 
-ROAD_COEFFS = list(ArzVar.coeff_names)  # a road-conditioned model's (arz-var): the ramp meter's law
-ROAD_LAWS_KEPT = 10_000  # plants whose law rows the sink keeps (least recently used go first)
-
-
-def is_road_model(info: ModelInfo) -> bool:
-    return info.kind == "recurrent" and info.coeff_names == ROAD_COEFFS
+def coefficient_law_of(info: ModelInfo):
+    """The benchmark's law of a plant's coefficients that gives this model's U
+    (`Benchmark.coefficient_law`), or None: a recurrent model conditioned on exactly the
+    coefficients of a benchmark that has one (arz-var's road models)."""
+    cls = sim.BENCHMARKS.get(info.benchmark)
+    law = getattr(cls, "coefficient_law", None)
+    if law is None or info.kind != "recurrent" or info.coeff_names != list(cls.coeff_names):
+        return None
+    return law
 
 
 def control_problem(info: ModelInfo) -> str | None:
     """Why `--control` cannot run with this model, or None."""
-    if is_road_model(info):
+    if coefficient_law_of(info) is not None:
         return None
     if not info.input_names or info.control_gain is None:
         return (f"{info.path.name} is not a closed-loop model (no inputs / control_gain in its metadata): "
-                "the closed loop needs one, e.g. rd-exp-recurrent-control, or a road model (arz-var-recurrent)")
+                "the closed loop needs one, e.g. rd-exp-recurrent-control, or a model conditioned on coefficients "
+                "whose benchmark has a law of them (arz-var-recurrent)")
     return None
 
 
-class RoadLaw:
-    """The ramp meter's minimum-time law (`sim.arz_ramp.MinimumTimeLaw`) for each road, from
-    the road's own constants: v~_L = k_rho . (rho - rho*) + k_v . (v - v*).  A road's row is
-    built when its constants are first seen or change (about 6 ms of numpy: once per road, not
-    per frame)."""
+class CoefficientLaws:
+    """Each plant's law from its own coefficients (`Benchmark.coefficient_law`): built when the
+    plant's coefficients are first seen or change (arz-var's ramp meter: about 6 ms of numpy,
+    once per road, not per frame)."""
 
-    def __init__(self):
-        self.rows: collections.OrderedDict = collections.OrderedDict()  # plant -> (constants bytes, law)
+    def __init__(self, law_of):
+        self.law_of = law_of  # coeffs [nx, P] -> law(estimate) -> U
+        self.rows: collections.OrderedDict = collections.OrderedDict()  # plant -> (coefficient bytes, law)
         self.built = 0
 
     def target(self, plant: str, coeffs: np.ndarray, estimate: np.ndarray) -> float:
-        from sim.arz_ramp import MinimumTimeLaw, RampMeteredArz
-
         key = np.asarray(coeffs, np.float64).tobytes()
         kept = self.rows.get(plant)
         if kept is None or kept[0] != key:
-            c = np.asarray(coeffs, np.float64).reshape(-1, len(ROAD_COEFFS))[0]
-            road = RampMeteredArz(**{n: c[i:i + 1] for i, n in enumerate(ROAD_COEFFS)})
-            kept = self.rows[plant] = (key, MinimumTimeLaw(road))
+            kept = self.rows[plant] = (key, self.law_of(np.asarray(coeffs, np.float64)))
             self.built += 1
-            while len(self.rows) > ROAD_LAWS_KEPT:
+            while len(self.rows) > LAWS_KEPT:
                 self.rows.popitem(last=False)
         self.rows.move_to_end(plant)
-        law = kept[1]
-        return float(law.outlet_speed(np.asarray(estimate, np.float64).reshape(1, law.bench.nx, 2))[0])
+        return float(kept[1](estimate))
 
 
 class ControlSink(SinkBase):
@@ -78,7 +79,7 @@ class ControlSink(SinkBase):
     def __init__(self, transport, keys: KeySpace, info: ModelInfo, u_max: float | None = None, coeffs_of=None,
                  max_age_s: float | None = None):
         """`coeffs_of(plant)`: the plant's coefficients in force ([nx, P], the daemon's
-        `coeffs_of`), which a road model's law needs (its U is the road's outlet-speed target).
+        `coeffs_of`), which a law of the plant's coefficients needs (`CoefficientLaws`).
         `max_age_s`: no U from an estimate whose measurement arrived longer ago than this
         (`u_stale`: a loop that fell behind must not act on the past; None: no limit)."""
         self.max_age_s = max_age_s
@@ -86,9 +87,10 @@ class ControlSink(SinkBase):
         if problem:
             raise ValueError(problem)
         self.transport, self.keys, self.u_max = transport, keys, u_max
-        self.road_law = RoadLaw() if is_road_model(info) else None
+        law_of = coefficient_law_of(info)
+        self.laws = None if law_of is None else CoefficientLaws(law_of)
         self.coeffs_of = coeffs_of  # else the daemon's, given at `attached`
-        self.gain = None if self.road_law is not None else np.asarray(info.control_gain, np.float64)
+        self.gain = None if self.laws is not None else np.asarray(info.control_gain, np.float64)
         self.counters = collections.Counter()
 
     def attached(self, daemon) -> None:
@@ -96,11 +98,11 @@ class ControlSink(SinkBase):
             self.coeffs_of = daemon.coeffs_of
 
     def _u(self, plant, estimate) -> float:
-        if self.road_law is not None:
+        if self.laws is not None:
             coeffs = None if self.coeffs_of is None else self.coeffs_of(plant)
             if coeffs is None:  # not reachable through a daemon: an estimate needs them
                 return float("nan")
-            return self.road_law.target(plant, coeffs, estimate)
+            return self.laws.target(plant, coeffs, estimate)
         return float(self.gain @ np.asarray(estimate, np.float64).reshape(len(self.gain), -1)[:, 0])
 
     def estimate(self, plant, seq, t, estimate, latency_s, flags=0):
@@ -121,4 +123,4 @@ class ControlSink(SinkBase):
     def status(self) -> dict:
         return {"u_max": self.u_max, "max_age_s": self.max_age_s,
                 **{k: self.counters[k] for k in ("published", "saturated", "non_finite", "u_stale")},
-                **({"laws_built": self.road_law.built} if self.road_law is not None else {})}
+                **({"laws_built": self.laws.built} if self.laws is not None else {})}

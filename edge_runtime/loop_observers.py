@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge_runtime.control import control_problem, is_road_model
+import sim
+from edge_runtime.control import coefficient_law_of, control_problem
 from edge_runtime.model import ModelInfo, read_model
 from edge_runtime.runner import OnnxRunner
 
@@ -23,13 +24,12 @@ def load(model: str, benchmark: str):
     """The neural observer of a `benchmark` loop from the model file or shipped name `model`
     (ValueError, one line, when the model is not one for it)."""
     info = read_model(model)
-    if benchmark in ("arz", "arz-var"):  # the ramp-metered road: a model conditioned on its constants
-        if info.benchmark != "arz-var":
-            raise ValueError(f"--model {model}: a {info.benchmark} model; the metered road takes an arz-var model")
-        return RoadObserver(info)
-    if info.benchmark != benchmark:
-        raise ValueError(f"--model {model}: a {info.benchmark} model, not {benchmark}")
-    return LoopObserver(info)
+    want = sim.BENCHMARKS[benchmark].loop_model_benchmark() if benchmark in sim.BENCHMARKS else benchmark
+    if info.benchmark != want:
+        article = "an" if want[:1] in "aeiou" else "a"
+        raise ValueError(f"--model {model}: a {info.benchmark} model; the {benchmark} loop takes {article} {want} model")
+    # a model whose U is a law of its plant's coefficients steps as the daemon's own observer
+    return RoadObserver(info) if coefficient_law_of(info) is not None else LoopObserver(info)
 
 
 class LoopObserver:
@@ -68,7 +68,7 @@ class RoadObserver:
     def __init__(self, info: ModelInfo, threads: int = 1, anchored: bool = True):
         from edge_runtime.observers import RecurrentOnnx
 
-        if not is_road_model(info):
+        if coefficient_law_of(info) is None:
             raise ValueError(f"{info.path.name}: the ramp-metered loop needs a recurrent model conditioned on the "
                              "road's rho_star, v_star, tau (arz-var)")
         self.info, self.name = info, info.path.name

@@ -116,12 +116,12 @@ class PlantNode:
                 log.info("plant %s: U is back: the loop is closed again", self.plant_id)
         if timed_out:
             self.counters["substeps_held_safe"] += substeps
-        return np.zeros((1, self.p)) if latest is None or timed_out else latest[1]
+        return self.plant.safe_input if latest is None or timed_out else latest[1]
 
     def run(self, frames: int, rate: float) -> dict:
         """Frames 1..frames in real time; the trajectory's summary."""
         b, spf = self.bench, self.bench.steps_per_frame
-        held = np.zeros((1, self.p))
+        held = self.plant.safe_input
         norms, inputs = [float(self.plant.norm(held)[0])], [0.0]
         applied_seqs = set()
         coeffs = self.plant.coeffs

@@ -57,28 +57,30 @@ def check_replay(dataset, instance: int, rate: float | None, noise: float, drop:
 
 def drifted(dataset, instance: int, rate: float, seed: int = 0, every: int = 1):
     """The instance again with its coefficients drifting from their own values at `rate`
-    (relative change per sqrt(second), `sim.rd_var.drift_from`), plant and exact-gain observer
-    re-simulated from the same initial states: a dataset of one instance whose `coeffs` are
-    [1, K+1, nx, P]."""
+    (relative change per sqrt(second), the benchmark's `drift_path`: rd-var's lam), plant and
+    exact-gain observer re-simulated from the same initial states: a dataset of one instance
+    whose `coeffs` are [1, K+1, nx, P]."""
     import dataclasses
 
-    from sim import make_benchmark
-    from sim.rd_var import drift_from
+    from sim import BENCHMARKS, make_benchmark
     from sim.simulate import simulate
 
     if getattr(dataset, "coeffs", None) is None:
         raise ValueError(f"--drift: {dataset.benchmark} data have no coefficients to drift")
-    if "drift" not in dataset.meta.get("params", {}):  # arz-var: a road's constants, no drift model
-        raise ValueError(f"--drift: {dataset.benchmark}'s coefficients have no drift model (rd-var's lam has)")
+    cls = BENCHMARKS.get(dataset.benchmark)
+    if getattr(cls, "drift_path", None) is None:  # arz-var: a road's constants, no drift model
+        have = ", ".join(n for n, b in BENCHMARKS.items() if b.drift_path is not None)
+        raise ValueError(f"--drift: {dataset.benchmark}'s coefficients have no drift model (those of {have} have)")
     if not 0 < rate < 100:
         raise ValueError(f"--drift {rate:g} must be in (0, 100) (relative change per sqrt(second))")
-    lam0 = dataset.coeffs[instance] if dataset.coeffs.ndim == 3 else dataset.coeffs[instance, 0]
-    path = drift_from(lam0[:, 0], np.random.default_rng(seed), rate, len(dataset.t) - 1, dataset.h, every)
-    bench = make_benchmark(dataset.benchmark, dataset.meta["variant"], lam=path[None])
+    c0 = dataset.coeffs[instance] if dataset.coeffs.ndim == 3 else dataset.coeffs[instance, 0]
+    path = cls.drift_path(c0, np.random.default_rng(seed), rate, len(dataset.t) - 1, dataset.h, every)  # [K+1, nx, P]
+    bench = make_benchmark(dataset.benchmark, dataset.meta["variant"],
+                           **{n: path[None, :, :, i] for i, n in enumerate(cls.coeff_names)})
     traj = simulate(bench, dataset.u[instance:instance + 1, 0].astype(np.float64),
                     dataset.u_hat[instance:instance + 1, 0].astype(np.float64))
     return dataclasses.replace(dataset, u=traj.u.astype(np.float32), u_hat=traj.u_hat.astype(np.float32),
-                               y=traj.y.astype(np.float32), coeffs=path[None, :, :, None],
+                               y=traj.y.astype(np.float32), coeffs=path[None],
                                params={}, meta=dict(dataset.meta, n=1, drift=rate))
 
 

@@ -21,6 +21,7 @@ except PackageNotFoundError:  # a source tree that was never installed
 
 ENTRY_POINT_GROUP = "edge_observer.benchmarks"
 BENCHMARKS: dict[str, type[Benchmark]] = {"rd-exp": RdExp, "rd-pt": RdPt, "arz": Arz}
+DEFAULT_BENCHMARK = "rd-exp"  # the tour's and the Python API's default (the paper's first benchmark)
 
 
 def register_benchmark(cls: type[Benchmark], name: str | None = None) -> type[Benchmark]:
@@ -54,4 +55,4 @@ def make_benchmark(name: str, variant: str = "design", **kwargs) -> Benchmark:
     return BENCHMARKS[name](variant=variant, **kwargs)
 
 
-__all__ = ["BENCHMARKS", "Arz", "Benchmark", "CflError", "RdExp", "RdPt", "make_benchmark", "register_benchmark"]
+__all__ = ["BENCHMARKS", "DEFAULT_BENCHMARK", "Arz", "Benchmark", "CflError", "RdExp", "RdPt", "make_benchmark", "register_benchmark"]

@@ -56,6 +56,22 @@ class Arz(Benchmark):
         return y[..., 2:3] / y[..., 1:2]
     chunks_in_processes = True  # elementwise numpy, one core per process
 
+    # arz's loop (`edge-observer plant --benchmark arz`) is a ramp-metered road of arz-var's
+    # family (sim/arz_ramp.py), observed by arz-var's road-conditioned models
+    @classmethod
+    def closes_loop(cls) -> bool:
+        return cls is Arz  # arz-var and its metered road are that loop's parts, not loops of their own
+
+    @classmethod
+    def loop_model_benchmark(cls) -> str:
+        return "arz-var"
+
+    @classmethod
+    def actuated_plant(cls, seed=None, dataset=None, instance=0, disturbance="none"):
+        from sim.arz_ramp import metered_road  # (it builds on this module)
+
+        return metered_road(seed, dataset, instance, disturbance)
+
     def __init__(self, variant: str = "design", rho_star=0.12, **overrides):
         if variant != "design":
             raise ValueError(f"arz: unknown variant {variant!r} (only 'design')")

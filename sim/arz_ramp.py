@@ -200,6 +200,7 @@ class MeteredRoad:
         self.y = road.measure(self.x)
         self.n = 0
         self.coeffs = (stated or road).instance_coeffs()[0]
+        self.safe_input = np.zeros((1, self.inputs))  # v~_L = 0: the meter holds v* (the outflow q*)
 
     def substep(self, held: np.ndarray) -> None:
         self.x, self.y, _ = meter_step(self.bench, self.bench, self.x, self.n, self.y, held[:, 0], self.u_max)
@@ -223,7 +224,7 @@ def metered_road(seed: int | None = None, dataset=None, instance: int = 0, distu
     (its constants and initial state).  `mismatch`: the road's tau is 1.2 times the constants
     it states (what the observer and the law are given)."""
     if disturbance not in DISTURBANCES:
-        raise ValueError(f"arz: disturbance {disturbance!r} is not modelled (choose from {', '.join(DISTURBANCES)})")
+        raise ValueError(f"disturbance {disturbance!r} is not modelled on a metered road (choose from {', '.join(DISTURBANCES)})")
     if dataset is None:
         rng = np.random.default_rng(seed or 0)
         stated = ArzVar.sample_instance_params(rng, 1)
@@ -266,7 +267,7 @@ def simulate_ramp_loop(design: RampMeteredArz, u0: np.ndarray, feedback: str, fr
         raise ValueError("arz: the neural feedback needs a neural observer (an arz-var model: the roads' constants "
                          "are its input), and only it takes one")
     if disturbance not in DISTURBANCES:
-        raise ValueError(f"arz: disturbance {disturbance!r} is not modelled (choose from {', '.join(DISTURBANCES)})")
+        raise ValueError(f"disturbance {disturbance!r} is not modelled on a metered road (choose from {', '.join(DISTURBANCES)})")
     if delay < 0 or frames < 1 or (u_max is not None and not u_max > 0):
         raise ValueError("delay must be >= 0, frames >= 1 and u_max > 0")
     nb = u0.shape[0]

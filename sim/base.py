@@ -180,6 +180,51 @@ class Benchmark:
         benchmark composes its steps into one; None: step by step."""
         return None
 
+    # --- the hooks of the runtime's loops (issue 35): `edge-observer plant`, `run --control` and
+    # `replay --drift` ask the benchmark's class, so that they name no benchmark and a plug-in's
+    # loop closes as a built-in's does
+    @classmethod
+    def closes_loop(cls) -> bool:
+        """Whether `edge-observer plant` can run this benchmark's plant in a closed loop
+        (`actuated_plant`).  Default: it has actuated boundary inputs."""
+        return bool(cls.input_names)
+
+    @classmethod
+    def loop_model_benchmark(cls) -> str:
+        """The benchmark of the models that observe this benchmark's loop.  Default: its own."""
+        return cls.name
+
+    @classmethod
+    def actuated_plant(cls, seed: int | None = None, dataset=None, instance: int = 0, disturbance: str = "none"):
+        """The plant of one closed loop for `edge-observer plant`: its initial state from
+        `dataset`'s `instance` (a dataset of this benchmark) or drawn with `seed` (the paper's
+        family); an object with `bench`, `inputs`, `safe_input`, `frame`, `measure`, `substep`,
+        `norm`, `coeffs` and `input_in_frame` (`sim.closed_loop.ActuatedPlant` is the reference).
+        ValueError (one line) for data of another benchmark or a disturbance not modelled."""
+        from sim.closed_loop import ActuatedPlant  # (it builds on this module: imported when asked)
+
+        if dataset is not None and dataset.benchmark != cls.name:
+            raise ValueError(f"holds {dataset.benchmark} data, not {cls.name}")
+        bench = cls("design")
+        u0 = dataset.u[instance, 0] if dataset is not None else \
+            bench.sample_initial_state(np.random.default_rng(seed or 0), 1, "paper")[0]
+        return ActuatedPlant(bench, np.asarray(u0, np.float64).reshape(1, bench.nx, len(bench.state_names)),
+                             disturbance)
+
+    @classmethod
+    def safe_input(cls) -> np.ndarray:
+        """[P] the input a plant holds when its controller is silent (the actuator watchdog) and
+        before the first U.  Default: zero, the open loop of the datasets."""
+        return np.zeros(len(cls.input_names))
+
+    # Coefficient-conditioned models whose U is a law of the plant's own coefficients (arz-var's
+    # ramp meter): a classmethod (coeffs [nx, P]) -> law, law(estimate [nx, S]) -> U (float),
+    # or None: a closed-loop model then carries its state feedback in its metadata (control_gain).
+    coefficient_law = None
+    # Coefficients with a drift model (rd-var's lam, `replay --drift`): a classmethod
+    # (coeffs0 [nx, P], rng, rate, frames, h, every) -> [frames + 1, nx, P], or None: no drift model.
+    drift_path = None
+
     def check_state(self, state, n: int, which: str) -> float | None:
         """Raise a clear error when a state is no longer valid (non-finite, CFL);
         returns the CFL number where the scheme has one."""

@@ -104,6 +104,7 @@ class ActuatedPlant:
         self.x = bench.from_frame(u0)
         self.n = 0  # internal steps taken
         self.inputs = len(bench.input_names)  # values in a `u` frame
+        self.safe_input = bench.safe_input().reshape(1, self.inputs)  # what the node holds without a fresh U
 
     def frame(self, held: np.ndarray) -> np.ndarray:
         """[B, nx] the plant's frame now."""

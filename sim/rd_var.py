@@ -113,6 +113,11 @@ class RdVar(RdExp):
     scheme = RdExp.scheme + "; per-instance gains from sim.kernels"
     chunks_in_processes = True  # the kernel solves are per instance: one core per process
 
+    @classmethod
+    def drift_path(cls, coeffs0, rng, rate, frames, h, every=1):
+        """`replay --drift`: a drift path [frames + 1, nx, 1] from lam0 = coeffs0 [nx, 1] (`drift_from`)."""
+        return drift_from(np.asarray(coeffs0)[:, 0], rng, rate, frames, h, every)[:, :, None]
+
     def __init__(self, variant: str = "design", lam=None, gains=None, **overrides):
         """`lam`: values on the grid, [nx] or [B, nx] (constant) or [B, K+1, nx] (one per frame,
         held over the frame's interval); None: rd-exp's sech^2 lam (alpha 4, beta 2).

@@ -131,3 +131,56 @@ def test_an_installed_plugin_reaches_the_plain_command_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sim.cli", "generate", "toy-heat", "--n", "2", "--seed", "0", "--out",
                         str(out)], capture_output=True, text=True, timeout=120)  # not installed: refused
     assert r.returncode == 2 and "toy-heat" in r.stderr
+
+
+def test_a_plugin_benchmark_closes_a_loop_over_loopback(tmp_path):
+    """The plug-in's worked example closes a loop with no edit to the runtime: its class's hooks
+    (`closes_loop`, `actuated_plant`, `safe_input`) make `edge-observer plant --benchmark
+    toy-heat-loop` in an installed-package process, and a daemon's `--control` (the PDE observer
+    of a closed-loop model exported from the plug-in's own data) stabilises a plant that grows
+    4x open loop, as the in-process loop from the same state does."""
+    import json
+    import os
+    import subprocess
+
+    from edge_runtime.launch import CLI, Process, loopback_endpoint
+    from heat_benchmark import HeatLoop
+    from sim.closed_loop import simulate_loop
+    from sim.generate import generate_closed_loop
+
+    sim.register_benchmark(HeatLoop)
+    try:
+        for name, n, seed in (("tr", 8, 1), ("te", 3, 2)):
+            save(generate_closed_loop("toy-heat-loop", n, seed, "pde"), tmp_path / f"{name}.npz")
+        fit("toy-heat-loop", "recurrent", "smoke", tmp_path / "tr.npz", tmp_path / "te.npz", tmp_path / "run",
+            progress=False)
+        evaluate(tmp_path / "run", tmp_path / "te.npz")
+        path, _ = export(tmp_path / "run", tmp_path / "heat-loop.onnx")
+        bench = sim.make_benchmark("toy-heat-loop")
+        u0 = bench.sample_initial_state(np.random.default_rng(3), 1, "paper")  # the plant node's --seed 3
+        want = {fb: simulate_loop(bench, u0, fb, bench.closed_loop_frames, delay=1).summary()[0]["norm_ratio"]
+                for fb in ("open", "pde")}
+    finally:
+        sim.BENCHMARKS.pop("toy-heat-loop")
+    assert want["open"] > 4 and want["pde"] < 0.1  # the plug-in's loop, in process: unstable open, closed by U
+    dist = tmp_path / "toy_heat_plugin-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-heat-plugin\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text(f"[{sim.ENTRY_POINT_GROUP}]\ntoy-heat-loop = heat_benchmark:HeatLoop\n")
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{Path(__file__).parent / 'plugins'}"}
+    endpoint = loopback_endpoint()
+    daemon = Process("run", "--model", str(path), "--backend", "classical", "--control", "-l", endpoint, "--id", "heat",
+                     "--stale-after", "60", env=env, stderr=subprocess.PIPE)
+    try:
+        daemon.client(endpoint).close()  # up
+        r = subprocess.run([*CLI, "plant", "--benchmark", "toy-heat-loop", "--plant", "p", "--seed", "3", "--rate", "50",
+                            "-e", endpoint, "--out", str(tmp_path / "traj.json")], capture_output=True, text=True,
+                           env=env, timeout=120)
+    finally:
+        assert daemon.stop() == 0
+    assert r.returncode == 0, r.stderr[-800:]
+    traj = json.loads((tmp_path / "traj.json").read_text())
+    assert traj["frames"] == bench.closed_loop_frames and traj["u_applied"] >= 0.9 * traj["frames"], traj["u_applied"]
+    # every U in time (frame actuation at 50 Hz: the in-process loop with one frame of delay), so
+    # the same decay; a late U would show as a higher ratio, a lost loop as the open one's 4x
+    assert traj["norm_ratio"] < 1.5 * want["pde"], (traj["norm_ratio"], want)

@@ -153,3 +153,38 @@ def test_no_function_in_the_runtime_is_longer_than_80_lines_and_the_daemon_only_
                 methods = [m for m in node.body if isinstance(m, ast.FunctionDef)]
                 assert len(methods) <= 20, [m.name for m in methods]
     assert not long, long
+
+
+def _code_strings(tree):
+    """The string constants of a module's code: not its docstrings, not `help=` texts."""
+    import ast
+
+    text = set()
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+            text.add(id(body[0].value))
+        if isinstance(node, ast.keyword) and node.arg == "help":
+            text.update(id(n) for n in ast.walk(node.value))
+    return [n for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in text]
+
+
+def test_the_runtime_names_no_benchmark():
+    """Issue 35: the runtime did by name what a benchmark should say (`plant --benchmark arz`
+    meant a metered arz-var road, the control sink built arz-var's law, replay drifted rd-var's
+    lam).  It now asks the class's hooks (`sim.base.Benchmark.actuated_plant`,
+    `coefficient_law`, `drift_path`, `safe_input`, ...): no module of it imports a benchmark's
+    module or spells a benchmark's name (or a model name made from one) in its code."""
+    import ast
+
+    import sim
+
+    modules = {c.__module__ for c in sim.BENCHMARKS.values() if c.__module__.startswith("sim.")} | {"sim.arz_ramp"}
+    assert {"sim.rd_exp", "sim.arz", "sim.arz_var", "sim.rd_var"} <= modules  # the check knows what it looks for
+    found = []
+    for path in sorted((Path(__file__).parents[1] / "edge_runtime").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        found += [f"{path.name}: import {m}" for m in _imports(path) if m in modules]
+        found += [f"{path.name}:{n.lineno}: {n.value!r}" for n in _code_strings(tree)
+                  if any(n.value == b or n.value.startswith(b + "-") for b in sim.BENCHMARKS)]
+    assert found == []

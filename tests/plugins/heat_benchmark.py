@@ -5,6 +5,12 @@ boundary-injection observer.  Nothing in sim/, train/, export/ or edge_runtime/ 
     u_hat_t = u_hat_xx + b (y - u_hat(1)),  b = L at the last node (output injection)
 
 The error obeys the same heat equation plus a damping injection, so it decays (test).
+
+`HeatLoop` closes a loop: a reaction term makes the plant unstable (lam = 4 > (pi/2)^2, the
+first mode grows as e^{1.5 t}) and its right boundary is actuated, u_x(1) = U, with the output
+feedback U = -k u(1) (`control_row`: the Robin condition u_x(1) = -k u(1) moves the first
+mode to about -3/s at k = 5).  `edge-observer plant --benchmark toy-heat-loop` runs it against
+a daemon's `--control`, through the hooks of `sim.base.Benchmark` it inherits unchanged.
 """
 from __future__ import annotations
 
@@ -30,7 +36,7 @@ class Heat(ParabolicBenchmark):
     params_class = HeatParams
 
     def __init__(self, variant: str = "design", **overrides):
-        params = HeatParams(**overrides)
+        params = self.params_class(**overrides)
         self._setup(variant, ("design",), params, unknown=slice(1, params.nx))
         self._build_propagators(lambda n: 1.0)
 
@@ -60,3 +66,33 @@ class Heat(ParabolicBenchmark):
 
     def sample_initial_estimate(self, rng, n):
         return self.sample_initial_state(rng, n, "paper")
+
+
+@dataclass(frozen=True)
+class HeatLoopParams(HeatParams):
+    lam: float = 4.0  # the reaction: above (pi/2)^2, unstable without its input
+    k: float = 5.0  # the output feedback's gain
+    gain: float = 1000.0  # the observer's injection (it must outrun the reaction)
+
+
+class HeatLoop(Heat):
+    name = "toy-heat-loop"
+    params_class = HeatLoopParams
+    input_names = ("U",)  # Neumann actuation u_x(1) = U
+    closed_loop_horizon = 1.0
+
+    def plant_operator(self) -> np.ndarray:
+        return super().plant_operator() + self.p.lam * np.eye(self.p.nx - 1)
+
+    def reaction(self) -> np.ndarray:
+        return np.full(self.p.nx, self.p.lam)
+
+    def input_matrix(self) -> np.ndarray:
+        e = np.zeros((self.p.nx - 1, 1))
+        e[-1, 0] = 2.0 / self.dx  # the ghost node u_{N+1} = u_{N-1} + 2 dx U
+        return e
+
+    def control_row(self, damping: float | None = None) -> np.ndarray:
+        row = np.zeros(self.p.nx)
+        row[-1] = -self.p.k  # U = -k u(1)
+        return row
