@@ -42,7 +42,7 @@ from edge_runtime.control import ControlSink
 from edge_runtime.loop_observers import LoopObserver
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import CLI, Process, loopback_endpoint
+from edge_runtime.launch import CLI, daemon
 from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame
 from sim import make_benchmark
@@ -171,11 +171,10 @@ def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: fl
                daemon_args: tuple = (), plant_args: tuple = ()) -> dict:
     """Daemon and plant node as processes on loopback, at the benchmark's native rate (or
     `rate` frames per second); `benchmarks/ramp_metering.py` runs arz's through it too."""
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", str(info.path), "--control", "--backend", backend, "-l", endpoint,
-                     "--id", "loop", "--stale-after", "60", *daemon_args)
+    d = daemon(str(info.path), "--control", "--backend", backend, "--stale-after", "60", *daemon_args,
+               daemon_id="loop")
+    endpoint = d.endpoint
     try:
-        daemon.client(endpoint).close()
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "traj.json"
             r = subprocess.run([*CLI, "plant", "--benchmark", bench_name, "--plant", "p", "--seed", str(seed),
@@ -186,7 +185,7 @@ def zenoh_loop(bench_name: str, info, seed: int, backend: str = "onnx", rate: fl
                 raise SystemExit(f"plant node failed: {r.stderr[-400:]}")
             traj = json.loads(out.read_text())
     finally:
-        daemon.stop()
+        d.stop()
     return {k: traj.get(k) for k in ("frames", "rate_hz", "seconds", "norm_ratio", "u_applied", "u_refused",
                                      "latency_s", "diverged", "frames_held_safe", "hold_episodes", "kept_up")}, \
         traj["norms"]

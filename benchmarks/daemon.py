@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from edge_runtime.keys import KeySpace
-from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.launch import daemon
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
@@ -43,11 +43,11 @@ class Bench:
         """`open_one(endpoint)`: how the load generator opens its client (default: plain);
         `cwd`: run the daemon of the checkout there (`python -m` takes its code from there)."""
         self.info = read_model(model)
-        self.endpoint = loopback_endpoint()
         self.t_start = time.perf_counter()
-        self.proc = Process("run", "--model", model, "-l", self.endpoint, "--id", "bench", "--max-plants", str(max_plants),
-                            "--log-every", "3600", *extra, cwd=cwd)
-        self.session = self.proc.client(self.endpoint, open_one=open_one).session  # raw zenoh: the load generator measures the wire itself
+        self.proc = daemon(model, "--max-plants", str(max_plants), "--log-every", "3600", *extra, daemon_id="bench",
+                           cwd=cwd, open_one=open_one)
+        self.endpoint = self.proc.endpoint
+        self.session = self.proc.transport.session  # raw zenoh: the load generator measures the wire itself
         self.arrivals = {}
         self.lat = []
         self.lock = threading.Lock()
@@ -120,8 +120,7 @@ class Bench:
         return (lat["p50"], lat["p99"]) if lat else (float("nan"), float("nan"))
 
     def stop(self):
-        self.session.close()
-        self.proc.stop()
+        self.proc.stop()  # (its transport holds the session)
 
 
 def inference_us(model):

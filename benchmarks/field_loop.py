@@ -45,7 +45,7 @@ import numpy as np
 from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.launch import Process, daemon, loopback_endpoint
 from edge_runtime.errors import rel_l2_paper
 from edge_runtime.model import read_model
 from edge_runtime.replay import Faults, replay
@@ -133,12 +133,11 @@ def record_stage(work: Path, n: int, d_threshold: float) -> Path:
     router = Process("router", "-l", endpoint)
     try:
         client = router.client(endpoint)
-        daemon = Process("run", "--model", MODEL, "-e", endpoint, "-m", "client", "--id", "field", "--shadow",
-                         "--fallback-threshold", f"{d_threshold:g}", "--stale-after", "600", "--max-plants", str(2 * n),
-                         "--queue", "1024")
+        field = daemon(MODEL, "-m", "client", "--shadow", "--fallback-threshold", f"{d_threshold:g}", "--stale-after",
+                       "600", "--max-plants", str(2 * n), "--queue", "1024", daemon_id="field", endpoint=endpoint,
+                       connect=True)
         rec = None
         try:
-            wait(lambda: bool(client.get("edge-observer/@status/field")), 30, "the daemon")
             # after the daemon answers: the recording keeps the serving model's identity (for label)
             rec = Process("record", "--out", str(work / "field.mcap"), "-e", endpoint, stdout=subprocess.DEVNULL)
             time.sleep(2.0)  # the recorder subscribed
@@ -151,7 +150,7 @@ def record_stage(work: Path, n: int, d_threshold: float) -> Path:
         finally:
             if rec is not None:
                 rec.stop()
-            daemon.stop()
+            field.stop()
             client.close()
     finally:
         router.stop()
@@ -202,34 +201,28 @@ def swap_stage(work: Path, candidate: Path, n: int, d_threshold: float, canary_f
     folder.mkdir()
     first, s1 = family(n, seed=23)
     second, s2 = family(n, seed=24)
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", MODEL, "--model-dir", str(folder), "--model-poll", "0.5", "-l", endpoint,
-                     "--id", "swap", "--shadow", "--fallback-threshold", f"{d_threshold:g}", "--canary-frames",
-                     str(canary_frames), "--canary-plants", str(n), "--stale-after", "600", "--max-plants", str(4 * n),
-                     "--queue", "1024")
+    swap = daemon(MODEL, "--model-dir", str(folder), "--model-poll", "0.5", "--shadow", "--fallback-threshold",
+                  f"{d_threshold:g}", "--canary-frames", str(canary_frames), "--canary-plants", str(n), "--stale-after",
+                  "600", "--max-plants", str(4 * n), "--queue", "1024", daemon_id="swap")
+    endpoint, client = swap.endpoint, swap.transport
     try:
-        client = daemon.client(endpoint)
-        try:
-            wait(lambda: bool(client.get("edge-observer/@status/swap")), 30, "the daemon")
-            feeder = threading.Thread(target=stream_all, args=(endpoint, first, s1, "a", 100.0, n))
-            feeder.start()
-            wait(lambda: len(status(client, "swap")["plants"]) == n, 30, "the first pass's plants")
-            time.sleep(0.3)
-            shutil.copy(candidate, work / "incoming.onnx")
-            (work / "incoming.onnx").rename(folder / candidate.name)  # atomic, as the docs ask
-            proposed = time.time()
-            wait(lambda: status(client, "swap")["last_swap"] is not None, 120, "the canary's decision")
-            decided = time.time() - proposed
-            feeder.join()
-            stream_all(endpoint, second, s2, "b", 100.0, n)
-            total = 2 * n * STREAM_FRAMES
-            wait(lambda: sum(p["published"] for p in status(client, "swap")["plants"].values()) >= total, 60,
-                 "every estimate")
-            s = status(client, "swap")
-        finally:
-            client.close()
+        feeder = threading.Thread(target=stream_all, args=(endpoint, first, s1, "a", 100.0, n))
+        feeder.start()
+        wait(lambda: len(status(client, "swap")["plants"]) == n, 30, "the first pass's plants")
+        time.sleep(0.3)
+        shutil.copy(candidate, work / "incoming.onnx")
+        (work / "incoming.onnx").rename(folder / candidate.name)  # atomic, as the docs ask
+        proposed = time.time()
+        wait(lambda: status(client, "swap")["last_swap"] is not None, 120, "the canary's decision")
+        decided = time.time() - proposed
+        feeder.join()
+        stream_all(endpoint, second, s2, "b", 100.0, n)
+        total = 2 * n * STREAM_FRAMES
+        wait(lambda: sum(p["published"] for p in status(client, "swap")["plants"].values()) >= total, 60,
+             "every estimate")
+        s = status(client, "swap")
     finally:
-        daemon.stop()
+        swap.stop()
     plants = s["plants"]
 
     def fallback_rate(prefix):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.keys import KeySpace
-from edge_runtime.launch import Process, free_port, loopback_endpoint
+from edge_runtime.launch import daemon, free_port
 from edge_runtime.model import read_model, shipped_models
 from edge_runtime.protocol import encode_frame
 
@@ -38,27 +38,23 @@ def published(port: int) -> float:
 
 def measure(name: str, plants: int, frames: int, shadow: bool) -> tuple[float, float]:
     info = read_model(name)
-    endpoint, port = loopback_endpoint(), free_port()
-    proc = Process("run", "--model", name, "-l", endpoint, "--metrics", f"127.0.0.1:{port}",
-                   *(["--shadow"] if shadow else []), stderr=subprocess.DEVNULL)
+    port = free_port()
+    proc = daemon(name, "--metrics", f"127.0.0.1:{port}", *(["--shadow"] if shadow else []), stderr=subprocess.DEVNULL)
+    client = proc.transport
     try:
-        client = proc.client(endpoint)
-        try:
-            time.sleep(0.5)
-            idle = scrape_rss(port)
-            keys = KeySpace()
-            y = np.full(info.measurements, 0.1 if info.benchmark != "arz" else 0.12, np.float32)
-            for k in range(1, frames + 1):
-                for p in range(plants):
-                    client.put(keys.key(f"p{p}", "y"), encode_frame(k, k * info.h, y))
-                time.sleep(0.002)
-            want = plants * (frames if info.window is None else (frames // info.window) * info.window)
-            deadline = time.time() + 60
-            while published(port) < want and time.time() < deadline:
-                time.sleep(0.2)
-            return idle, scrape_rss(port)
-        finally:
-            client.close()
+        time.sleep(0.5)
+        idle = scrape_rss(port)
+        keys = KeySpace()
+        y = np.full(info.measurements, 0.1 if info.benchmark != "arz" else 0.12, np.float32)
+        for k in range(1, frames + 1):
+            for p in range(plants):
+                client.put(keys.key(f"p{p}", "y"), encode_frame(k, k * info.h, y))
+            time.sleep(0.002)
+        want = plants * (frames if info.window is None else (frames // info.window) * info.window)
+        deadline = time.time() + 60
+        while published(port) < want and time.time() < deadline:
+            time.sleep(0.2)
+        return idle, scrape_rss(port)
     finally:
         proc.stop()
 

@@ -1,4 +1,7 @@
-"""`edge-observer`: the runtime's command line (numpy + onnxruntime; never torch)."""
+"""`edge-observer`: the runtime's command line (numpy + onnxruntime; never torch).
+
+Imports inside the commands: each command loads only what it runs, so `--help`, `plant`,
+`watch` and `replay` start without onnxruntime, zenoh's session, rerun or the daemon."""
 from __future__ import annotations
 
 import edge_runtime.one_blas_thread  # noqa: F401 - before numpy loads

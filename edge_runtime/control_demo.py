@@ -10,17 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.control import control_problem
+from edge_runtime.launch import daemon
 from edge_runtime.model import read_model
+from edge_runtime.plant_node import PlantNode
+from sim import make_benchmark
+from sim.closed_loop import ActuatedPlant, simulate_loop
 
 
 def control_demo(model: str, seed: int = 7, out_dir: str = ".", rate: float | None = None, shadow: bool = False,
                  threshold: float | None = None, horizon: float | None = None) -> dict:
-    from edge_runtime.control import control_problem
-    from edge_runtime.launch import Process, loopback_endpoint
-    from edge_runtime.plant_node import PlantNode
-    from sim import make_benchmark
-    from sim.closed_loop import ActuatedPlant, simulate_loop
-
     info = read_model(model)
     problem = control_problem(info)
     if problem:
@@ -30,29 +29,23 @@ def control_demo(model: str, seed: int = 7, out_dir: str = ".", rate: float | No
     out.mkdir(parents=True, exist_ok=True)
     u0 = bench.sample_initial_state(np.random.default_rng(seed), 1, "paper")
     frames = int(round((horizon or bench.closed_loop_horizon) / bench.h))
-    endpoint = loopback_endpoint()
-    args = ["run", "--model", str(info.path), "--control", "-l", endpoint, "--id", "demo", "--stale-after", "60",
-            "--rerun-save", str(out / "control-demo.rrd"), "--log-every", "3600"]
-    args += (["--shadow"] if shadow else []) + (["--fallback-threshold", str(threshold)] if threshold else [])
-    proc = Process(*args, stderr=subprocess.PIPE)
+    flags = ["--control", "--stale-after", "60", "--rerun-save", str(out / "control-demo.rrd"), "--log-every", "3600"]
+    flags += (["--shadow"] if shadow else []) + (["--fallback-threshold", str(threshold)] if threshold else [])
+    proc = daemon(str(info.path), *flags, daemon_id="demo", stderr=subprocess.PIPE)
     try:
-        client = proc.client(endpoint)
-        try:
-            node = PlantNode(client, ActuatedPlant(bench, u0), "demo")
-            if not client.wait_matched(node.keys.key("demo", "y"), 20.0):
-                raise ConnectionError("the demo daemon did not subscribe")
-            traj = node.run(frames, rate or 1.0 / bench.h)
-            node.close()
-        finally:
-            client.close()
+        node = PlantNode(proc.transport, ActuatedPlant(bench, u0), "demo")
+        if not proc.transport.wait_matched(node.keys.key("demo", "y"), 20.0):
+            raise ConnectionError("the demo daemon did not subscribe")
+        traj = node.run(frames, rate or 1.0 / bench.h)
+        node.close()
     finally:
         proc.stop(timeout=15)
     opened = simulate_loop(bench, u0, "open", frames)
     t = np.arange(traj["frames"] + 1) * bench.h
-    import matplotlib
+    import matplotlib  # only for the figure; the Agg backend before pyplot loads
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (after the backend is chosen)
 
     fig, (a, b) = plt.subplots(2, 1, figsize=(6.5, 5.5), sharex=True)
     a.semilogy(opened.t, opened.norms[0], label="open loop (U = 0)")

@@ -3,12 +3,15 @@ ValueError naming the field and its flag, so the API and the CLI refuse the same
 `LIMITS`, every numeric setting's range, which the CLI's flag types are built from."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 from edge_runtime.assurance import AssuranceConfig
 from edge_runtime.keys import check_id, check_prefix
 from edge_runtime.model import ModelInfo
+from edge_runtime.observers import anchor_problem, benchmark_problem
+from edge_runtime.slot import ModelSlot
 
 BACKENDS = ("onnx", "classical", "neural-gains")
 
@@ -151,7 +154,6 @@ class DaemonConfig:
     def from_args(cls, args, lease_s: float = 10.0) -> "DaemonConfig":
         """The configuration of `edge-observer run`'s parsed flags (the command line and the
         --config file alike): each field from its flag, checked here (`__post_init__`)."""
-        import dataclasses
 
         values = {}
         for f in dataclasses.fields(cls):
@@ -167,8 +169,6 @@ class DaemonConfig:
         """What this configuration cannot do with this model (ValueError, one line): checked by
         the daemon and by `run --print-config`, before any socket."""
         if self.backend in ("classical", "neural-gains") or self.shadow:
-            from edge_runtime.observers import benchmark_problem
-
             problem = benchmark_problem(info)
             if problem:
                 raise ValueError(f"{'--backend classical' if self.backend == 'classical' else '--shadow'} needs "
@@ -178,12 +178,8 @@ class DaemonConfig:
         if info.window is not None and self.hop is not None and self.hop > info.window:
             raise ValueError(f"--hop must be in 1..{info.window} for this model, got {self.hop}")
         if self.backend == "neural-gains":
-            from edge_runtime.slot import ModelSlot
-
             ModelSlot.check_gains(info, self.gains)
         if self.anchor:
-            from edge_runtime.observers import anchor_problem
-
             problem = anchor_problem(info, self.backend)
             if problem:
                 raise ValueError(f"--anchor: {problem}")

@@ -8,6 +8,8 @@ summary.
 """
 from __future__ import annotations
 
+import json
+import subprocess
 import tempfile
 import threading
 import time
@@ -15,19 +17,22 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.keys import KeySpace
 from edge_runtime.errors import rel_l2_global
+from edge_runtime.keys import KeySpace
+from edge_runtime.launch import daemon
 from edge_runtime.model import read_model
+from edge_runtime.observers import Classical
 from edge_runtime.protocol import decode_frame
-
+from edge_runtime.replay import Faults, replay
+from sim.dataset import load, save
+from sim.figure import observer_figure
+from sim.generate import generate
 
 KEYS = KeySpace()
 PLANT, DAEMON_ID = "demo", "demo"
 
 
 def _status(client, daemon_id=DAEMON_ID):
-    import json
-
     for _, payload in client.get(KEYS.status(daemon_id), timeout=2.0):
         return json.loads(payload)
     return None
@@ -36,28 +41,17 @@ def _status(client, daemon_id=DAEMON_ID):
 def _through_the_daemon(info, ds, out: Path, backend, hop, rate, shadow, threshold, scale):
     """The daemon in its own process on loopback, the instance replayed to it: (estimate frames,
     {seq: monitor values}, the plant's status, the replay's counts, wall seconds)."""
-    import subprocess
 
-    from edge_runtime.launch import Process, loopback_endpoint
-    from edge_runtime.replay import Faults, replay
 
-    endpoint = loopback_endpoint()
-    args = ["run", "--model", str(info.path), "-l", endpoint, "--id", DAEMON_ID,
-            "--backend", backend, "--rerun-save", str(out / "demo.rrd"), "--log-every", "3600", "--stale-after", "60"]
-    args += (["--hop", str(hop)] if hop else []) + (["--shadow"] if shadow else [])
-    args += ["--fallback-threshold", str(threshold)] if threshold is not None else []
-    proc = Process(*args, stderr=subprocess.PIPE)
-    client = None
+    flags = ["--backend", backend, "--rerun-save", str(out / "demo.rrd"), "--log-every", "3600", "--stale-after", "60"]
+    flags += (["--hop", str(hop)] if hop else []) + (["--shadow"] if shadow else [])
+    flags += ["--fallback-threshold", str(threshold)] if threshold is not None else []
     try:
-        try:
-            client = proc.client(endpoint)
-            deadline = time.time() + 30
-            while _status(client) is None:  # listening, not yet serving its status
-                if not proc.alive() or time.time() > deadline:
-                    raise ConnectionError("no status")
-                time.sleep(0.1)
-        except ConnectionError as e:
-            raise ConnectionError(f"the demo daemon did not start: {str(e).replace(chr(10), ' ')[-300:]}") from None
+        proc = daemon(str(info.path), *flags, daemon_id=DAEMON_ID, stderr=subprocess.PIPE)
+    except ConnectionError as e:
+        raise ConnectionError(f"the demo daemon did not start: {str(e).replace(chr(10), ' ')[-300:]}") from None
+    client = proc.transport
+    try:
         got, monitor, done = [], {}, threading.Event()
         frames = len(ds.t) - 1
         expected = frames if info.kind == "recurrent" else (frames // (hop or info.window)) * (hop or info.window)
@@ -87,8 +81,6 @@ def _through_the_daemon(info, ds, out: Path, backend, hop, rate, shadow, thresho
         for sub in subs:
             sub.undeclare()
     finally:
-        if client is not None:
-            client.close()
         proc.stop(timeout=15)
     return got, monitor, status, sent, wall
 
@@ -98,9 +90,6 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
     """The daemon runs in its own process (`edge-observer run`, stopped by its PID), as it is
     deployed: sharing a process and its GIL with the simulator and the replay made the
     latency look 4x worse than it is."""
-    from sim.dataset import load, save
-    from sim.figure import observer_figure
-    from sim.generate import generate
 
     info = read_model(model)
     out = Path(out_dir)
@@ -116,7 +105,6 @@ def demo(model: str, seed: int = 7, out_dir: str = ".", backend: str = "onnx", h
     n = len(est)
     true_full, pde_full = scale * ds.u[0], scale * ds.u_hat[0]
     if scale != 1.0:  # the PDE observer on the scaled stream (exactly linear only for rd-exp and rd-pt)
-        from edge_runtime.observers import Classical
 
         obs = Classical(info)
         pde_full = np.concatenate([pde_full[:1], [obs.push(scale * ds.y[0, k])[0] for k in range(1, len(ds.t))]])

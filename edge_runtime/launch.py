@@ -7,11 +7,14 @@ the daemon through it.
 """
 from __future__ import annotations
 
+import json
 import signal
 import socket
 import subprocess
 import sys
 import time
+
+from edge_runtime.zenoh_transport import ConfigError, open_client
 
 CLI = [sys.executable, "-m", "edge_runtime.cli"]
 
@@ -50,7 +53,6 @@ class Process:
         """A client of the zenoh node this process listens on, retried while it comes up.
         `open_one(endpoint)`: how to open one try (default: a plain client transport);
         ConnectionError when the process ended or `timeout` passed first."""
-        from edge_runtime.zenoh_transport import ConfigError, open_client
 
         deadline = time.time() + timeout
         while True:
@@ -86,3 +88,63 @@ class Process:
         if self.proc.stderr is None or self.alive():
             return ""
         return self.proc.stderr.read()
+
+
+
+class Daemon(Process):
+    """An `edge-observer run` child started by `daemon()`: a Process with its `endpoint`,
+    `daemon_id`, `transport` (a zenoh client of it through that endpoint, open until `stop`;
+    None when not waited for) and `status()` (None when it does not answer)."""
+
+    def __init__(self, args: list[str], endpoint: str, daemon_id: str, prefix: str, **process_kw):
+        super().__init__(*args, **process_kw)
+        self.endpoint, self.daemon_id, self.prefix, self.transport = endpoint, daemon_id, prefix, None
+
+    def status(self, timeout: float = 2.0) -> dict | None:
+        for _, payload in self.transport.get(f"{self.prefix}/@status/{self.daemon_id}", timeout=timeout):
+            return json.loads(payload)
+        return None
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+        """Close the transport, then stop the process by its PID (`Process.stop`): its exit status."""
+        if self.transport is not None:
+            self.transport.close()
+            self.transport = None
+        return super().stop(sig, timeout)
+
+    def __enter__(self) -> "Daemon":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def daemon(model: str | None, *flags: str, daemon_id: str = "d", endpoint: str | None = None, connect: bool = False,
+           prefix: str = "edge-observer", wait: bool = True, timeout: float = 30.0, open_one=None,
+           **process_kw) -> Daemon:
+    """`edge-observer run [--model MODEL] -l ENDPOINT --id ID FLAGS...` as a child, returned once
+    its status answers: the one way the demo, the loopback network, the benchmarks and the tests
+    start a daemon.  `endpoint`: default a free loopback one; `connect`: `-e ENDPOINT` (a daemon
+    behind a router: the client goes through the router) instead of `-l`; `model` None: FLAGS
+    say it (`--model-dir`, `--config`); `wait` False: return at once, no client (a cluster
+    member that settles later, one that must be refused); `open_one`: how `transport` is opened
+    (`Process.client`); `process_kw`: `Process`'s (`stderr`, `env`, `cwd`, `argv`).
+    ConnectionError (with the end of its stderr, when piped) when it ends or `timeout` passes
+    first; it is stopped then."""
+    endpoint = endpoint or loopback_endpoint()
+    args = ["run", *(["--model", str(model)] if model is not None else []),
+            "-e" if connect else "-l", endpoint, "--id", daemon_id, *flags]
+    started = Daemon(args, endpoint, daemon_id, prefix, **process_kw)
+    if not wait:
+        return started
+    try:
+        started.transport = started.client(endpoint, timeout, open_one)
+        deadline = time.time() + timeout
+        while started.status(timeout=1.0) is None:  # listening, not yet serving its status
+            if not started.alive() or time.time() > deadline:
+                raise ConnectionError(f"daemon {daemon_id} did not serve its status")
+            time.sleep(0.1)
+        return started
+    except ConnectionError as e:
+        code = started.stop(signal.SIGKILL) if started.alive() else started.proc.returncode
+        raise ConnectionError(f"{e} (exit {code}): {started.stderr_text()[-300:]}") from None

@@ -34,11 +34,15 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.assurance import divergence
-from edge_runtime.logs import fields
-from sim.dataset import file_hash
 from edge_runtime.errors import rel_l2_whole_state
+from edge_runtime.logs import fields
 from edge_runtime.model import ModelError, ModelInfo, contract_io, read_model
 from edge_runtime.observers import push_many
+from edge_runtime.runner import OnnxRunner
+from edge_runtime.slot import ModelSlot
+from sim import BENCHMARKS
+from sim.dataset import file_hash
+from sim.generate import generate, generate_closed_loop
 
 PROBE_SEED, PROBE_INSTANCES = 424242, 2
 log = logging.getLogger("edge-observer")
@@ -64,8 +68,6 @@ def probe_set(benchmark: str, variant: str, closed_loop: bool = False):
     benchmark's probe instances (closed-loop ones, with the inputs after the measurements, for a
     closed-loop model; a parameter-varying benchmark's coefficients at frames 1..K), or None
     when the benchmark is not installed here."""
-    from sim import BENCHMARKS
-    from sim.generate import generate, generate_closed_loop
 
     if benchmark not in BENCHMARKS:
         return None
@@ -94,7 +96,6 @@ def probe_error(info: ModelInfo, runner) -> float | None:
 def gate(path: str | Path, serving: ModelInfo, threads: int = 1):
     """The candidate's (ModelInfo, OnnxRunner, probe error) once it passed; CandidateRefused
     with the reason otherwise."""
-    from edge_runtime.runner import OnnxRunner
 
     try:
         info = read_model(str(path))
@@ -144,8 +145,6 @@ class Canary:
     (promote, reason).  `slot`: the candidate's; `serving_slot`: the serving model's."""
 
     def __init__(self, slot, serving_slot, frames: int, margin: float, plants: int, source: str):
-        from edge_runtime.slot import ModelSlot
-
         self.slot, self.frames, self.margin, self.max_plants, self.source = slot, frames, margin, plants, source
         self.serving_slot = serving_slot
         self.judge_slot = ModelSlot(slot.info, None, "classical")
@@ -402,7 +401,6 @@ class ModelDir:
 
     def _try(self, path: Path, source: str) -> bool:
         """Gate `path`; True when it went to the daemon as a candidate (or a canary is busy)."""
-        from edge_runtime.slot import ModelSlot
 
         sha = file_sha256(path)
         serving = self.daemon.info

@@ -17,6 +17,7 @@ import numpy as np
 import sim
 from edge_runtime.control import coefficient_law_of, control_problem
 from edge_runtime.model import ModelInfo, read_model
+from edge_runtime.observers import RecurrentOnnx
 from edge_runtime.runner import OnnxRunner
 
 
@@ -66,8 +67,6 @@ class RoadObserver:
     the loop ends 5-150x lower (docs/closed-loop.md)."""
 
     def __init__(self, info: ModelInfo, threads: int = 1, anchored: bool = True):
-        from edge_runtime.observers import RecurrentOnnx
-
         if coefficient_law_of(info) is None:
             raise ValueError(f"{info.path.name}: the ramp-metered loop needs a recurrent model conditioned on the "
                              "road's rho_star, v_star, tau (arz-var)")

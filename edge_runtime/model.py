@@ -143,7 +143,7 @@ def _shape(node_arg) -> list:
 def make_session(source, threads: int = 1):
     """An onnxruntime CPU session with `threads` intra-op threads (one inter-op).  `source`: a
     ModelInfo (opened from the bytes read at load: the weights its sha256 names), bytes or a path."""
-    import onnxruntime as ort
+    import onnxruntime as ort  # only where a session is made: reading a model's metadata needs onnx alone
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads

@@ -1,5 +1,4 @@
 """Per-plant observers for the runtime, one small class each, all with the same face:
-
     push(y) -> list of estimates [nx, S] for the next frames (possibly none yet)
     reset(u_hat0=None)      start again from u_hat0 (default: the model's initial estimate)
 
@@ -23,8 +22,12 @@ import time
 
 import numpy as np
 
+from edge_runtime.channel import Bounds
 from edge_runtime.model import ModelInfo
 from edge_runtime.runner import OnnxRunner
+from sim import BENCHMARKS, make_benchmark
+from sim.base import VALUE_LIMIT
+from sim.simulate import StreamingObserver
 
 
 class _Base:
@@ -101,8 +104,6 @@ class RecurrentOnnx(_Base):
     def set_coeffs(self, values: np.ndarray) -> dict:
         out = super().set_coeffs(values)
         if self.anchored:
-            from sim import make_benchmark
-
             t0 = time.perf_counter()
             bench = make_benchmark(self.info.benchmark, self.info.meta["variant"], **coeff_kwargs(self.info, self.coeffs))
             eq = bench.default_initial_estimate(1).astype(np.float32)
@@ -174,7 +175,6 @@ class WindowOnnx(_Base):
 @functools.lru_cache(maxsize=None)
 def _shared_benchmark(name: str, variant: str):
     """One benchmark object (and its propagator caches) for every plant of a model."""
-    from sim import make_benchmark
 
     return make_benchmark(name, variant)
 
@@ -182,8 +182,6 @@ def _shared_benchmark(name: str, variant: str):
 def value_bounds(info: ModelInfo):
     """The plausible states and measurements of the model's benchmark (sim's bounds; sim's
     generic limit for a benchmark this install does not have)."""
-    from edge_runtime.channel import Bounds
-    from sim.base import VALUE_LIMIT
 
     try:
         bench = _shared_benchmark(info.benchmark, info.meta["variant"])
@@ -223,8 +221,6 @@ def stream_initial_estimate(info: ModelInfo, y, observer=None, coeffs=None) -> n
         bench = _shared_benchmark(info.benchmark, info.meta["variant"])
         own = observer is None and coeffs is not None and bool(info.coeff_names)
         if own:
-            from sim import make_benchmark
-
             bench = observer = make_benchmark(info.benchmark, info.meta["variant"], **coeff_kwargs(info, coeffs))
     except Exception:  # noqa: BLE001 - a model of a benchmark this install does not have (or refuses these coefficients)
         return info.initial_estimate()
@@ -244,8 +240,6 @@ class Classical(_Base):
     """The PDE observer itself (sim's streaming form), as a backend without a neural model."""
 
     def __init__(self, info: ModelInfo):
-        from sim.simulate import StreamingObserver
-
         super().__init__(info)
         # a parameter-varying plant gets its own benchmark with its first coefficients (set_coeffs)
         self.bench = None if info.coeff_names else _shared_benchmark(info.benchmark, info.meta["variant"])
@@ -257,7 +251,6 @@ class Classical(_Base):
         next step; the stream keeps its state, measurement and clock.  Coefficients sim refuses
         (ValueError: a kernel that does not converge, arz-var's field that varies along x)
         change nothing."""
-        from sim import make_benchmark
 
         coeffs = self._coeff_array(values)
         kw = coeff_kwargs(self.info, coeffs)
@@ -275,7 +268,6 @@ class Classical(_Base):
     def _gains(self, kw: dict, coeffs: np.ndarray):
         """(what the cost is called, (p1 [1, nx], p10 [1])): the kernel solve (sim); (None, None)
         where the gains are closed form in the coefficients (arz-var: the benchmark computes them)."""
-        from sim import BENCHMARKS, make_benchmark
 
         if not BENCHMARKS[self.info.benchmark].kernel_gains:  # decided by the class: nothing built twice
             return None, None

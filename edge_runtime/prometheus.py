@@ -23,6 +23,7 @@ from __future__ import annotations
 import collections
 import ipaddress
 import logging
+import socket
 import threading
 import time
 from socketserver import ThreadingMixIn
@@ -293,8 +294,6 @@ class MetricsServer:
     """The scrape endpoint of one daemon: `MetricsServer(daemon, "127.0.0.1:9464").close()`."""
 
     def __init__(self, daemon, address: str, plant_limit: int = PLANT_LIMIT):
-        import socket
-
         self.host, self.port = parse_address(address)
         if beyond_loopback(self.host):
             log.warning("--metrics %s: the metrics listen beyond this machine (%s is not a loopback address); "

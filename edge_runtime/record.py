@@ -15,6 +15,7 @@ import threading
 import time
 
 from edge_runtime.keys import KeySpace
+from sim.frames import frame_seq
 from sim.recording import RecordingWriter
 
 RECORDED = ("y", "estimate", "monitor", "reset", "truth")
@@ -78,8 +79,6 @@ class Recorder:
             self.wake.clear()
 
     def _drain(self) -> None:
-        from sim.frames import frame_seq
-
         while self.queue:
             log_time, key, plant, suffix, payload = self.queue.popleft()
             self.writer.write(key, plant, suffix, payload, log_time, frame_seq(payload) if len(payload) >= 16 else 0)

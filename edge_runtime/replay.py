@@ -1,6 +1,7 @@
 """`edge-observer replay`: publish one dataset instance as a sensor would."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import NamedTuple
@@ -9,6 +10,8 @@ import numpy as np
 
 from edge_runtime.keys import KeySpace
 from edge_runtime.protocol import encode_frame
+from sim import BENCHMARKS, make_benchmark
+from sim.simulate import simulate
 
 MIN_RATE, MAX_RATE = 1e-3, 1e6  # frames per second: one frame per 1000 s at the slowest
 # zenoh keeps the order of samples on one key, not across keys (the daemon's y and coeffs
@@ -60,10 +63,7 @@ def drifted(dataset, instance: int, rate: float, seed: int = 0, every: int = 1):
     (relative change per sqrt(second), the benchmark's `drift_path`: rd-var's lam), plant and
     exact-gain observer re-simulated from the same initial states: a dataset of one instance
     whose `coeffs` are [1, K+1, nx, P]."""
-    import dataclasses
 
-    from sim import BENCHMARKS, make_benchmark
-    from sim.simulate import simulate
 
     if getattr(dataset, "coeffs", None) is None:
         raise ValueError(f"--drift: {dataset.benchmark} data have no coefficients to drift")

@@ -67,7 +67,7 @@ class RerunSink:
         self._submit(self._command, *args)
 
     def _init(self, info, save, connect, app_id):
-        import rerun as rr
+        import rerun as rr  # only when a Rerun sink is asked for (the SDK takes ~0.6 s to import)
 
         self.rr, self.info = rr, info
         self.rec = rr.RecordingStream(app_id)
@@ -88,7 +88,7 @@ class RerunSink:
         truth, published estimate, neural and PDE observer, and over time the divergence,
         the estimate's source (0 neural, 1 PDE observer) and the errors; in a closed loop, U: as applied (the
         frame's inputs, a closed-loop model's) and as commanded (`--control`'s)."""
-        import rerun.blueprint as rrb
+        import rerun.blueprint as rrb  # (as above)
 
         def plant_views(origin, name):
             return rrb.Vertical(rrb.Spatial2DView(origin=origin, name=f"{name}: profiles",

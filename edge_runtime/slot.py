@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge_runtime.assurance import AssuranceConfig, Shadow
+from edge_runtime.gains import GainsRunner, read_gains
 from edge_runtime.model import ModelInfo
 from edge_runtime.observers import Classical, make_observer
 from edge_runtime.runner import OnnxRunner
+from sim import BENCHMARKS
 
 
 @dataclass
@@ -37,8 +39,6 @@ class ModelSlot:
         """A slot with its own runner (`threads` intra-op threads), unless one is given; the
         neural-gains backend opens the gains model `gains` (default: `<benchmark>-gains`)."""
         if backend == "neural-gains":
-            from edge_runtime.gains import GainsRunner
-
             return cls(info, None, backend, hop, assurance, GainsRunner(cls.check_gains(info, gains), threads))
         if backend == "onnx" and runner is None:
             runner = OnnxRunner(info, threads=threads)
@@ -49,12 +49,10 @@ class ModelSlot:
         """The gains model (`edge_runtime.gains.GainsInfo`) the neural-gains backend would run for
         `info`'s plants, or ValueError: the model takes no coefficients, the gains model does not
         load or does not fit its grid and coefficients."""
-        from edge_runtime.gains import read_gains
 
         if not info.coeff_names:
             raise ValueError(f"--backend neural-gains serves parameter-varying plants: {info.path.name} takes no "
                              "coefficients")
-        from sim import BENCHMARKS
 
         if info.benchmark in BENCHMARKS and not BENCHMARKS[info.benchmark].kernel_gains:
             raise ValueError(f"--backend neural-gains: {info.benchmark}'s observer gains are closed form in its "

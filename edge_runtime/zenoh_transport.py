@@ -22,7 +22,7 @@ class ConfigError(ValueError):
 
 
 def build_config(config_file: str | None = None, listen=(), connect=(), mode: str | None = None):
-    import zenoh
+    import zenoh  # here and below: the in-process harnesses and `--help` never load zenoh
 
     try:
         conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
@@ -62,7 +62,7 @@ def lease_seconds(conf) -> float:
 def open_client(endpoint: str, timeout: float = 20.0) -> "ZenohTransport":
     """A client of the zenoh node listening on `endpoint`, retried until it is up (a process
     just started) or `timeout` seconds have passed (ConfigError then)."""
-    import zenoh
+    import zenoh  # (see build_config)
 
     deadline = time.time() + timeout
     while True:
@@ -76,7 +76,7 @@ def open_client(endpoint: str, timeout: float = 20.0) -> "ZenohTransport":
 
 def open_session(conf):
     """A raw zenoh session (the router's)."""
-    import zenoh
+    import zenoh  # (see build_config)
 
     try:
         return zenoh.open(conf)
@@ -93,7 +93,7 @@ class ZenohTransport:
     Subscriber and liveliness callbacks run on zenoh's threads."""
 
     def __init__(self, session):
-        import zenoh
+        import zenoh  # (see build_config)
 
         self.session, self._put_kind = session, zenoh.SampleKind.PUT
 

@@ -26,18 +26,13 @@ def loopback_daemon(model: str, daemon_id: str, *args: str):
     it exited 0."""
     import subprocess
 
-    from edge_runtime.launch import Process, loopback_endpoint
+    from edge_runtime.launch import daemon
 
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", model, "-l", endpoint, "--id", daemon_id, *args, stderr=subprocess.PIPE)
+    d = daemon(model, *args, daemon_id=daemon_id, stderr=subprocess.PIPE)
     try:
-        client = daemon.client(endpoint)
-        try:
-            yield endpoint, client
-        finally:
-            client.close()
+        yield d.endpoint, d.transport
     finally:
-        assert daemon.stop() == 0
+        assert d.stop() == 0
 
 
 def replay_collecting(client, endpoint: str, dataset, plant: str, frames: int, daemon_id: str, *replay_args) -> tuple:

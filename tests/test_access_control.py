@@ -12,7 +12,7 @@ import pytest
 from helpers import wait_for
 
 from edge_runtime.errors import rel_l2_global
-from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.launch import Process, daemon, loopback_endpoint
 from edge_runtime.protocol import decode_frame, encode_frame
 
 zenoh = pytest.importorskip("zenoh")
@@ -37,8 +37,8 @@ def test_only_the_daemon_publishes_estimates(tmp_path):
     (tmp_path / "credentials.txt").write_text(
         f"sensor:{_password('sensor.json5')}\nconsumer:{_password('consumer.json5')}\n")
     endpoint = loopback_endpoint()
-    proc = Process("run", "--model", "rd-exp-recurrent", "-c", str(CONFIGS / "daemon-acl.json5"), "-l", endpoint,
-                   "--id", "acl", cwd=tmp_path, stderr=subprocess.PIPE)
+    proc = daemon("rd-exp-recurrent", "-c", str(CONFIGS / "daemon-acl.json5"), daemon_id="acl", endpoint=endpoint,
+                  wait=False, cwd=tmp_path, stderr=subprocess.PIPE)  # reached below with a user's credentials
     sessions = []
     try:
         consumer = proc.client(endpoint, open_one=lambda ep: client("consumer.json5", ep))
@@ -95,9 +95,9 @@ def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(t
         sensor = client("sensor.json5", endpoint)
         sessions += [consumer, sensor]
         for d in ("dA", "dB"):
-            procs[d] = Process("run", "--model", "rd-exp-recurrent", "--cluster", "--cluster-warmup", "0.2",
-                               "-c", str(CONFIGS / "cluster-daemon.json5"), "-e", endpoint, "--id", d,
-                               "--log-every", "3600", cwd=tmp_path)
+            procs[d] = daemon("rd-exp-recurrent", "--cluster", "--cluster-warmup", "0.2", "-c",
+                              str(CONFIGS / "cluster-daemon.json5"), "--log-every", "3600", daemon_id=d,
+                              endpoint=endpoint, connect=True, wait=False, cwd=tmp_path)
         assert wait_for(lambda: all((s := status(d)) and s["cluster"]["serving"] and s["cluster"]["members"] == ["dA", "dB"]
                                     for d in ("dA", "dB")), timeout=30)
         token = sensor.liveliness().declare_token("edge-observer/@cluster/evil")  # refused by the router

@@ -12,7 +12,7 @@ import pytest
 from edge_runtime.control import ControlSink
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import CLI, Process, loopback_endpoint
+from edge_runtime.launch import CLI, daemon
 from edge_runtime.model import read_model
 from edge_runtime.observers import Classical
 from edge_runtime.protocol import encode_frame
@@ -116,28 +116,23 @@ def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
     contract): rd-exp, open-loop unstable (x3,000 in 0.5 s), decays; every input the plant
     applied answered one of its frames; forged inputs from a third party are refused."""
     info = models["rd-exp"]
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", str(info.path), "--backend", "classical", "--control", "-l", endpoint,
-                     "--id", "loop", "--stale-after", "60", "--rerun-save", str(tmp_path / "loop.rrd"),
-                     stderr=subprocess.PIPE)
+    d = daemon(str(info.path), "--backend", "classical", "--control", "--stale-after", "60", "--rerun-save",
+               str(tmp_path / "loop.rrd"), daemon_id="loop", stderr=subprocess.PIPE)
+    endpoint, client = d.endpoint, d.transport
     try:
-        client = daemon.client(endpoint)
-        try:
-            out = tmp_path / "traj.json"
-            plant = subprocess.Popen([*CLI, "plant", "--benchmark", "rd-exp", "--plant", "p", "--seed", "3",
-                                      "--rate", "100", "--horizon", "0.5", "-e", endpoint, "--out", str(out)],
-                                     stdout=subprocess.PIPE, text=True)
-            deadline = time.time() + 60
-            while plant.poll() is None and time.time() < deadline:  # not seqs the plant sent, all along
-                for seq in range(10**6, 10**6 + 20):
-                    client.put("edge-observer/p/u", encode_frame(seq, 0.0, [1e4]))
-                time.sleep(0.05)
-            assert plant.wait(60) == 0
-            status = json.loads(client.get("edge-observer/@status/loop")[0][1])
-        finally:
-            client.close()
+        out = tmp_path / "traj.json"
+        plant = subprocess.Popen([*CLI, "plant", "--benchmark", "rd-exp", "--plant", "p", "--seed", "3",
+                                  "--rate", "100", "--horizon", "0.5", "-e", endpoint, "--out", str(out)],
+                                 stdout=subprocess.PIPE, text=True)
+        deadline = time.time() + 60
+        while plant.poll() is None and time.time() < deadline:  # not seqs the plant sent, all along
+            for seq in range(10**6, 10**6 + 20):
+                client.put("edge-observer/p/u", encode_frame(seq, 0.0, [1e4]))
+            time.sleep(0.05)
+        assert plant.wait(60) == 0
+        status = d.status()
     finally:
-        assert daemon.stop() == 0
+        assert d.stop() == 0
     traj = json.loads(out.read_text())
     # stabilised: the open loop grows x3,000 in 0.5 s; the loop's transient depends on its latency
     # (this machine under load), so: far below that, and decaying at the end
@@ -261,12 +256,12 @@ def test_under_access_control_only_the_daemon_puts_u(models, tmp_path):
     from test_access_control import CONFIGS, _password, client
 
     (tmp_path / "credentials.txt").write_text(f"sensor:{_password('sensor.json5')}\n")
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", str(models["rd-exp"].path), "--backend", "classical", "--control",
-                     "-c", str(CONFIGS / "daemon-acl.json5"), "-l", endpoint, "--id", "acl", "--stale-after", "60",
-                     cwd=tmp_path, stderr=subprocess.PIPE)
+    d = daemon(str(models["rd-exp"].path), "--backend", "classical", "--control", "-c",
+               str(CONFIGS / "daemon-acl.json5"), "--stale-after", "60", daemon_id="acl", wait=False, cwd=tmp_path,
+               stderr=subprocess.PIPE)  # its status is the consumers' to query: reached as a sensor below
+    endpoint = d.endpoint
     try:
-        forger = daemon.client(endpoint, open_one=lambda ep: client("sensor.json5", ep))
+        forger = d.client(endpoint, open_one=lambda ep: client("sensor.json5", ep))
         try:
             out = tmp_path / "traj.json"
             plant = subprocess.Popen([*CLI, "plant", "--benchmark", "rd-exp", "--plant", "p", "--rate", "100",
@@ -281,7 +276,7 @@ def test_under_access_control_only_the_daemon_puts_u(models, tmp_path):
         finally:
             forger.close()
     finally:
-        assert daemon.stop() == 0
+        assert d.stop() == 0
     traj = json.loads(out.read_text())
     # (open loop: x600 in 0.4 s; forged inputs of 1e4 would blow it up)
     assert traj["u_applied"] >= 250 and traj["u_refused"] == 0 and traj["norm_ratio"] < 5.0, \

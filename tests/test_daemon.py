@@ -1,7 +1,6 @@
 """The daemon end to end, in subprocesses on loopback: replay in, our own subscriber out."""
 import collections
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -10,11 +9,10 @@ import numpy as np
 import pytest
 from helpers import wait_for
 
-from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.launch import daemon
 from edge_runtime.model import read_model
 from edge_runtime.observers import make_observer
 from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.zenoh_transport import build_config
 from sim.dataset import load, save
 from sim.generate import generate
 
@@ -32,21 +30,13 @@ class Daemon:
     """The daemon as a subprocess (torch made unimportable), stopped by its PID."""
 
     def __init__(self, model_path, tmp_path, *extra):
-        self.endpoint = loopback_endpoint()
         self.rrd = tmp_path / "rec.rrd"
-        self.proc = Process("run", "--model", str(model_path), "-l", self.endpoint, "--id", "test",
-                            "--rerun-save", str(self.rrd), *extra, argv=[sys.executable, "-c", NO_TORCH],
-                            stderr=subprocess.PIPE)
-        try:  # a raw zenoh client: these tests check the daemon over zenoh itself
-            self.session = self.proc.client(self.endpoint, open_one=lambda ep: zenoh.open(build_config(None, [], [ep], "client")))
-        except ConnectionError:
-            self.proc.stop(signal.SIGKILL)
-            raise
+        self.proc = daemon(str(model_path), "--rerun-save", str(self.rrd), *extra, daemon_id="test",
+                           argv=[sys.executable, "-c", NO_TORCH], stderr=subprocess.PIPE)
+        self.endpoint = self.proc.endpoint
+        self.session = self.proc.transport.session  # raw zenoh: these tests check the daemon over zenoh itself
         self.estimates = collections.defaultdict(list)
         self.sub = self.session.declare_subscriber("edge-observer/*/estimate", self._collect)
-        deadline = time.time() + 20
-        while time.time() < deadline and not self.status():
-            time.sleep(0.2)
 
     def _collect(self, sample):
         plant = str(sample.key_expr).split("/")[1]
@@ -63,8 +53,7 @@ class Daemon:
 
     def stop(self):
         self.sub.undeclare()
-        self.session.close()
-        return self.proc.stop()
+        return self.proc.stop()  # (its transport holds the session)
 
 
 

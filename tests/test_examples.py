@@ -6,9 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from helpers import wait_for
 
-from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.launch import daemon
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
 
@@ -27,18 +26,15 @@ def test_the_observer_in_your_own_loop():
 
 
 def test_your_own_sensor_and_consumer_around_a_daemon():
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "ex", "--stale-after", "60")
+    d = daemon("rd-exp-recurrent", "--stale-after", "60", daemon_id="ex")
+    endpoint = d.endpoint
     try:
-        client = daemon.client(endpoint)
-        assert wait_for(lambda: client.get("edge-observer/@status/ex", timeout=1.0), 30)
-        client.close()
         consumer = script("own_consumer.py", "-e", endpoint, "--plant", "tank", "--count", "50")
         sensor = script("own_sensor.py", "-e", endpoint, "--plant", "tank", "--frames", "400")
         s_out, s_err = sensor.communicate(timeout=120)
         c_out, c_err = consumer.communicate(timeout=60)
     finally:
-        daemon.stop()
+        d.stop()
     assert sensor.returncode == 0 and "sent 400 frames" in s_out, s_err
     assert consumer.returncode == 0, c_err
     lines = [x for x in c_out.splitlines() if x.startswith("edge-observer/tank/estimate seq ")]

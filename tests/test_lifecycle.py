@@ -178,11 +178,12 @@ def test_the_admin_key_is_refused_to_a_sensor_under_access_control(tmp_path):
     (tmp_path / "credentials.txt").write_text(
         f"sensor:{_password('sensor.json5')}\nconsumer:{_password('consumer.json5')}\n"
         f"admin:{_password('admin.json5')}\n")
-    from edge_runtime.launch import Process, loopback_endpoint
+    from edge_runtime.launch import daemon, loopback_endpoint
 
     endpoint = loopback_endpoint()
-    proc = Process("run", "--model-dir", str(folder), "-c", str(CONFIGS / "daemon-acl.json5"), "-l", endpoint,
-                   "--id", "acl", "--model-poll", "3600", cwd=tmp_path, stderr=subprocess.PIPE)
+    proc = daemon(None, "--model-dir", str(folder), "-c", str(CONFIGS / "daemon-acl.json5"), "--model-poll", "3600",
+                  daemon_id="acl", endpoint=endpoint, wait=False, cwd=tmp_path,
+                  stderr=subprocess.PIPE)  # reached below with a user's credentials
     sessions = []
     try:
         consumer = proc.client(endpoint, open_one=lambda ep: client("consumer.json5", ep))
@@ -211,7 +212,7 @@ def test_a_swap_on_loopback_while_a_replay_streams(tmp_path):
     the folder mid-stream: promoted, and every frame published without a restart."""
     from sim.dataset import save
 
-    from edge_runtime.launch import CLI, Process, loopback_endpoint
+    from edge_runtime.launch import CLI, daemon, loopback_endpoint
 
     info = read_model(SERVING)
     folder = tmp_path / "models"
@@ -221,8 +222,8 @@ def test_a_swap_on_loopback_while_a_replay_streams(tmp_path):
     ds = generate("rd-exp", 1, seed=8, progress=False)
     save(ds, data)
     endpoint = loopback_endpoint()
-    proc = Process("run", "--model-dir", str(folder), "-l", endpoint, "--id", "swap", "--model-poll", "0.1",
-                   "--canary-frames", "20", "--stale-after", "60", stderr=subprocess.PIPE)
+    proc = daemon(None, "--model-dir", str(folder), "--model-poll", "0.1", "--canary-frames", "20", "--stale-after",
+                  "60", daemon_id="swap", endpoint=endpoint, wait=False, stderr=subprocess.PIPE)
     try:
         client = proc.client(endpoint)
         try:

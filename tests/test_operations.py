@@ -254,6 +254,7 @@ def test_one_daemon_under_a_fake_systemd_with_metrics_and_json_logs(tmp_path):
     data = tmp_path / "one.npz"
     save(generate("rd-exp", 1, seed=5, progress=False), data)
     env = dict(os.environ, NOTIFY_SOCKET=fake.path, WATCHDOG_USEC="1000000")
+    # not launch.daemon: the file alone says its id and endpoint (flags would override what it checks)
     proc = Process("run", "--config", str(conf), stderr=subprocess.PIPE, env=env)
     try:
         assert fake.until("READY=1"), "no READY"

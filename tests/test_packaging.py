@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from helpers import wait_for
 
-from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.launch import daemon
 from edge_runtime.model import shipped_models
 
 ROOT = Path(__file__).parents[1]
@@ -81,22 +81,17 @@ def test_the_wheel_runs_in_a_fresh_venv_without_torch(wheel, tmp_path):
     save(short, data)
     assert load(data).y.shape[1] == 21  # frame 0 and 20 measured frames
 
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "wheel",
-                     argv=[str(cli)], cwd=tmp_path, env=env, stderr=subprocess.PIPE)
+    d = daemon("rd-exp-recurrent", daemon_id="wheel", argv=[str(cli)], cwd=tmp_path, env=env, stderr=subprocess.PIPE)
+    endpoint, client = d.endpoint, d.transport
     try:
-        client = daemon.client(endpoint)
-        try:
-            got = []
-            client.subscribe("edge-observer/w1/estimate", lambda k, v: got.append(v))
-            r = subprocess.run([str(cli), "replay", str(data), "--instance", "0", "--plant", "w1", "-e", endpoint,
-                                "--rate", "100"], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
-            assert r.returncode == 0 and "20 frames sent" in r.stdout, r.stderr[-1000:]
-            assert wait_for(lambda: len(got) == 20), len(got)
-        finally:
-            client.close()
+        got = []
+        client.subscribe("edge-observer/w1/estimate", lambda k, v: got.append(v))
+        r = subprocess.run([str(cli), "replay", str(data), "--instance", "0", "--plant", "w1", "-e", endpoint,
+                            "--rate", "100"], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
+        assert r.returncode == 0 and "20 frames sent" in r.stdout, r.stderr[-1000:]
+        assert wait_for(lambda: len(got) == 20), len(got)
     finally:
-        assert daemon.stop() == 0  # stopped by its PID
+        assert d.stop() == 0  # stopped by its PID
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed here")

@@ -51,18 +51,15 @@ def test_the_watchdog_holds_the_safe_input_when_the_daemon_dies():
     import tempfile
     from pathlib import Path
 
-    from helpers import wait_for
 
-    from edge_runtime.launch import CLI, Process, loopback_endpoint
+    from edge_runtime import launch
+    from edge_runtime.launch import CLI
 
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", "rd-exp-recurrent-control", "--control", "-l", endpoint, "--id", "wd",
-                     "--stale-after", "60", stderr=subprocess.PIPE)
+    daemon = launch.daemon("rd-exp-recurrent-control", "--control", "--stale-after", "60", daemon_id="wd",
+                           stderr=subprocess.PIPE)
+    endpoint = daemon.endpoint
     out = Path(tempfile.mkdtemp()) / "traj.json"
     try:
-        client = daemon.client(endpoint)
-        assert wait_for(lambda: client.get("edge-observer/@status/wd"), 30)
-        client.close()
         plant = subprocess.Popen([*CLI, "plant", "--benchmark", "rd-exp", "--plant", "p", "--rate", "200",
                                   "--horizon", "0.75", "--hold-timeout", "0.05", "-e", endpoint, "--out", str(out)],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

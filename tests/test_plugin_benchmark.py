@@ -143,7 +143,7 @@ def test_a_plugin_benchmark_closes_a_loop_over_loopback(tmp_path):
     import os
     import subprocess
 
-    from edge_runtime.launch import CLI, Process, loopback_endpoint
+    from edge_runtime.launch import CLI, daemon
     from heat_benchmark import HeatLoop
     from sim.closed_loop import simulate_loop
     from sim.generate import generate_closed_loop
@@ -168,16 +168,14 @@ def test_a_plugin_benchmark_closes_a_loop_over_loopback(tmp_path):
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-heat-plugin\nVersion: 0.1\n")
     (dist / "entry_points.txt").write_text(f"[{sim.ENTRY_POINT_GROUP}]\ntoy-heat-loop = heat_benchmark:HeatLoop\n")
     env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{Path(__file__).parent / 'plugins'}"}
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", str(path), "--backend", "classical", "--control", "-l", endpoint, "--id", "heat",
-                     "--stale-after", "60", env=env, stderr=subprocess.PIPE)
+    d = daemon(str(path), "--backend", "classical", "--control", "--stale-after", "60", daemon_id="heat", env=env,
+               stderr=subprocess.PIPE)
     try:
-        daemon.client(endpoint).close()  # up
         r = subprocess.run([*CLI, "plant", "--benchmark", "toy-heat-loop", "--plant", "p", "--seed", "3", "--rate", "50",
-                            "-e", endpoint, "--out", str(tmp_path / "traj.json")], capture_output=True, text=True,
+                            "-e", d.endpoint, "--out", str(tmp_path / "traj.json")], capture_output=True, text=True,
                            env=env, timeout=120)
     finally:
-        assert daemon.stop() == 0
+        assert d.stop() == 0
     assert r.returncode == 0, r.stderr[-800:]
     traj = json.loads((tmp_path / "traj.json").read_text())
     assert traj["frames"] == bench.closed_loop_frames and traj["u_applied"] >= 0.9 * traj["frames"], traj["u_applied"]

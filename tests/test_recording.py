@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from edge_runtime.launch import CLI, Process, loopback_endpoint
+from edge_runtime.launch import CLI, Process, daemon
 from edge_runtime.protocol import encode_frame
 from edge_runtime.record import Recorder
 from edge_runtime.testing.memory_bus import MemoryBus
@@ -72,11 +72,10 @@ def test_record_a_replay_on_loopback_then_info_and_label(tmp_path):
     ds = generate("rd-exp", 1, seed=6, overrides={"steps_per_frame": 1}, progress=False)
     data = tmp_path / "one.npz"
     save(ds, data)
-    endpoint = loopback_endpoint()
-    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "d", "--stale-after", "60")
+    d = daemon("rd-exp-recurrent", "--stale-after", "60", daemon_id="d")
+    endpoint = d.endpoint
     recorder = None
     try:
-        daemon.client(endpoint).close()  # up
         recorder = Process("record", "--out", str(tmp_path / "field.mcap"), "-e", endpoint, stderr=subprocess.PIPE)
         time.sleep(1.5)  # subscribed (the recorder asks the daemon's status first)
         r = subprocess.run([*CLI, "replay", str(data), "--instance", "0", "--plant", "p1", "--truth", "-e", endpoint,
@@ -86,7 +85,7 @@ def test_record_a_replay_on_loopback_then_info_and_label(tmp_path):
     finally:
         if recorder is not None:
             assert recorder.stop() == 0  # SIGTERM: the queue is written, the file closed
-        assert daemon.stop() == 0
+        assert d.stop() == 0
     rec = recording.read(tmp_path / "field.mcap")
     y = [p for _, _, plant, sfx, p in rec.messages if (plant, sfx) == ("p1", "y")]
     assert y == [encode_frame(k, float(ds.t[k]), ds.y[0, k]) for k in range(1, len(ds.t))]  # bit for bit

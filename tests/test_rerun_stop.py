@@ -4,21 +4,13 @@ logs that it streams there, and SIGTERM ends it (exit 0) within the sink's bound
 import subprocess
 import time
 
-from helpers import wait_for
-
-from edge_runtime.launch import Process, free_port, loopback_endpoint
+from edge_runtime.launch import daemon, free_port
 
 
 def test_a_stop_with_no_viewer_listening_ends_in_bounded_time():
     url = f"rerun+http://127.0.0.1:{free_port()}/proxy"
-    endpoint = loopback_endpoint()
-    proc = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "nv", "--rerun-connect", url,
-                   stderr=subprocess.PIPE)
-    client = proc.client(endpoint, timeout=60)
-    try:
-        assert wait_for(lambda: client.get("edge-observer/@status/nv"), 60)  # serving (the SDK waited at start)
-    finally:
-        client.close()
+    proc = daemon("rd-exp-recurrent", "--rerun-connect", url, daemon_id="nv", timeout=60,
+                  stderr=subprocess.PIPE)  # serving (the SDK waited at start)
     t0 = time.monotonic()
     rc = proc.stop(timeout=30)
     took = time.monotonic() - t0

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from edge_runtime import launch
 from edge_runtime.launch import Process, loopback_endpoint
 from edge_runtime.protocol import decode_frame, encode_frame
 from edge_runtime.zenoh_transport import build_config
@@ -26,7 +27,9 @@ def test_clients_meet_at_the_router():
     daemon = sensor = consumer = None
     try:
         sensor = router.client(endpoint, open_one=_raw_client)
-        daemon = Process("run", "--model", "rd-exp-recurrent", "-m", "client", "-e", endpoint, "--id", "behind-router")
+        # not waited for: the wait below is the check (its status reached through the router)
+        daemon = launch.daemon("rd-exp-recurrent", "-m", "client", daemon_id="behind-router", endpoint=endpoint,
+                               connect=True, wait=False)
         consumer = router.client(endpoint, open_one=_raw_client)
         got = []
         sub = consumer.declare_subscriber("edge-observer/a/estimate", lambda s: got.append(decode_frame(s.payload.to_bytes())))

@@ -188,3 +188,26 @@ def test_the_runtime_names_no_benchmark():
         found += [f"{path.name}:{n.lineno}: {n.value!r}" for n in _code_strings(tree)
                   if any(n.value == b or n.value.startswith(b + "-") for b in sim.BENCHMARKS)]
     assert found == []
+
+
+def test_the_runtime_imports_inside_a_function_only_where_a_comment_says_why():
+    """Issue 35: lazy imports without a circle to justify them (daemon.py re-imported what its
+    top imports).  An import inside a function says why on its line or the line above, or its
+    module's (function's) docstring states the rule ("Imports inside ..." / "Imports here ...")."""
+    import ast
+
+    unexplained = []
+    for path in sorted((Path(__file__).parents[1] / "edge_runtime").rglob("*.py")):
+        lines = path.read_text().splitlines()
+        tree = ast.parse("\n".join(lines))
+        module_rule = any(w in (ast.get_docstring(tree) or "") for w in ("Imports inside", "Imports here"))
+        for fn in ast.walk(tree):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            rule = module_rule or any(w in (ast.get_docstring(fn) or "") for w in ("Imports inside", "Imports here"))
+            for node in ast.walk(fn):
+                if isinstance(node, (ast.Import, ast.ImportFrom)) and not rule:
+                    said = "#" in lines[node.lineno - 1] or lines[node.lineno - 2].strip().startswith("#")
+                    if not said:
+                        unexplained.append(f"{path.name}:{node.lineno}")
+    assert unexplained == []

@@ -15,7 +15,7 @@ from test_access_control import CONFIGS, _password, client
 from edge_runtime.cli import main
 from edge_runtime.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.launch import daemon, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame
 
@@ -40,8 +40,8 @@ def test_a_sensor_puts_only_its_own_plants_and_consumers_query_status_wildcards(
         f"sensor:{_password('sensor.json5')}\nsensor-b:{_password('sensor-b.json5')}\n"
         f"consumer:{_password('consumer.json5')}\n")
     endpoint = loopback_endpoint()
-    proc = Process("run", "--model", "rd-exp-recurrent", "-c", str(CONFIGS / "daemon-acl.json5"), "-l", endpoint,
-                   "--id", "acl", cwd=tmp_path, stderr=subprocess.PIPE)
+    proc = daemon("rd-exp-recurrent", "-c", str(CONFIGS / "daemon-acl.json5"), daemon_id="acl", endpoint=endpoint,
+                  wait=False, cwd=tmp_path, stderr=subprocess.PIPE)  # reached below with a user's credentials
     sessions = []
     try:
         consumer = proc.client(endpoint, open_one=lambda ep: client("consumer.json5", ep))

@@ -3,9 +3,7 @@ daemon it says so and exits 1."""
 import subprocess
 import time
 
-from helpers import wait_for
-
-from edge_runtime.launch import CLI, Process, loopback_endpoint
+from edge_runtime.launch import CLI, daemon, loopback_endpoint
 from edge_runtime.model import read_model
 from edge_runtime.protocol import encode_frame
 from edge_runtime.watch import render
@@ -13,21 +11,17 @@ from edge_runtime.watch import render
 
 def test_watch_shows_the_daemon_and_its_plants():
     info = read_model("rd-exp-recurrent")
-    endpoint = loopback_endpoint()
     # a deadline no loaded machine misses: the health shown is the daemon's, not the machine's load
-    daemon = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "w1", "--stale-after", "60",
-                     "--deadline", "5")
+    d = daemon("rd-exp-recurrent", "--stale-after", "60", "--deadline", "5", daemon_id="w1")
+    endpoint, client = d.endpoint, d.transport
     try:
-        client = daemon.client(endpoint)
-        assert wait_for(lambda: client.get("edge-observer/@status/w1", timeout=1.0), 30)
         for k in range(1, 41):
             client.put("edge-observer/tank/y", encode_frame(k, k * info.h, [0.2]))
             time.sleep(0.002)
         client.put("edge-observer/tank/y", b"junk")  # one rejection
         r = subprocess.run([*CLI, "watch", "-e", endpoint, "--once"], capture_output=True, text=True, timeout=60)
-        client.close()
     finally:
-        daemon.stop()
+        d.stop()
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     assert lines[0].startswith("daemon w1: ok, rd-exp-recurrent (onnx), 1 plants")

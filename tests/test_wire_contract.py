@@ -61,20 +61,16 @@ def test_run_says_where_it_listens_and_what_a_sensor_puts_where(tmp_path):
     """0.4's `run` printed one line: no endpoints, no key, no frame width."""
     import subprocess
 
-    from edge_runtime.launch import Process, free_port, loopback_endpoint
+    from edge_runtime.launch import daemon, free_port
 
-    endpoint, port = loopback_endpoint(), free_port()
-    p = Process("run", "--model", "rd-exp-recurrent", "-l", endpoint, "--id", "hello", "--plant", "tank",
-                "--metrics", f"127.0.0.1:{port}", stderr=subprocess.PIPE)
+    import time
+
+    port = free_port()
+    p = daemon("rd-exp-recurrent", "--plant", "tank", "--metrics", f"127.0.0.1:{port}", daemon_id="hello",
+               stderr=subprocess.PIPE)  # started: its status answers
+    endpoint = p.endpoint
     try:
-        import time
-
-        from helpers import wait_for
-
-        client = p.client(endpoint)
-        assert wait_for(lambda: client.get("edge-observer/@status/hello", timeout=1.0), 30)  # started
         time.sleep(0.5)  # (its start lines follow the status's declaration by the warm-up step)
-        client.close()
     finally:
         p.stop()
     text = p.stderr_text()

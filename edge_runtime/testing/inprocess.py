@@ -13,7 +13,9 @@ import dataclasses
 import numpy as np
 
 from edge_runtime.daemon import LIMITS, Daemon, DaemonConfig
+from edge_runtime.keys import KeySpace
 from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.sinks import EstimatePublisher
 from edge_runtime.testing.memory_bus import MemoryBus
 
 
@@ -45,9 +47,6 @@ class InProcessDaemon:
 
     def __init__(self, info, config: DaemonConfig | None = None, extra_sinks=(), runner=None, publisher=None,
                  notifier=None, inline: bool = False):
-        from edge_runtime.keys import KeySpace
-        from edge_runtime.sinks import EstimatePublisher
-
         self.bus = MemoryBus()
         self.recorder = Recorder(self.bus)
         config = config or DaemonConfig(daemon_id="inprocess")

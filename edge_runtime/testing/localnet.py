@@ -11,7 +11,7 @@ import threading
 import time
 
 from edge_runtime.keys import KeySpace
-from edge_runtime.launch import Process, loopback_endpoint
+from edge_runtime.launch import Daemon, Process, daemon, loopback_endpoint
 from edge_runtime.protocol import frame_seq
 
 
@@ -21,7 +21,7 @@ class LocalNet:
         self.keys = KeySpace(prefix)
         self.endpoint = loopback_endpoint()
         self.router = Process("router", "-l", self.endpoint)
-        self.daemons: dict[str, Process] = {}
+        self.daemons: dict[str, Daemon] = {}
         try:
             self.session = self.router.client(self.endpoint)
         except ConnectionError:
@@ -37,10 +37,12 @@ class LocalNet:
         with self.lock:
             self.received.append((plant, frame_seq(payload), now, payload))
 
-    def start(self, daemon_id: str, *extra: str, stderr=subprocess.DEVNULL) -> Process:
-        # no -m: the mode a user gets with --cluster by default (client)
-        proc = Process("run", "--model", self.model, "--cluster", "-e", self.endpoint, "--id", daemon_id,
-                       "--prefix", self.prefix, "--log-every", "3600", *self.daemon_args, *extra, stderr=stderr)
+    def start(self, daemon_id: str, *extra: str, stderr=subprocess.DEVNULL) -> Daemon:
+        # no -m: the mode a user gets with --cluster by default (client); not waited for: a member
+        # settles through `wait_members`, and a refused one (a duplicate id) exits by itself
+        proc = daemon(self.model, "--cluster", "--prefix", self.prefix, "--log-every", "3600", *self.daemon_args,
+                      *extra, daemon_id=daemon_id, endpoint=self.endpoint, connect=True, prefix=self.prefix,
+                      wait=False, stderr=stderr)
         self.daemons[daemon_id] = proc
         return proc
 
