@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 import sim
+from sim.base import hook
 from edge_runtime.keys import KeySpace
 from edge_runtime.model import ModelInfo
 from edge_runtime.protocol import encode_frame
@@ -37,7 +38,7 @@ def coefficient_law_of(info: ModelInfo):
     law = getattr(cls, "coefficient_law", None)
     if law is None or info.kind != "recurrent" or info.coeff_names != list(cls.coeff_names):
         return None
-    return law
+    return hook(law)
 
 
 def control_problem(info: ModelInfo) -> str | None:

@@ -11,6 +11,7 @@ import numpy as np
 from edge_runtime.keys import KeySpace
 from edge_runtime.protocol import encode_frame
 from sim import BENCHMARKS, make_benchmark
+from sim.base import hook
 from sim.simulate import simulate
 
 MIN_RATE, MAX_RATE = 1e-3, 1e6  # frames per second: one frame per 1000 s at the slowest
@@ -74,7 +75,7 @@ def drifted(dataset, instance: int, rate: float, seed: int = 0, every: int = 1):
     if not 0 < rate < 100:
         raise ValueError(f"--drift {rate:g} must be in (0, 100) (relative change per sqrt(second))")
     c0 = dataset.coeffs[instance] if dataset.coeffs.ndim == 3 else dataset.coeffs[instance, 0]
-    path = cls.drift_path(c0, np.random.default_rng(seed), rate, len(dataset.t) - 1, dataset.h, every)  # [K+1, nx, P]
+    path = hook(cls.drift_path)(c0, np.random.default_rng(seed), rate, len(dataset.t) - 1, dataset.h, every)  # [K+1, nx, P]
     bench = make_benchmark(dataset.benchmark, dataset.meta["variant"],
                            **{n: path[None, :, :, i] for i, n in enumerate(cls.coeff_names)})
     traj = simulate(bench, dataset.u[instance:instance + 1, 0].astype(np.float64),

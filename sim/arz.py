@@ -66,11 +66,7 @@ class Arz(Benchmark):
     def loop_model_benchmark(cls) -> str:
         return "arz-var"
 
-    @classmethod
-    def actuated_plant(cls, seed=None, dataset=None, instance=0, disturbance="none"):
-        from sim.arz_ramp import metered_road  # (it builds on this module)
-
-        return metered_road(seed, dataset, instance, disturbance)
+    loop_plant = "sim.arz_ramp:metered_road_of"
 
     def __init__(self, variant: str = "design", rho_star=0.12, **overrides):
         if variant != "design":

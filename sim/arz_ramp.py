@@ -242,6 +242,22 @@ def metered_road(seed: int | None = None, dataset=None, instance: int = 0, distu
     return MeteredRoad(road, u0, u_max)
 
 
+def metered_road_of(cls, seed=None, dataset=None, instance: int = 0, disturbance: str = "none") -> MeteredRoad:
+    """Arz's `loop_plant`: `edge-observer plant --benchmark arz` runs a metered road."""
+    return metered_road(seed, dataset, instance, disturbance)
+
+
+def road_law(coeffs: np.ndarray):
+    """ArzVar's `coefficient_law`: the minimum-time law of a road's own constants (coeffs
+    [nx, 3], constant along x); law(estimate [nx, 2]) -> the outlet-speed target v~_L."""
+    c = np.asarray(coeffs, np.float64).reshape(-1, len(ArzVar.coeff_names))[0]
+    law = MinimumTimeLaw(RampMeteredArz(**{n: c[i:i + 1] for i, n in enumerate(ArzVar.coeff_names)}))
+
+    def target(estimate: np.ndarray) -> float:
+        return float(law.outlet_speed(np.asarray(estimate, np.float64).reshape(1, law.bench.nx, 2))[0])
+    return target
+
+
 FEEDBACKS = ("state", "pde", "neural", "open")
 DISTURBANCES = ("none", "mismatch")
 MISMATCH = 0.2  # the plant's tau is (1 + delta) the design's, delta +0.2 on even instances, -0.2 on odd

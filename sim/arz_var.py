@@ -58,15 +58,7 @@ class ArzVar(Arz):
     def loop_model_benchmark(cls) -> str:
         return ArzVar.name  # the metered road (a subclass) is observed by arz-var's models
 
-    @classmethod
-    def coefficient_law(cls, coeffs: np.ndarray):
-        """The ramp meter's minimum-time law of a road's own constants (coeffs [nx, 3], constant
-        along x): law(estimate [nx, 2]) -> the outlet-speed target v~_L."""
-        from sim.arz_ramp import MinimumTimeLaw, RampMeteredArz  # (it builds on this module)
-
-        c = np.asarray(coeffs, np.float64).reshape(-1, len(cls.coeff_names))[0]
-        law = MinimumTimeLaw(RampMeteredArz(**{n: c[i:i + 1] for i, n in enumerate(cls.coeff_names)}))
-        return lambda estimate: float(law.outlet_speed(np.asarray(estimate, np.float64).reshape(1, law.bench.nx, 2))[0])
+    coefficient_law = "sim.arz_ramp:road_law"  # the ramp meter's, of each road's own constants
 
     def __init__(self, variant: str = "design", rho_star=None, v_star=None, tau=None, **overrides):
         """rho_star, v_star, tau: per instance, [B] (or fields [B, nx] constant along x, the

@@ -21,6 +21,16 @@ from sim.linear import LinearPropagator
 VALUE_LIMIT = 1e6
 
 
+def hook(ref: str):
+    """The function a benchmark's hook names as "module:function", imported when first asked:
+    a hook may live in a module that builds on the benchmark's own (sim.closed_loop on this
+    one, sim.arz_ramp on arz), and naming it keeps the import graph free of circles."""
+    import importlib  # (the named module is the point: imported on use)
+
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
 class Benchmark:
     """Base class: subclasses set the attributes below and implement the methods."""
 
@@ -194,22 +204,18 @@ class Benchmark:
         """The benchmark of the models that observe this benchmark's loop.  Default: its own."""
         return cls.name
 
+    # "module:function" (cls, seed, dataset, instance, disturbance) -> the plant of one loop
+    loop_plant = "sim.closed_loop:actuated_plant"
+
     @classmethod
     def actuated_plant(cls, seed: int | None = None, dataset=None, instance: int = 0, disturbance: str = "none"):
-        """The plant of one closed loop for `edge-observer plant`: its initial state from
-        `dataset`'s `instance` (a dataset of this benchmark) or drawn with `seed` (the paper's
-        family); an object with `bench`, `inputs`, `safe_input`, `frame`, `measure`, `substep`,
-        `norm`, `coeffs` and `input_in_frame` (`sim.closed_loop.ActuatedPlant` is the reference).
-        ValueError (one line) for data of another benchmark or a disturbance not modelled."""
-        from sim.closed_loop import ActuatedPlant  # (it builds on this module: imported when asked)
-
-        if dataset is not None and dataset.benchmark != cls.name:
-            raise ValueError(f"holds {dataset.benchmark} data, not {cls.name}")
-        bench = cls("design")
-        u0 = dataset.u[instance, 0] if dataset is not None else \
-            bench.sample_initial_state(np.random.default_rng(seed or 0), 1, "paper")[0]
-        return ActuatedPlant(bench, np.asarray(u0, np.float64).reshape(1, bench.nx, len(bench.state_names)),
-                             disturbance)
+        """The plant of one closed loop for `edge-observer plant` (`loop_plant`'s function): its
+        initial state from `dataset`'s `instance` (a dataset of this benchmark) or drawn with
+        `seed` (the paper's family); an object with `bench`, `inputs`, `safe_input`, `frame`,
+        `measure`, `substep`, `norm`, `coeffs` and `input_in_frame` (`sim.closed_loop.ActuatedPlant`
+        is the reference).  ValueError (one line) for data of another benchmark or a disturbance
+        not modelled."""
+        return hook(cls.loop_plant)(cls, seed, dataset, instance, disturbance)
 
     @classmethod
     def safe_input(cls) -> np.ndarray:
@@ -218,12 +224,12 @@ class Benchmark:
         return np.zeros(len(cls.input_names))
 
     # Coefficient-conditioned models whose U is a law of the plant's own coefficients (arz-var's
-    # ramp meter): a classmethod (coeffs [nx, P]) -> law, law(estimate [nx, S]) -> U (float),
+    # ramp meter): "module:function" (coeffs [nx, P]) -> law, law(estimate [nx, S]) -> U (float),
     # or None: a closed-loop model then carries its state feedback in its metadata (control_gain).
-    coefficient_law = None
-    # Coefficients with a drift model (rd-var's lam, `replay --drift`): a classmethod
+    coefficient_law: str | None = None
+    # Coefficients with a drift model (rd-var's lam, `replay --drift`): "module:function"
     # (coeffs0 [nx, P], rng, rate, frames, h, every) -> [frames + 1, nx, P], or None: no drift model.
-    drift_path = None
+    drift_path: str | None = None
 
     def check_state(self, state, n: int, which: str) -> float | None:
         """Raise a clear error when a state is no longer valid (non-finite, CFL);

@@ -70,6 +70,17 @@ class LoopResult:
         return out
 
 
+def actuated_plant(cls, seed: int | None = None, dataset=None, instance: int = 0, disturbance: str = "none"):
+    """`Benchmark.loop_plant`'s default: the benchmark's design instance in `ActuatedPlant`, its
+    state from the dataset's instance or drawn from the paper's family with `seed`."""
+    if dataset is not None and dataset.benchmark != cls.name:
+        raise ValueError(f"holds {dataset.benchmark} data, not {cls.name}")
+    bench = cls("design")
+    u0 = dataset.u[instance, 0] if dataset is not None else \
+        bench.sample_initial_state(np.random.default_rng(seed or 0), 1, "paper")[0]
+    return ActuatedPlant(bench, np.asarray(u0, np.float64).reshape(1, bench.nx, len(bench.state_names)), disturbance)
+
+
 def l2_norms(x: np.ndarray, frames: np.ndarray) -> np.ndarray:
     """[...] the L2 norm over x of frames [..., nx] (trapezoid rule)."""
     return np.sqrt(frames**2 @ trapezoid_weights(x))

@@ -113,10 +113,7 @@ class RdVar(RdExp):
     scheme = RdExp.scheme + "; per-instance gains from sim.kernels"
     chunks_in_processes = True  # the kernel solves are per instance: one core per process
 
-    @classmethod
-    def drift_path(cls, coeffs0, rng, rate, frames, h, every=1):
-        """`replay --drift`: a drift path [frames + 1, nx, 1] from lam0 = coeffs0 [nx, 1] (`drift_from`)."""
-        return drift_from(np.asarray(coeffs0)[:, 0], rng, rate, frames, h, every)[:, :, None]
+    drift_path = "sim.rd_var:lam_drift_path"  # `replay --drift`
 
     def __init__(self, variant: str = "design", lam=None, gains=None, **overrides):
         """`lam`: values on the grid, [nx] or [B, nx] (constant) or [B, K+1, nx] (one per frame,
@@ -336,6 +333,12 @@ def drift_from(lam0: np.ndarray, rng: np.random.Generator, rate: float, frames: 
     coeffs = np.concatenate([np.zeros((1, 4)), np.cumsum(steps, axis=0)])
     coeffs = coeffs[np.arange(frames + 1) - np.arange(frames + 1) % every]
     return np.asarray(lam0, np.float64)[None] * np.clip(1 + coeffs @ basis, 0.5, 1.5)
+
+
+def lam_drift_path(coeffs0: np.ndarray, rng: np.random.Generator, rate: float, frames: int, h: float,
+                   every: int = 1) -> np.ndarray:
+    """RdVar's `drift_path`: [frames + 1, nx, 1] from lam0 = coeffs0 [nx, 1] (`drift_from`)."""
+    return drift_from(np.asarray(coeffs0)[:, 0], rng, rate, frames, h, every)[:, :, None]
 
 
 def gain_samples(n: int, seed: int, **overrides) -> dict[str, np.ndarray]:
