@@ -37,14 +37,14 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.assurance import AssuranceConfig
-from edge_runtime.control import ControlSink
-from edge_runtime.loop_observers import LoopObserver
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.core.assurance import AssuranceConfig
+from edge_runtime.control.sink import ControlSink
+from edge_runtime.control.loop_observers import LoopObserver
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import CLI, daemon
-from edge_runtime.model import read_model
-from edge_runtime.protocol import encode_frame
+from edge_runtime.commands.launch import CLI, daemon
+from edge_runtime.core.model import read_model
+from edge_runtime.wire.protocol import encode_frame
 from sim import make_benchmark
 from sim.closed_loop import ActuatedPlant, l2_norms, simulate_loop
 from sim.kernels import trapezoid_weights

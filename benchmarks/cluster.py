@@ -19,10 +19,10 @@ import time
 import numpy as np
 
 from edge_runtime.testing.localnet import LocalNet, owners
-from edge_runtime.errors import rel_l2_global as rel_error
-from edge_runtime.model import read_model
-from edge_runtime.observers import make_observer
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.core.errors import rel_l2_global as rel_error
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import make_observer
+from edge_runtime.wire.protocol import decode_frame, encode_frame
 from sim.generate import generate
 
 

@@ -19,11 +19,11 @@ import time
 
 import numpy as np
 
-from edge_runtime.keys import KeySpace
-from edge_runtime.launch import daemon
-from edge_runtime.model import read_model
-from edge_runtime.observers import make_observer
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.wire.keys import KeySpace
+from edge_runtime.commands.launch import daemon
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import make_observer
+from edge_runtime.wire.protocol import decode_frame, encode_frame
 
 
 

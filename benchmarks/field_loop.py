@@ -42,13 +42,13 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.core.assurance import FLAG_CLASSICAL, AssuranceConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import Process, daemon, loopback_endpoint
-from edge_runtime.errors import rel_l2_paper
-from edge_runtime.model import read_model
-from edge_runtime.replay import Faults, replay
+from edge_runtime.commands.launch import Process, daemon, loopback_endpoint
+from edge_runtime.core.errors import rel_l2_paper
+from edge_runtime.core.model import read_model
+from edge_runtime.commands.replay import Faults, replay
 from monitor import pde_reference  # a sibling module: the PDE observer fed the same streams
 from sim.dataset import load
 from sim.generate import generate
@@ -99,7 +99,7 @@ def wait(cond, timeout: float, what: str) -> None:
 def stream_all(endpoint: str, ds, scales, prefix_plant: str, rate: float, threads: int = 4) -> None:
     """Replay every instance of `ds` (instance i on plant `<prefix_plant><i>`, its truth too),
     `threads` at a time, each thread with its own zenoh client."""
-    from edge_runtime.zenoh_transport import open_client
+    from edge_runtime.wire.zenoh_transport import open_client
 
     todo = list(range(ds.n))
     lock = threading.Lock()

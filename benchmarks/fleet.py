@@ -11,8 +11,8 @@ import argparse
 import time
 
 
-from edge_runtime.model import read_model
-from edge_runtime.observers import Classical, make_observer, push_many
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import Classical, make_observer, push_many
 from sim.generate import generate
 
 

@@ -16,11 +16,11 @@ import time
 
 import numpy as np
 
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.keys import KeySpace
-from edge_runtime.sinks import EstimatePublisher, SinkBase
-from edge_runtime.protocol import encode_frame, frame_seq
+from edge_runtime.wire.keys import KeySpace
+from edge_runtime.core.sinks import EstimatePublisher, SinkBase
+from edge_runtime.wire.protocol import encode_frame, frame_seq
 from sim.generate import generate
 
 TICKS_PER_S = os.sysconf("SC_CLK_TCK")

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.keys import KeySpace
-from edge_runtime.launch import daemon, free_port
-from edge_runtime.model import read_model, shipped_models
-from edge_runtime.protocol import encode_frame
+from edge_runtime.wire.keys import KeySpace
+from edge_runtime.commands.launch import daemon, free_port
+from edge_runtime.core.model import read_model, shipped_models
+from edge_runtime.wire.protocol import encode_frame
 
 
 def scrape_rss(port: int) -> float:

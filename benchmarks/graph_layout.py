@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.model import read_model, shipped_models
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.core.model import read_model, shipped_models
+from edge_runtime.core.runner import OnnxRunner
 
 BATCHES = (1, 1000)
 

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from edge_runtime.model import read_model, shipped_models
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.core.model import read_model, shipped_models
+from edge_runtime.core.runner import OnnxRunner
 
 
 def _timeit(fn, repeats=200, warm=10):

@@ -21,13 +21,13 @@ import argparse
 import numpy as np
 
 import per_model_results  # a sibling module (python puts benchmarks/ first on sys.path)
-from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.core.assurance import FLAG_CLASSICAL, AssuranceConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.model import read_model, shipped_models
-from edge_runtime.errors import rel_l2_paper
-from edge_runtime.observers import Classical
-from edge_runtime.replay import Faults
+from edge_runtime.core.model import read_model, shipped_models
+from edge_runtime.core.errors import rel_l2_paper
+from edge_runtime.core.observers import Classical
+from edge_runtime.commands.replay import Faults
 from sim.generate import generate
 
 WARMUP = 20

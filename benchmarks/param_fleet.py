@@ -38,10 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.model import read_model
-from edge_runtime.protocol import encode_frame
+from edge_runtime.core.model import read_model
+from edge_runtime.wire.protocol import encode_frame
 from sim.dataset import load
 
 RATE = 10.0  # frames per second per plant (rd-var; a fleet spec may state its own)

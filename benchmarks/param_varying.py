@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.gains import GainsRunner, read_gains
-from edge_runtime.model import read_model
-from edge_runtime.observers import make_observer, push_many
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.core.gains import GainsRunner, read_gains
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import make_observer, push_many
+from edge_runtime.core.runner import OnnxRunner
 from sim import make_benchmark
 from sim.generate import generate
 from sim.kernels import observer_gains

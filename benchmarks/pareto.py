@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from inference import onnx_latency
-from edge_runtime.model import read_model, shipped_models
-from edge_runtime.observers import Classical, push_many
+from edge_runtime.core.model import read_model, shipped_models
+from edge_runtime.core.observers import Classical, push_many
 from export.onnx_export import export
 from sim.generate import generate
 from train.run import RunDir

@@ -30,10 +30,10 @@ import numpy as np
 
 import per_model_results  # sibling modules (python puts benchmarks/ first on sys.path)
 from inference import _timeit
-from edge_runtime.errors import rel_l2_paper
-from edge_runtime.model import make_session, read_model, shipped_models
-from edge_runtime.observers import Classical, stream_initial_estimate
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.core.errors import rel_l2_paper
+from edge_runtime.core.model import make_session, read_model, shipped_models
+from edge_runtime.core.observers import Classical, stream_initial_estimate
+from edge_runtime.core.runner import OnnxRunner
 from sim.generate import generate
 
 ROUNDS = 3

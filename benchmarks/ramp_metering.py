@@ -5,7 +5,7 @@
 
 Rows: the open road (U = 0: outflow held at q*), the minimum-time law on the true state, on
 the PDE observer's estimate and on the neural observer's (`--model`, an arz-var model; anchored
-at the road's equilibrium, `edge_runtime.loop_observers.RoadObserver`, and not); the PDE loop with 1 to 40 frames of delay, the neural one with 5 and 20; tau 20 % off the design
+at the road's equilibrium, `edge_runtime.control.loop_observers.RoadObserver`, and not); the PDE loop with 1 to 40 frames of delay, the neural one with 5 and 20; tau 20 % off the design
 in the plant; the meter saturated at 5 % of q* (the smallest road's).  Per row, over the roads: the deviation's norm
 ratio at 300 s (mean, worst), its decay rate after the slowest road's rest time t_f (mean), the
 effort int U^2 dt (mean), diverged roads.  Then the loop over Zenoh (`--zenoh`, default on): the
@@ -50,8 +50,8 @@ def main(argv=None) -> int:
     roads = RampMeteredArz(**ArzVar.sample_instance_params(rng, args.n))
     u0 = roads.sample_initial_state(rng, args.n, "paper")
     q_min = float(roads.q_star.min())
-    from edge_runtime.loop_observers import RoadObserver
-    from edge_runtime.model import read_model
+    from edge_runtime.control.loop_observers import RoadObserver
+    from edge_runtime.core.model import read_model
 
     model = read_model(args.model)
     cases = [("open", "open", {}), ("state feedback", "state", {}), ("PDE-observer feedback", "pde", {}),

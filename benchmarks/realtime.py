@@ -33,9 +33,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from daemon import Bench
 from fleet_daemon import cpu_s, measurements, run_fleet
 
-from edge_runtime.launch import Process, loopback_endpoint
-from edge_runtime.model import read_model
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.commands.launch import Process, loopback_endpoint
+from edge_runtime.core.model import read_model
+from edge_runtime.core.runner import OnnxRunner
 
 CONFIGS = Path(__file__).parent.parent / "edge_runtime" / "configs"
 LOWLATENCY, CLIENT_LOWLATENCY = CONFIGS / "lowlatency.json5", CONFIGS / "sensor-lowlatency.json5"
@@ -48,7 +48,7 @@ def echo_peer(endpoint: str, lowlatency: bool) -> None:
     `<prefix>/<plant>/estimate` from its callback, until SIGTERM."""
     import zenoh
 
-    from edge_runtime.zenoh_transport import build_config
+    from edge_runtime.wire.zenoh_transport import build_config
 
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
@@ -80,7 +80,7 @@ class Echo:
 def client(endpoint: str, lowlatency: bool):
     import zenoh
 
-    from edge_runtime.zenoh_transport import ZenohTransport, build_config
+    from edge_runtime.wire.zenoh_transport import ZenohTransport, build_config
 
     return ZenohTransport(zenoh.open(build_config(str(CLIENT_LOWLATENCY) if lowlatency else None, [], [endpoint], "client")))
 
@@ -228,8 +228,8 @@ def arz_fleet(seconds: float, counts, out: list) -> None:
 
 def stages(out: list) -> None:
     """Each stage of the daemon's path for one rd-exp plant, timed alone (median of many calls)."""
-    from edge_runtime.daemon import Daemon as RuntimeDaemon, DaemonConfig
-    from edge_runtime.protocol import decode_frame, encode_frame
+    from edge_runtime.serve.daemon import Daemon as RuntimeDaemon, DaemonConfig
+    from edge_runtime.wire.protocol import decode_frame, encode_frame
 
     info = read_model("rd-exp-recurrent")
     ys, _ = measurements(info)

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_runtime.keys import KeySpace
-from edge_runtime.launch import Process, loopback_endpoint
-from edge_runtime.protocol import encode_frame
+from edge_runtime.wire.keys import KeySpace
+from edge_runtime.commands.launch import Process, loopback_endpoint
+from edge_runtime.wire.protocol import encode_frame
 from sim import recording
 
 

@@ -25,19 +25,19 @@ from pathlib import Path
 import numpy as np
 from prometheus_client import CollectorRegistry, generate_latest
 
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.model import read_model
-from edge_runtime.prometheus import DaemonCollector
+from edge_runtime.core.model import read_model
+from edge_runtime.operations.prometheus import DaemonCollector
 
 
 def stall(n: int, seconds: float, out: str | None) -> None:
     import threading
 
-    from edge_runtime.daemon import Daemon
-    from edge_runtime.keys import KeySpace
-    from edge_runtime.protocol import encode_frame, frame_seq
-    from edge_runtime.sinks import EstimatePublisher
+    from edge_runtime.serve.daemon import Daemon
+    from edge_runtime.wire.keys import KeySpace
+    from edge_runtime.wire.protocol import encode_frame, frame_seq
+    from edge_runtime.core.sinks import EstimatePublisher
     from edge_runtime.testing.memory_bus import MemoryBus
 
     info = read_model("arz-recurrent-fast")

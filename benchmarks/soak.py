@@ -27,11 +27,11 @@ import gc
 
 import numpy as np
 
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.model import read_model
-from edge_runtime.observers import _shared_benchmark
-from edge_runtime.protocol import encode_frame
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import _shared_benchmark
+from edge_runtime.wire.protocol import encode_frame
 from sim.generate import generate
 
 
@@ -49,13 +49,13 @@ def field(minutes: float, out: str | None, swaps: int = 2) -> None:
 
     from prometheus_client import CollectorRegistry, generate_latest
 
-    from edge_runtime.daemon import Daemon
-    from edge_runtime.fallback_recorder import FallbackRecorder
-    from edge_runtime.keys import KeySpace
-    from edge_runtime.lifecycle import gate
-    from edge_runtime.prometheus import DaemonCollector
-    from edge_runtime.sinks import EstimatePublisher
-    from edge_runtime.slot import ModelSlot
+    from edge_runtime.serve.daemon import Daemon
+    from edge_runtime.operations.fallback_recorder import FallbackRecorder
+    from edge_runtime.wire.keys import KeySpace
+    from edge_runtime.lifecycle.gate import gate
+    from edge_runtime.operations.prometheus import DaemonCollector
+    from edge_runtime.core.sinks import EstimatePublisher
+    from edge_runtime.core.slot import ModelSlot
     from edge_runtime.testing.memory_bus import MemoryBus, intersects
 
     info = read_model("rd-var-recurrent")

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from edge_runtime.errors import rel_l2_global
+from edge_runtime.core.errors import rel_l2_global
 import node_loops  # the sibling module: python puts this script's folder first on sys.path
 from sim import BENCHMARKS, make_benchmark
 from sim.simulate import simulate

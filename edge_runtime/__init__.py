@@ -19,8 +19,8 @@ def open_observer(model: str | None = None, backend: str = "onnx", hop: int | No
     feed-forward, frames a window advances.  Public and stable from 0.5 on.  (Imports here, not
     at the top: `import edge_runtime` must stay light, and one_blas_thread must come before numpy.)
     """
-    from edge_runtime.model import read_model
-    from edge_runtime.observers import make_observer
+    from edge_runtime.core.model import read_model
+    from edge_runtime.core.observers import make_observer
     from sim import DEFAULT_BENCHMARK
 
     return make_observer(read_model(model or f"{DEFAULT_BENCHMARK}-recurrent"), backend, hop, threads=threads)

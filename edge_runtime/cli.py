@@ -15,13 +15,15 @@ import sys
 import time
 from pathlib import Path
 
-from edge_runtime import logs, run_config
-from edge_runtime.daemon_config import ASSURANCE_FRAMES_MAX, DAY_S, LIMITS, RATIO_MAX
-from edge_runtime.keys import check_id, check_prefix
-from edge_runtime.logs import FORMATS
-from edge_runtime.model import ModelError, read_model, shipped_models
-from edge_runtime.prometheus import PLANT_LIMIT, MetricsServer, parse_address
-from edge_runtime.zenoh_transport import ConfigError, build_config, config_value, lease_seconds, open_transport
+from edge_runtime.core import logs
+
+from edge_runtime.serve import run_config
+from edge_runtime.serve.daemon_config import ASSURANCE_FRAMES_MAX, DAY_S, LIMITS, RATIO_MAX
+from edge_runtime.wire.keys import check_id, check_prefix
+from edge_runtime.core.logs import FORMATS
+from edge_runtime.core.model import ModelError, read_model, shipped_models
+from edge_runtime.operations.prometheus import PLANT_LIMIT, MetricsServer, parse_address
+from edge_runtime.wire.zenoh_transport import ConfigError, build_config, config_value, lease_seconds, open_transport
 from sim import BENCHMARKS, DEFAULT_BENCHMARK, __version__
 from sim.dataset import DatasetError
 
@@ -304,7 +306,7 @@ def _sensor_parsers(sub) -> None:
 def _tool_parsers(sub) -> None:
     """`router`, `acl`, `watch`, `demo`."""
     wa = sub.add_parser("watch", help="the daemons of a prefix and their plants in the terminal: health, estimates "
-                        "per second, late, rejected, latency (edge_runtime/watch.py)")
+                        "per second, late, rejected, latency (edge_runtime/operations/watch.py)")
     wa.add_argument("--plant", default=None, type=_id("--plant"), help="one plant only (default: every plant)")
     wa.add_argument("--every", type=_number(float, 0.1, 3600), default=1.0, metavar="S",
                     help="seconds between screens (default 1)")
@@ -315,7 +317,7 @@ def _tool_parsers(sub) -> None:
     ro.add_argument("-l", "--listen", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
     ro.add_argument("-e", "--connect", action="append", default=[], help="another router to connect to")
     ac = sub.add_parser("acl", help="print a daemon access-control config with one credential per sensor "
-                        "(edge_runtime/acl.py)")
+                        "(edge_runtime/wire/acl.py)")
     ac.add_argument("--sensor", action="append", default=[], required=True, metavar="USER=PLANT[,PLANT...]",
                     help="a sensor user and the plants whose keys it may put (repeatable)")
     ac.add_argument("--prefix", default="edge-observer", type=_prefix, help="key prefix (default edge-observer)")
@@ -356,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "plant":
             return _plant(args)
         if args.command == "acl":
-            from edge_runtime import acl
+            from edge_runtime.wire import acl
 
             sensors = {}
             for text in args.sensor:
@@ -373,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
                 Path(args.out).write_text(text)
             return 0
         if args.command == "watch":
-            from edge_runtime.watch import watch
+            from edge_runtime.operations.watch import watch
 
             if not args.connect and not args.zenoh_config:
                 raise ValueError("watch: -e ENDPOINT (the daemon's or a router's, e.g. tcp/127.0.0.1:7447)")
@@ -383,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 transport.close()
         if args.command == "router":
-            from edge_runtime.router import run_router
+            from edge_runtime.wire.router import run_router
 
             logs.setup("text")
             return run_router(args.zenoh_config, args.listen, args.connect)
@@ -421,10 +423,10 @@ def _transport(args):
 
 
 def _run(args, parser) -> int:
-    from edge_runtime.daemon import Daemon, DaemonConfig, run_until_signal
-    from edge_runtime.keys import KeySpace
-    from edge_runtime.lifecycle import ModelDir
-    from edge_runtime.supervision import Notifier
+    from edge_runtime.serve.daemon import Daemon, DaemonConfig, run_until_signal
+    from edge_runtime.wire.keys import KeySpace
+    from edge_runtime.lifecycle.gate import ModelDir
+    from edge_runtime.operations.supervision import Notifier
 
     info, models_dir, refused = _serving_model(args)
     _check_run_flags(args, info)
@@ -476,7 +478,7 @@ def _serving_model(args):
     """(ModelInfo, --model-dir folder or None, RefusedModels or None): --model, or with
     --model-dir the newest file there that passes the gate (a file refused once, or rolled back,
     never serves after a restart)."""
-    from edge_runtime.lifecycle import ModelDir, RefusedModels, start_model
+    from edge_runtime.lifecycle.gate import ModelDir, RefusedModels, start_model
 
     info = read_model(args.model) if args.model is not None else None
     models_dir = refused = None
@@ -508,7 +510,7 @@ def _check_run_flags(args, info) -> None:
     if args.u_max is not None and not args.control:
         raise ValueError("--u-max saturates the control input: it needs --control")
     if args.control:
-        from edge_runtime.control import control_problem
+        from edge_runtime.control.sink import control_problem
 
         problem = control_problem(info)
         if problem:
@@ -520,21 +522,21 @@ def _check_run_flags(args, info) -> None:
 def _run_sinks(args, transport, keys, info) -> list:
     """The estimate publisher first (the estimate goes out on zenoh before visualisation sees
     it), then --control's U (the sinks after it are told each U), --record-fallbacks, Rerun."""
-    from edge_runtime.sinks import EstimatePublisher
+    from edge_runtime.core.sinks import EstimatePublisher
 
     sinks = [EstimatePublisher(transport, keys)]
     if args.control:  # after the publisher: U follows the estimate that went out
-        from edge_runtime.control import ControlSink
+        from edge_runtime.control.sink import ControlSink
 
         interval = args.frame_interval or info.h
         max_age = None if args.control_max_age is None else args.control_max_age * interval
         sinks.append(ControlSink(transport, keys, info, args.u_max, max_age_s=max_age))
     if args.record_fallbacks is not None:
-        from edge_runtime.fallback_recorder import FallbackRecorder
+        from edge_runtime.operations.fallback_recorder import FallbackRecorder
 
         sinks.append(FallbackRecorder(args.record_fallbacks, keys, info.identity()))
     if args.rerun_save or args.rerun_connect:
-        from edge_runtime.rerun_sink import RerunSink
+        from edge_runtime.operations.rerun_sink import RerunSink
 
         try:
             sinks.append(RerunSink(info, args.rerun_save, args.rerun_connect, control=args.control))
@@ -546,14 +548,14 @@ def _run_sinks(args, transport, keys, info) -> list:
 
 
 def _replay(args) -> int:
-    from edge_runtime.replay import Faults, check_replay, replay
+    from edge_runtime.commands.replay import Faults, check_replay, replay
     from sim.dataset import load
 
     ds = load(args.file)
     faults = Faults(args.scale, args.bias, args.stuck_after)
     check_replay(ds, args.instance, args.rate, args.noise, args.drop, faults, args.truth)  # before any socket
     if args.drift is not None:
-        from edge_runtime.replay import drifted
+        from edge_runtime.commands.replay import drifted
 
         ds = drifted(ds, args.instance, args.drift, args.seed, args.coeffs_every or 1)
         args.instance = 0
@@ -570,12 +572,12 @@ def _replay(args) -> int:
 
 
 def _demo(args) -> int:
-    from edge_runtime.demo import demo, summary_text
+    from edge_runtime.commands.demo import demo, summary_text
 
     if args.fallback_threshold is not None and not args.shadow:
         raise ValueError("--fallback-threshold needs --shadow")
     if args.control:
-        from edge_runtime import control_demo
+        from edge_runtime.commands import control_demo
 
         actuated = sorted(n for n, b in BENCHMARKS.items() if b.input_names)  # sim.closed_loop's plants
         if args.benchmark not in actuated or args.scale != 1.0 or args.hop or args.backend != "onnx":
@@ -590,7 +592,7 @@ def _demo(args) -> int:
 
 
 def _plant(args) -> int:
-    from edge_runtime.plant_node import PlantNode
+    from edge_runtime.control.plant_node import PlantNode
 
     ds = None
     if args.data is not None:
@@ -639,7 +641,7 @@ def _record(args) -> int:
     import signal
     import threading
 
-    from edge_runtime.record import Recorder
+    from edge_runtime.operations.record import Recorder
 
     if not Path(args.out).resolve().parent.is_dir():
         raise ValueError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")

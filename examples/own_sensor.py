@@ -11,8 +11,8 @@ import time
 
 import zenoh
 
-from edge_runtime.model import read_model
-from edge_runtime.protocol import encode_frame
+from edge_runtime.core.model import read_model
+from edge_runtime.wire.protocol import encode_frame
 from sim.generate import generate
 
 ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--verify", default=None, help="dataset whose instances drive the parity check")
     ap.add_argument("--opset", type=int, default=None, help="ONNX opset, 18 and up (default 20)")
     args = ap.parse_args(argv)
-    from edge_runtime.model import ModelError
+    from edge_runtime.core.model import ModelError
     from export.onnx_export import DEFAULT_OPSET, PARITY_TOLERANCE, export, format_rows
     from sim.dataset import DatasetError
     from train.run import RunError

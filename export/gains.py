@@ -1,4 +1,4 @@
-"""A neural-gains run (train.gains) -> ONNX with the gains contract (edge_runtime.gains) and a
+"""A neural-gains run (train.gains) -> ONNX with the gains contract (edge_runtime.core.gains) and a
 torch-vs-onnxruntime parity check on the run's held-out lam."""
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from edge_runtime.gains import GainsRunner, contract_io, read_gains
-from edge_runtime.model import MODEL_FORMAT
+from edge_runtime.core.gains import GainsRunner, contract_io, read_gains
+from edge_runtime.core.model import MODEL_FORMAT
 from export.onnx_export import DEFAULT_OPSET, flush_tiny_weights
 from sim import __version__
 from train.fno import FNO1d

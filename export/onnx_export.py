@@ -14,8 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from edge_runtime.model import MODEL_FORMAT, contract_io, read_model
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.core.model import MODEL_FORMAT, contract_io, read_model
+from edge_runtime.core.runner import OnnxRunner
 from sim import __version__, make_benchmark
 from sim.dataset import file_hash
 from train.rollout import recurrent_rollout

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from edge_runtime.model import ModelError, read_model
+from edge_runtime.core.model import ModelError, read_model
 from export.onnx_export import PARITY_TOLERANCE, parity
 from sim.dataset import DatasetError, file_hash
 from train.config import profile as get_profile

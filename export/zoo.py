@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from edge_runtime.model import MODELS_DIR, read_model
+from edge_runtime.core.model import MODELS_DIR, read_model
 from export.onnx_export import PARITY_TOLERANCE, export
 from train.run import RunDir
 
@@ -91,7 +91,7 @@ def render(models_dir: Path) -> str:
                      f"{m.get('source_commit', '')[:10]} |")
     gains = sorted((models_dir / "gains").glob("*.onnx"))
     if gains:
-        from edge_runtime.gains import read_gains
+        from edge_runtime.core.gains import read_gains
 
         lines += ["", "Gains models (`gains/`, the gains contract: lam(x) -> p1, p10; `observer-train gains`, then",
                   "`export-onnx RUN_DIR --out edge_runtime/models/gains/rd-var-gains.onnx`; test error: p1's relative",

@@ -2,7 +2,7 @@
 
 It lives in `sim` (numpy only) so that the tools reading recordings (`observer-sim info`,
 `observer-sim label`) decode frames without importing the runtime: nothing imports upward.
-The runtime imports it as `edge_runtime.protocol` (the same names).
+The runtime imports it as `edge_runtime.wire.protocol` (the same names).
 
 Byte layout (little-endian), 28 + 4 n bytes:
 

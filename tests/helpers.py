@@ -26,7 +26,7 @@ def loopback_daemon(model: str, daemon_id: str, *args: str):
     it exited 0."""
     import subprocess
 
-    from edge_runtime.launch import daemon
+    from edge_runtime.commands.launch import daemon
 
     d = daemon(model, *args, daemon_id=daemon_id, stderr=subprocess.PIPE)
     try:
@@ -42,8 +42,8 @@ def replay_collecting(client, endpoint: str, dataset, plant: str, frames: int, d
     import json
     import subprocess
 
-    from edge_runtime.launch import CLI
-    from edge_runtime.protocol import decode_frame
+    from edge_runtime.commands.launch import CLI
+    from edge_runtime.wire.protocol import decode_frame
 
     got = {}
 
@@ -64,7 +64,7 @@ def replay_collecting(client, endpoint: str, dataset, plant: str, frames: int, d
 def send_frames(net, plants, ys, start: int, frames: int, h: float = 1.25e-3, period: float = 0.05) -> int:
     """Frames start..start+frames-1 of `ys` [P, K, M] for every plant (plant i plays row i mod
     P) through a LocalNet, one round every `period` s; returns the next seq."""
-    from edge_runtime.protocol import encode_frame
+    from edge_runtime.wire.protocol import encode_frame
 
     for k in range(start, start + frames):
         for i, p in enumerate(plants):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from helpers import wait_for
 
-from edge_runtime.errors import rel_l2_global
-from edge_runtime.launch import Process, daemon, loopback_endpoint
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.core.errors import rel_l2_global
+from edge_runtime.commands.launch import Process, daemon, loopback_endpoint
+from edge_runtime.wire.protocol import decode_frame, encode_frame
 
 zenoh = pytest.importorskip("zenoh")
 CONFIGS = Path(__file__).parents[1] / "edge_runtime" / "configs"
@@ -73,8 +73,8 @@ def test_the_cluster_router_keeps_forged_estimates_and_tokens_from_the_members(t
     # defect: a standby took the latest estimate from anyone who put on <prefix>/<plant>/estimate;
     # behind the shipped cluster router only daemons put estimates and hold @cluster tokens
     from edge_runtime.testing.localnet import owners
-    from edge_runtime.model import read_model
-    from edge_runtime.observers import make_observer
+    from edge_runtime.core.model import read_model
+    from edge_runtime.core.observers import make_observer
     from sim.generate import generate
 
     (tmp_path / "credentials.txt").write_text(

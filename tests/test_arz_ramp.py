@@ -116,8 +116,8 @@ def test_metered_road_data_are_closed_loops_labelled_by_the_pde_observer(tmp_pat
     np.testing.assert_allclose(ds.u_hat[0, 0], road.default_initial_estimate(1)[0], rtol=1e-6)
     err = np.linalg.norm(ds.u[:, -1] - ds.u_hat[:, -1]) / np.linalg.norm(ds.u[:, 0] - ds.u_hat[:, 0])
     assert err < 1e-3  # the labels are a converging observer of these very loops
-    from edge_runtime.loop_observers import RoadObserver
-    from edge_runtime.model import read_model
+    from edge_runtime.control.loop_observers import RoadObserver
+    from edge_runtime.core.model import read_model
     from sim.arz_ramp import metered_dataset
 
     on_policy = metered_dataset(1, 5, "neural", neural=RoadObserver(read_model("arz-var-recurrent")))
@@ -135,8 +135,8 @@ def test_the_shipped_road_model_closes_the_metered_loop():
     the family: stable and at least 1e3 below the open road at 300 s (measured here: 5e-6 to
     2e-4, the PDE-observer loop 1e-6 to 2e-6; the study has 20 roads); not anchored, its median
     ends more than 10x higher."""
-    from edge_runtime.loop_observers import RoadObserver
-    from edge_runtime.model import read_model
+    from edge_runtime.control.loop_observers import RoadObserver
+    from edge_runtime.core.model import read_model
     from sim.arz_var import ArzVar
 
     info = read_model("arz-var-recurrent")
@@ -215,7 +215,7 @@ def test_the_ramp_loop_over_loopback_damps_the_road(tmp_path):
     daemon commanded, though the road's frames carry none."""
     from helpers import loopback_daemon
 
-    from edge_runtime.launch import CLI
+    from edge_runtime.commands.launch import CLI
     from sim.arz_ramp import metered_road
 
     road = metered_road(seed=3)
@@ -248,11 +248,11 @@ def test_the_daemons_anchored_road_observer_is_the_loops():
     at its equilibrium (1e-6; not anchored the model's bias moves it), and on a metered loop's
     measurements the daemon's estimates are `RoadObserver`'s anchored steps (1e-5); a model that
     is not conditioned on its plant's coefficients is refused in one line."""
-    from edge_runtime.loop_observers import RoadObserver
-    from edge_runtime.daemon import DaemonConfig
+    from edge_runtime.control.loop_observers import RoadObserver
+    from edge_runtime.serve.daemon import DaemonConfig
     from edge_runtime.testing.inprocess import InProcessDaemon
-    from edge_runtime.model import read_model
-    from edge_runtime.protocol import encode_frame
+    from edge_runtime.core.model import read_model
+    from edge_runtime.wire.protocol import encode_frame
     from sim.arz_ramp import metered_road
 
     info = read_model("arz-var-recurrent")

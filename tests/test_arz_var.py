@@ -109,7 +109,7 @@ def test_streams_of_different_roads_step_together_as_they_step_alone():
 
 @pytest.fixture(scope="module")
 def arzvar(smoke):
-    from edge_runtime.model import read_model
+    from edge_runtime.core.model import read_model
 
     import json
 
@@ -125,7 +125,7 @@ def _plant(ds, i):
 
 
 def test_the_conditioned_model_takes_the_three_constants_and_starts_at_each_plants_equilibrium(arzvar):
-    from edge_runtime.observers import make_observer
+    from edge_runtime.core.observers import make_observer
 
     info, ds = arzvar
     assert info.coeff_names == ["rho_star", "v_star", "tau"] and info.inputs["coeffs"] == [None, 101, 3]
@@ -141,7 +141,7 @@ def test_the_conditioned_model_takes_the_three_constants_and_starts_at_each_plan
 
 
 def test_the_classical_backend_is_each_plants_own_pde_observer_alone_and_in_a_batch(arzvar):
-    from edge_runtime.observers import make_observer, push_many
+    from edge_runtime.core.observers import make_observer, push_many
 
     info, ds = arzvar
     plants = range(3)
@@ -161,9 +161,9 @@ def test_the_classical_backend_is_each_plants_own_pde_observer_alone_and_in_a_ba
 
 @pytest.mark.parametrize("backend", ["onnx", "classical"])
 def test_a_new_roads_constants_mid_stream_change_the_estimate_without_a_gap(arzvar, backend):
-    from edge_runtime.daemon import DaemonConfig
+    from edge_runtime.serve.daemon import DaemonConfig
     from edge_runtime.testing.inprocess import InProcessDaemon
-    from edge_runtime.protocol import encode_frame
+    from edge_runtime.wire.protocol import encode_frame
 
     info, ds = arzvar
     runs = {}
@@ -188,10 +188,10 @@ def test_a_new_roads_constants_mid_stream_change_the_estimate_without_a_gap(arzv
 def test_bad_constants_are_refused_and_counted_and_neural_gains_is_refused(arzvar):
     import subprocess
 
-    from edge_runtime.daemon import DaemonConfig
+    from edge_runtime.serve.daemon import DaemonConfig
     from edge_runtime.testing.inprocess import InProcessDaemon
-    from edge_runtime.launch import CLI
-    from edge_runtime.protocol import encode_frame
+    from edge_runtime.commands.launch import CLI
+    from edge_runtime.wire.protocol import encode_frame
 
     info, ds = arzvar
     d = InProcessDaemon(info, DaemonConfig(daemon_id="t", backend="classical"))
@@ -220,7 +220,7 @@ def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_r
     that road's own PDE observer (sim's, streamed); `--drift` is refused (no drift model)."""
     import subprocess
 
-    from edge_runtime.launch import CLI
+    from edge_runtime.commands.launch import CLI
     from helpers import loopback_daemon, replay_collecting
     from sim.dataset import save
 
@@ -245,9 +245,9 @@ def test_over_loopback_replay_sends_a_roads_constants_and_the_classical_daemon_r
 
 def test_a_takeover_applies_the_coefficients_the_cluster_kept_before_its_frames(arzvar):
     from edge_runtime.testing.inprocess import InProcessDaemon
-    from edge_runtime.observers import make_observer
-    from edge_runtime.channel import WarmStart
-    from edge_runtime.protocol import encode_frame
+    from edge_runtime.core.observers import make_observer
+    from edge_runtime.core.channel import WarmStart
+    from edge_runtime.wire.protocol import encode_frame
 
     info, ds = arzvar
     ref = make_observer(info)
@@ -278,7 +278,7 @@ def test_cluster_failover_keeps_each_roads_constants(arzvar):
     import time
 
     from edge_runtime.testing.localnet import LocalNet, owners
-    from edge_runtime.protocol import encode_frame
+    from edge_runtime.wire.protocol import encode_frame
     from helpers import send_frames
 
     info, ds = arzvar
@@ -311,7 +311,7 @@ def test_cluster_failover_keeps_each_roads_constants(arzvar):
 
 
 def test_an_anchored_road_observer_keeps_the_roads_equilibrium_a_fixed_point(arzvar):
-    from edge_runtime.loop_observers import RoadObserver
+    from edge_runtime.control.loop_observers import RoadObserver
 
     info, ds = arzvar
     road = ArzVar(**{k: ds.params[k][:1] for k in ("rho_star", "v_star", "tau")})

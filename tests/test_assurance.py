@@ -5,12 +5,12 @@ import time
 import numpy as np
 import pytest
 
-from edge_runtime.assurance import FLAG_CLASSICAL, AssuranceConfig, divergence
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.core.assurance import FLAG_CLASSICAL, AssuranceConfig, divergence
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.model import read_model
-from edge_runtime.observers import Classical
-from edge_runtime.protocol import encode_frame
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import Classical
+from edge_runtime.wire.protocol import encode_frame
 from sim.generate import generate
 
 D = 0.015  # near the study's 1.5 x clean maximum after the warm-up for rd-exp-recurrent (0.0186, docs/assurance.md)
@@ -173,7 +173,7 @@ def test_a_failing_certified_observer_is_degraded_and_fallback_never_sends_neura
     # defect: under fallback, when the PDE observer itself failed (arz: y x0.9, then x3), health
     # said `fallback`, the monitor said source 1 with d = NaN, and neural estimates went out
     # with flags 0; at every switch the monitor's source and the estimate's flag disagreed
-    from edge_runtime.model import read_model
+    from edge_runtime.core.model import read_model
     from sim.generate import generate
 
     arz = read_model("arz-recurrent")

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from helpers import send_frames
 
-from edge_runtime.cluster import Membership, StandbyRecord
+from edge_runtime.serve.cluster import Membership, StandbyRecord
 from edge_runtime.testing.localnet import LocalNet, owners
-from edge_runtime.errors import rel_l2_global as rel_error
-from edge_runtime.model import read_model
-from edge_runtime.observers import make_observer
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.core.errors import rel_l2_global as rel_error
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import make_observer
+from edge_runtime.wire.protocol import decode_frame, encode_frame
 
 MEMBERS = ["dA", "dB", "dC"]
 
@@ -47,7 +47,7 @@ def test_a_standby_takes_only_plausible_estimates_of_frames_it_saw():
     # defect: one forged put on <prefix>/<plant>/estimate poisoned a warm takeover (seq 1e12:
     # every real frame then out_of_order; values 777: estimates grew to 9e7, unflagged)
     info = read_model("arz-recurrent")
-    from edge_runtime.observers import value_bounds
+    from edge_runtime.core.observers import value_bounds
 
     bounds = value_bounds(info)
     rec = StandbyRecord(8, plausible=lambda v: bounds.state_ok(v.reshape(info.nx, info.states)))
@@ -76,7 +76,7 @@ def test_a_standby_buffer_that_overflowed_makes_a_cold_takeover():
     assert not rec.take()[3]
     info = read_model("rd-exp-recurrent")
     from edge_runtime.testing.inprocess import InProcessDaemon
-    from edge_runtime.channel import WarmStart
+    from edge_runtime.core.channel import WarmStart
 
     d = InProcessDaemon(info)
     payloads = [(encode_frame(k, k * info.h, [0.2]), 0.0) for k in range(10, 13)]
@@ -92,7 +92,7 @@ def test_a_takeover_is_applied_by_the_worker_before_any_newer_frame():
     # stepping it, and a frame arriving in between started the plant cold
     info = read_model("rd-exp-recurrent")
     from edge_runtime.testing.inprocess import InProcessDaemon
-    from edge_runtime.channel import WarmStart
+    from edge_runtime.core.channel import WarmStart
 
     ys = [np.array([0.1 + 0.01 * k], np.float32) for k in range(20)]
     ref = make_observer(info)
@@ -114,7 +114,7 @@ def test_a_takeover_is_applied_by_the_worker_before_any_newer_frame():
 def test_unseen_plant_ids_do_not_grow_a_member_s_memory():
     # defect: `admit` created a standby record for any id before the limit applied, and the
     # ranking cached every id it had seen
-    from edge_runtime.cluster import ClusterSeat
+    from edge_runtime.serve.cluster import ClusterSeat
 
     seat = ClusterSeat("dA", frames=4, max_records=16)
     for m in ("dB", "dC"):

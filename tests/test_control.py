@@ -9,13 +9,13 @@ import time
 import numpy as np
 import pytest
 
-from edge_runtime.control import ControlSink
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.control.sink import ControlSink
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import CLI, daemon
-from edge_runtime.model import read_model
-from edge_runtime.observers import Classical
-from edge_runtime.protocol import encode_frame
+from edge_runtime.commands.launch import CLI, daemon
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import Classical
+from edge_runtime.wire.protocol import encode_frame
 from sim import make_benchmark
 from sim.closed_loop import ActuatedPlant, simulate_loop
 
@@ -93,7 +93,7 @@ def test_the_control_sink_puts_u_for_each_published_estimate(models):
 def test_the_plant_node_applies_only_answers_to_its_own_frames():
     """Intake rules: the U of a seq it sent and newer than the one it holds; a forged seq, an
     old one, a wrong size or a non-finite value is counted and the last U held."""
-    from edge_runtime.plant_node import PlantNode
+    from edge_runtime.control.plant_node import PlantNode
     from edge_runtime.testing.memory_bus import MemoryBus
 
     bus = MemoryBus()

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from helpers import wait_for
 
-from edge_runtime.launch import daemon
-from edge_runtime.model import read_model
-from edge_runtime.observers import make_observer
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.commands.launch import daemon
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import make_observer
+from edge_runtime.wire.protocol import decode_frame, encode_frame
 from sim.dataset import load, save
 from sim.generate import generate
 
@@ -175,7 +175,7 @@ def test_bad_flags_and_models_exit_2(model, tmp_path):
 
 
 def test_demo_with_the_daemon_in_its_own_process(model, tmp_path):
-    from edge_runtime.demo import demo, summary_text
+    from edge_runtime.commands.demo import demo, summary_text
 
     path, _ = model
     r = demo(str(path), seed=3, out_dir=str(tmp_path), rate=200)  # below real time: CI may be busy
@@ -280,7 +280,7 @@ def test_mistyped_and_out_of_range_flags_exit_2_naming_the_flag(model, tmp_path,
 def test_shadow_fallback_over_zenoh(tmp_path):
     """A stream replayed at 10x falls back: estimates carry the classical flag and equal the
     PDE observer's; monitor frames come with the estimate's seq; the status says fallback."""
-    from edge_runtime.observers import Classical
+    from edge_runtime.core.observers import Classical
 
     info = read_model("rd-exp-recurrent")
     data = tmp_path / "one.npz"
@@ -362,7 +362,7 @@ def test_shadow_over_zenoh_clean_return_and_stale(tmp_path):
 
 def test_the_demo_summary_says_what_got_no_estimate():
     """Issue 37: under load the demo's figure showed a white band and a jump with nothing said."""
-    from edge_runtime.demo import missing_text
+    from edge_runtime.commands.demo import missing_text
 
     r = {"frames_sent": 100, "estimates": 88, "counters": {"dropped_overload": 10, "rejected_total": 0, "gaps": 2}}
     (line,) = missing_text(r)

@@ -13,19 +13,19 @@ import numpy as np
 import pytest
 from helpers import wait_for
 
-from edge_runtime import prometheus
+from edge_runtime.operations import prometheus
 from edge_runtime.cli import main
-from edge_runtime.daemon import DaemonConfig
-from edge_runtime.fallback_recorder import FallbackRecorder
+from edge_runtime.serve.daemon import DaemonConfig
+from edge_runtime.operations.fallback_recorder import FallbackRecorder
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.keys import KeySpace
-from edge_runtime.launch import free_port
-from edge_runtime.lifecycle import Canary, _Judged
-from edge_runtime.model import read_model
-from edge_runtime.channel import PlantChannel
-from edge_runtime.protocol import encode_frame
-from edge_runtime.sinks import SinkBase
-from edge_runtime.slot import ModelSlot
+from edge_runtime.wire.keys import KeySpace
+from edge_runtime.commands.launch import free_port
+from edge_runtime.lifecycle.gate import Canary, _Judged
+from edge_runtime.core.model import read_model
+from edge_runtime.core.channel import PlantChannel
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.core.sinks import SinkBase
+from edge_runtime.core.slot import ModelSlot
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +95,7 @@ def test_a_worker_that_keeps_failing_is_degraded_stops_the_watchdog_and_recovers
         return real()
 
     monkeypatch.setattr(d.daemon.worker, "work_once", work_once)
-    monkeypatch.setattr("edge_runtime.supervision.WORKER_FAILING_S", 0.2)
+    monkeypatch.setattr("edge_runtime.operations.supervision.WORKER_FAILING_S", 0.2)
     d.start_worker()
     try:
         assert wait_for(lambda: d.status()["health"] == "degraded", 10)
@@ -251,7 +251,7 @@ def test_numeric_flags_are_bounded(flag, value, capsys):
 def test_a_pathological_config_file_is_one_line_and_exit_2(tmp_path, text, words):
     import subprocess
 
-    from edge_runtime.launch import CLI
+    from edge_runtime.commands.launch import CLI
 
     path = tmp_path / "big.toml"
     path.write_text(text)

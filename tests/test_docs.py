@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from edge_runtime.cli import build_parser
-from edge_runtime.keys import KEY_TABLE, SUFFIXES
+from edge_runtime.wire.keys import KEY_TABLE, SUFFIXES
 
 ROOT = Path(__file__).parents[1]
 DAEMON = (ROOT / "docs" / "daemon.md").read_text()
@@ -82,6 +82,17 @@ def test_the_architecture_page_names_every_module():
         for path in sorted((ROOT / folder).glob("*.py")) + sorted((ROOT / folder).glob("*.sh")):
             if path.name != "__init__.py" and not re.search(r"(?<![\w.])" + re.escape(path.name) + r"(?!\w)", layout):
                 missing.append(f"{folder}/{path.name}")
+    # the runtime's folders: each module named in its own folder's lines
+    under, folder = {}, None
+    for line in layout.splitlines():
+        m = re.match(r"^      (\w+)/\s", line)
+        folder = m.group(1) if m else (None if re.match(r"^    \S", line) else folder)
+        if folder:
+            under[folder] = under.get(folder, "") + line
+    for path in sorted((ROOT / "edge_runtime").glob("*/*.py")):
+        text = under.get(path.parent.name, "")
+        if path.name != "__init__.py" and not re.search(r"(?<![\w.])" + re.escape(path.name) + r"(?!\w)", text):
+            missing.append(f"edge_runtime/{path.parent.name}/{path.name}")
     assert not missing, f"not in docs/architecture.md's layout: {missing}"
 
 
@@ -89,7 +100,7 @@ def test_the_readme_counts_the_shipped_models():
     """Issue 37: the README said "nine models" while 13 shipped."""
     import re
 
-    from edge_runtime.model import shipped_models
+    from edge_runtime.core.model import shipped_models
 
     words = {"nine": 9, "ten": 10, "eleven": 11, "twelve": 12, "thirteen": 13, "fourteen": 14, "fifteen": 15}
     said = re.search(r"model zoo \((\w+) models\)", (ROOT / "README.md").read_text()).group(1)

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 
-from edge_runtime.launch import daemon
+from edge_runtime.commands.launch import daemon
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
 

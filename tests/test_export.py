@@ -7,7 +7,7 @@ import numpy as np
 import onnx
 import pytest
 
-from edge_runtime.model import REQUIRED_KEYS, ModelError, read_model
+from edge_runtime.core.model import REQUIRED_KEYS, ModelError, read_model
 from export.onnx_export import PARITY_TOLERANCE, export
 
 

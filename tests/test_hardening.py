@@ -8,14 +8,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.sinks import SinkBase
+from edge_runtime.core.sinks import SinkBase
 from edge_runtime.testing.memory_bus import intersects
-from edge_runtime.keys import MAX_ID_BYTES, KeySpace, id_problem
-from edge_runtime.model import read_model
-from edge_runtime.observers import make_observer
-from edge_runtime.protocol import decode_frame, encode_frame
+from edge_runtime.wire.keys import MAX_ID_BYTES, KeySpace, id_problem
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import make_observer
+from edge_runtime.wire.protocol import decode_frame, encode_frame
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +134,7 @@ class _BlowsUpAt:
     `value` everywhere (a model driven outside its range)."""
 
     def __init__(self, info, trigger, value):
-        from edge_runtime.model import make_session
+        from edge_runtime.core.model import make_session
 
         self.real, self.trigger, self.value = make_session(info.path), trigger, value
 
@@ -147,7 +147,7 @@ class _BlowsUpAt:
 
 @pytest.mark.parametrize("value, counter", [(np.nan, "non_finite_estimate"), (3e38, "out_of_range_estimate")])
 def test_an_estimate_that_is_not_finite_or_absurd_is_withheld_and_the_observer_restarts(info, value, counter):
-    from edge_runtime.runner import OnnxRunner
+    from edge_runtime.core.runner import OnnxRunner
 
     d = InProcessDaemon(info, DaemonConfig(daemon_id="t"), runner=OnnxRunner(info, _BlowsUpAt(info, 0.77, value)))
     frames = y_frames(3) + [encode_frame(4, 5e-3, [0.77])] + y_frames(3, start=5)
@@ -223,7 +223,7 @@ def test_intake_never_raises_counts_add_up_and_publishes_only_finite(info, messa
 
 
 def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
-    import edge_runtime.worker as daemon_module  # (the worker steps the observers since issue 35)
+    import edge_runtime.serve.worker as daemon_module  # (the worker steps the observers since issue 35)
 
     sizes = []
     real = daemon_module.push_many
@@ -238,7 +238,7 @@ def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
 
 def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
     """One observer call never holds the worker for more than h/2 at the measured cost per plant."""
-    import edge_runtime.worker as daemon_module  # (the worker steps the observers since issue 35)
+    import edge_runtime.serve.worker as daemon_module  # (the worker steps the observers since issue 35)
 
     sizes = []
     real = daemon_module.push_many
@@ -296,7 +296,7 @@ def test_the_cli_and_the_api_refuse_the_same_cross_field_mistakes(info):
 
 def test_threads_reach_the_runner(info):
     # defect: the loader's one-thread session was preferred over DaemonConfig.threads
-    from edge_runtime.runner import session_threads
+    from edge_runtime.core.runner import session_threads
 
     assert session_threads(make_daemon(info, threads=2).runner.session) == 2
     assert session_threads(make_daemon(info).runner.session) == 1

@@ -6,10 +6,10 @@ import threading
 import time
 
 from edge_runtime.cli import build_parser
-from edge_runtime.daemon import DaemonConfig
-from edge_runtime.model import read_model
-from edge_runtime.protocol import encode_frame
-from edge_runtime.sinks import SinkBase
+from edge_runtime.serve.daemon import DaemonConfig
+from edge_runtime.core.model import read_model
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.core.sinks import SinkBase
 from edge_runtime.testing.inprocess import InProcessDaemon
 
 INFO = read_model("rd-exp-recurrent")

@@ -11,14 +11,14 @@ import pytest
 from helpers import wait_for
 from onnx import numpy_helper
 
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.lifecycle import CandidateRefused, ModelDir, gate
-from edge_runtime.errors import rel_l2_global
-from edge_runtime.model import read_model, shipped_models
-from edge_runtime.observers import make_observer
-from edge_runtime.protocol import encode_frame
-from edge_runtime.slot import ModelSlot
+from edge_runtime.lifecycle.gate import CandidateRefused, ModelDir, gate
+from edge_runtime.core.errors import rel_l2_global
+from edge_runtime.core.model import read_model, shipped_models
+from edge_runtime.core.observers import make_observer
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.core.slot import ModelSlot
 from sim.generate import generate
 
 SERVING = "rd-exp-recurrent"
@@ -125,7 +125,7 @@ def test_the_canary_judges_the_serving_model_on_a_free_copy_during_fallback(tmp_
     estimate every few frames; the canary judges the serving model on its own free-running copy,
     so the same model as candidate, at 10x the training amplitude (fallback on every plant),
     scores exactly what the serving model scores and is promoted."""
-    from edge_runtime.assurance import AssuranceConfig
+    from edge_runtime.core.assurance import AssuranceConfig
 
     info = read_model(SERVING)
     d = InProcessDaemon(info, DaemonConfig(daemon_id="t", stale_after=600.0, canary_frames=40, shadow=True,
@@ -178,7 +178,7 @@ def test_the_admin_key_is_refused_to_a_sensor_under_access_control(tmp_path):
     (tmp_path / "credentials.txt").write_text(
         f"sensor:{_password('sensor.json5')}\nconsumer:{_password('consumer.json5')}\n"
         f"admin:{_password('admin.json5')}\n")
-    from edge_runtime.launch import daemon, loopback_endpoint
+    from edge_runtime.commands.launch import daemon, loopback_endpoint
 
     endpoint = loopback_endpoint()
     proc = daemon(None, "--model-dir", str(folder), "-c", str(CONFIGS / "daemon-acl.json5"), "--model-poll", "3600",
@@ -212,7 +212,7 @@ def test_a_swap_on_loopback_while_a_replay_streams(tmp_path):
     the folder mid-stream: promoted, and every frame published without a restart."""
     from sim.dataset import save
 
-    from edge_runtime.launch import CLI, daemon, loopback_endpoint
+    from edge_runtime.commands.launch import CLI, daemon, loopback_endpoint
 
     info = read_model(SERVING)
     folder = tmp_path / "models"
@@ -247,7 +247,7 @@ def test_a_swap_on_loopback_while_a_replay_streams(tmp_path):
     assert s["last_swap"]["outcome"] == "promoted" and s["generation"] == 2 and s["model"]["name"] == "v2", s
     assert p["received"] == p["accepted"] == p["published"] and p["resets"] == 0 and p["gaps"] == 0
     assert set(s["estimates_by_generation"]) == {"1", "2"}
-    from edge_runtime.protocol import decode_frame
+    from edge_runtime.wire.protocol import decode_frame
 
     frames = sorted((decode_frame(v) for v in got), key=lambda f: f.seq)
     ref = make_observer(info)

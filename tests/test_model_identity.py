@@ -13,9 +13,9 @@ from helpers import wait_for
 from test_lifecycle import SERVING, _daemon, _feed, perturbed, streams  # noqa: F401 - fixture
 
 from edge_runtime.cli import main
-from edge_runtime.lifecycle import ModelDir, RefusedModels, gate, start_model
-from edge_runtime.model import ModelError, read_model
-from edge_runtime.slot import ModelSlot
+from edge_runtime.lifecycle.gate import ModelDir, RefusedModels, gate, start_model
+from edge_runtime.core.model import ModelError, read_model
+from edge_runtime.core.slot import ModelSlot
 
 
 def _chosen(capsys, *argv) -> str:

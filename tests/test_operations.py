@@ -16,16 +16,18 @@ import numpy as np
 import pytest
 from helpers import wait_for
 
-from edge_runtime import cli, run_config
-from edge_runtime.daemon import DaemonConfig
-from edge_runtime.histogram import Histogram, latency_buckets
+from edge_runtime import cli
+
+from edge_runtime.serve import run_config
+from edge_runtime.serve.daemon import DaemonConfig
+from edge_runtime.core.histogram import Histogram, latency_buckets
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import Process, free_port, loopback_endpoint
-from edge_runtime.model import read_model
-from edge_runtime.prometheus import DaemonCollector, parse_address
-from edge_runtime.protocol import encode_frame
-from edge_runtime.sinks import SinkBase
-from edge_runtime.supervision import Notifier
+from edge_runtime.commands.launch import Process, free_port, loopback_endpoint
+from edge_runtime.core.model import read_model
+from edge_runtime.operations.prometheus import DaemonCollector, parse_address
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.core.sinks import SinkBase
+from edge_runtime.operations.supervision import Notifier
 
 EXAMPLE = Path(cli.__file__).parent / "configs" / "daemon.example.toml"
 
@@ -244,7 +246,7 @@ def test_one_daemon_under_a_fake_systemd_with_metrics_and_json_logs(tmp_path):
     from sim.dataset import save
     from sim.generate import generate
 
-    from edge_runtime.zenoh_transport import open_client
+    from edge_runtime.wire.zenoh_transport import open_client
 
     fake = NotifySocket(tmp_path)
     endpoint, mport = loopback_endpoint(), free_port()

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from helpers import wait_for
 
-from edge_runtime.launch import daemon
-from edge_runtime.model import shipped_models
+from edge_runtime.commands.launch import daemon
+from edge_runtime.core.model import shipped_models
 
 ROOT = Path(__file__).parents[1]
 UNIT = ROOT / "packaging" / "edge-observer@.service"
@@ -34,7 +34,7 @@ def test_the_wheel_holds_the_shipped_models_and_configs(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     for model in shipped_models():
         assert f"edge_runtime/models/{model.name}" in names
-    from edge_runtime.gains import GAINS_DIR
+    from edge_runtime.core.gains import GAINS_DIR
 
     gains = sorted(GAINS_DIR.glob("*.onnx"))
     assert gains and all(f"edge_runtime/models/gains/{g.name}" in names for g in gains)  # the gains contract's models

@@ -9,14 +9,14 @@ import time
 import numpy as np
 import pytest
 
-from edge_runtime.daemon import DaemonConfig
-from edge_runtime.gains import GainsRunner, read_gains
+from edge_runtime.serve.daemon import DaemonConfig
+from edge_runtime.core.gains import GainsRunner, read_gains
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import CLI
-from edge_runtime.model import ModelError, read_model
-from edge_runtime.observers import make_observer, push_many
-from edge_runtime.protocol import encode_frame
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.commands.launch import CLI
+from edge_runtime.core.model import ModelError, read_model
+from edge_runtime.core.observers import make_observer, push_many
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.core.runner import OnnxRunner
 from sim.dataset import load
 from sim.kernels import observer_gains
 
@@ -214,7 +214,7 @@ def test_the_shadow_is_the_exact_gain_observer_of_each_plant(rdvar, backend):
 
 
 def test_replay_drift_resimulates_the_plant_from_the_instances_own_lam(rdvar):
-    from edge_runtime.replay import drifted
+    from edge_runtime.commands.replay import drifted
 
     _, _, _, test = rdvar
     d = drifted(test, 1, 1.0, seed=4, every=10)
@@ -231,7 +231,7 @@ def test_replay_drift_resimulates_the_plant_from_the_instances_own_lam(rdvar):
 
 
 def test_the_swap_gate_probes_a_conditioned_model_with_its_coefficients(rdvar):
-    from edge_runtime.lifecycle import CandidateRefused, gate
+    from edge_runtime.lifecycle.gate import CandidateRefused, gate
 
     info, _, _, _ = rdvar
     _, _, err = gate(info.path, info)

@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 
-from edge_runtime.plant_node import PlantNode
-from edge_runtime.protocol import encode_frame
+from edge_runtime.control.plant_node import PlantNode
+from edge_runtime.wire.protocol import encode_frame
 from edge_runtime.testing.memory_bus import MemoryBus
 from sim import make_benchmark
 from sim.closed_loop import ActuatedPlant
@@ -52,8 +52,8 @@ def test_the_watchdog_holds_the_safe_input_when_the_daemon_dies():
     from pathlib import Path
 
 
-    from edge_runtime import launch
-    from edge_runtime.launch import CLI
+    from edge_runtime.commands import launch
+    from edge_runtime.commands.launch import CLI
 
     daemon = launch.daemon("rd-exp-recurrent-control", "--control", "--stale-after", "60", daemon_id="wd",
                            stderr=subprocess.PIPE)

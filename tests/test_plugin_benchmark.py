@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 import sim
-from edge_runtime.errors import rel_l2_global
-from edge_runtime.assurance import AssuranceConfig
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.core.errors import rel_l2_global
+from edge_runtime.core.assurance import AssuranceConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.model import read_model
-from edge_runtime.observers import make_observer
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import make_observer
 from export.onnx_export import export
 from sim.dataset import load, save
 from sim.generate import generate
@@ -95,7 +95,7 @@ def test_a_model_whose_benchmark_is_not_installed_is_refused_at_start_where_it_n
                                                                                             capsys, flag):
     # defect: it started, then logged a full `unknown benchmark` traceback for every frame
     from edge_runtime.cli import main
-    from edge_runtime.observers import _shared_benchmark
+    from edge_runtime.core.observers import _shared_benchmark
 
     path = heat / "heat.onnx"
     if not path.exists():
@@ -143,7 +143,7 @@ def test_a_plugin_benchmark_closes_a_loop_over_loopback(tmp_path):
     import os
     import subprocess
 
-    from edge_runtime.launch import CLI, daemon
+    from edge_runtime.commands.launch import CLI, daemon
     from heat_benchmark import HeatLoop
     from sim.closed_loop import simulate_loop
     from sim.generate import generate_closed_loop

@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 from prometheus_client import CollectorRegistry, generate_latest
 
-from edge_runtime.channel import REJECT_REASONS
-from edge_runtime.daemon import DaemonConfig
-from edge_runtime.model import read_model
-from edge_runtime.prometheus import DaemonCollector
+from edge_runtime.core.channel import REJECT_REASONS
+from edge_runtime.serve.daemon import DaemonConfig
+from edge_runtime.core.model import read_model
+from edge_runtime.operations.prometheus import DaemonCollector
 from edge_runtime.testing.inprocess import InProcessDaemon
 
 RULES = Path(__file__).parents[1] / "packaging" / "prometheus"

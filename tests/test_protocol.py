@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from edge_runtime.protocol import HEADER_SIZE, FrameError, decode_frame, encode_frame
+from edge_runtime.wire.protocol import HEADER_SIZE, FrameError, decode_frame, encode_frame
 
 values = st.lists(st.floats(width=32, allow_nan=True, allow_infinity=True), max_size=300)
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from edge_runtime.errors import rel_l2_whole_state
+from edge_runtime.core.errors import rel_l2_whole_state
 from sim.rd_exp import RdExp, p1, p10
 from sim.simulate import simulate
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from edge_runtime.errors import rel_l2_whole_state
+from edge_runtime.core.errors import rel_l2_whole_state
 from sim.rd_pt import RdPt, RdPtParams, gain, gain_by_recursion
 from sim.simulate import simulate
 

@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from edge_runtime.launch import CLI, Process, daemon
-from edge_runtime.protocol import encode_frame
-from edge_runtime.record import Recorder
+from edge_runtime.commands.launch import CLI, Process, daemon
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.operations.record import Recorder
 from edge_runtime.testing.memory_bus import MemoryBus
 from sim import make_benchmark, recording
 from sim.dataset import TRUTH_ABSENT, load, save
@@ -126,12 +126,12 @@ def test_fallback_episodes_are_recorded_for_labelling(tmp_path):
     """--record-fallbacks, as a sink of the in-process daemon: a stream at 10x the training
     amplitude falls back; the episode's file holds the measurements before the switch and
     every one after, bit for bit, with the monitor frames; `label` makes a dataset of it."""
-    from edge_runtime.assurance import AssuranceConfig
-    from edge_runtime.daemon import DaemonConfig
-    from edge_runtime.fallback_recorder import FallbackRecorder
+    from edge_runtime.core.assurance import AssuranceConfig
+    from edge_runtime.serve.daemon import DaemonConfig
+    from edge_runtime.operations.fallback_recorder import FallbackRecorder
     from edge_runtime.testing.inprocess import InProcessDaemon
-    from edge_runtime.keys import KeySpace
-    from edge_runtime.model import read_model
+    from edge_runtime.wire.keys import KeySpace
+    from edge_runtime.core.model import read_model
 
     info = read_model("rd-exp-recurrent")
     ys = (10 * generate("rd-exp", 2, seed=21, progress=False).y[:, 1:]).astype(np.float32)

@@ -71,7 +71,7 @@ def test_the_daemon_and_the_labeller_share_one_judgement():
     assert measurement_problem(decode_frame(encode_frame(1, 0.0, [2.0])), 1, bounds) == "out_of_range"
     assert measurement_problem(decode_frame(encode_frame(1, float("inf"), [0.5])), 1, bounds) == "non_finite"
     assert measurement_problem(decode_frame(encode_frame(1, 0.0, [0.5, 0.5])), 1, bounds) == "count"
-    from edge_runtime import channel as plant
+    from edge_runtime.core import channel as plant
 
     assert plant.measurement_problem is measurement_problem
 

@@ -4,7 +4,7 @@ logs that it streams there, and SIGTERM ends it (exit 0) within the sink's bound
 import subprocess
 import time
 
-from edge_runtime.launch import daemon, free_port
+from edge_runtime.commands.launch import daemon, free_port
 
 
 def test_a_stop_with_no_viewer_listening_ends_in_bounded_time():
@@ -25,8 +25,8 @@ def test_the_estimates_source_is_logged_as_source_not_health(tmp_path):
 
     from rerun.chunk import RrdReader
 
-    from edge_runtime.model import read_model
-    from edge_runtime.rerun_sink import RerunSink
+    from edge_runtime.core.model import read_model
+    from edge_runtime.operations.rerun_sink import RerunSink
 
     info = read_model("rd-exp-recurrent")
     sink = RerunSink(info, str(tmp_path / "s.rrd"))

@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from edge_runtime import launch
-from edge_runtime.launch import Process, loopback_endpoint
-from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.zenoh_transport import build_config
+from edge_runtime.commands import launch
+from edge_runtime.commands.launch import Process, loopback_endpoint
+from edge_runtime.wire.protocol import decode_frame, encode_frame
+from edge_runtime.wire.zenoh_transport import build_config
 
 zenoh = pytest.importorskip("zenoh")
 CLI = [sys.executable, "-m", "edge_runtime.cli"]

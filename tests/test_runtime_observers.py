@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from edge_runtime.errors import rel_l2_global
-from edge_runtime.model import read_model
-from edge_runtime.observers import Classical, make_observer
-from edge_runtime.model import make_session
+from edge_runtime.core.errors import rel_l2_global
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import Classical, make_observer
+from edge_runtime.core.model import make_session
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +65,8 @@ def test_reset_checks_the_shape(models):
 
 
 def test_resets_count_against_the_queue_bound(models):
-    from edge_runtime.channel import PlantChannel, Reset
-    from edge_runtime.protocol import encode_frame
+    from edge_runtime.core.channel import PlantChannel, Reset
+    from edge_runtime.wire.protocol import encode_frame
 
     infos, _ = models
     ch = PlantChannel("p", make_observer(infos["recurrent"]), 1, queue_limit=3)
@@ -95,7 +95,7 @@ def test_classical_arz_takes_rho_star_from_the_stream():
 @pytest.mark.parametrize("name", ["rd-exp-recurrent", "rd-pt-recurrent", "arz-recurrent"])
 def test_classical_plants_step_as_one_batch_as_they_would_alone(name, monkeypatch):
     """push_batch over plants at different points of their streams equals stepping each alone."""
-    from edge_runtime.observers import push_many
+    from edge_runtime.core.observers import push_many
     from sim.generate import generate
     from sim.simulate import StreamingObserver
 
@@ -120,7 +120,7 @@ def test_classical_plants_step_as_one_batch_as_they_would_alone(name, monkeypatc
 @pytest.mark.parametrize("name", ["rd-exp-recurrent", "arz-recurrent"])
 def test_a_failing_plant_in_a_classical_batch_fails_alone(name):
     """One plant whose step diverges gets its exception; the others step as they would alone."""
-    from edge_runtime.observers import push_many
+    from edge_runtime.core.observers import push_many
     from sim.generate import generate
 
     info = read_model(name)
@@ -142,8 +142,8 @@ def test_a_failing_plant_in_a_classical_batch_fails_alone(name):
 def test_arz_plants_start_from_their_own_equilibrium():
     """Without a reset state, an arz plant's observer starts where its training data start: the
     equilibrium at the plant's rho* (from its first frame), not the metadata's one rho*."""
-    from edge_runtime.observers import stream_initial_estimate
-    from edge_runtime.runner import OnnxRunner
+    from edge_runtime.core.observers import stream_initial_estimate
+    from edge_runtime.core.runner import OnnxRunner
     from sim.generate import generate
 
     info = read_model("arz-recurrent")

@@ -7,14 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.errors import rel_l2_global
-from edge_runtime.model import read_model
-from edge_runtime.observers import make_observer
-from edge_runtime.protocol import encode_frame
-from edge_runtime.sinks import SinkBase
-from edge_runtime.slot import ModelSlot
+from edge_runtime.core.errors import rel_l2_global
+from edge_runtime.core.model import read_model
+from edge_runtime.core.observers import make_observer
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.core.sinks import SinkBase
+from edge_runtime.core.slot import ModelSlot
 from edge_runtime.testing.memory_bus import MemoryBus, intersects
 
 
@@ -97,35 +97,72 @@ def test_a_model_swap_between_rounds_loses_no_frame_and_continues_every_plant():
 
 
 def _imports(path: Path) -> set[str]:
+    """The modules a file imports (`from pkg import mod` counts as pkg.mod too)."""
     tree = ast.parse(path.read_text())
     out = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module:
             out.add(node.module)
+            out.update(f"{node.module}.{a.name}" for a in node.names)
         elif isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
     return out
 
 
+RUNTIME = Path(__file__).parents[1] / "edge_runtime"
+
+
+def _runtime_modules() -> dict[str, Path]:
+    """edge_runtime's modules by dotted name (edge_runtime.core.model, ...)."""
+    return {".".join(("edge_runtime", *p.relative_to(RUNTIME).with_suffix("").parts)).removesuffix(".__init__"): p
+            for p in RUNTIME.rglob("*.py")}
+
+
 def test_the_runtime_has_no_import_circle_and_imports_zenoh_in_one_module():
-    root = Path(__file__).parents[1] / "edge_runtime"
-    graph = {p.stem: {m.split(".")[1] for m in _imports(p) if m.startswith("edge_runtime.")}
-             for p in root.glob("*.py")}
+    modules = _runtime_modules()
+    graph = {mod: {m for m in _imports(p) if m in modules and m != mod} for mod, p in modules.items()}
     for mod, deps in graph.items():  # depth-first: no module reaches itself
         seen, todo = set(), list(deps)
         while todo:
             m = todo.pop()
-            assert m != mod, f"import circle through edge_runtime.{mod}"
+            assert m != mod, f"import circle through {mod}"
             if m not in seen:
                 seen.add(m)
                 todo.extend(graph.get(m, ()))
-    zenoh_users = sorted(p.stem for p in root.glob("*.py") if any(m.split(".")[0] == "zenoh" for m in _imports(p)))
+    zenoh_users = sorted(p.stem for p in modules.values() if any(m.split(".")[0] == "zenoh" for m in _imports(p)))
     assert zenoh_users == ["zenoh_transport"]
-    assert not any(m.split(".")[0] in ("torch", "train", "export") for p in root.glob("*.py") for m in _imports(p))
+    assert not any(m.split(".")[0] in ("torch", "train", "export") for p in modules.values() for m in _imports(p))
+
+
+def test_the_runtime_folders_are_layers_that_import_only_downwards():
+    """Issue 35: edge_runtime/ was 35 files in one folder.  Its folders are the layers of
+    docs/architecture.md's table, each with a one-line docstring; a module imports only from
+    its own folder or a lower layer's."""
+    import re
+
+    doc = (Path(__file__).parents[1] / "docs" / "architecture.md").read_text()
+    table = doc[doc.index("| layer | folders |"):].split("\n\n")[0].splitlines()[2:]
+    layer_of = {}
+    for row in table:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        for folder in re.findall(r"`([\w./]+)`", cells[1]):
+            layer_of[folder.rstrip("/")] = int(cells[0])
+    folders = sorted(p.name for p in RUNTIME.iterdir() if (p / "__init__.py").exists())
+    assert sorted(f for f in layer_of if f != "cli.py") == folders, (sorted(layer_of), folders)
+    for f in folders:
+        text = ast.get_docstring(ast.parse((RUNTIME / f / "__init__.py").read_text())) or ""
+        assert text and "\n" not in text, f"edge_runtime/{f}/__init__.py: a one-line docstring"
+
+    def layer(mod: str) -> int:  # a folder's, or the top floor's (the package's own files: cli.py, ...)
+        return layer_of.get(mod.split(".")[1], layer_of["cli.py"])
+    upward = [f"{mod} -> {m}" for mod, p in _runtime_modules().items() if mod.count(".") >= 2
+              for m in _imports(p) if m.startswith("edge_runtime.")
+              and m.split(".")[1] != mod.split(".")[1] and layer(m) >= layer(mod)]
+    assert upward == []
 
 
 def test_sim_imports_nothing_above_it():
-    """Issue 35: sim's command imported `edge_runtime.control` for `--control neural`; the layer
+    """Issue 35: sim's command imported `edge_runtime.control.sink` for `--control neural`; the layer
     below now finds the runtime's loop observer by its entry point, and imports none of it."""
     root = Path(__file__).parents[1] / "sim"
     upward = sorted(f"{p.name}: {m}" for p in root.glob("*.py") for m in _imports(p)
@@ -135,7 +172,7 @@ def test_sim_imports_nothing_above_it():
 
     from sim.cli import LOOP_OBSERVERS
 
-    assert [ep.value for ep in entry_points(group=LOOP_OBSERVERS)] == ["edge_runtime.loop_observers:load"]
+    assert [ep.value for ep in entry_points(group=LOOP_OBSERVERS)] == ["edge_runtime.control.loop_observers:load"]
 
 
 def test_no_function_in_the_runtime_is_longer_than_80_lines_and_the_daemon_only_wires():
@@ -145,7 +182,7 @@ def test_no_function_in_the_runtime_is_longer_than_80_lines_and_the_daemon_only_
     from pathlib import Path
 
     long = []
-    for path in sorted((Path(__file__).parents[1] / "edge_runtime").glob("*.py")):
+    for path in sorted((Path(__file__).parents[1] / "edge_runtime").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno >= 80:
                 long.append(f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")

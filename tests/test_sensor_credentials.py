@@ -13,11 +13,11 @@ from helpers import wait_for
 from test_access_control import CONFIGS, _password, client
 
 from edge_runtime.cli import main
-from edge_runtime.daemon import DaemonConfig
+from edge_runtime.serve.daemon import DaemonConfig
 from edge_runtime.testing.inprocess import InProcessDaemon
-from edge_runtime.launch import daemon, loopback_endpoint
-from edge_runtime.model import read_model
-from edge_runtime.protocol import encode_frame
+from edge_runtime.commands.launch import daemon, loopback_endpoint
+from edge_runtime.core.model import read_model
+from edge_runtime.wire.protocol import encode_frame
 
 zenoh = pytest.importorskip("zenoh")
 

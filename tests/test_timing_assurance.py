@@ -8,11 +8,11 @@ import time
 
 from helpers import wait_for
 
-from edge_runtime.control import ControlSink
-from edge_runtime.daemon import DaemonConfig
-from edge_runtime.model import read_model
-from edge_runtime.protocol import encode_frame
-from edge_runtime.sinks import SinkBase
+from edge_runtime.control.sink import ControlSink
+from edge_runtime.serve.daemon import DaemonConfig
+from edge_runtime.core.model import read_model
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.core.sinks import SinkBase
 from edge_runtime.testing.inprocess import InProcessDaemon
 
 

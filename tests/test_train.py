@@ -226,7 +226,7 @@ def test_a_fine_tune_resumes_from_a_shipped_models_run(tmp_path):
     records its source, and at a vanishing learning rate it starts at the shipped test error."""
     from dataclasses import replace
 
-    from edge_runtime.model import read_model
+    from edge_runtime.core.model import read_model
     from export.recover import recover
     from sim.dataset import file_hash
     from train.config import profile
@@ -250,7 +250,7 @@ def test_a_fine_tune_resumes_from_a_shipped_models_run(tmp_path):
 
 @pytest.mark.parametrize("kind", ["recurrent", "feedforward"])
 def test_a_time_varying_model_holds_its_time_at_the_horizons_last_step(kind):
-    """As the runtime holds it (edge_runtime.runner): past (K - 1) h the model's output no longer
+    """As the runtime holds it (edge_runtime.core.runner): past (K - 1) h the model's output no longer
     depends on t, so a window of a long loop (a dataset's t_start) trains what it sees there."""
     from train.config import ModelConfig
     from train.observers import FeedForwardObserver, RecurrentObserver

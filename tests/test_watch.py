@@ -3,10 +3,10 @@ daemon it says so and exits 1."""
 import subprocess
 import time
 
-from edge_runtime.launch import CLI, daemon, loopback_endpoint
-from edge_runtime.model import read_model
-from edge_runtime.protocol import encode_frame
-from edge_runtime.watch import render
+from edge_runtime.commands.launch import CLI, daemon, loopback_endpoint
+from edge_runtime.core.model import read_model
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.operations.watch import render
 
 
 def test_watch_shows_the_daemon_and_its_plants():

@@ -7,18 +7,18 @@ import re
 import zlib
 from pathlib import Path
 
-from edge_runtime.daemon import DaemonConfig
-from edge_runtime.model import read_model
-from edge_runtime.protocol import encode_frame
-from edge_runtime.status import STATUS_VERSION
+from edge_runtime.serve.daemon import DaemonConfig
+from edge_runtime.core.model import read_model
+from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.serve.status import STATUS_VERSION
 from edge_runtime.testing.inprocess import InProcessDaemon
 from sim import __version__
 
 
 def test_the_status_over_zenoh_is_json_with_its_versions():
-    from edge_runtime.daemon import Daemon
-    from edge_runtime.launch import loopback_endpoint
-    from edge_runtime.zenoh_transport import build_config, open_client, open_transport
+    from edge_runtime.serve.daemon import Daemon
+    from edge_runtime.commands.launch import loopback_endpoint
+    from edge_runtime.wire.zenoh_transport import build_config, open_client, open_transport
 
     endpoint = loopback_endpoint()
     d = Daemon(open_transport(build_config(None, [endpoint])), read_model("rd-exp-recurrent"),
@@ -61,7 +61,7 @@ def test_run_says_where_it_listens_and_what_a_sensor_puts_where(tmp_path):
     """0.4's `run` printed one line: no endpoints, no key, no frame width."""
     import subprocess
 
-    from edge_runtime.launch import daemon, free_port
+    from edge_runtime.commands.launch import daemon, free_port
 
     import time
 

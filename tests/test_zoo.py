@@ -4,10 +4,10 @@ with onnxruntime only."""
 import numpy as np
 import pytest
 
-from edge_runtime.gains import GAINS_DIR, GainsRunner, read_gains
-from edge_runtime.model import REQUIRED_KEYS, read_model, shipped_models
-from edge_runtime.errors import rel_l2_paper
-from edge_runtime.runner import OnnxRunner
+from edge_runtime.core.gains import GAINS_DIR, GainsRunner, read_gains
+from edge_runtime.core.model import REQUIRED_KEYS, read_model, shipped_models
+from edge_runtime.core.errors import rel_l2_paper
+from edge_runtime.core.runner import OnnxRunner
 from sim.generate import generate
 
 MODELS = shipped_models()
@@ -97,7 +97,7 @@ def test_the_shipped_loop_ends_within_1_5x_of_the_pde_observers_loop(name):
     norm at the horizon.  rd-exp's fitted on PDE-loop data alone ended 12.7x above; rd-pt's
     before its corrective-label round ended 1e14x above, its error decaying at 2.8/s where the
     PDE observer's frozen gain makes its loop's 10.8/s, down to 1e-22 of the initial norm."""
-    from edge_runtime.loop_observers import LoopObserver
+    from edge_runtime.control.loop_observers import LoopObserver
     from sim import make_benchmark
     from sim.closed_loop import simulate_loop
 

@@ -161,7 +161,7 @@ class RecurrentObserver(_Observer):
         parts = [u.reshape(b, self.nx, self.states), m[:, None, :].expand(b, self.nx, -1)] + ([c] if c is not None else [])
         if self.uses_time:
             t = torch.zeros(b, dtype=m.dtype, device=m.device) if t is None else t
-            # held at the training horizon's last step, as the runtime holds it (edge_runtime.runner):
+            # held at the training horizon's last step, as the runtime holds it (edge_runtime.core.runner):
             # a window of a long loop (a dataset's t_start) trains what the model sees there
             t = torch.minimum(t, self.norm.t_scale - self.norm.h)
             parts.append((t / self.norm.t_scale).reshape(b, 1, 1).expand(b, self.nx, 1))

@@ -12,10 +12,10 @@ import dataclasses
 
 import numpy as np
 
-from edge_runtime.daemon import LIMITS, Daemon, DaemonConfig
-from edge_runtime.keys import KeySpace
-from edge_runtime.protocol import decode_frame, encode_frame
-from edge_runtime.sinks import EstimatePublisher
+from edge_runtime.serve.daemon import LIMITS, Daemon, DaemonConfig
+from edge_runtime.wire.keys import KeySpace
+from edge_runtime.wire.protocol import decode_frame, encode_frame
+from edge_runtime.core.sinks import EstimatePublisher
 from edge_runtime.testing.memory_bus import MemoryBus
 
 

@@ -10,9 +10,9 @@ import subprocess
 import threading
 import time
 
-from edge_runtime.keys import KeySpace
-from edge_runtime.launch import Daemon, Process, daemon, loopback_endpoint
-from edge_runtime.protocol import frame_seq
+from edge_runtime.wire.keys import KeySpace
+from edge_runtime.commands.launch import Daemon, Process, daemon, loopback_endpoint
+from edge_runtime.wire.protocol import frame_seq
 
 
 class LocalNet:

@@ -1,4 +1,4 @@
-"""`MemoryBus`: a network inside one process, the `edge_runtime.transport.Transport` protocol
+"""`MemoryBus`: a network inside one process, the `edge_runtime.wire.transport.Transport` protocol
 in memory.  Every `session()` of a bus sees the others' puts, synchronously, on the caller's
 thread, which makes the daemon's tests deterministic and socket-free.  Key expressions
 intersect as zenoh's do (`intersects`, the subset of zenoh's chunk rules this project uses).
@@ -12,7 +12,7 @@ import threading
 import time
 from typing import Callable
 
-from edge_runtime.transport import Handler, Watcher, call_safely
+from edge_runtime.wire.transport import Handler, Watcher, call_safely
 
 log = logging.getLogger("edge-observer")
 

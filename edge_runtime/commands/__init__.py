@@ -1,0 +1,1 @@
+"""The commands beyond `run`: the demos, replay, and launching daemons as child processes."""

@@ -1,0 +1,1 @@
+"""One plant's observer: the model contract, its runner and backends, run-time assurance, the served model, the channel that admits, validates and steps each plant, and the sink interface where its output goes."""

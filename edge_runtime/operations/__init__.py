@@ -1,0 +1,1 @@
+"""What an operator runs beside it: Prometheus metrics, systemd notification, the Rerun sink, recording, fallback episodes and watch."""
