@@ -126,6 +126,10 @@ def _metadata(model, meta: dict, run: Path) -> dict:
         **({"input_names": json.dumps(meta["input_names"]),
             "control_gain": json.dumps(np.asarray(bench.control_row(), np.float64).tolist()),
             "control_damping": repr(float(bench.control_damping))} if meta.get("input_names") else {}),
+        # noise-trained models (issue 39): the sensor their training data came through, and their label
+        **({"sensor": json.dumps({**meta["train_meta"]["sensor"],
+                                  "label": meta["profile"]["train"].get("label", "pde")})}
+           if meta["train_meta"].get("sensor") else {}),
         # conditioned models: the coefficients fed as `coeffs`, and the range they had in training
         **({"coeff_names": json.dumps(meta["coeff_names"]), "coeff_range": json.dumps(coeff_range(meta))}
            if meta.get("coeff_names") else {}),

@@ -12,6 +12,7 @@ import numpy as np
 from sim import BENCHMARKS, CflError, __version__
 from sim.dataset import DatasetError, file_hash, load, save
 from sim.generate import IC_FAMILIES, generate
+from sim.sensors import SensorSpec
 
 PROG = "observer-sim"
 LOOP_OBSERVERS = "edge_observer.loop_observers"  # who turns --model into a loop's neural observer
@@ -63,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--excitation", type=float, default=None,
                    help="--control: the probing input's size relative to the feedback's initial |U| "
                    "(default 0.3 for pde, 1 for open)")
+    g.add_argument("--sensor", default=None, metavar="SPEC",
+                   help="measure through a real sensor: snr_db=30[,bits=12][,range=LO:HI][,drop=0.01][,jitter=S]"
+                   "[,seed=N] (sim/sensors.py): y as delivered, u the true state, u_hat the PDE observer on that y")
     i = sub.add_parser("info", help="print a dataset's or a recording's metadata and contents")
     i.add_argument("file")
     cl = sub.add_parser("closed-loop", help="observer-based boundary control of a benchmark, simulated")
@@ -118,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "generate":
             overrides = _parse_overrides(args.benchmark, args.param)
+            sensor = None if args.sensor is None else SensorSpec.parse(args.sensor)
+            if sensor is not None and args.control is not None:
+                raise ValueError("--sensor: open-loop data only (the closed loops' sensors: benchmarks/sensors.py)")
             start = time.perf_counter()
             if args.control is not None and args.benchmark == "arz-var":  # metered roads (sim/arz_ramp.py)
                 from sim.arz_ramp import metered_dataset
@@ -144,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 ds = generate(args.benchmark, args.n, args.seed, ic=args.ic, variant=args.variant,
                               random_initial_estimate=args.random_initial_estimate, overrides=overrides,
-                              workers=args.workers)
+                              workers=args.workers, sensor=sensor)
             _save(ds, args.out)
             print(f"wrote {args.out}: {ds.n} x {args.benchmark} instances, {len(ds.t)} frames, "
                   f"{time.perf_counter() - start:.2f} s")
@@ -279,6 +286,10 @@ def info_text(ds) -> str:
              f"solver      {m.get('solver', {}).get('scheme')} (internal dt {m.get('solver', {}).get('internal_dt')})"]
     if ds.inputs is not None:
         lines.append(f"inputs      {', '.join(m['input_names'])}   closed loop {m.get('closed_loop', {}).get('feedback')}")
+    if m.get("sensor"):
+        sen = m["sensor"]
+        lines.append(f"sensor      {sen['spec']}   lost frames {sen.get('lost_frames', 0)}"
+                     + (f"   sigma {', '.join(f'{v:.3g}' for v in sen['sigma'])}" if "sigma" in sen else ""))
     for key in ("u", "u_hat", "y") + (("inputs",) if ds.inputs is not None else ()):
         arr = getattr(ds, key)
         finite = arr[np.isfinite(arr)]

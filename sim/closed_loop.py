@@ -152,11 +152,13 @@ class ActuatedPlant:
 def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, frames: int, delay: int = 0,
                   u_max: float | None = None, disturbance: str = "none", neural=None,
                   damping: float | None = None, excitation: np.ndarray | None = None,
-                  observe: bool = False) -> LoopResult:
+                  observe: bool = False, sensor=None) -> LoopResult:
     """B closed loops from the initial states u0 [B, nx, 1] for `frames` frames (module
     docstring).  `excitation` [B, frames + 1]: added to each U_k before the saturation (the
     datasets' probing input); `observe`: run the PDE observer (and keep its estimates) whatever
-    the feedback (the datasets' labels)."""
+    the feedback (the datasets' labels).  `sensor(y [B], k) -> [B]`: what the observers are
+    delivered of frame k's measurement (`sim.sensors.LiveSensor`; NaN: lost, the PDE observer
+    carries it on its model, a neural one is given the last delivered value)."""
     if feedback not in FEEDBACKS:
         raise ValueError(f"unknown feedback {feedback!r} (choose from {', '.join(FEEDBACKS)})")
     if feedback == "neural" and neural is None:
@@ -199,17 +201,30 @@ def simulate_loop(bench: ParabolicBenchmark, u0: np.ndarray, feedback: str, fram
             for p in pending:
                 p[gone] = 0.0
         y = plant.measure(held)  # frame k: measured at t_k, with the input of the last interval
-        measured[:, k, 0] = y
+        if sensor is not None:
+            y = sensor(y, k)
+            lost = np.isnan(y)
+            y_kept = y if k == 0 else np.where(lost, measured[:, k - 1, 0], y)
+        measured[:, k, 0] = y if sensor is None else y_kept
         if run_pde:
             if k == 0:
                 stream = StreamingObserver(bench, initial, y0=y[:, None])
                 pde_est[:, 0] = bench.frame_with_input(stream.state, held)[:, :, 0]
+            elif sensor is not None and lost.any():  # from t_{k-1} to t_k, the lost ones on the model alone
+                before = (stream.state.copy(), stream.n, stream.y_prev.copy())
+                predicted = stream.predict(held)[0][:, :, 0]
+                on_model = (stream.state, stream.y_prev)
+                stream.state, stream.n, stream.y_prev = before
+                stepped = stream.step(np.where(lost, 0.0, y)[:, None], held)[:, :, 0]
+                pde_est[:, k] = np.where(lost[:, None], predicted, stepped)
+                stream.state = np.where(lost[:, None], on_model[0], stream.state)
+                stream.y_prev = np.where(lost[:, None], on_model[1], stream.y_prev)
             else:  # from t_{k-1} to t_k
                 pde_est[:, k] = stream.step(y[:, None], held)[:, :, 0]
         if feedback == "pde":
             est[:, k] = pde_est[:, k]
         elif feedback == "neural":
-            est[:, k] = (initial if k == 0 else neural.step(y[:, None], held))[:, :, 0]
+            est[:, k] = (initial if k == 0 else neural.step(measured[:, k], held))[:, :, 0]
         source = u_frames[:, k] if feedback == "state" else est[:, k] if est is not None else None
         u_k = np.zeros((nb, n_in)) if source is None else np.nan_to_num(source @ row, nan=0.0)[:, None]
         if excitation is not None:

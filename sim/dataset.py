@@ -220,7 +220,14 @@ def validate(ds: Dataset, name: str = "dataset") -> None:
         if not np.all(np.isfinite(ts)) or np.any(ts < 0):
             raise DatasetError(f"{name}: 't_start' must be finite and >= 0")
     for key in ("u", "u_hat", "y") if meta.get("truth") != TRUTH_ABSENT else ("u_hat", "y"):
-        if not np.all(np.isfinite(getattr(ds, key))):
+        a = getattr(ds, key)
+        if key == "y" and (meta.get("sensor") or {}).get("lost_frames"):  # a sensor's lost frames: NaN, whole
+            lost = np.isnan(a).all(axis=-1)
+            if int(lost.sum()) != meta["sensor"]["lost_frames"] or lost[:, 0].any():
+                raise DatasetError(f"{name}: 'y' has {int(lost.sum())} lost frames (NaN), its sensor says "
+                                   f"{meta['sensor']['lost_frames']} (frame 0 is never lost)")
+            a = a[~lost]
+        if not np.all(np.isfinite(a)):
             raise DatasetError(f"{name}: '{key}' contains NaN or Inf")
 
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from sim import BENCHMARKS, __version__, make_benchmark
 from sim.dataset import FORMAT, Dataset
+from sim.sensors import SensorSpec, deliver, observe_delivered
 from sim.simulate import simulate
 
 IC_FAMILIES = ("paper", "smooth")
@@ -47,9 +48,12 @@ def _meta(bench, name: str, variant: str, seed: int, ic: str, n: int, random_ini
 
 def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "design",
              random_initial_estimate: bool = False, overrides: dict | None = None,
-             workers: int | None = None, chunk: int = 128, progress: bool | None = None) -> Dataset:
+             workers: int | None = None, chunk: int = 128, progress: bool | None = None,
+             sensor: SensorSpec | None = None) -> Dataset:
     """Simulate n instances.  Everything random is drawn up front from one
-    `numpy.random.Generator(seed)`, so chunking and workers do not change the result."""
+    `numpy.random.Generator(seed)`, so chunking and workers do not change the result.
+    `sensor`: `y` as that sensor delivers it and `u_hat` the PDE observer run on that y
+    (sim.sensors; `u` stays the true state), the spec in the metadata."""
     if n < 1:
         raise ValueError(f"--n must be at least 1, got {n}")
     if ic not in IC_FAMILIES:
@@ -93,9 +97,24 @@ def generate(name: str, n: int, seed: int, ic: str = "paper", variant: str = "de
     coeffs = bench.instance_coeffs()
     if coeffs is not None:
         meta["coeff_names"] = list(bench.coeff_names)
+    if sensor is not None:
+        y, u_hat, meta["sensor"] = _sensed(sensor, name, variant, overrides, inst, bench, y, u_hat0, seed)
     json.dumps(meta)  # fail here, not at save time, on anything not serialisable
     return Dataset(bench.x.astype(np.float64), bench.times.astype(np.float64), u, u_hat, y, meta,
                    bench.instance_params() if inst else {}, None, coeffs)
+
+
+def _sensed(spec: SensorSpec, name, variant, overrides, inst, bench, y, u_hat0, seed):
+    """(y as delivered, the PDE observer on it, the metadata's `sensor`): each instance's
+    observer is its own benchmark's where instances carry their own parameters (rd-var's lam)."""
+    got = deliver(spec, y, bench.h, seed)
+    if inst:
+        u_hat = np.concatenate([observe_delivered(make_benchmark(name, variant, **overrides,
+                                                                 **{k: v[i:i + 1] for k, v in inst.items()}),
+                                                  got.y[i:i + 1], u_hat0[i:i + 1]) for i in range(len(y))])
+    else:
+        u_hat = observe_delivered(bench, got.y, u_hat0)
+    return got.y.astype(np.float32), u_hat.astype(np.float32), {"spec": spec.describe(), **got.resolved}
 
 
 # closed-loop datasets (issue 21): how far the initial states are scaled down (log-uniform over

@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name, what in (("width", "channels of the Fourier layers"), ("modes", "Fourier modes kept (per axis)"),
                        ("layers", "Fourier layers"), ("head", "width of the projection head")):
         f.add_argument(f"--{name}", type=int, default=None, help=f"override the profile's {what}")
+    f.add_argument("--label", choices=("pde", "truth"), default=None,
+                   help="what the model learns: pde (the PDE observer's estimates, default) or truth (the true state: "
+                   "for noisy-sensor data, observer-sim generate --sensor)")
     f.add_argument("--homogeneous", action="store_true",
                    help="recurrent: a scale-equivariant model (G(a u, a y) = a G(u, y)), for streams over decades of "
                    "amplitude (closed loops)")
@@ -79,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             prof = profile(args.profile, args.model, args.benchmark)
             changes = {k: v for k, v in (("epochs", args.epochs), ("max_minutes", args.max_minutes),
                                          ("coarse_epochs", args.coarse_epochs), ("lr", args.lr),
-                                         ("rollout", args.rollout)) if v is not None}
+                                         ("rollout", args.rollout), ("label", args.label)) if v is not None}
             if (args.lr is not None and not args.lr > 0) or (args.rollout is not None and args.rollout < 1):
                 raise ValueError("--lr must be > 0 and --rollout >= 1")
             if args.coarse_epochs is not None and (args.coarse_epochs < 0 or args.model != "feedforward"):

@@ -48,6 +48,9 @@ class TrainConfig:
     coarse_epochs: int = 0  # feed-forward: the first epochs train on every `coarse_stride`-th node and frame
     coarse_stride: int = 2
     seed: int = 0
+    # what the model learns to output: "pde" (the PDE observer, the paper's and the default) or
+    # "truth" (the true state; issue 39: noisy-sensor data, where the PDE observer is not the best)
+    label: str = "pde"
 
 
 @dataclass(frozen=True)

@@ -8,19 +8,30 @@ from sim import BENCHMARKS
 from sim.dataset import DatasetError, load
 
 
+LABELS = ("pde", "truth")
+
+
 class ObserverData:
     """One dataset file: u, u_hat [N, K+1, nx, S], y [N, K+1, M (+ P)] as float32 tensors.
     A dataset with inputs (closed-loop data) has them after the measurements in y, as the
     measurement frame carries them: the models take them as further measurement channels."""
 
-    def __init__(self, path, benchmark: str | None = None, max_instances: int | None = None):
+    def __init__(self, path, benchmark: str | None = None, max_instances: int | None = None, label: str = "pde"):
+        """`label`: the targets, "pde" (u_hat, the PDE observer's estimates) or "truth" (u);
+        rollouts start from u_hat either way (frame 0: the observer's initial estimate)."""
+        if label not in LABELS:
+            raise DatasetError(f"label must be one of {', '.join(LABELS)}, got {label!r}")
         ds = load(path)
+        if np.isnan(ds.y).any():
+            raise DatasetError(f"{path}: lost frames (NaN in y, a sensor's drop): a model trains on delivered "
+                               "frames only; the runtime carries a lost frame on the model (drop=0 for training)")
         if benchmark is not None and ds.benchmark != benchmark:
             raise DatasetError(f"{path}: holds {ds.benchmark} data, not {benchmark}")
         sl = slice(None, max_instances)
         self.path, self.meta, self.benchmark = str(path), ds.meta, ds.benchmark
         self.u = torch.from_numpy(ds.u[sl])
         self.u_hat = torch.from_numpy(ds.u_hat[sl])
+        self.label = label
         self.input_names = list(ds.meta.get("input_names") or [])
         self.y = torch.from_numpy(ds.y[sl] if ds.inputs is None else np.concatenate([ds.y, ds.inputs], axis=-1)[sl])
         self.x, self.t, self.h = ds.x, ds.t, ds.h
@@ -52,6 +63,11 @@ class ObserverData:
         """(mask over the entries of global indices `idx` this rank holds, their local rows)."""
         mask = idx % self.world == self.rank
         return mask, idx[mask] // self.world
+
+    @property
+    def target(self) -> torch.Tensor:
+        """What the model is fitted to and scored against: u_hat, or u for `label` truth."""
+        return self.u if self.label == "truth" else self.u_hat
 
     @property
     def n(self) -> int:

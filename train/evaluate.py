@@ -105,8 +105,9 @@ def evaluate(run_dir, test_path, figure=None) -> dict:
     run = Path(run_dir)
     model, meta = load_run(run)
     kind, bench = meta["kind"], meta["benchmark"]
-    test = ObserverData(test_path, bench)
-    train = ObserverData(meta["train"], bench, max_instances=100)
+    label = meta["profile"]["train"].get("label", "pde")  # (runs from before issue 39: the PDE observer)
+    test = ObserverData(test_path, bench, label=label)
+    train = ObserverData(meta["train"], bench, max_instances=100, label=label)
     names = meta["train_meta"]["state_names"]
     pred_test = _predict(model, kind, test)
     pred_train = _predict(model, kind, train)
@@ -115,9 +116,10 @@ def evaluate(run_dir, test_path, figure=None) -> dict:
         "benchmark": bench, "kind": kind, "profile": meta["profile_name"], "params": count_parameters(model),
         "train_hours": summary.get("train_seconds", float("nan")) / 3600, "epochs": summary.get("epochs"),
         "status": summary.get("status", "unfinished"),
-        "train_rel_l2": float(rel_l2_per_field(pred_train, train.u_hat[:, 1:1 + pred_train.shape[1]]).mean()),
-        "test_rel_l2": float(rel_l2_per_field(pred_test, test.u_hat[:, 1:1 + pred_test.shape[1]]).mean()),
-        "test_rel_l2_fields": _per_field(rel_l2_per_field(pred_test, test.u_hat[:, 1:1 + pred_test.shape[1]]), names),
+        "train_rel_l2": float(rel_l2_per_field(pred_train, train.target[:, 1:1 + pred_train.shape[1]]).mean()),
+        "test_rel_l2": float(rel_l2_per_field(pred_test, test.target[:, 1:1 + pred_test.shape[1]]).mean()),
+        "test_rel_l2_fields": _per_field(rel_l2_per_field(pred_test, test.target[:, 1:1 + pred_test.shape[1]]), names),
+        "label": label,
         "test_metric": "rollout over the whole horizon" if kind != "feedforward" else "feed-forward over the horizon",
         "s_per_instance": seconds_per_instance(model, kind, test),
         "n_test": test.n, "test_file": str(test_path),

@@ -116,9 +116,9 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
             if epoch < cfg.coarse_epochs:  # resolution curriculum: the same window on a coarser grid
                 s = cfg.coarse_stride
                 ar, u0 = ar[:, s - 1::s], u0[:, ::s]
-                y, target = data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar][:, :, ::s]
+                y, target = data.y[rows[:, None], ar], data.target[rows[:, None], ar][:, :, ::s]
             else:
-                y, target = data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
+                y, target = data.y[rows[:, None], ar], data.target[rows[:, None], ar]
             t0 = data.start_times(rows, st)
             yield (lambda u0=u0, y=y, t0=t0: net(u0, y, t0)), target, len(idx)
     elif kind == "recurrent":
@@ -132,7 +132,7 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
             mask, rows = data.local(idx)
             st = st[mask]
             ar = st[:, None] + torch.arange(1, length + 1)[None]
-            u0, y, target = data.u_hat[rows, st], data.y[rows[:, None], ar], data.u_hat[rows[:, None], ar]
+            u0, y, target = data.u_hat[rows, st], data.y[rows[:, None], ar], data.target[rows[:, None], ar]
             c = data.coeffs_of(rows[:, None], ar)
             t0 = data.start_times(rows, st)
             yield (lambda u0=u0, y=y, t0=t0, c=c: net(u0, y, t0, None, c)), target, len(idx)
@@ -141,7 +141,7 @@ def _batches(net, model, kind, data: ObserverData, cfg: TrainConfig, epoch: int,
         for b in range(0, n, cfg.batch):
             idx = perm[b:b + cfg.batch]
             _, rows = data.local(idx)
-            u0, y, target = data.u_hat[rows, 0], data.y[rows, 1:], data.u_hat[rows, 1:]
+            u0, y, target = data.u_hat[rows, 0], data.y[rows, 1:], data.target[rows, 1:]
             yield (lambda u0=u0, y=y, target=target: net(u0, y, None, target if teacher else None)), target, len(idx)
 
 
@@ -154,7 +154,7 @@ def horizon_error(model, kind, data: ObserverData, limit: int | None = None, bat
     for b in range(0, n, batch):
         sl = slice(b, min(n, b + batch))
         pred = predict_horizon(model, kind, data.u_hat[sl, 0], data.y[sl], data.h, data.coeffs_of(sl), data.t_start[sl])
-        errs.append(rel_l2_per_field(pred, data.u_hat[sl, 1:1 + pred.shape[1]]))
+        errs.append(rel_l2_per_field(pred, data.target[sl, 1:1 + pred.shape[1]]))
     model.train()
     return float(torch.cat(errs).mean())
 
@@ -206,8 +206,8 @@ def fit(benchmark: str, kind: str, profile_name: str, train_path, test_path, out
     cfg = prof.train
     if threads:
         torch.set_num_threads(threads)
-    train = ObserverData(train_path, benchmark, cfg.max_train)
-    test = ObserverData(test_path, benchmark)
+    train = ObserverData(train_path, benchmark, cfg.max_train, label=cfg.label)
+    test = ObserverData(test_path, benchmark, label=cfg.label)
     train.check_compatible(test)
     run = RunDir(out)
     if resume:

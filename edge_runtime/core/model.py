@@ -59,6 +59,19 @@ class ModelInfo:
         return len(self.measurement_names) + len(self.input_names)
 
     @property
+    def sensor(self) -> dict | None:
+        """A noise-trained model's sensor (issue 39): the spec its training data came through
+        (`spec`, sim.sensors), what it resolved to (`sigma`, ...) and the `label` it learned
+        (truth or pde); None for a model trained on clean measurements."""
+        text = self.meta.get("sensor")
+        if not text:
+            return None
+        try:
+            return json.loads(text)
+        except ValueError:
+            raise ModelError(f"{self.path}: metadata `sensor` is not JSON") from None
+
+    @property
     def states(self) -> int:
         return len(self.state_names)
 

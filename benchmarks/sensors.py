@@ -1,0 +1,151 @@
+"""Real sensors (issue 39): each observer's error against the TRUE state, through noisy, quantised
+and lossy sensors, beside the Kalman filter of the same discretisation.
+
+    python benchmarks/sensors.py [--benchmarks rd-exp,rd-pt] [--n 40] [--out results/sensors.md]
+
+Fresh instances (seed 31; the sensor's own stream seed 32), one sensor condition a row
+(`sim.sensors`: noise at an SNR against the family's RMS signal, an ADC, lost frames).  The
+observers, all on the same delivered frames:
+- PDE: the backstepping observer (`sim.sensors.observe_delivered`; a lost frame: its model alone);
+- KF: the steady-state Kalman filter (`sim.kalman`, DARE gain, started where the PDE observer
+  starts); its process noise q is chosen per benchmark and condition on a training seed (21)
+  from a grid, and stated;
+- KF prior: the time-varying filter from the family's initial-state mean and covariance (what
+  the optimal linear estimator knows that the PDE observer does not);
+- neural: the shipped recurrent model (clean-trained, the PDE observer as its label), and the
+  noise-trained one (`<bench>-recurrent-sensor.onnx`, truth as its label) where it ships; a
+  lost frame is given the last delivered measurement (hold).
+Errors: relative L2 against the truth over x and frames, mean over instances: over the whole
+horizon, and over its second half (after the transients: how well each estimates in steady
+operation).  Cost: microseconds per estimate of one plant (one frame), measured here.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edge_runtime.core.model import read_model, resolve
+from edge_runtime.core.runner import OnnxRunner
+from sim import make_benchmark
+from sim.generate import generate
+from sim.kalman import KalmanFilter, family_prior
+from sim.sensors import SensorSpec, deliver, observe_delivered
+
+CONDITIONS = ["snr_db=40", "snr_db=30", "snr_db=20", "bits=12", "bits=10", "drop=0.01", "drop=0.1",
+              "snr_db=30,bits=10,drop=0.01"]
+Q_GRID = (0.001, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)  # x the prior's RMS node spread
+
+
+def rel_err(est: np.ndarray, truth: np.ndarray, k0: int = 1) -> float:
+    e = (est[:, k0:] - truth[:, k0:]).reshape(len(est), -1)
+    return float(np.mean(np.linalg.norm(e, axis=1) / np.linalg.norm(truth[:, k0:].reshape(len(est), -1), axis=1)))
+
+
+def kf_r(bench, y_clean: np.ndarray, spec: SensorSpec, got) -> float:
+    """The filter's measurement noise variance: the sensor's noise, plus the ADC's uniform
+    rounding (step^2 / 12); a floor of 1e-6 of the signal's power where the sensor adds neither."""
+    r = 0.0
+    if "sigma" in got.resolved:
+        r += got.resolved["sigma"][0] ** 2
+    if "step" in got.resolved:
+        r += got.resolved["step"][0] ** 2 / 12
+    return max(r, 1e-6 * float(np.mean(y_clean[:, 1:] ** 2)))
+
+
+def neural(info, y: np.ndarray) -> np.ndarray:
+    """The recurrent model over delivered frames (a lost frame: the last delivered value held)."""
+    y = y.copy()
+    for k in range(1, y.shape[1]):
+        lost = np.isnan(y[:, k]).any(axis=-1)
+        y[lost, k] = y[lost, k - 1]
+    runner = OnnxRunner(info)
+    u0 = np.repeat(info.initial_estimate()[None], len(y), axis=0)
+    est = runner.rollout(u0, y[:, 1:].astype(np.float32))
+    return np.concatenate([u0[:, None].astype(np.float64), est], axis=1)
+
+
+def cost_us(fn, reps: int = 200) -> float:
+    fn()
+    t = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - t) / reps * 1e6
+
+
+def costs(bench, info, kf_args) -> dict:
+    """Microseconds per one-plant estimate (one frame) of each observer."""
+    from sim.simulate import StreamingObserver
+
+    y0 = np.zeros((1, 1))
+    stream = StreamingObserver(bench, bench.default_initial_estimate(1), y0=y0)
+    kf = KalmanFilter(bench, *kf_args)
+    kf.reset(1)
+    runner = OnnxRunner(info)
+    state = info.initial_estimate()[None]
+    out = {"PDE": cost_us(lambda: stream.step(y0)), "KF": cost_us(lambda: kf.step(np.zeros(1)))}
+    out["neural"] = cost_us(lambda: runner.step(state, np.zeros((1, info.measurements), np.float32), 0.0))
+    return out
+
+
+def study(name: str, n: int) -> list[str]:
+    bench = make_benchmark(name)
+    clean = generate(name, n, seed=31, progress=False)
+    tune = generate(name, 20, seed=21, progress=False)
+    prior = family_prior(bench)
+    spread = float(np.sqrt(np.mean(np.diag(prior[1]))))
+    models = {"neural (clean-trained)": read_model(f"{name}-recurrent")}
+    try:
+        models["neural (noise-trained)"] = read_model(str(resolve(f"{name}-recurrent-sensor")))
+    except Exception:  # noqa: BLE001 - not shipped (yet): the row says so
+        pass
+    truth = clean.u[..., 0].astype(np.float64)
+    rows = []
+    for cond in ["clean"] + CONDITIONS:
+        spec = None if cond == "clean" else SensorSpec.parse(cond)
+        got = deliver(spec, clean.y, bench.h, 32) if spec else None
+        y = clean.y.astype(np.float64) if spec is None else got.y
+        est = {"PDE": observe_delivered(bench, y)[..., 0]}
+        if spec is not None:  # the filters need a noise model: none on a clean sensor
+            got_t = deliver(spec, tune.y, bench.h, 22)
+            r_t, r = kf_r(bench, tune.y, spec, got_t), kf_r(bench, clean.y, spec, got)
+            for who, pr in (("KF", None), ("KF prior", prior)):  # q tuned on the training seed, each its own
+                q = min(Q_GRID, key=lambda q: rel_err(KalmanFilter(bench, r_t, q * spread, prior=pr).run(
+                    got_t.y[..., 0])[..., 0], tune.u[..., 0]))
+                est[f"{who} (q={q:g})"] = KalmanFilter(bench, r, q * spread, prior=pr).run(y[..., 0])[..., 0]
+        for label, info in models.items():
+            est[label] = neural(info, y)[..., 0]
+        half = truth.shape[1] // 2
+        for who, e in est.items():
+            rows.append(f"| {name} | {cond} | {who} | {rel_err(e, truth):.4f} | {rel_err(e, truth, half):.4f} |")
+            print(rows[-1], flush=True)
+    c = costs(bench, models["neural (clean-trained)"], (1.0, spread))
+    rows.append("")
+    rows.append(f"Cost per one-plant estimate ({name}, this machine): PDE {c['PDE']:.0f} us, KF {c['KF']:.0f} us, "
+                f"neural (ONNX, batch 1) {c['neural']:.0f} us.")
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--benchmarks", default="rd-exp,rd-pt")
+    ap.add_argument("--n", type=int, default=40, help="fresh instances per benchmark")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    out = [f"# Real sensors: error against the true state ({time.strftime('%Y-%m-%d')}, "
+           f"`benchmarks/sensors.py --n {args.n}`)", "",
+           "| benchmark | sensor | observer | rel. L2 vs truth, horizon | second half |", "|---|---|---|---|---|"]
+    for name in args.benchmarks.split(","):
+        out += study(name, args.n)
+        out += ["", "| benchmark | sensor | observer | rel. L2 vs truth, horizon | second half |", "|---|---|---|---|---|"]
+    out = out[:-3]
+    text = "\n".join(out) + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
