@@ -6,7 +6,7 @@ and lossy sensors, beside the Kalman filter of the same discretisation.
 Fresh instances (seed 31; the sensor's own stream seed 32), one sensor condition a row
 (`sim.sensors`: noise at an SNR against the family's RMS signal, an ADC, lost frames).  The
 observers, all on the same delivered frames:
-- PDE: the backstepping observer (`sim.sensors.observe_delivered`; a lost frame: its model alone);
+- PDE: the backstepping observer (`sim.sensors.observe`; a lost frame: its model alone);
 - KF: the steady-state Kalman filter (`sim.kalman`, DARE gain, started where the PDE observer
   starts); its process noise q is chosen per benchmark and condition on a training seed (21)
   from a grid, and stated;
@@ -32,7 +32,8 @@ from edge_runtime.core.runner import OnnxRunner
 from sim import make_benchmark
 from sim.generate import generate
 from sim.kalman import KalmanFilter, family_prior
-from sim.sensors import SensorSpec, deliver, observe_delivered
+from sim.sensors import SensorSpec, deliver
+from sim.simulate import observe
 
 CONDITIONS = ["snr_db=40", "snr_db=30", "snr_db=20", "bits=12", "bits=10", "drop=0.01", "drop=0.1",
               "snr_db=30,bits=10,drop=0.01"]
@@ -107,7 +108,7 @@ def study(name: str, n: int) -> list[str]:
         spec = None if cond == "clean" else SensorSpec.parse(cond)
         got = deliver(spec, clean.y, bench.h, 32) if spec else None
         y = clean.y.astype(np.float64) if spec is None else got.y
-        est = {"PDE": observe_delivered(bench, y)[..., 0]}
+        est = {"PDE": observe(bench, y)[..., 0]}
         if spec is not None:  # the filters need a noise model: none on a clean sensor
             got_t = deliver(spec, tune.y, bench.h, 22)
             r_t, r = kf_r(bench, tune.y, spec, got_t), kf_r(bench, clean.y, spec, got)

@@ -11,8 +11,8 @@ import numpy as np
 
 from sim import BENCHMARKS, __version__, make_benchmark
 from sim.dataset import FORMAT, Dataset
-from sim.sensors import SensorSpec, deliver, observe_delivered
-from sim.simulate import simulate
+from sim.sensors import SensorSpec, deliver
+from sim.simulate import observe, simulate
 
 IC_FAMILIES = ("paper", "smooth")
 
@@ -109,11 +109,11 @@ def _sensed(spec: SensorSpec, name, variant, overrides, inst, bench, y, u_hat0, 
     observer is its own benchmark's where instances carry their own parameters (rd-var's lam)."""
     got = deliver(spec, y, bench.h, seed)
     if inst:
-        u_hat = np.concatenate([observe_delivered(make_benchmark(name, variant, **overrides,
+        u_hat = np.concatenate([observe(make_benchmark(name, variant, **overrides,
                                                                  **{k: v[i:i + 1] for k, v in inst.items()}),
                                                   got.y[i:i + 1], u_hat0[i:i + 1]) for i in range(len(y))])
     else:
-        u_hat = observe_delivered(bench, got.y, u_hat0)
+        u_hat = observe(bench, got.y, u_hat0)
     return got.y.astype(np.float32), u_hat.astype(np.float32), {"spec": spec.describe(), **got.resolved}
 
 

@@ -14,7 +14,7 @@ A sensor spec, as `observer-sim generate BENCH --sensor SPEC` takes it:
 | `seed` | the sensor's own random stream (independent of the plant's) | the dataset's seed + 1 |
 
 `SensorSpec.parse` refuses a bad spec with one line naming the key.  `deliver` applies a spec
-to clean measurements; `observe_delivered` runs the PDE observer on what was delivered,
+to clean measurements; `sim.simulate.observe` runs the PDE observer on what was delivered,
 carrying the estimate over a lost frame on the model alone (`StreamingObserver.predict`, what
 the runtime's innovation gate does).  A dataset's metadata keeps the spec under `sensor`, and
 the sigma, range and levels it resolved to.
@@ -26,8 +26,6 @@ import math
 
 import numpy as np
 
-from sim.base import Benchmark
-from sim.simulate import StreamingObserver
 
 KEYS = ("snr_db", "bits", "range", "drop", "jitter", "seed")
 BITS_MAX = 24  # beyond a float32's mantissa: no ADC to model
@@ -137,29 +135,6 @@ def deliver(spec: SensorSpec, y: np.ndarray, h: float, seed: int) -> Delivered:
         out[lost] = np.nan
     resolved["lost_frames"] = int(lost.sum())
     return Delivered(out, lost, resolved)
-
-
-def observe_delivered(bench: Benchmark, y: np.ndarray, u_hat0: np.ndarray | None = None,
-                      inputs: np.ndarray | None = None) -> np.ndarray:
-    """The PDE observer on delivered measurements y [N, K+1, M] (NaN: a lost frame, carried on
-    the model alone) -> u_hat [N, K+1, nx, S].  Frame 0 must be delivered.  `inputs` [N, K+1, P]:
-    an actuated plant's input held over [t_{k-1}, t_k) (closed-loop data)."""
-    y = np.asarray(y, np.float64)
-    if np.isnan(y[:, 0]).any():
-        raise ValueError("frame 0 was lost: the observer has no start")
-    out = np.empty((y.shape[0], y.shape[1], bench.nx, len(bench.state_names)))
-    for i in range(y.shape[0]):
-        observer = bench.observer_for(y[i, :1])
-        start = observer.default_initial_estimate(1) if u_hat0 is None else np.asarray(u_hat0[i:i + 1], np.float64)
-        stream = StreamingObserver(observer, start, y0=y[i, :1])
-        out[i, 0] = stream.bench.to_frame(stream.state)[0]
-        for k in range(1, y.shape[1]):
-            w = None if inputs is None else np.asarray(inputs[i, k:k + 1], np.float64)
-            if np.isnan(y[i, k]).any():
-                out[i, k] = stream.predict(w)[0][0]
-            else:
-                out[i, k] = stream.step(y[i, k:k + 1], *(() if w is None else (w,)))[0]
-    return out
 
 
 class LiveSensor:

@@ -155,14 +155,20 @@ class StreamingObserver:
         return frames
 
 
-def observe(bench: Benchmark, y: np.ndarray, u_hat0: np.ndarray | None = None) -> np.ndarray:
-    """The PDE observer over measured frames only (labels for field data): y [N, K+1, M] ->
-    u_hat [N, K+1, nx, S].  Instance i's observer is `bench.observer_for` its first frame,
-    started at that observer's default initial estimate (or u_hat0[i]) with y[i, 0] as the
-    measurement at t = 0.  Between frames the measurement is interpolated linearly: equal to
-    `simulate` where the benchmark takes one internal step per frame, otherwise off by what
-    the plant's measurement does inside a frame (measured in tests/test_recording.py)."""
+def observe(bench: Benchmark, y: np.ndarray, u_hat0: np.ndarray | None = None,
+            inputs: np.ndarray | None = None) -> np.ndarray:
+    """The PDE observer over measured frames only (labels for field data, and what a sensor
+    delivered: `sim.sensors`): y [N, K+1, M] -> u_hat [N, K+1, nx, S].  Instance i's observer
+    is `bench.observer_for` its first frame, started at that observer's default initial estimate
+    (or u_hat0[i]) with y[i, 0] as the measurement at t = 0.  Between frames the measurement is
+    interpolated linearly: equal to `simulate` where the benchmark takes one internal step per
+    frame, otherwise off by what the plant's measurement does inside a frame (measured in
+    tests/test_recording.py).  A frame of NaN was lost: it is carried on the model alone
+    (`StreamingObserver.predict`); frame 0 must be there.  `inputs` [N, K+1, P]: an actuated
+    plant's input held over [t_{k-1}, t_k)."""
     y = np.asarray(y, dtype=np.float64)
+    if np.isnan(y[:, 0]).any():
+        raise ValueError("frame 0 was lost: the observer has no start")
     out = np.empty((y.shape[0], y.shape[1], bench.nx, len(bench.state_names)))
     for i in range(y.shape[0]):
         observer = bench.observer_for(y[i, :1])
@@ -170,5 +176,6 @@ def observe(bench: Benchmark, y: np.ndarray, u_hat0: np.ndarray | None = None) -
         stream = StreamingObserver(observer, start, y0=y[i, :1])
         out[i, 0] = stream.bench.to_frame(stream.state)[0]
         for k in range(1, y.shape[1]):
-            out[i, k] = stream.step(y[i, k:k + 1])[0]
+            w = () if inputs is None else (np.asarray(inputs[i, k:k + 1], np.float64),)
+            out[i, k] = stream.predict(*w)[0][0] if np.isnan(y[i, k]).any() else stream.step(y[i, k:k + 1], *w)[0]
     return out

@@ -12,7 +12,7 @@ from sim.closed_loop import simulate_loop
 from sim.dataset import DatasetError, load, save
 from sim.generate import generate
 from sim.kalman import KalmanFilter, family_prior, frame_matrices
-from sim.sensors import LiveSensor, SensorSpec, deliver, observe_delivered
+from sim.sensors import LiveSensor, SensorSpec, deliver
 from sim.simulate import observe
 
 
@@ -71,7 +71,7 @@ def test_generate_keeps_the_truth_and_labels_with_the_observer_on_the_delivered_
     noisy = generate("rd-exp", 30, seed=3, progress=False, sensor=SensorSpec.parse("snr_db=30,drop=0.05"))
     np.testing.assert_array_equal(noisy.u, rd_exp.u)  # the plant is the same; only the sensor differs
     assert noisy.meta["sensor"]["spec"] == "snr_db=30,drop=0.05" and noisy.meta["sensor"]["lost_frames"] > 0
-    want = observe_delivered(make_benchmark("rd-exp"), noisy.y, rd_exp.u_hat[:, 0].astype(np.float64))
+    want = observe(make_benchmark("rd-exp"), noisy.y, rd_exp.u_hat[:, 0].astype(np.float64))
     np.testing.assert_allclose(noisy.u_hat, want, rtol=1e-5, atol=1e-4)
     save(noisy, tmp_path / "n.npz")
     back = load(tmp_path / "n.npz")
@@ -84,19 +84,13 @@ def test_generate_keeps_the_truth_and_labels_with_the_observer_on_the_delivered_
         save(dataclasses.replace(noisy, y=forged), tmp_path / "f.npz")
 
 
-def test_without_losses_the_delivered_observer_is_the_labelling_observer(rd_exp):
-    bench = make_benchmark("rd-exp")
-    y = rd_exp.y[:4].astype(np.float64)
-    np.testing.assert_allclose(observe_delivered(bench, y), observe(bench, y), rtol=1e-10, atol=1e-8)
-
-
 def test_a_lost_frame_is_carried_on_the_model_alone(rd_exp):
     from sim.simulate import StreamingObserver
 
     bench = make_benchmark("rd-exp")
     y = rd_exp.y[:1].astype(np.float64).copy()
     y[0, 5] = np.nan
-    got = observe_delivered(bench, y)
+    got = observe(bench, y)
     s = StreamingObserver(bench, bench.default_initial_estimate(1), y0=y[:, 0])
     for k in range(1, 5):
         s.step(y[:, k])
