@@ -112,3 +112,24 @@ def test_the_systemd_unit_verifies(tmp_path):
     broken.write_text(unit.read_text().replace("Type=notify", "Type=notifyy"))
     r = subprocess.run(["systemd-analyze", "verify", str(broken)], capture_output=True, text=True, timeout=60)
     assert broken.name in r.stderr  # the check can fail: a bad option is reported
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed here")
+def test_the_systemd_unit_is_hardened_to_an_exposure_under_2(tmp_path):
+    """Issue 37: `systemd-analyze security` rated the shipped unit 3.7; the sandboxing it adds
+    (system-call filter, private users and mounts, protected clock, logs, hostname and /proc,
+    umask 077) brings it under 2.  The 0.4 unit's score is shown failing the same bound."""
+    import re
+
+    def exposure(text: str) -> float:
+        unit = tmp_path / "edge-observer@score.service"
+        unit.write_text(text)
+        r = subprocess.run(["systemd-analyze", "security", "--offline=true", str(unit)], capture_output=True,
+                           text=True, timeout=60)
+        return float(re.search(r"Overall exposure level for \S+: ([\d.]+)", r.stdout).group(1))
+    text = UNIT.read_text()
+    assert exposure(text) < 2.0
+    old = "\n".join(line for line in text.splitlines() if line.split("=")[0] not in (
+        "PrivateUsers", "PrivateMounts", "ProtectClock", "ProtectKernelLogs", "ProtectHostname", "ProtectProc",
+        "RestrictRealtime", "SystemCallArchitectures", "SystemCallFilter", "SystemCallErrorNumber", "UMask"))
+    assert exposure(old) > 3.0
