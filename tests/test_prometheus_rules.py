@@ -63,3 +63,50 @@ def test_every_metric_the_rules_need_is_there_from_the_first_scrape():
                  "edge_observer_frame_interval_seconds", "edge_observer_estimates_late_total",
                  "edge_observer_estimates_published_total"):
         assert name in rules and name.removesuffix("_bucket") in text
+
+
+GRAFANA = Path(__file__).parents[1] / "packaging" / "grafana"
+
+
+def _dashboard_queries() -> list[str]:
+    import json
+
+    board = json.loads((GRAFANA / "edge-observer.json").read_text())
+    return [t["expr"] for p in board["panels"] for t in p["targets"]]
+
+
+def test_the_grafana_dashboard_is_its_generators_output_and_reads_metrics_that_exist():
+    """Issue 37: no dashboard shipped.  Every panel's query names a series the daemon exports
+    from its first scrape or a recording rule of the shipped rules."""
+    import json
+    import re
+    import runpy
+
+    made = runpy.run_path(str(GRAFANA / "make_dashboard.py"))["dashboard"]()
+    assert json.loads((GRAFANA / "edge-observer.json").read_text()) == made  # regenerate: make_dashboard.py
+    d = InProcessDaemon(read_model("rd-exp-recurrent"), DaemonConfig(daemon_id="g"))
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(DaemonCollector(d.daemon))
+    exported = set(re.findall(r"^# TYPE (\S+) ", generate_latest(registry).decode(), re.M))
+    recorded = set(re.findall(r"record: (\S+)", (RULES / "edge-observer-rules.yml").read_text()))
+    queries = _dashboard_queries()
+    assert len(queries) >= 8
+    for q in queries:
+        for name in re.findall(r"edge_observer[:\w]*", q):
+            base = re.sub(r"_(bucket|sum|count)$", "", name)
+            assert name in recorded or base in exported, (name, q)
+
+
+@needs_promtool
+def test_every_dashboard_query_is_valid_promql(tmp_path):
+    import json
+
+    rules = {"groups": [{"name": "dashboard", "rules": [
+        {"record": f"dashboard:panel_{i}", "expr": q.replace("$instance", ".*")}
+        for i, q in enumerate(_dashboard_queries())]}]}
+    (tmp_path / "dashboard-rules.yml").write_text(json.dumps(rules))  # JSON is YAML
+    check = promtool("check", "rules", "dashboard-rules.yml", cwd=tmp_path)
+    assert check.returncode == 0, check.stdout + check.stderr
+    (tmp_path / "broken.yml").write_text(json.dumps({"groups": [{"name": "x", "rules": [
+        {"record": "x:y", "expr": "sum by (instance (rate(edge_observer_estimates_published_total[1m]))"}]}]}))
+    assert promtool("check", "rules", "broken.yml", cwd=tmp_path).returncode != 0  # the check can fail
