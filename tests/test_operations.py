@@ -228,6 +228,8 @@ def test_per_plant_series_stop_at_the_limit_and_the_sums_never_go_down():
 def test_histogram_buckets_and_the_metrics_address():
     b = latency_buckets(1.25e-3)
     assert 1.25e-3 in b and 6.25e-4 in b and 2.5e-3 in b and b == tuple(sorted(b))
+    ratios = [hi / lo for lo, hi in zip(b, b[1:])]
+    assert b[0] == 5e-5 and b[-1] == 10.0 and max(ratios) <= 1.5 + 1e-9  # issue 37: no 10 -> 25 ms gap
     h = Histogram((1.0, 2.0))
     for v in (0.5, 1.0, 1.5, 3.0):
         h.observe(v)

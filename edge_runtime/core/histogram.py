@@ -9,10 +9,13 @@ from __future__ import annotations
 import bisect
 import math
 
-# arrival -> publication, seconds: a decade ladder from 50 us to 10 s; `latency_buckets`
-# adds the model's frame interval and its fractions, where a latency budget sits
-LATENCY_LADDER_S = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0, 2.5,
-                    5.0, 10.0)
+# arrival -> publication, seconds: 1, 1.5, 2, 3, 4, 6, 8 a decade from 50 us to 10 s, no bucket
+# wider than 1.5x (issue 37: a 10 -> 25 ms bucket made Prometheus's interpolated p99 read 20 ms
+# where the samples said 15-17); `latency_buckets` adds the model's frame interval and its
+# fractions, where a latency budget sits
+LATENCY_STEPS = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
+LATENCY_LADDER_S = (5e-5,) + tuple(round(m * 10.0**e, 12) for e in range(-5, 1) for m in LATENCY_STEPS
+                                   if 5e-5 < m * 10.0**e < 10.0) + (10.0,)
 
 
 def latency_buckets(h: float) -> tuple[float, ...]:
