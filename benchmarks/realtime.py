@@ -235,7 +235,7 @@ def stages(out: list) -> None:
     ys, _ = measurements(info)
 
     class Null:
-        def put(self, key, payload):
+        def put(self, key, payload, encoding=None):
             pass
 
         def close(self):

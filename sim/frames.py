@@ -32,9 +32,30 @@ import numpy as np
 
 MAGIC = b"EOBF"
 VERSION = 1
-_HEADER = struct.Struct("<4sBBHQd")
+# the zenoh encoding every frame is put with (issue 37): a consumer can tell a frame from other
+# bytes on a key before decoding it; the version follows VERSION
+ENCODING = f"application/x-edge-observer-frame;version={VERSION}"
+# the byte layout above as data, machine-readable (`frame_schema`, docs/frame.schema.json):
+# (name, offset, struct type, meaning); `n` counts the float32 values that follow the header
+FIELDS = (("magic", 0, "4s", 'b"EOBF"'), ("version", 4, "B", "1"),
+          ("flags", 5, "B", "bit 0: the estimate comes from the classical (PDE) observer; other bits 0"),
+          ("n", 6, "H", "number of float32 values"), ("seq", 8, "Q", "sequence number"),
+          ("t", 16, "d", "frame time in seconds"))
+_HEADER = struct.Struct("<" + "".join(t for _, _, t, _ in FIELDS))  # the table is the layout
 HEADER_SIZE = _HEADER.size  # 24
 MAX_VALUES = 0xFFFF
+
+
+def frame_schema() -> dict:
+    """The layout as a JSON-able schema (docs/frame.schema.json is this, written by
+    `python -m sim.frames --schema`): enough to decode a frame with nothing of this package."""
+    return {"name": "edge-observer frame", "encoding": ENCODING, "byte_order": "little",
+            "header": [{"name": n, "offset": o, "struct": f"<{t}", "size": struct.calcsize(f"<{t}"), "meaning": m}
+                       for n, o, t, m in FIELDS],
+            "values": {"offset": HEADER_SIZE, "struct": "<f", "count": "n"},
+            "checksum": {"struct": "<I", "after": "values", "algorithm": "CRC-32 (zlib.crc32: ISO-HDLC, poly 0x04C11DB7 "
+                         "reflected, init and xorout 0xFFFFFFFF)", "covers": "every byte before it"},
+            "size": "28 + 4 n bytes"}
 
 
 class FrameError(ValueError):
@@ -117,3 +138,12 @@ def measurement_problem(frame: Frame, width: int | None = None, bounds=None) -> 
     if bounds is not None and not all(lo <= v <= hi for v, (lo, hi) in zip(values, bounds)):
         return "out_of_range"
     return None
+
+
+if __name__ == "__main__":  # python -m sim.frames --schema > docs/frame.schema.json
+    import json
+    import sys
+
+    if sys.argv[1:] != ["--schema"]:
+        sys.exit("usage: python -m sim.frames --schema")
+    print(json.dumps(frame_schema(), indent=1))

@@ -77,3 +77,59 @@ def test_run_says_where_it_listens_and_what_a_sensor_puts_where(tmp_path):
     assert endpoint in text and f"http://127.0.0.1:{port}/metrics" in text
     assert "puts 1 float32 values per frame" in text and "edge-observer/tank/y" in text
     assert "edge-observer/tank/estimate" in text and "edge-observer/@status/hello" in text
+
+
+def test_frames_carry_their_encoding_and_decode_from_the_schema_file_alone():
+    """Issue 37: frames went out as zenoh's bytes, their layout only in prose.  Every frame the
+    daemon puts is tagged `application/x-edge-observer-frame;version=1`, and
+    docs/frame.schema.json (the codec's own table, `python -m sim.frames --schema`) is enough
+    to decode one with struct and zlib alone."""
+    import struct
+    import time
+
+    import numpy as np
+
+    from edge_runtime.serve.daemon import Daemon
+    from edge_runtime.commands.launch import loopback_endpoint
+    from edge_runtime.wire.zenoh_transport import build_config, open_client, open_transport
+    from sim.frames import ENCODING, frame_schema
+
+    path = Path(__file__).parents[1] / "docs" / "frame.schema.json"
+    schema = json.loads(path.read_text())
+    assert schema == frame_schema() and schema["encoding"] == ENCODING  # regenerate: python -m sim.frames --schema
+
+    def decode(data: bytes) -> dict:  # nothing but the schema
+        out = {f["name"]: struct.unpack_from(f["struct"], data, f["offset"])[0] for f in schema["header"]}
+        v = schema["values"]
+        n = out[v["count"]]
+        out["values"] = list(struct.unpack_from(f"<{n}f", data, v["offset"]))
+        end = v["offset"] + 4 * n
+        (crc,) = struct.unpack_from(schema["checksum"]["struct"], data, end)
+        assert crc == zlib.crc32(data[:end]) and len(data) == end + 4
+        return out
+    frame = decode(encode_frame(7, 0.25, [1.5, -2.0], flags=1))
+    assert (frame["magic"], frame["version"], frame["flags"], frame["seq"], frame["t"], frame["values"]) == \
+        (b"EOBF", 1, 1, 7, 0.25, [1.5, -2.0])
+
+    info = read_model("rd-exp-recurrent")
+    endpoint = loopback_endpoint()
+    d = Daemon(open_transport(build_config(None, [endpoint])), info, DaemonConfig(daemon_id="enc"))
+    d.start()
+    try:
+        with open_client(endpoint) as client:
+            got = []
+            sub = client.session.declare_subscriber("edge-observer/tank/estimate", got.append)
+            for k in range(1, 30):
+                client.put("edge-observer/tank/y", encode_frame(k, k * info.h, [0.2]))
+                time.sleep(0.01)
+                if got:
+                    break
+            deadline = time.time() + 10
+            while not got and time.time() < deadline:
+                time.sleep(0.05)
+            sub.undeclare()
+    finally:
+        d.stop()
+    assert got and str(got[0].encoding) == ENCODING
+    est = decode(got[0].payload.to_bytes())
+    assert len(est["values"]) == info.nx and np.all(np.isfinite(est["values"]))

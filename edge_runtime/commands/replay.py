@@ -9,7 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from edge_runtime.wire.keys import KeySpace
-from edge_runtime.wire.protocol import COEFF_HEAD_START_S, encode_frame
+from edge_runtime.wire.protocol import ENCODING as FRAME_ENCODING, COEFF_HEAD_START_S, encode_frame
 from sim import BENCHMARKS, make_benchmark
 from sim.base import hook
 from sim.simulate import simulate
@@ -115,20 +115,21 @@ def replay(transport, dataset, instance: int, plant: str, prefix: str = "edge-ob
             time.sleep(min(delay, 0.002) if delay > 0.002 else 0)
         seq, t = start_seq + k - 1, float(dataset.t[k])
         if coeffs is not None and (k == 1 or (len(coeffs) > 1 and (k - 1) % every == 0)):
-            transport.put(key_coeffs, encode_frame(seq, float(dataset.t[k - 1]), coeffs[min(k - 1, len(coeffs) - 1)]))
+            transport.put(key_coeffs, encode_frame(seq, float(dataset.t[k - 1]), coeffs[min(k - 1, len(coeffs) - 1)]),
+                          FRAME_ENCODING)
             coeff_frames += 1
             if k == 1:
                 time.sleep(COEFF_HEAD_START_S)
                 start += COEFF_HEAD_START_S
         if truth:
-            transport.put(key_truth, encode_frame(seq, t, faults.scale * dataset.u[instance, k]))
+            transport.put(key_truth, encode_frame(seq, t, faults.scale * dataset.u[instance, k]), FRAME_ENCODING)
         if drop and rng.random() < drop:
             dropped += 1
             continue
         y = faults.measurement(lambda j: dataset.y[instance, j], k)
         if noise:
             y = y + noise * rng.standard_normal(y.shape)
-        transport.put(key_y, encode_frame(seq, t, y))
+        transport.put(key_y, encode_frame(seq, t, y), FRAME_ENCODING)
         sent += 1
     return {"sent": sent, "dropped": dropped, "seconds": time.perf_counter() - start,
             **({"coeff_frames": coeff_frames} if coeffs is not None else {})}

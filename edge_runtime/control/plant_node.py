@@ -40,7 +40,7 @@ import time
 import numpy as np
 
 from edge_runtime.wire.keys import KeySpace
-from edge_runtime.wire.protocol import COEFF_HEAD_START_S, FrameError, decode_frame, encode_frame
+from edge_runtime.wire.protocol import ENCODING as FRAME_ENCODING, COEFF_HEAD_START_S, FrameError, decode_frame, encode_frame
 from sim.base import VALUE_LIMIT
 from sim.closed_loop import DIVERGED
 
@@ -125,7 +125,8 @@ class PlantNode:
         applied_seqs = set()
         coeffs = self.plant.coeffs
         if coeffs is not None:  # before frame 1 (a head start: zenoh orders samples per key only)
-            self.transport.put(self.keys.key(self.plant_id, "coeffs"), encode_frame(0, 0.0, coeffs.reshape(-1)))
+            self.transport.put(self.keys.key(self.plant_id, "coeffs"), encode_frame(0, 0.0, coeffs.reshape(-1)),
+                               FRAME_ENCODING)
             time.sleep(COEFF_HEAD_START_S)
         start = time.perf_counter()
         for k in range(1, frames + 1):
@@ -149,15 +150,16 @@ class PlantNode:
             frame = np.concatenate([y.reshape(-1), held.reshape(-1)]) if self.plant.input_in_frame else y.reshape(-1)
             if coeffs is not None and self.counters["u_accepted"] == 0:
                 # again until the first U answers: that the daemon had them (a U needs an estimate)
-                self.transport.put(self.keys.key(self.plant_id, "coeffs"), encode_frame(k, k * b.h, coeffs.reshape(-1)))
+                self.transport.put(self.keys.key(self.plant_id, "coeffs"), encode_frame(k, k * b.h, coeffs.reshape(-1)),
+                                   FRAME_ENCODING)
             with self.lock:
                 self.sent[k] = time.perf_counter()
                 while len(self.sent) > SENT_KEPT:
                     self.sent.popitem(last=False)
             # the measurement first: the loop waits for its U; the true state is for display only
-            self.transport.put(self.keys.key(self.plant_id, "y"), encode_frame(k, k * b.h, frame))
+            self.transport.put(self.keys.key(self.plant_id, "y"), encode_frame(k, k * b.h, frame), FRAME_ENCODING)
             self.transport.put(self.keys.key(self.plant_id, "truth"),
-                               encode_frame(k, k * b.h, self.plant.frame(held).reshape(-1)))
+                               encode_frame(k, k * b.h, self.plant.frame(held).reshape(-1)), FRAME_ENCODING)
             norms.append(float(self.plant.norm(held)[0]))
             inputs.append(float(held[0, 0]))
             if not math.isfinite(norms[-1]) or norms[-1] > DIVERGED * max(norms[0], 1e-300):

@@ -24,7 +24,7 @@ import sim
 from sim.base import hook
 from edge_runtime.wire.keys import KeySpace
 from edge_runtime.core.model import ModelInfo
-from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.wire.protocol import ENCODING as FRAME_ENCODING, encode_frame
 from edge_runtime.core.sinks import SinkBase
 
 LAWS_KEPT = 10_000  # plants whose laws the sink keeps (least recently used go first)
@@ -117,7 +117,7 @@ class ControlSink(SinkBase):
         if self.u_max is not None and abs(u) > self.u_max:
             self.counters["saturated"] += 1
             u = math.copysign(self.u_max, u)
-        self.transport.put(self.keys.key(plant, "u"), encode_frame(seq, t, [u]))
+        self.transport.put(self.keys.key(plant, "u"), encode_frame(seq, t, [u]), FRAME_ENCODING)
         self.counters["published"] += 1
         return [u]  # the daemon tells the sinks after this one (Sink.command)
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Protocol
 
 from edge_runtime.wire.keys import KeySpace
-from edge_runtime.wire.protocol import encode_frame
+from edge_runtime.wire.protocol import ENCODING as FRAME_ENCODING, encode_frame
 
 
 class Sink(Protocol):
@@ -72,7 +72,7 @@ class EstimatePublisher(SinkBase):
         self.transport, self.keys = transport, keys
 
     def estimate(self, plant, seq, t, estimate, latency_s, flags=0):
-        self.transport.put(self.keys.key(plant, "estimate"), encode_frame(seq, t, estimate, flags))
+        self.transport.put(self.keys.key(plant, "estimate"), encode_frame(seq, t, estimate, flags), FRAME_ENCODING)
 
     def monitor(self, plant, seq, t, d, source, u_nn, u_pde):
-        self.transport.put(self.keys.key(plant, "monitor"), encode_frame(seq, t, [d, source]))
+        self.transport.put(self.keys.key(plant, "monitor"), encode_frame(seq, t, [d, source]), FRAME_ENCODING)

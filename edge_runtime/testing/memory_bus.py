@@ -116,7 +116,7 @@ class MemoryTransport:
             call_safely(handler, key, True)
         return self._keep(_Handle(self.bus.watchers, entry))
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, encoding: str | None = None) -> None:
         with self.bus.lock:
             handlers = [h for e, h in self.bus.subscribers if intersects(e, key)]
         for h in handlers:

@@ -1,7 +1,7 @@
 """The frame codec as the runtime names it.  Its one implementation is `sim.frames` (the
 byte layout is documented there); this module re-exports it under the names the daemon,
 replay, the tests and outside consumers have always imported."""
-from sim.frames import (HEADER_SIZE, MAGIC, MAX_VALUES, VERSION, Frame, FrameError,
+from sim.frames import (ENCODING, HEADER_SIZE, MAGIC, MAX_VALUES, VERSION, Frame, FrameError,
                         decode_frame, encode_frame, frame_seq, frame_values_unchecked, measurement_problem)
 
 # zenoh keeps the order of samples on one key, not across keys (the daemon's y and coeffs
@@ -10,5 +10,5 @@ from sim.frames import (HEADER_SIZE, MAGIC, MAX_VALUES, VERSION, Frame, FrameErr
 # a later update may take effect one frame late when it races its frame
 COEFF_HEAD_START_S = 0.2
 
-__all__ = ["COEFF_HEAD_START_S", "HEADER_SIZE", "MAGIC", "MAX_VALUES", "VERSION", "Frame", "FrameError", "decode_frame", "encode_frame",
+__all__ = ["COEFF_HEAD_START_S", "ENCODING", "HEADER_SIZE", "MAGIC", "MAX_VALUES", "VERSION", "Frame", "FrameError", "decode_frame", "encode_frame",
            "frame_seq", "frame_values_unchecked", "measurement_problem"]

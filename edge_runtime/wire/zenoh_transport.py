@@ -96,6 +96,8 @@ class ZenohTransport:
         import zenoh  # (see build_config)
 
         self.session, self._put_kind = session, zenoh.SampleKind.PUT
+        self._encodings: dict = {}  # media type -> zenoh.Encoding, made once
+        self._encoding = zenoh.Encoding
 
     def __enter__(self):
         return self
@@ -117,8 +119,14 @@ class ZenohTransport:
         return self.session.liveliness().declare_subscriber(
             key_expr, lambda s: call_safely(handler, str(s.key_expr), s.kind == put), history=True)
 
-    def put(self, key, payload):
-        self.session.put(key, payload)
+    def put(self, key, payload, encoding=None):
+        if encoding is None:
+            self.session.put(key, payload)
+            return
+        enc = self._encodings.get(encoding)
+        if enc is None:
+            enc = self._encodings[encoding] = self._encoding(encoding)
+        self.session.put(key, payload, encoding=enc)
 
     def serve(self, key, reply, encoding=None):
         # the reply goes out on this queryable's own key: a wildcard query of several
