@@ -18,6 +18,12 @@ from edge_runtime.core.errors import rel_l2_global
 
 
 CLOSE_TIMEOUT_S = 5.0  # a stop waits at most this long for Rerun (a viewer that is not there never answers)
+# the SDK's batcher (issue 37: recordings of thousands of small chunks): a chunk at most every
+# half second or 4,096 rows, so a live viewer lags by half a second at most
+BATCH_FLUSH_S, BATCH_ROWS = 0.5, 4096
+# each profile's colour (RGB): the truth grey, the published estimate blue, the neural observer
+# orange and the PDE observer green
+PROFILE_COLORS = {"truth": (140, 140, 140), "estimate": (31, 119, 180), "neural": (255, 127, 14), "pde": (44, 160, 44)}
 log = logging.getLogger("edge-observer")
 
 
@@ -70,7 +76,8 @@ class RerunSink:
         import rerun as rr  # only when a Rerun sink is asked for (the SDK takes ~0.6 s to import)
 
         self.rr, self.info = rr, info
-        self.rec = rr.RecordingStream(app_id)
+        self.rec = rr.RecordingStream(app_id, batcher_config=rr.ChunkBatcherConfig(flush_tick=BATCH_FLUSH_S,
+                                                                                  flush_num_rows=BATCH_ROWS))
         if save:
             self.rec.save(save)
         if connect:
@@ -79,21 +86,30 @@ class RerunSink:
             self.rec.connect_grpc(connect)
         self.rec.log("model", rr.TextDocument(json.dumps(info.meta, indent=1)), static=True)
         self.rec.log("grid", rr.AnyValues(x=info.x.tolist()), static=True)
+        self.x32 = np.asarray(info.x, np.float32)
         self.truth: dict = {}
         self.plants: list[str] = []
         self.rec.send_blueprint(self._blueprint())
 
     def _blueprint(self):
         """The layout first: per plant (the first 8; then one view over all), the profiles of
-        truth, published estimate, neural and PDE observer, and over time the divergence,
+        truth, published estimate, neural and PDE observer (a plot over x per state field), the
+        measurements and the latency over time, and over time the divergence,
         the estimate's source (0 neural, 1 PDE observer) and the errors; in a closed loop, U: as applied (the
         frame's inputs, a closed-loop model's) and as commanded (`--control`'s)."""
         import rerun.blueprint as rrb  # (as above)
 
         def plant_views(origin, name):
-            return rrb.Vertical(rrb.Spatial2DView(origin=origin, name=f"{name}: profiles",
-                                                  contents=["$origin/truth/**", "$origin/estimate/**",
-                                                            "$origin/neural/**", "$origin/pde/**"]),
+            # profiles over x in a plot view per state field (issue 37: a 2-D spatial view scales its
+            # axes equally, so a field of hundreds over x in [0, 1] drew as a vertical line)
+            profiles = [rrb.BarChartView(origin=origin, name=f"{name}: {field} over x (truth, estimate, neural, PDE)",
+                                         contents=[f"$origin/{who}/{field}" for who in PROFILE_COLORS])
+                        for field in self.info.state_names]
+            return rrb.Vertical(*profiles,
+                                rrb.Horizontal(rrb.TimeSeriesView(origin=origin, name=f"{name}: measurements y",
+                                                                  contents=["$origin/y/**"]),
+                                               rrb.TimeSeriesView(origin=origin, name=f"{name}: latency (us)",
+                                                                  contents=["$origin/latency_us"])),
                                 rrb.TimeSeriesView(origin=origin, name=f"{name}: divergence, source, errors",
                                                    contents=["$origin/divergence", "$origin/source",
                                                              "$origin/error_vs_truth"]),
@@ -110,8 +126,10 @@ class RerunSink:
         self.rec.set_time("frame_time", duration=float(t))
 
     def _profiles(self, path: str, state: np.ndarray):
+        color = PROFILE_COLORS[path.rsplit("/", 1)[1]]
         for s, name in enumerate(self.info.state_names):
-            self.rec.log(f"{path}/{name}", self.rr.LineStrips2D([np.stack([self.info.x, state[:, s]], axis=1)]))
+            self.rec.log(f"{path}/{name}", self.rr.BarChart(np.asarray(state[:, s], np.float32), abscissa=self.x32,
+                                                            color=color))
 
     def _measurement(self, plant: str, seq: int, t: float, values: np.ndarray):
         self._time(seq, t)
