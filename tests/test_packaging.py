@@ -133,3 +133,67 @@ def test_the_systemd_unit_is_hardened_to_an_exposure_under_2(tmp_path):
         "PrivateUsers", "PrivateMounts", "ProtectClock", "ProtectKernelLogs", "ProtectHostname", "ProtectProc",
         "RestrictRealtime", "SystemCallArchitectures", "SystemCallFilter", "SystemCallErrorNumber", "UMask"))
     assert exposure(old) > 3.0
+
+
+def _can_sandbox() -> bool:
+    """Root with mount namespaces (unshare -m): what a read-only system needs here."""
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        return False
+    r = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c",
+                        "mount --rbind / / && mount -o remount,bind,ro /"], capture_output=True, timeout=30)
+    return r.returncode == 0
+
+
+@pytest.mark.skipif(not _can_sandbox(), reason="needs root and mount namespaces (unshare -m) to make / read-only")
+def test_the_example_config_starts_on_a_read_only_system_as_the_unit_makes_it(tmp_path):
+    """Issue 37: the unit restart-looped (exit 2, "Read-only file system") where ProtectSystem=strict
+    made the example's paths read-only.  Here the whole file system is read-only as the unit makes
+    it, but for the state directory (StateDirectory=, `$STATE_DIRECTORY`): the shipped example
+    with a relative `rerun_save` starts, serves and writes its recording there; without
+    `$STATE_DIRECTORY` the same file refuses to start in one line (the sandbox is real)."""
+    import signal
+    import socket
+
+    from edge_runtime.wire.zenoh_transport import open_client
+
+    example = (ROOT / "edge_runtime" / "configs" / "daemon.example.toml").read_text()
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    conf = tmp_path / "etc" / "line-a.toml"
+    conf.parent.mkdir()
+    conf.write_text(re.sub(r"^listen = .*$", f'listen = ["tcp/127.0.0.1:{port}"]', example, flags=re.M)
+                    .replace('# rerun_save = "run.rrd"', 'rerun_save = "run.rrd"') + 'id = "ro"\n')
+    state, cache = tmp_path / "state", tmp_path / "cache"  # the unit's StateDirectory= and CacheDirectory=
+    state.mkdir()
+    cache.mkdir()
+    unit = UNIT.read_text()
+    assert "CacheDirectory=edge-observer/%i" in unit and "Environment=XDG_CACHE_HOME=%C/edge-observer/%i" in unit
+    exe = Path(sys.executable).parent / "edge-observer"
+
+    def sandboxed(with_state: bool) -> subprocess.Popen:
+        dirs = [state, cache] if with_state else [cache]
+        writable = "".join(f"mount --bind {d} {d} && mount -o remount,bind,rw {d} && " for d in dirs)
+        env = (f"STATE_DIRECTORY={state} " if with_state else "") + f"XDG_CACHE_HOME={cache} "
+        script = (f"mount --rbind / / && mount -o remount,bind,ro / && {writable}cd {tmp_path} && "
+                  f"{env}exec {exe} run --config {conf}")
+        return subprocess.Popen(["unshare", "-m", "--propagation", "private", "sh", "-c", script],
+                                stderr=subprocess.PIPE, text=True)
+    proc = sandboxed(True)  # unshare and sh exec: this PID is the daemon's
+    try:
+        client = open_client(f"tcp/127.0.0.1:{port}", timeout=30)
+        try:
+            assert wait_for(lambda: client.get("edge-observer/@status/ro", timeout=1.0), 30)
+        finally:
+            client.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+    err = proc.stderr.read()
+    assert rc == 0 and "Failed to persist" not in err, err[-500:]
+    assert (state / "run.rrd").stat().st_size > 1000 and not (conf.parent / "run.rrd").exists()
+    refused = sandboxed(False)
+    _, err = refused.communicate(timeout=60)
+    lines = err.strip().splitlines()
+    assert refused.returncode == 2 and len(lines) == 1 and "read-only" in lines[0].lower(), err[-500:]

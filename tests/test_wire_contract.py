@@ -75,6 +75,7 @@ def test_run_says_where_it_listens_and_what_a_sensor_puts_where(tmp_path):
         p.stop()
     text = p.stderr_text()
     assert endpoint in text and f"http://127.0.0.1:{port}/metrics" in text
+    assert "zenoh: peer mode" in text  # (it said "None mode" where the config leaves the mode to zenoh)
     assert "puts 1 float32 values per frame" in text and "edge-observer/tank/y" in text
     assert "edge-observer/tank/estimate" in text and "edge-observer/@status/hello" in text
 

@@ -45,11 +45,12 @@ def build_config(config_file: str | None = None, listen=(), connect=(), mode: st
 
 def config_value(conf, key: str, default):
     """A zenoh config value (`key` as zenoh's path, e.g. `listen/endpoints`), or `default`
-    where the config lacks it."""
+    where the config lacks it or leaves it unset (null: zenoh's own default applies)."""
     try:
-        return json.loads(conf.get_json(key))
+        value = json.loads(conf.get_json(key))
     except Exception:  # noqa: BLE001 - zenoh raises its own error for a key it does not have
         return default
+    return default if value is None else value
 
 
 def lease_seconds(conf) -> float:
