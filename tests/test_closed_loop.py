@@ -152,6 +152,25 @@ def test_the_gymnasium_environment(name):
     assert isinstance(gymnasium.make(f"edge_observer/{name}").unwrapped, BoundaryControlEnv)
 
 
+def test_ppo_trains_on_the_environment_with_normalised_actions_and_relative_reward_without_overflow():
+    """Issue 37: Stable-Baselines3's PPO on rd-exp overflowed (value loss 1e24).  With the
+    environment's `normalize_actions` and `relative_reward` its losses stay finite over a short
+    run; the raw scales overflow as before (what the options are for)."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    from sim.gym_env import BoundaryControlEnv
+
+    def losses(scaled: bool) -> dict:
+        env = BoundaryControlEnv("rd-exp", normalize_actions=scaled, relative_reward=scaled)
+        model = sb3.PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=2, seed=0, verbose=0, device="cpu")
+        with np.errstate(all="ignore"):
+            model.learn(total_timesteps=512)
+        return {k: float(v) for k, v in model.logger.name_to_value.items() if k.endswith("loss")}
+    ok = losses(True)
+    assert ok and all(np.isfinite(v) for v in ok.values()) and ok["train/value_loss"] < 1e6, ok
+    raw = losses(False)
+    assert not raw["train/value_loss"] < 1e12, raw  # (1e18 after 512 steps, inf after 1,024)
+
+
 def test_the_studys_erred_observer_is_exact_at_zero_and_moves_the_loop_by_its_sign():
     """benchmarks/closed_loop.py's sensitivity instrument: with eps = 0 its estimates are the
     plant's frames (the loop is the state feedback's from frame 1); on rd-pt an estimate 1 %
