@@ -29,6 +29,9 @@ def main(argv=None) -> int:
     ap.add_argument("--control", action="append", default=[], metavar="BENCH=RUN_DIR",
                     help="export RUN_DIR (a closed-loop recurrent run) as <BENCH>-recurrent-control.onnx, verified on "
                     "DATA/<BENCH>-control-test.npz")
+    ap.add_argument("--sensor", action="append", default=[], metavar="BENCH=RUN_DIR",
+                    help="export RUN_DIR (a noise-trained recurrent run: observer-train fit --label truth on "
+                    "observer-sim generate --sensor data) as <BENCH>-recurrent-sensor.onnx, verified on the run's test file")
     args = ap.parse_args(argv)
     jobs = [(bench, RunDir(Path(args.runs) / f"{bench}-{kind}"), f"{bench}-{kind}", f"{bench}-test.npz")
             for bench in args.benchmarks.split(",") for kind in args.kinds.split(",") if kind]  # "": none
@@ -38,11 +41,14 @@ def main(argv=None) -> int:
     for spec in args.control:
         bench, _, run_dir = spec.partition("=")
         jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-control", f"{bench}-control-test.npz"))
+    for spec in args.sensor:
+        bench, _, run_dir = spec.partition("=")
+        jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-sensor", None))
     for bench, run, name, test_file in jobs:
         if not run.has("eval"):
             print(f"skip {run}: not evaluated", file=sys.stderr)
             continue
-        verify = Path(args.data) / test_file
+        verify = Path(args.data) / test_file if test_file else Path(run.read("config")["test"])
         path, parity = export(run.path, MODELS_DIR / f"{name}.onnx", verify=verify if verify.exists() else None)
         worst = max(r["rel_l2"] for r in parity)
         if worst > PARITY_TOLERANCE:
@@ -79,14 +85,21 @@ def render(models_dir: Path) -> str:
              "`arz-var-recurrent.onnx`: the traffic observer conditioned on each road's rho*, v* and tau (input",
              "`coeffs` [B, nx, 3]), `--width 16 --modes 16 --layers 3 --head 64` (arz-recurrent-fast's sizes), 30",
              "epochs on `observer-sim generate arz-var --n 1000 --seed 1`, then 12 more (lr 3e-4) on those and 800",
-             "ramp-metered roads in closed loop (`--control pde --seed 61, 62`): open and metered roads alike.", "",
-             "| file | params | epochs | test rel. L2 | parity (rel. L2) | size | train data sha256 | commit |",
-             "|---|---|---|---|---|---|---|---|"]
+             "ramp-metered roads in closed loop (`--control pde --seed 61, 62`): open and metered roads alike.",
+             "`<benchmark>-recurrent-sensor.onnx`: noise-trained observers (issue 39; docs/sensors.md): the recurrent",
+             "cpu model fitted to the TRUE state (`--label truth --rollout 10`) on `observer-sim generate BENCH --sensor",
+             "snr_db=30` data (seeds 1, 2); their test error is against the truth, on noisy test data (the sensor",
+             "column; metadata key `sensor`).", "",
+             "| file | params | epochs | test rel. L2 | sensor | parity (rel. L2) | size | train data sha256 | commit |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):
         m = read_model(str(path)).meta
         params = f"{int(m['params']):,}" if m.get("params", "").isdigit() else "?"
         parity = f"{float(m['parity_rel_l2']):.1e}" if m.get("parity_rel_l2") else "?"
-        lines.append(f"| {path.name} | {params} | {m.get('epochs') or '?'} | {float(m['test_rel_l2']):.3e} | {parity} | "
+        sensor = json.loads(m["sensor"]) if m.get("sensor") else None
+        against = "clean" if sensor is None else f"{sensor['spec']} (vs {sensor.get('label', 'pde')})"
+        lines.append(f"| {path.name} | {params} | {m.get('epochs') or '?'} | {float(m['test_rel_l2']):.3e} | {against} | "
+                     f"{parity} | "
                      f"{path.stat().st_size / 1e6:.1f} MB | {m.get('train_data_sha256', '')[:12]} | "
                      f"{m.get('source_commit', '')[:10]} |")
     gains = sorted((models_dir / "gains").glob("*.onnx"))

@@ -26,7 +26,18 @@ def test_shipped_model(path):
     info = read_model(str(path))
     assert set(REQUIRED_KEYS) <= set(info.meta)
     assert path.stem in (f"{info.benchmark}-{info.kind}", f"{info.benchmark}-recurrent-fast",
-                         f"{info.benchmark}-recurrent-control")
+                         f"{info.benchmark}-recurrent-control", f"{info.benchmark}-recurrent-sensor")
+    sensor = info.sensor
+    if sensor is not None:  # a noise-trained model: fresh instances through its own sensor, against its label
+        from sim.sensors import SensorSpec
+
+        ds = generate(info.benchmark, 20, seed=9001, variant=info.meta["variant"], progress=False,
+                      sensor=SensorSpec.parse(sensor["spec"]))
+        pred = OnnxRunner(info).rollout(ds.u_hat[:, 0], ds.y[:, 1:])
+        label = ds.u if sensor["label"] == "truth" else ds.u_hat
+        err = rel_l2_paper(pred, label[:, 1:pred.shape[1] + 1])
+        assert np.isfinite(err) and err <= 1.5 * info.test_rel_l2, (err, info.test_rel_l2)
+        return
     if info.input_names:  # a closed-loop model: closed-loop data, the inputs after the measurements
         from sim.generate import generate_closed_loop
 
