@@ -34,6 +34,7 @@ nav:
   - Model lifecycle: lifecycle.md
   - The closed loop: closed-loop.md
   - Parameter-varying plants: parameter-varying.md
+  - Real sensors: sensors.md
   - Training and export: training.md
   - Adding a benchmark: plugins.md
   - Architecture: architecture.md

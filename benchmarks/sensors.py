@@ -37,7 +37,8 @@ from sim.simulate import observe
 
 CONDITIONS = ["snr_db=40", "snr_db=30", "snr_db=20", "bits=12", "bits=10", "drop=0.01", "drop=0.1",
               "snr_db=30,bits=10,drop=0.01"]
-Q_GRID = (0.001, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)  # x the prior's RMS node spread
+Q_GRID = (0.001, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)  # x the prior's RMS node spread; the steady
+# gain stops changing past 100 (measured up to 1e5: the same error to 4 digits)
 
 
 def rel_err(est: np.ndarray, truth: np.ndarray, k0: int = 1) -> float:
@@ -129,10 +130,95 @@ def study(name: str, n: int) -> list[str]:
     return rows
 
 
+class KalmanInTheLoop:
+    """A Kalman filter as `simulate_loop`'s observer (`reset(n)`, `step(y [B, M], w [B, P])`)."""
+
+    def __init__(self, kf: KalmanFilter):
+        self.kf = kf
+
+    def reset(self, n: int) -> None:
+        self.kf.reset(n)
+
+    def step(self, y, w):
+        return self.kf.step(np.asarray(y)[:, 0], w)
+
+
+LOOP_SNRS = (40, 30, 20)
+WARMUP = 20  # the monitor's warm-up frames (benchmarks/monitor.py's)
+
+
+def shadow_rows(name: str, n: int) -> list[str]:
+    """`--shadow` with the noise-trained model through its own sensor: the monitor's divergence
+    (neural against the PDE observer fed the same noisy stream) after the warm-up on a
+    calibration seed gives D = 1.5 x its maximum (benchmarks/monitor.py's rule); on fresh
+    instances at that D, the share of frames published from the PDE observer and the published
+    estimate's error against the truth.  (A clean-calibrated D would put a noisy stream in
+    fallback: the PDE observer's own noise is most of the divergence.)"""
+    from edge_runtime.core.assurance import FLAG_CLASSICAL, AssuranceConfig
+    from edge_runtime.serve.daemon import DaemonConfig
+    from edge_runtime.testing.inprocess import InProcessDaemon
+
+    try:
+        info = read_model(str(resolve(f"{name}-recurrent-sensor")))
+    except Exception:  # noqa: BLE001 - not shipped: no rows
+        return []
+    spec = SensorSpec.parse(info.sensor["spec"])
+
+    def stream(seed, threshold):
+        ds = generate(name, n, seed=seed, progress=False, sensor=spec)
+        d = InProcessDaemon(info, DaemonConfig(daemon_id="s", shadow=True, max_plants=n, queue_limit=4,
+                                               assurance=AssuranceConfig(threshold, warmup=WARMUP)))
+        plants = [f"p{i}" for i in range(n)]
+        return ds, list(d.stream(ds.y[:, 1:].astype(np.float32), info.h, plants).values())
+    _, calib = stream(51, None)
+    d_max = max(float(np.nanmax(o["monitor"][WARMUP:, 0])) for o in calib)
+    ds, fresh = stream(52, 1.5 * d_max)
+    est = np.stack([o["estimates"].reshape(-1, info.nx, info.states) for o in fresh])
+    fallback = float(np.mean((np.stack([o["flags"] for o in fresh]) & FLAG_CLASSICAL) > 0))
+    err = rel_err(np.concatenate([ds.u_hat[:, :1, :, 0], est[..., 0]], axis=1), ds.u[..., 0].astype(np.float64))
+    return [f"| {name} | {info.sensor['spec']} | D = 1.5 x {d_max:.3g} = {1.5 * d_max:.3g} | {fallback:.4f} | {err:.4f} |"]
+
+
+def closed_loops(name: str, n: int) -> list[str]:
+    """The closed loop (backstepping state feedback on the estimate) through a noisy sensor:
+    the final state norm over the initial one at the loop's horizon, median over instances, for
+    the PDE observer, the steady Kalman filter and the shipped closed-loop model (clean-trained);
+    the noise floor is the open-loop family's (the loop's own y decays below it)."""
+    from edge_runtime.control.loop_observers import LoopObserver
+    from sim.closed_loop import simulate_loop
+    from sim.sensors import LiveSensor
+
+    bench = make_benchmark(name)
+    fam = generate(name, 40, seed=41, progress=False).y[:, 1:, 0].astype(np.float64)
+    rms, lo, hi = float(np.sqrt(np.mean(fam**2))), float(fam.min()), float(fam.max())
+    prior = family_prior(bench)
+    spread = float(np.sqrt(np.mean(np.diag(prior[1]))))
+    u0 = bench.sample_initial_state(np.random.default_rng(43), n, "paper")
+    frames = bench.closed_loop_frames
+    rows = []
+    for snr in (None, *LOOP_SNRS):
+        spec = SensorSpec.parse(f"snr_db={snr}") if snr else None
+        sensor = (lambda: None) if spec is None else (lambda: LiveSensor(spec, rms, lo, hi, seed=44))
+        r = (rms / 10 ** (snr / 20)) ** 2 if snr else 1e-6 * rms**2
+        loops = {"PDE": simulate_loop(bench, u0, "pde", frames, sensor=sensor()),
+                 "KF (q=1)": simulate_loop(bench, u0, "neural", frames, sensor=sensor(),
+                                           neural=KalmanInTheLoop(KalmanFilter(bench, r, spread))),
+                 "neural (clean-trained)": simulate_loop(bench, u0, "neural", frames, sensor=sensor(),
+                                                         neural=LoopObserver(read_model(f"{name}-recurrent-control")))}
+        for who, loop in loops.items():
+            ratios = [x["norm_ratio"] for x in loop.summary()]
+            diverged = int(sum(x["diverged_at_s"] is not None for x in loop.summary()))
+            rows.append(f"| {name} | {'clean' if snr is None else f'snr_db={snr}'} | {who} | "
+                        f"{np.median(ratios):.3g} | {max(ratios):.3g} | {diverged}/{len(ratios)} |")
+            print(rows[-1], flush=True)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--benchmarks", default="rd-exp,rd-pt")
     ap.add_argument("--n", type=int, default=40, help="fresh instances per benchmark")
+    ap.add_argument("--n-loops", type=int, default=8, help="closed loops per benchmark and sensor")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     out = [f"# Real sensors: error against the true state ({time.strftime('%Y-%m-%d')}, "
@@ -142,6 +228,16 @@ def main() -> None:
         out += study(name, args.n)
         out += ["", "| benchmark | sensor | observer | rel. L2 vs truth, horizon | second half |", "|---|---|---|---|---|"]
     out = out[:-3]
+    out += ["", f"## Closed loops through the sensor (the state feedback on the estimate; {args.n_loops} fresh "
+            "initial states, seed 43)", "",
+            "| benchmark | sensor | observer | final norm / initial (median) | worst | diverged |", "|---|---|---|---|---|---|"]
+    for name in args.benchmarks.split(","):
+        out += closed_loops(name, args.n_loops)
+    out += ["", "## `--shadow` with the noise-trained model, through its own sensor", "",
+            "| benchmark | sensor | threshold (calibration seed 51) | frames from the PDE observer (seed 52) | "
+            "published, rel. L2 vs truth |", "|---|---|---|---|---|"]
+    for name in args.benchmarks.split(","):
+        out += shadow_rows(name, args.n)
     text = "\n".join(out) + "\n"
     if args.out:
         Path(args.out).write_text(text)

@@ -45,6 +45,9 @@ def info_text(m) -> str:
              "outputs      " + ", ".join(f"{k} {v}" for k, v in m.outputs.items()),
              f"versions     {m.meta['versions']}",
              f"train data   sha256 {m.meta.get('train_data_sha256', '')[:16]}..., seed {m.meta.get('train_data_seed')}"]
+    if m.sensor is not None:  # a noise-trained model (issue 39)
+        lines.append(f"sensor       {m.sensor['spec']}, learned the {m.sensor.get('label', 'pde')} "
+                     f"(test rel. L2 against it, on noisy data)")
     return "\n".join(lines)
 
 

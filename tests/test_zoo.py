@@ -15,7 +15,8 @@ GAINS = sorted(GAINS_DIR.glob("*.onnx"))
 
 
 def test_the_zoo_is_small():
-    assert sum(p.stat().st_size for p in [*MODELS, *GAINS]) < 28e6
+    # 28 MB until session 17's two noise-trained models (1.2 MB each, issue 39)
+    assert sum(p.stat().st_size for p in [*MODELS, *GAINS]) < 30e6
 
 
 @pytest.mark.skipif(not MODELS, reason="no models shipped in this build")
