@@ -1,7 +1,7 @@
 """Real sensors (issue 39): each observer's error against the TRUE state, through noisy, quantised
 and lossy sensors, beside the Kalman filter of the same discretisation.
 
-    python benchmarks/sensors.py [--benchmarks rd-exp,rd-pt] [--n 40] [--out results/sensors.md]
+    python benchmarks/sensors.py [--benchmarks rd-exp,rd-pt,arz] [--n 40] [--out results/sensors.md]
 
 Fresh instances (seed 31; the sensor's own stream seed 32), one sensor condition a row
 (`sim.sensors`: noise at an SNR against the family's RMS signal, an ADC, lost frames).  The
@@ -57,14 +57,15 @@ def kf_r(bench, y_clean: np.ndarray, spec: SensorSpec, got) -> float:
     return max(r, 1e-6 * float(np.mean(y_clean[:, 1:] ** 2)))
 
 
-def neural(info, y: np.ndarray) -> np.ndarray:
-    """The recurrent model over delivered frames (a lost frame: the last delivered value held)."""
+def neural(info, y: np.ndarray, u0: np.ndarray) -> np.ndarray:
+    """The recurrent model over delivered frames from u0 [N, nx, S] (where the PDE observer
+    starts; arz: each road's equilibrium), a lost frame given the last delivered value."""
     y = y.copy()
     for k in range(1, y.shape[1]):
         lost = np.isnan(y[:, k]).any(axis=-1)
         y[lost, k] = y[lost, k - 1]
     runner = OnnxRunner(info)
-    u0 = np.repeat(info.initial_estimate()[None], len(y), axis=0)
+    u0 = np.asarray(u0, np.float32)
     est = runner.rollout(u0, y[:, 1:].astype(np.float32))
     return np.concatenate([u0[:, None].astype(np.float64), est], axis=1)
 
@@ -81,52 +82,75 @@ def costs(bench, info, kf_args) -> dict:
     """Microseconds per one-plant estimate (one frame) of each observer."""
     from sim.simulate import StreamingObserver
 
-    y0 = np.zeros((1, 1))
-    stream = StreamingObserver(bench, bench.default_initial_estimate(1), y0=y0)
-    kf = KalmanFilter(bench, *kf_args)
-    kf.reset(1)
+    y0 = generate(bench.name, 1, seed=33, progress=False).y[:, 1].astype(np.float64)  # a plausible frame
+    stream = StreamingObserver(bench.observer_for(y0), bench.default_initial_estimate(1), y0=y0)
+    out = {"PDE": cost_us(lambda: stream.step(y0))}
+    if kf_args is not None:
+        kf = KalmanFilter(bench, *kf_args)
+        kf.reset(1)
+        out["KF"] = cost_us(lambda: kf.step(np.zeros(1)))
     runner = OnnxRunner(info)
     state = info.initial_estimate()[None]
-    out = {"PDE": cost_us(lambda: stream.step(y0)), "KF": cost_us(lambda: kf.step(np.zeros(1)))}
     out["neural"] = cost_us(lambda: runner.step(state, np.zeros((1, info.measurements), np.float32), 0.0))
     return out
 
 
+def pde(bench, y: np.ndarray) -> np.ndarray:
+    """The PDE observer on delivered frames, instance by instance: NaN where it fails (arz's
+    positivity and CFL checks can refuse a noisy stream's state)."""
+    out = []
+    for i in range(len(y)):
+        try:
+            out.append(observe(bench, y[i:i + 1]))
+        except (FloatingPointError, ValueError):
+            out.append(np.full((1, y.shape[1], bench.nx, len(bench.state_names)), np.nan))
+    return np.concatenate(out)
+
+
 def study(name: str, n: int) -> list[str]:
+    """One benchmark's rows: every sensor condition and observer (arz, nonlinear: no Kalman filter)."""
+    from sim.base import ParabolicBenchmark
+
     bench = make_benchmark(name)
+    linear = isinstance(bench, ParabolicBenchmark)
     clean = generate(name, n, seed=31, progress=False)
     tune = generate(name, 20, seed=21, progress=False)
-    prior = family_prior(bench)
-    spread = float(np.sqrt(np.mean(np.diag(prior[1]))))
+    if linear:
+        prior = family_prior(bench)
+        spread = float(np.sqrt(np.mean(np.diag(prior[1]))))
     models = {"neural (clean-trained)": read_model(f"{name}-recurrent")}
     try:
         models["neural (noise-trained)"] = read_model(str(resolve(f"{name}-recurrent-sensor")))
     except Exception:  # noqa: BLE001 - not shipped (yet): the row says so
         pass
-    truth = clean.u[..., 0].astype(np.float64)
+    truth = clean.u.astype(np.float64)  # [N, K+1, nx, S]: every state field
     rows = []
     for cond in ["clean"] + CONDITIONS:
         spec = None if cond == "clean" else SensorSpec.parse(cond)
         got = deliver(spec, clean.y, bench.h, 32) if spec else None
         y = clean.y.astype(np.float64) if spec is None else got.y
-        est = {"PDE": observe(bench, y)[..., 0]}
-        if spec is not None:  # the filters need a noise model: none on a clean sensor
+        est = {"PDE": pde(bench, y)}
+        if spec is not None and linear:  # the filters need a noise model: none on a clean sensor
             got_t = deliver(spec, tune.y, bench.h, 22)
             r_t, r = kf_r(bench, tune.y, spec, got_t), kf_r(bench, clean.y, spec, got)
             for who, pr in (("KF", None), ("KF prior", prior)):  # q tuned on the training seed, each its own
                 q = min(Q_GRID, key=lambda q: rel_err(KalmanFilter(bench, r_t, q * spread, prior=pr).run(
-                    got_t.y[..., 0])[..., 0], tune.u[..., 0]))
-                est[f"{who} (q={q:g})"] = KalmanFilter(bench, r, q * spread, prior=pr).run(y[..., 0])[..., 0]
+                    got_t.y[..., 0]), tune.u))
+                est[f"{who} (q={q:g})"] = KalmanFilter(bench, r, q * spread, prior=pr).run(y[..., 0])
         for label, info in models.items():
-            est[label] = neural(info, y)[..., 0]
+            est[label] = neural(info, y, clean.u_hat[:, 0])
         half = truth.shape[1] // 2
         for who, e in est.items():
-            rows.append(f"| {name} | {cond} | {who} | {rel_err(e, truth):.4f} | {rel_err(e, truth, half):.4f} |")
+            failed = int(np.isnan(e).any(axis=(1, 2, 3)).sum())
+            ok = ~np.isnan(e).any(axis=(1, 2, 3))
+            note = f" ({failed} of {len(e)} failed)" if failed else ""
+            rows.append(f"| {name} | {cond} | {who}{note} | {rel_err(e[ok], truth[ok]):.4f} | "
+                        f"{rel_err(e[ok], truth[ok], half):.4f} |")
             print(rows[-1], flush=True)
-    c = costs(bench, models["neural (clean-trained)"], (1.0, spread))
+    c = costs(bench, models["neural (clean-trained)"], (1.0, spread) if linear else None)
     rows.append("")
-    rows.append(f"Cost per one-plant estimate ({name}, this machine): PDE {c['PDE']:.0f} us, KF {c['KF']:.0f} us, "
-                f"neural (ONNX, batch 1) {c['neural']:.0f} us.")
+    rows.append(f"Cost per one-plant estimate ({name}, this machine): PDE {c['PDE']:.0f} us, "
+                + (f"KF {c['KF']:.0f} us, " if "KF" in c else "") + f"neural (ONNX, batch 1) {c['neural']:.0f} us.")
     return rows
 
 
@@ -189,6 +213,8 @@ def closed_loops(name: str, n: int) -> list[str]:
     from sim.sensors import LiveSensor
 
     bench = make_benchmark(name)
+    if not bench.input_names:  # (arz's loop is the ramp meter's: results/ramp-metering.md)
+        return []
     fam = generate(name, 40, seed=41, progress=False).y[:, 1:, 0].astype(np.float64)
     rms, lo, hi = float(np.sqrt(np.mean(fam**2))), float(fam.min()), float(fam.max())
     prior = family_prior(bench)
@@ -216,7 +242,7 @@ def closed_loops(name: str, n: int) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--benchmarks", default="rd-exp,rd-pt")
+    ap.add_argument("--benchmarks", default="rd-exp,rd-pt,arz")
     ap.add_argument("--n", type=int, default=40, help="fresh instances per benchmark")
     ap.add_argument("--n-loops", type=int, default=8, help="closed loops per benchmark and sensor")
     ap.add_argument("--out", default=None)
