@@ -58,6 +58,8 @@ def test_every_metric_the_rules_need_is_there_from_the_first_scrape():
     assert f"edge_observer_frame_interval_seconds {info.h}" in text
     for reason in REJECT_REASONS:  # before any rejection: rate() works from the start
         assert f'edge_observer_frames_rejected_total{{reason="{reason}"}} 0.0' in text
+    # issue 37: the step metric's name stuttered; the old one stays, deprecated, for 0.5
+    assert "edge_observer_step_seconds_total" in text and "# HELP edge_observer_observer_step_seconds_total deprecated" in text
     rules = (RULES / "edge-observer-rules.yml").read_text()
     for name in ("edge_observer_plants", "edge_observer_frames_rejected_total", "edge_observer_latency_seconds_bucket",
                  "edge_observer_frame_interval_seconds", "edge_observer_estimates_late_total",

@@ -43,6 +43,7 @@ from edge_runtime.core.slot import ModelSlot
 from sim import BENCHMARKS
 from sim.dataset import file_hash
 from sim.generate import generate, generate_closed_loop
+from sim.sensors import SensorSpec
 
 PROBE_SEED, PROBE_INSTANCES = 424242, 2
 log = logging.getLogger("edge-observer")
@@ -63,14 +64,19 @@ def _contract(info: ModelInfo) -> dict:
 
 
 @functools.lru_cache(maxsize=8)
-def probe_set(benchmark: str, variant: str, closed_loop: bool = False):
+def probe_set(benchmark: str, variant: str, closed_loop: bool = False, sensor: str | None = None):
     """(u_hat [N, K+1, nx, S], frames [N, K+1, M (+ P)], coeffs [N, K, nx, P] or None) of the
     benchmark's probe instances (closed-loop ones, with the inputs after the measurements, for a
     closed-loop model; a parameter-varying benchmark's coefficients at frames 1..K), or None
-    when the benchmark is not installed here."""
+    when the benchmark is not installed here.  `sensor`: a noise-trained model's spec (issue 39):
+    the probe instances through that sensor, and u_hat replaced by the TRUE state, its label."""
 
     if benchmark not in BENCHMARKS:
         return None
+    if sensor is not None:
+        ds = generate(benchmark, PROBE_INSTANCES, seed=PROBE_SEED, variant=variant, progress=False,
+                      sensor=SensorSpec.parse(sensor))
+        return ds.u.astype(np.float32), ds.y.astype(np.float32), None
     if closed_loop:
         ds = generate_closed_loop(benchmark, PROBE_INSTANCES, seed=PROBE_SEED, variant=variant)
         return ds.u_hat.astype(np.float32), np.concatenate([ds.y, ds.inputs], axis=-1).astype(np.float32), None
@@ -84,10 +90,15 @@ def probe_set(benchmark: str, variant: str, closed_loop: bool = False):
 
 def probe_error(info: ModelInfo, runner) -> float | None:
     """Relative L2 of the model's rollout on the probe set against the PDE observer."""
-    probe = probe_set(info.benchmark, info.meta["variant"], bool(info.input_names))
+    sensor = info.sensor
+    truth = sensor is not None and sensor.get("label") == "truth"
+    probe = probe_set(info.benchmark, info.meta["variant"], bool(info.input_names), sensor["spec"] if truth else None)
     if probe is None:
         return None
     u_hat, y, coeffs = probe
+    if truth:  # against the truth, frames 1..K, from the observer's own start (as its recorded error)
+        pred = runner.rollout(np.repeat(info.initial_estimate()[None], len(y), axis=0), y[:, 1:])
+        return rel_l2_whole_state(pred, u_hat[:, 1:pred.shape[1] + 1])
     pred = runner.rollout(u_hat[:, 0], y[:, 1:], coeffs if info.coeff_names else None)
     k = pred.shape[1]
     return rel_l2_whole_state(np.concatenate([u_hat[:, :1], pred], 1), u_hat[:, :k + 1])
@@ -117,7 +128,8 @@ def gate(path: str | Path, serving: ModelInfo, threads: int = 1):
     if err is not None:
         bound = max(PROBE_FACTOR * info.test_rel_l2, PROBE_FLOOR)
         if not np.isfinite(err) or err > bound:
-            raise CandidateRefused(f"probe rollout error {err:.3g} against the PDE observer exceeds {bound:.3g} "
+            label = "the truth, through its sensor" if (info.sensor or {}).get("label") == "truth" else "the PDE observer"
+            raise CandidateRefused(f"probe rollout error {err:.3g} against {label} exceeds {bound:.3g} "
                                    f"({PROBE_FACTOR:g} x the recorded test error {info.test_rel_l2:.3g})")
     return info, runner, err
 

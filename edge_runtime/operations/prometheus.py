@@ -196,14 +196,16 @@ class DaemonCollector:
             buckets = [(("+Inf" if le == "+Inf" else repr(float(le))), c) for le, c in zip(h["le"], h["cumulative"])]
             fam.add_metric([], buckets, sum_value=h["sum"])
             yield fam
-        step = self._counter("observer_step_seconds", "seconds spent in observer calls")
-        step.add_metric([], s["observer_step_s_total"])
-        yield step
-        if s.get("observer_step_us_per_plant") is not None:
-            g = GaugeMetricFamily(f"{NS}_observer_step_seconds_per_plant", "running mean of an observer call's "
-                                  "cost per plant")
-            g.add_metric([], s["observer_step_us_per_plant"] * 1e-6)
-            yield g
+        # edge_observer_step_*: 0.4's names stuttered (edge_observer_observer_step_*); those are still
+        # exported, deprecated, until 0.6 (CHANGELOG), so that existing queries keep working
+        for name, why in (("step_seconds", ""), ("observer_step_seconds", "deprecated, use edge_observer_step_seconds: ")):
+            step = self._counter(name, f"{why}seconds spent in observer calls")
+            step.add_metric([], s["observer_step_s_total"])
+            yield step
+            if s.get("observer_step_us_per_plant") is not None:
+                g = GaugeMetricFamily(f"{NS}_{name}_per_plant", f"{why}running mean of an observer call's cost per plant")
+                g.add_metric([], s["observer_step_us_per_plant"] * 1e-6)
+                yield g
 
     def _daemon(self, s):
         for key, (name, doc) in DAEMON_COUNTERS.items():

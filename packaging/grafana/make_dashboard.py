@@ -29,7 +29,7 @@ PANELS = [
     ("Frames dropped under overload /s", "ops",
      [(f"sum by (instance) (rate(edge_observer_frames_dropped_overload_total{{{SEL}}}[5m]))", "{{instance}}")], 12),
     ("Observer step time per estimate", "s",
-     [(f"sum by (instance) (rate(edge_observer_observer_step_seconds_total{{{SEL}}}[5m])) / clamp_min(sum by "
+     [(f"sum by (instance) (rate(edge_observer_step_seconds_total{{{SEL}}}[5m])) / clamp_min(sum by "
        f"(instance) (rate(edge_observer_estimates_published_total{{{SEL}}}[5m])), 1e-9)", "{{instance}}")], 12),
     ("Model generation (swaps)", "short", [(f"edge_observer_model_generation{{{SEL}}}", "{{instance}}")], 12),
 ]
