@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_runtime.core.errors import rel_l2_whole_state
 from edge_runtime.core.model import read_model, resolve
 from edge_runtime.core.runner import OnnxRunner
 from sim import make_benchmark
@@ -42,11 +43,11 @@ Q_GRID = (0.001, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)  # x the pri
 
 
 def rel_err(est: np.ndarray, truth: np.ndarray, k0: int = 1) -> float:
-    e = (est[:, k0:] - truth[:, k0:]).reshape(len(est), -1)
-    return float(np.mean(np.linalg.norm(e, axis=1) / np.linalg.norm(truth[:, k0:].reshape(len(est), -1), axis=1)))
+    """The runtime's whole-state metric over frames k0..K (k0 = 1: `rel_l2_whole_state` itself)."""
+    return rel_l2_whole_state(est[:, k0 - 1:], truth[:, k0 - 1:])
 
 
-def kf_r(bench, y_clean: np.ndarray, spec: SensorSpec, got) -> float:
+def kf_r(y_clean: np.ndarray, got) -> float:
     """The filter's measurement noise variance: the sensor's noise, plus the ADC's uniform
     rounding (step^2 / 12); a floor of 1e-6 of the signal's power where the sensor adds neither."""
     r = 0.0
@@ -132,7 +133,7 @@ def study(name: str, n: int) -> list[str]:
         est = {"PDE": pde(bench, y)}
         if spec is not None and linear:  # the filters need a noise model: none on a clean sensor
             got_t = deliver(spec, tune.y, bench.h, 22)
-            r_t, r = kf_r(bench, tune.y, spec, got_t), kf_r(bench, clean.y, spec, got)
+            r_t, r = kf_r(tune.y, got_t), kf_r(clean.y, got)
             for who, pr in (("KF", None), ("KF prior", prior)):  # q tuned on the training seed, each its own
                 q = min(Q_GRID, key=lambda q: rel_err(KalmanFilter(bench, r_t, q * spread, prior=pr).run(
                     got_t.y[..., 0]), tune.u))

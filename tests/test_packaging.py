@@ -152,15 +152,12 @@ def test_the_example_config_starts_on_a_read_only_system_as_the_unit_makes_it(tm
     with a relative `rerun_save` starts, serves and writes its recording there; without
     `$STATE_DIRECTORY` the same file refuses to start in one line (the sandbox is real)."""
     import signal
-    import socket
 
+    from edge_runtime.commands.launch import free_port
     from edge_runtime.wire.zenoh_transport import open_client
 
     example = (ROOT / "edge_runtime" / "configs" / "daemon.example.toml").read_text()
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_port()
     conf = tmp_path / "etc" / "line-a.toml"
     conf.parent.mkdir()
     conf.write_text(re.sub(r"^listen = .*$", f'listen = ["tcp/127.0.0.1:{port}"]', example, flags=re.M)
