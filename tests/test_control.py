@@ -139,7 +139,12 @@ def test_the_loop_over_loopback_stabilises_rd_exp(models, tmp_path):
     assert traj["frames"] == 400 and traj["norm_ratio"] < 5.0 and traj["norms"][-1] < traj["norms"][-100], \
         {k: v for k, v in traj.items() if k not in ("norms", "inputs")}
     assert len(traj["inputs"]) == 401 and max(abs(v) for v in traj["inputs"]) > 1
-    assert traj["u_refused"] >= 20 and traj["u_applied"] >= 300 and traj["latency_s"]["p50"] < 0.05
+    # every answer of the daemon's is accepted (zenoh keeps one publisher's samples in order);
+    # how many steps each picks up depends on load: answers that land together share a step
+    # (CI under -n 2 saw 288 of 400 steps take a fresh one), so that bound is loose
+    assert traj["u_accepted"] >= 390 and traj["u_refused"] >= 20 and traj["u_applied"] >= 200, \
+        {k: v for k, v in traj.items() if k not in ("norms", "inputs")}
+    assert traj["latency_s"]["p50"] < 0.05
     assert status["control"]["published"] == status["plants"]["p"]["published"] == 400
     import collections
 
