@@ -1,6 +1,6 @@
 """Real time at the native rate (issue 36): every row measured in one run, beside its floors.
 
-    python benchmarks/realtime.py [--seconds 4] [--parts floors,daemon,fleet,stages,loops]
+    python benchmarks/realtime.py [--seconds 4] [--parts floors,daemon,fleet,stages,loops,coldstep]
                                   [--seeds 5] [--out results/realtime.md]
 
 Rows, each a process on loopback driven by this process (the load generator, a zenoh client):
@@ -16,6 +16,8 @@ Rows, each a process on loopback driven by this process (the load generator, a z
 - stages: the daemon's path per plant-frame, each stage timed alone in this process.
 - loops: the closed loops over zenoh at the native rate with `edge-observer plant` (rd-exp
   800 Hz on --seeds seeds, rd-pt 167 Hz, the arz ramp), beside the in-process neural loop.
+- coldstep: one step's cost against the time since the last, the core spinning or asleep in
+  between (why the step as the daemon meets it costs more than back to back).
 Ratios are against the floors of the same run; say what else ran on the machine.
 """
 from __future__ import annotations
@@ -186,8 +188,46 @@ def floors_and_daemon(seconds: float, counts, out: list, parts: set, transports=
     return found
 
 
+def step_after(info, gap: float, busy: bool, n: int = 1500) -> tuple[float, float]:
+    """p50, p99 of one batch-1 step after `gap` s of other work (`busy`: this thread spins, the
+    core never idles) or of sleep."""
+    runner = OnnxRunner(info)
+    state, y = info.initial_estimate()[None], np.zeros((1, info.frame_width), np.float32)
+    times = []
+    for i in range(n + 100):
+        end = time.perf_counter() + gap
+        if busy:
+            while time.perf_counter() < end:
+                pass
+        elif gap:
+            time.sleep(gap)
+        t = time.perf_counter()
+        runner.step(state, y, 0.0)
+        if i >= 100:
+            times.append(time.perf_counter() - t)
+    return float(np.percentile(times, 50) * 1e6), float(np.percentile(times, 99) * 1e6)
+
+
+def cold_step(out: list) -> None:
+    """What one step costs as a function of the time since the last: whether the core idles
+    (sleep) or keeps running Python (spin) in between."""
+    gaps = (0.0, 1e-4, 3e-4, 1.25e-3, 5e-3)
+    out += ["## The step after a gap (batch 1, one thread; p50 / p99 in us)", "",
+            "| model | between steps | " + " | ".join(f"{g * 1e3:g} ms" for g in gaps) + " |",
+            "|---|---|" + "---|" * len(gaps)]
+    for model in ("rd-exp-recurrent", "rd-exp-recurrent-fast"):
+        info = read_model(model)
+        for busy in (True, False):
+            cells = [step_after(info, g, busy) for g in gaps]
+            out.append(f"| {model} | {'spin (core busy)' if busy else 'sleep (core idle)'} | " +
+                       " | ".join(f"{a:.0f} / {b:.0f}" for a, b in cells) + " |")
+            print(out[-1], flush=True)
+    out.append("")
+
+
 def goals(found: dict, out: list) -> None:
     step = found["step"][1][0] / 1e3
+    paced = found["paced step"][0] / 1e3
     lines = ["## Goals (this run)", ""]
     for tag in ("default", "low-latency"):
         e1, d1 = found.get(("echo", tag, 1)), found.get(("daemon", tag, 1))
@@ -196,7 +236,9 @@ def goals(found: dict, out: list) -> None:
             lines.append(f"- {tag}, 1 plant: p50 {d1['p50_ms'] * 1e3:.0f} us against echo p50 + 2 steps = "
                          f"{(e1['p50_ms'] + 2 * step) * 1e3:.0f} us: {'met' if d1['p50_ms'] <= e1['p50_ms'] + 2 * step else 'NOT met'}; "
                          f"p99 {d1['p99_ms'] * 1e3:.0f} us against echo p99 + 0.5 ms = {(e1['p99_ms'] + 0.5) * 1e3:.0f} us: "
-                         f"{'met' if d1['p99_ms'] <= e1['p99_ms'] + 0.5 else 'NOT met'}")
+                         f"{'met' if d1['p99_ms'] <= e1['p99_ms'] + 0.5 else 'NOT met'}; against echo p50 + 2 paced "
+                         f"steps (the step as the daemon meets it) = {(e1['p50_ms'] + 2 * paced) * 1e3:.0f} us: "
+                         f"{'met' if d1['p50_ms'] <= e1['p50_ms'] + 2 * paced else 'NOT met'}")
         for who in ("before", "fast"):
             x = found.get((who, tag, 8))
             if x and d8:
@@ -321,7 +363,7 @@ def loops(seeds: int, out: list) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=4.0, help="seconds of load per rd-exp row")
-    ap.add_argument("--parts", default="floors,daemon,fleet,stages,loops")
+    ap.add_argument("--parts", default="floors,daemon,fleet,stages,loops,coldstep")
     ap.add_argument("--plants", default="1,8,64", help="rd-exp plant counts")
     ap.add_argument("--arz-plants", default="1000,5000")
     ap.add_argument("--transports", default="default,low-latency", help="zenoh transports of the rd-exp rows")
@@ -352,6 +394,8 @@ def main() -> None:
         arz_fleet(8.0, [int(p) for p in args.arz_plants.split(",")], out)
     if "stages" in parts:
         stages(out)
+    if "coldstep" in parts:
+        cold_step(out)
     if "loops" in parts:
         loops(args.seeds, out)
     text = "\n".join(out) + "\n"
