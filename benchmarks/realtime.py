@@ -113,14 +113,19 @@ def own_latency(target, plants: int) -> tuple[float, float]:
     return float(np.median([x["p50"] for x in lat])), float(max(x["p99"] for x in lat))
 
 
-def onnx_step_us(info, batch: int, n: int = 3000, pace: float = 0.0) -> tuple[float, float]:
-    """p50, p99 of one step, back to back or `pace` s apart (a sleep between: the core idles)."""
+def onnx_step_us(info, batch: int, n: int = 3000, pace: float = 0.0, busy: bool = False) -> tuple[float, float]:
+    """p50, p99 of one step, back to back or `pace` s apart: a sleep between (the core idles),
+    or with `busy` this thread spinning (the core never idles)."""
     runner = OnnxRunner(info)
     state = np.repeat(info.initial_estimate()[None], batch, 0)
     y = np.zeros((batch, info.frame_width), np.float32)
     times = []
     for i in range(n + 200):
-        if pace:
+        end = time.perf_counter() + pace
+        if busy:
+            while time.perf_counter() < end:
+                pass
+        elif pace:
             time.sleep(pace)
         t = time.perf_counter()
         runner.step(state, y, 0.0)
@@ -188,26 +193,6 @@ def floors_and_daemon(seconds: float, counts, out: list, parts: set, transports=
     return found
 
 
-def step_after(info, gap: float, busy: bool, n: int = 1500) -> tuple[float, float]:
-    """p50, p99 of one batch-1 step after `gap` s of other work (`busy`: this thread spins, the
-    core never idles) or of sleep."""
-    runner = OnnxRunner(info)
-    state, y = info.initial_estimate()[None], np.zeros((1, info.frame_width), np.float32)
-    times = []
-    for i in range(n + 100):
-        end = time.perf_counter() + gap
-        if busy:
-            while time.perf_counter() < end:
-                pass
-        elif gap:
-            time.sleep(gap)
-        t = time.perf_counter()
-        runner.step(state, y, 0.0)
-        if i >= 100:
-            times.append(time.perf_counter() - t)
-    return float(np.percentile(times, 50) * 1e6), float(np.percentile(times, 99) * 1e6)
-
-
 def cold_step(out: list) -> None:
     """What one step costs as a function of the time since the last: whether the core idles
     (sleep) or keeps running Python (spin) in between."""
@@ -218,7 +203,7 @@ def cold_step(out: list) -> None:
     for model in ("rd-exp-recurrent", "rd-exp-recurrent-fast"):
         info = read_model(model)
         for busy in (True, False):
-            cells = [step_after(info, g, busy) for g in gaps]
+            cells = [onnx_step_us(info, 1, 1500, g, busy) for g in gaps]
             out.append(f"| {model} | {'spin (core busy)' if busy else 'sleep (core idle)'} | " +
                        " | ".join(f"{a:.0f} / {b:.0f}" for a, b in cells) + " |")
             print(out[-1], flush=True)
