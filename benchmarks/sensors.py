@@ -31,7 +31,7 @@ from edge_runtime.core.errors import rel_l2_whole_state
 from edge_runtime.core.model import read_model, resolve
 from edge_runtime.core.runner import OnnxRunner
 from sim import make_benchmark
-from sim.generate import generate
+from sim.generate import family_reference, generate, live_sensor
 from sim.kalman import KalmanFilter, family_prior
 from sim.sensors import SensorSpec, deliver
 from sim.simulate import observe
@@ -211,13 +211,11 @@ def closed_loops(name: str, n: int) -> list[str]:
     the noise floor is the open-loop family's (the loop's own y decays below it)."""
     from edge_runtime.control.loop_observers import LoopObserver
     from sim.closed_loop import simulate_loop
-    from sim.sensors import LiveSensor
 
     bench = make_benchmark(name)
     if not bench.input_names:  # (arz's loop is the ramp meter's: results/ramp-metering.md)
         return []
-    fam = generate(name, 40, seed=41, progress=False).y[:, 1:, 0].astype(np.float64)
-    rms, lo, hi = float(np.sqrt(np.mean(fam**2))), float(fam.min()), float(fam.max())
+    rms = family_reference(name)[0]
     prior = family_prior(bench)
     spread = float(np.sqrt(np.mean(np.diag(prior[1]))))
     u0 = bench.sample_initial_state(np.random.default_rng(43), n, "paper")
@@ -225,7 +223,7 @@ def closed_loops(name: str, n: int) -> list[str]:
     rows = []
     for snr in (None, *LOOP_SNRS):
         spec = SensorSpec.parse(f"snr_db={snr}") if snr else None
-        sensor = (lambda: None) if spec is None else (lambda: LiveSensor(spec, rms, lo, hi, seed=44))
+        sensor = (lambda: None) if spec is None else (lambda: live_sensor(spec, name, 44))
         r = (rms / 10 ** (snr / 20)) ** 2 if snr else 1e-6 * rms**2
         loops = {"PDE": simulate_loop(bench, u0, "pde", frames, sensor=sensor()),
                  "KF (q=1)": simulate_loop(bench, u0, "neural", frames, sensor=sensor(),

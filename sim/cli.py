@@ -123,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "generate":
             overrides = _parse_overrides(args.benchmark, args.param)
             sensor = None if args.sensor is None else SensorSpec.parse(args.sensor)
-            if sensor is not None and args.control is not None:
-                raise ValueError("--sensor: open-loop data only (the closed loops' sensors: benchmarks/sensors.py)")
+            if sensor is not None and args.control is not None and args.benchmark == "arz-var":
+                raise ValueError("--sensor: not with arz-var --control (the metered roads' sensors are not modelled)")
             start = time.perf_counter()
             if args.control is not None and args.benchmark == "arz-var":  # metered roads (sim/arz_ramp.py)
                 from sim.arz_ramp import metered_dataset
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                 teacher = _parse_overrides(args.benchmark, args.teacher, "--teacher") if args.teacher else None
                 ds = generate_closed_loop(args.benchmark, args.n, args.seed, args.control, ic=args.ic,
                                           variant=args.variant, excitation=args.excitation, neural=neural,
-                                          teacher=teacher)
+                                          teacher=teacher, sensor=sensor)
             elif args.excitation is not None or args.model is not None or args.teacher:
                 raise ValueError("--excitation, --model and --teacher go with --control")
             else:

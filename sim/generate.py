@@ -11,7 +11,7 @@ import numpy as np
 
 from sim import BENCHMARKS, __version__, make_benchmark
 from sim.dataset import FORMAT, Dataset
-from sim.sensors import SensorSpec, deliver
+from sim.sensors import LiveSensor, SensorSpec, deliver
 from sim.simulate import observe, simulate
 
 IC_FAMILIES = ("paper", "smooth")
@@ -117,6 +117,25 @@ def _sensed(spec: SensorSpec, name, variant, overrides, inst, bench, y, u_hat0, 
     return got.y.astype(np.float32), u_hat.astype(np.float32), {"spec": spec.describe(), **got.resolved}
 
 
+# a loop's sensor states its noise and ADC range against the benchmark's open-loop family, not
+# the loop's own signal (a stabilised loop's y decays below the noise floor): these instances
+FAMILY_REFERENCE = {"n": 40, "seed": 41}
+
+
+@lru_cache(maxsize=8)
+def family_reference(name: str) -> tuple[float, float, float]:
+    """(rms, lo, hi) of the benchmark's open-loop measurements (FAMILY_REFERENCE's instances,
+    frames 1..): what a loop's `LiveSensor` resolves SNR and ADC range against."""
+    fam = generate(name, FAMILY_REFERENCE["n"], seed=FAMILY_REFERENCE["seed"], progress=False).y[:, 1:, 0]
+    fam = fam.astype(np.float64)
+    return float(np.sqrt(np.mean(fam**2))), float(fam.min()), float(fam.max())
+
+
+def live_sensor(spec: SensorSpec, name: str, seed: int) -> LiveSensor:
+    """The loop sensor of `spec` for benchmark `name`, against its family's reference."""
+    return LiveSensor(spec, *family_reference(name), seed=seed)
+
+
 # closed-loop datasets (issue 21): how far the initial states are scaled down (log-uniform over
 # this many decades: a stabilised loop decays through them) and the probing input's size
 # relative to the state feedback's initial |U|
@@ -153,7 +172,7 @@ def excitation_signal(rng, n: int, t: np.ndarray, horizon: float, scale: np.ndar
 
 def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic: str = "paper",
                          variant: str = "design", excitation: float | None = None, neural=None,
-                         teacher: dict | None = None) -> Dataset:
+                         teacher: dict | None = None, sensor: SensorSpec | None = None) -> Dataset:
     """Training data with the input channel: n instances of the benchmark's horizon under the
     PDE-observer state feedback plus a probing input (`feedback` "pde"), under the feedback of
     the `neural` observer (`neural`: the states a neural loop visits where its own errors have
@@ -171,7 +190,12 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     the window's measurements: how a certified observer returns from there.  (The PDE observer
     itself is exact late in a loop, so its windows never show a return; rd-pt's own gain,
     frozen at 0.7 T, kicks an error 15-fold in one frame, the gain frozen at 0.5 T shrinks it
-    to a fifth, without a kick.)"""
+    to a fifth, without a kick.)
+
+    `sensor`: the loop measures through it (`live_sensor`: noise and ADC range against the
+    open-loop family, its own stream from `seed`; no lost frames): `y` as delivered, the feedback
+    and the labels the PDE observer on that y, `u` the true state (`observer-train fit --label
+    truth`)."""
     from sim.closed_loop import simulate_loop
 
     if n < 1:
@@ -193,7 +217,11 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
     t_loop = np.arange(frames + 1) * bench.h
     scale = a * np.abs(u0[:, :, 0] @ bench.control_row())
     probe = excitation_signal(rng, n, t_loop, t_loop[-1], scale)
-    loop = simulate_loop(bench, u0, feedback, frames, excitation=probe, observe=True, neural=neural)
+    if sensor is not None and sensor.drop:
+        raise ValueError("--sensor drop: not with --control (a loop holds a lost frame's last value: its dataset "
+                         "could not say which frames were lost)")
+    live = None if sensor is None else live_sensor(sensor, name, seed)
+    loop = simulate_loop(bench, u0, feedback, frames, excitation=probe, observe=True, neural=neural, sensor=live)
     held = np.zeros((n, frames + 1))  # inputs[:, k]: held over [t_{k-1}, t_k)
     held[:, 1:] = loop.inputs[:, :-1]
     # a window ends before its loop diverged (simulate_loop stops an instance there: its later
@@ -223,6 +251,10 @@ def generate_closed_loop(name: str, n: int, seed: int, feedback: str = "pde", ic
                         # which neural loop the data is from (an observer object may not say)
                         **({"model": getattr(neural, "name", None)} if feedback == "neural" else {})},
     }
+    if live is not None:
+        meta["sensor"] = {"spec": sensor.describe(), "sigma": [live.sigma],
+                          "reference": f"open-loop family ({FAMILY_REFERENCE['n']} instances, seed "
+                                       f"{FAMILY_REFERENCE['seed']})"}
     return Dataset(bench.x.astype(np.float64), t.astype(np.float64), cut(loop.u)[..., None].astype(np.float32),
                    labels[..., None].astype(np.float32), cut(loop.y).astype(np.float32), meta, {},
                    cut(held)[..., None].astype(np.float32), None,

@@ -146,6 +146,28 @@ def test_a_loop_through_a_sensor_that_delivers_everything_is_the_loop_without_on
         assert c["norm_ratio"] < h["norm_ratio"] < 0.05, (clean, held)
 
 
+def test_closed_loop_data_through_a_sensor_keeps_the_plant_true_and_the_noise_at_the_familys_floor():
+    from sim.generate import family_reference, generate_closed_loop
+
+    spec = SensorSpec.parse("snr_db=20")
+    clean = generate_closed_loop("rd-exp", 6, seed=7, feedback="open")
+    noisy = generate_closed_loop("rd-exp", 6, seed=7, feedback="open", sensor=spec)
+    # open loop: the input does not depend on the estimate, so the plant is the same one
+    np.testing.assert_array_equal(noisy.u, clean.u)
+    np.testing.assert_array_equal(noisy.inputs, clean.inputs)
+    sigma = family_reference("rd-exp")[0] / 10
+    noise = (noisy.y - clean.y)[:, :, 0].astype(np.float64)
+    assert abs(noise.std() / sigma - 1) < 0.1 and noisy.meta["sensor"]["sigma"] == [pytest.approx(sigma)]
+    assert noisy.meta["sensor"]["spec"] == "snr_db=20"
+    # the labels: the PDE observer on what was delivered, not on the clean y
+    assert not np.allclose(noisy.u_hat, clean.u_hat)
+    # under the PDE feedback the noise reaches the plant through U: another trajectory
+    fed = generate_closed_loop("rd-exp", 6, seed=7, feedback="pde", sensor=spec)
+    assert not np.allclose(fed.u, generate_closed_loop("rd-exp", 6, seed=7, feedback="pde").u)
+    with pytest.raises(ValueError, match="drop"):
+        generate_closed_loop("rd-exp", 2, seed=7, feedback="pde", sensor=SensorSpec.parse("snr_db=20,drop=0.1"))
+
+
 def test_the_command_line_takes_a_spec_and_refuses_a_bad_one_with_exit_2(tmp_path):
     out = tmp_path / "s.npz"
     r = subprocess.run([sys.executable, "-m", "sim.cli", "generate", "rd-pt", "--n", "2", "--seed", "0", "--out",
