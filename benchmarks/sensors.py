@@ -22,13 +22,14 @@ operation).  Cost: microseconds per estimate of one plant (one frame), measured 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
 import numpy as np
 
 from edge_runtime.core.errors import rel_l2_whole_state
-from edge_runtime.core.model import read_model, resolve
+from edge_runtime.core.model import MODELS_DIR, read_model
 from edge_runtime.core.runner import OnnxRunner
 from sim import make_benchmark
 from sim.generate import family_reference, generate, live_sensor
@@ -108,6 +109,12 @@ def pde(bench, y: np.ndarray) -> np.ndarray:
     return np.concatenate(out)
 
 
+def shipped(name: str):
+    """The shipped model `name`'s ModelInfo, or None where it is not shipped (yet): no row."""
+    path = MODELS_DIR / f"{name}.onnx"
+    return read_model(str(path)) if path.is_file() else None
+
+
 def study(name: str, n: int) -> list[str]:
     """One benchmark's rows: every sensor condition and observer (arz, nonlinear: no Kalman filter)."""
     from sim.base import ParabolicBenchmark
@@ -120,10 +127,8 @@ def study(name: str, n: int) -> list[str]:
         prior = family_prior(bench)
         spread = float(np.sqrt(np.mean(np.diag(prior[1]))))
     models = {"neural (clean-trained)": read_model(f"{name}-recurrent")}
-    try:
-        models["neural (noise-trained)"] = read_model(str(resolve(f"{name}-recurrent-sensor")))
-    except Exception:  # noqa: BLE001 - not shipped (yet): the row says so
-        pass
+    if shipped(f"{name}-recurrent-sensor") is not None:
+        models["neural (noise-trained)"] = shipped(f"{name}-recurrent-sensor")
     truth = clean.u.astype(np.float64)  # [N, K+1, nx, S]: every state field
     rows = []
     for cond in ["clean"] + CONDITIONS:
@@ -183,9 +188,8 @@ def shadow_rows(name: str, n: int) -> list[str]:
     from edge_runtime.serve.daemon import DaemonConfig
     from edge_runtime.testing.inprocess import InProcessDaemon
 
-    try:
-        info = read_model(str(resolve(f"{name}-recurrent-sensor")))
-    except Exception:  # noqa: BLE001 - not shipped: no rows
+    info = shipped(f"{name}-recurrent-sensor")
+    if info is None:
         return []
     spec = SensorSpec.parse(info.sensor["spec"])
 
@@ -230,6 +234,10 @@ def closed_loops(name: str, n: int) -> list[str]:
                                            neural=KalmanInTheLoop(KalmanFilter(bench, r, spread))),
                  "neural (clean-trained)": simulate_loop(bench, u0, "neural", frames, sensor=sensor(),
                                                          neural=LoopObserver(read_model(f"{name}-recurrent-control")))}
+        noise_trained = shipped(f"{name}-recurrent-control-sensor")
+        if noise_trained is not None:
+            loops[f"neural (noise-trained, {json.loads(noise_trained.meta['sensor'])['spec']})"] = simulate_loop(
+                bench, u0, "neural", frames, sensor=sensor(), neural=LoopObserver(noise_trained))
         for who, loop in loops.items():
             ratios = [x["norm_ratio"] for x in loop.summary()]
             diverged = int(sum(x["diverged_at_s"] is not None for x in loop.summary()))

@@ -32,6 +32,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sensor", action="append", default=[], metavar="BENCH=RUN_DIR",
                     help="export RUN_DIR (a noise-trained recurrent run: observer-train fit --label truth on "
                     "observer-sim generate --sensor data) as <BENCH>-recurrent-sensor.onnx, verified on the run's test file")
+    ap.add_argument("--control-sensor", action="append", default=[], metavar="BENCH=RUN_DIR",
+                    help="export RUN_DIR (a noise-trained closed-loop run: --label truth on observer-sim generate "
+                    "--control --sensor data) as <BENCH>-recurrent-control-sensor.onnx, verified on the run's test file")
     args = ap.parse_args(argv)
     jobs = [(bench, RunDir(Path(args.runs) / f"{bench}-{kind}"), f"{bench}-{kind}", f"{bench}-test.npz")
             for bench in args.benchmarks.split(",") for kind in args.kinds.split(",") if kind]  # "": none
@@ -41,9 +44,10 @@ def main(argv=None) -> int:
     for spec in args.control:
         bench, _, run_dir = spec.partition("=")
         jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-control", f"{bench}-control-test.npz"))
-    for spec in args.sensor:
-        bench, _, run_dir = spec.partition("=")
-        jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-sensor", None))
+    for flag, suffix in ((args.sensor, "sensor"), (args.control_sensor, "control-sensor")):
+        for spec in flag:
+            bench, _, run_dir = spec.partition("=")
+            jobs.append((bench, RunDir(run_dir), f"{bench}-recurrent-{suffix}", None))
     for bench, run, name, test_file in jobs:
         if not run.has("eval"):
             print(f"skip {run}: not evaluated", file=sys.stderr)
@@ -89,7 +93,9 @@ def render(models_dir: Path) -> str:
              "`<benchmark>-recurrent-sensor.onnx`: noise-trained observers (issue 39; docs/sensors.md): the recurrent",
              "cpu model fitted to the TRUE state (`--label truth --rollout 10`) on `observer-sim generate BENCH --sensor",
              "snr_db=30` data (seeds 1, 2); their test error is against the truth, on noisy test data (the sensor",
-             "column; metadata key `sensor`).", "",
+             "column; metadata key `sensor`).  `<benchmark>-recurrent-control-sensor.onnx`: the closed-loop model's",
+             "noise-trained sibling (`--homogeneous --label truth` on `observer-sim generate BENCH --control pde|open",
+             "--sensor snr_db=20` data; `python -m export.zoo --control-sensor BENCH=RUN_DIR`).", "",
              "| file | params | epochs | test rel. L2 | sensor | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):
