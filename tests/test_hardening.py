@@ -2,6 +2,7 @@
 in-memory transport, with a recorder, so every test sees exactly what the daemon would publish where.
 (The same paths over real zenoh on loopback are in test_daemon.py.)"""
 import math
+import time
 
 import numpy as np
 import pytest
@@ -236,15 +237,19 @@ def test_batches_are_capped_and_every_plant_is_served(info, monkeypatch):
     assert sizes[0] == 3 and max(sizes) <= 3 and sum(sizes) == 7 and len(d.puts) == 7
 
 
-def test_the_batch_cap_follows_the_measured_cost_per_plant(info, monkeypatch):
-    """One observer call never holds the worker for more than h/2 at the measured cost per plant."""
+def test_the_batch_cap_follows_the_measured_cost_of_calls(info, monkeypatch):
+    """One observer call never holds the worker for more than h/2 at the measured cost of calls
+    of its size (issue 36: not the cost per plant of small calls, which a batch amortises)."""
     import edge_runtime.serve.worker as daemon_module  # (the worker steps the observers since issue 35)
 
     sizes = []
     real = daemon_module.push_many
     monkeypatch.setattr(daemon_module, "push_many", lambda obs, ys: sizes.append(len(obs)) or real(obs, ys))
     d = make_daemon(info, max_batch=256, max_plants=300)
-    d.daemon.worker.step_us_per_plant = 0.5 * info.h * 1e6 / 4  # as if a plant's step took h/8: 4 plants fit in h/2
+    cost, now = d.daemon.worker.cost, time.monotonic()
+    for size in (1, 2, 4):  # as if calls of up to 4 plants took h/8 .. h/3, 8 plants h: 4 fit in h/2
+        cost.observe(size, info.h / 8 + info.h * size / 20, now)
+    cost.observe(8, info.h, now)
     for p in range(10):
         d.put(f"edge-observer/p{p}/y", y_frames(1)[0])
     d.work_once()

@@ -21,6 +21,7 @@ import math
 import threading
 import time
 
+from edge_runtime.core.batch_cost import BatchCost
 from edge_runtime.core.channel import PlantChannel
 from edge_runtime.core.histogram import Histogram, batch_buckets
 from edge_runtime.core.logs import fields
@@ -50,6 +51,7 @@ class Worker:
         self.next_tick = self.next_log = 0.0
         self.batch_sizes = Histogram(batch_buckets(d.config.max_batch))  # plants per observer call
         self.step_us_per_plant: float | None = None  # running mean of the observer call's cost per plant
+        self.cost = BatchCost(d.config.max_batch)  # what calls of each size cost: the batch cap's source
         self.step_seconds = 0.0  # seconds spent in observer calls in all
         self.health = WorkerHealth()
         self.thread: threading.Thread | None = None  # from start()
@@ -124,19 +126,19 @@ class Worker:
             return bool(self.ready)
         start = 0
         while start < len(ready):  # step and publish batch by batch: the first plants need not wait
-            cap = self.batch_cap()
+            cap = self.batch_cap(len(ready) - start)
             self._step_batch(ready[start:start + cap])
             start += cap
         return True
 
-    def batch_cap(self) -> int:
-        """Plants per observer call: at most --max-batch, and no more than the last calls'
-        cost per plant lets finish within half a frame interval (`frame_interval`: the model's h
-        unless the plants send less often; the worker is never held
-        longer than that by one call, whatever the fleet's size)."""
-        if self.step_us_per_plant is None:
-            return self.d.config.max_batch
-        return max(1, min(self.d.config.max_batch, int(0.5 * self.frame_interval * 1e6 / self.step_us_per_plant)))
+    def batch_cap(self, waiting: int | None = None) -> int:
+        """Plants per observer call: at most --max-batch, and no more than calls of that size
+        were measured to finish within half a frame interval (`frame_interval`: the model's h
+        unless the plants send less often; the worker is not held longer than that by one call,
+        whatever the fleet's size, but for a probe of the next size up), unless the `waiting`
+        plants could not all be served within a frame interval that way: then the size that
+        costs least per plant (core.batch_cost)."""
+        return self.cost.cap(0.5 * self.frame_interval, time.monotonic(), waiting, self.frame_interval)
 
     def _step_batch(self, ready):
         canary = self.d.swaps.canary
@@ -154,6 +156,7 @@ class Worker:
             per_plant = spent * 1e6 / len(ready)
             prev = self.step_us_per_plant
             self.step_us_per_plant = per_plant if prev is None else 0.8 * prev + 0.2 * per_plant
+            self.cost.observe(len(ready), spent, time.monotonic())
         except Exception:  # (logged) a failing step must not stop the daemon
             log.exception("observer step failed for %s; observers restarted", [ch.plant for ch, _ in ready][:20],
                           extra=fields("observer_failed"))
