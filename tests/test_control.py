@@ -284,7 +284,10 @@ def test_under_access_control_only_the_daemon_puts_u(models, tmp_path):
         assert d.stop() == 0
     traj = json.loads(out.read_text())
     # (open loop: x600 in 0.4 s; forged inputs of 1e4 would blow it up)
-    assert traj["u_applied"] >= 250 and traj["u_refused"] == 0 and traj["norm_ratio"] < 5.0, \
+    # the daemon's every answer accepted; the steps that take a fresh one depend on load (answers
+    # that land together share a step: see the loopback test above), so that bound is loose
+    assert traj["u_accepted"] >= 310 and traj["u_applied"] >= 160 and traj["u_refused"] == 0 and \
+        traj["norm_ratio"] < 5.0, \
         {k: v for k, v in traj.items() if k not in ("norms", "inputs")}
 
 
