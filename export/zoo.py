@@ -93,9 +93,9 @@ def render(models_dir: Path) -> str:
              "`<benchmark>-recurrent-sensor.onnx`: noise-trained observers (issue 39; docs/sensors.md): the recurrent",
              "cpu model fitted to the TRUE state (`--label truth --rollout 10`) on `observer-sim generate BENCH --sensor",
              "snr_db=30` data (seeds 1, 2); their test error is against the truth, on noisy test data (the sensor",
-             "column; metadata key `sensor`).  `<benchmark>-recurrent-control-sensor.onnx`: the closed-loop model's",
-             "noise-trained sibling (`--homogeneous --label truth` on `observer-sim generate BENCH --control pde|open",
-             "--sensor snr_db=20` data; `python -m export.zoo --control-sensor BENCH=RUN_DIR`).", "",
+             "column; metadata key `sensor`).  `python -m export.zoo --control-sensor BENCH=RUN_DIR` exports a",
+             "noise-trained closed-loop model as `<benchmark>-recurrent-control-sensor.onnx`; none is shipped yet (the",
+             "first fits did not stabilise their loops: docs/sensors.md).", "",
              "| file | params | epochs | test rel. L2 | sensor | parity (rel. L2) | size | train data sha256 | commit |",
              "|---|---|---|---|---|---|---|---|---|"]
     for path in sorted(models_dir.glob("*.onnx")):
