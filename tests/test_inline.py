@@ -25,9 +25,9 @@ class Threads(SinkBase):
         self.names.append((seq, threading.current_thread().name))
 
 
-def daemon(queue_limit=64, sinks=()):
-    return InProcessDaemon(INFO, DaemonConfig(daemon_id="t", stale_after=60.0, queue_limit=queue_limit),
-                           list(sinks), inline=True)
+def daemon(queue_limit=64, sinks=(), frame_interval=None):
+    return InProcessDaemon(INFO, DaemonConfig(daemon_id="t", stale_after=60.0, queue_limit=queue_limit,
+                                              frame_interval=frame_interval), list(sinks), inline=True)
 
 
 def put(d, k, plant="p"):
@@ -47,8 +47,10 @@ def test_a_paced_frame_is_stepped_on_the_thread_it_arrived_on():
 
 
 def test_a_burst_goes_to_the_queue_and_overload_still_drops_the_oldest():
-    d = daemon(queue_limit=4)
-    for k in range(1, 21):  # back to back, far faster than 1/h: only the first finds the plant at its pace
+    # plants that send every 10 s: a burst of 20 puts is far faster than their pace whatever the
+    # load on the machine (at 1/h, a put delayed by 0.6 ms under CI's load was paced again)
+    d = daemon(queue_limit=4, frame_interval=10.0)
+    for k in range(1, 21):  # back to back: only the first finds the plant at its pace
         put(d, k)
     assert [f.seq for f in d.frames("p")] == [1]
     s = d.status()["plants"]["p"]
